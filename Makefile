@@ -1,0 +1,40 @@
+# The README's two commands: `make demo` and `make test`. Both create .venv when missing.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+EXTRAS ?= train,dev
+DEMO_DIR ?= demo
+
+.PHONY: demo test venv system-deps bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	@$(MAKE) --no-print-directory system-deps
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -c constraints.txt -e '.[$(EXTRAS)]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+# Headless OpenGL (Mesa EGL / llvmpipe) for pyrender; installed only when missing and root.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1 '; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing Mesa EGL (libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 >/dev/null; \
+	  else \
+	    echo "warning: libEGL.so.1 not found; RGB rendering needs Mesa EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri)"; \
+	  fi; \
+	fi
+
+demo: $(STAMP)
+	$(VENV)/bin/thickgen demo --out $(DEMO_DIR)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) scripts/bench_thickness.py
+
+clean:
+	rm -rf $(VENV) $(DEMO_DIR) .pytest_cache

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``thickgen`` CLI (one module each)."""

@@ -1,0 +1,1 @@
+"""The image2mass geometry module: a timm backbone that predicts a thickness grid from RGB."""

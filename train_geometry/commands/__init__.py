@@ -1,0 +1,1 @@
+"""Sub-commands of the ``train-geometry`` CLI (one module each)."""
