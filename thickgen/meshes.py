@@ -1,0 +1,431 @@
+"""Loading and preparing mesh files for the tracer and the renderer.
+
+One job: turn a file (OBJ with MTL and textures, GLB/GLTF, PLY, STL, OFF) or
+an in-memory mesh into a :class:`LoadedMesh`:
+
+* ``render_meshes`` -- one ``trimesh.Trimesh`` **per material**, in the
+  normalised frame, each with its visuals (``TextureVisuals`` with a
+  ``PBRMaterial`` and UVs, ``ColorVisuals`` with vertex colours, or none).
+  pyrender needs one primitive per material: pass the list to
+  ``pyrender.Mesh.from_trimesh(render_meshes)``.
+* ``mesh`` -- all parts concatenated into one ``Trimesh`` (vertex colours
+  from each part's fallback colour; the same object as ``render_meshes[0]``
+  when there is one part). ``face_part`` maps its faces to parts.
+* ``trace_mesh`` -- positions only, duplicate vertices merged by position,
+  index-degenerate faces removed: what Embree needs.
+* ``scale`` -- original units per normalised unit; ``transform`` -- the 4x4
+  matrix from file coordinates to normalised coordinates (axis conversion,
+  centring on the bounding-box centre, scaling to a unit bounding sphere).
+* ``stats`` -- quality statistics (see :func:`mesh_stats`).
+
+Bad input raises :class:`~thickgen.failures.MeshLoadError` naming the file
+and the reason. See docs/sources.md for the conventions.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import trimesh
+
+from .failures import MeshLoadError
+from .mesh_io import (MESH_EXTENSIONS, PrepareOptions, TextureResolver, _Timeout, axis_matrix,
+                      build_part, canonical_part, read_parts, time_limit)
+
+__all__ = [
+    "MESH_EXTENSIONS",
+    "PrepareOptions",
+    "LoadedMesh",
+    "MeshLoadError",
+    "TextureResolver",
+    "read_parts",
+    "prepare_parts",
+    "load_mesh_file",
+    "mesh_stats",
+    "combine_parts",
+    "build_part",
+    "time_limit",
+    "axis_matrix",
+    "with_record",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedMesh:
+    """A prepared mesh (normalised: centred, unit bounding sphere, +Y up).
+
+    Attributes
+    ----------
+    record : MeshRecord or None
+        Where it came from (``None`` for a bare :func:`load_mesh_file`).
+    mesh : trimesh.Trimesh
+        All parts in one mesh, with vertex-colour (or the single part's) visuals.
+    render_meshes : tuple of trimesh.Trimesh
+        One mesh per material with its visuals, for pyrender.
+    trace_mesh : trimesh.Trimesh
+        Vertices (n, 3) float64 merged by position, faces (m, 3) int64.
+    scale : float
+        Original units per normalised unit (the bounding-sphere radius).
+    transform : (4, 4) float64
+        File coordinates -> normalised coordinates.
+    stats : dict
+        Quality statistics, JSON-serialisable.
+    """
+
+    record: Any
+    mesh: trimesh.Trimesh
+    render_meshes: Tuple[trimesh.Trimesh, ...]
+    trace_mesh: trimesh.Trimesh
+    scale: float
+    transform: np.ndarray
+    stats: Dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def face_part(self) -> np.ndarray:
+        """(len(mesh.faces),) int32: index into ``render_meshes`` per face of ``mesh``."""
+        counts = [len(m.faces) for m in self.render_meshes]
+        return np.repeat(np.arange(len(counts), dtype=np.int32), counts)
+
+    @property
+    def id(self) -> str:
+        return getattr(self.record, "id", "")
+
+
+# --------------------------------------------------------------------------- preparation
+
+def _compact(vertices, faces, extra: Dict[str, np.ndarray]):
+    """Drop unreferenced vertices (and their rows in per-vertex ``extra``)."""
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    if used.all():
+        return vertices, faces, extra
+    remap = np.cumsum(used) - 1
+    return (vertices[used], remap[faces].astype(np.int64),
+            {k: (v[used] if v is not None else None) for k, v in extra.items()})
+
+
+def _edge_analysis(faces: np.ndarray, nverts: int) -> Tuple[int, int, bool]:
+    """(open edges, non-manifold edges, winding consistent) of a face array.
+
+    An edge is open when one face uses it, non-manifold when more than two
+    do; winding is consistent when no directed edge is used twice (every
+    shared edge is traversed in opposite directions by its faces).
+    """
+    if len(faces) == 0:
+        return 0, 0, False
+    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    n = np.int64(nverts)
+    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
+    counts = _run_counts(lo * n + hi)
+    directed = _run_counts(d[:, 0] * n + d[:, 1])
+    return int(np.sum(counts == 1)), int(np.sum(counts > 2)), bool(directed.max() == 1)
+
+
+def _run_counts(codes: np.ndarray) -> np.ndarray:
+    """Multiplicity of each distinct value (sort-based; faster than np.unique here)."""
+    x = np.sort(codes, kind="stable")
+    starts = np.flatnonzero(np.r_[True, x[1:] != x[:-1]])
+    return np.diff(np.r_[starts, len(x)])
+
+
+def _face_codes(faces: np.ndarray) -> np.ndarray:
+    s = np.sort(faces, axis=1).astype(np.int64)
+    if len(s) and s.max() < 2 ** 21:
+        return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
+    return np.ascontiguousarray(s).view(np.dtype((np.void, 24))).ravel()
+
+
+def _duplicate_faces_mask(faces: np.ndarray) -> np.ndarray:
+    """True for faces whose vertex set repeats an earlier face."""
+    _, first = np.unique(_face_codes(faces), return_index=True)
+    keep = np.zeros(len(faces), dtype=bool)
+    keep[first] = True
+    return ~keep
+
+
+def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
+    """Quality statistics of a position-merged mesh.
+
+    Returns a JSON-serialisable dict: ``faces``, ``vertices``,
+    ``watertight`` (every edge shared by exactly two faces),
+    ``winding_consistent``, ``bodies`` (face-connected components),
+    ``open_edges``, ``nonmanifold_edges``, ``duplicate_faces``, ``area`` and
+    ``volume`` (normalised units; ``volume`` only where watertight and
+    consistently wound, else ``None``), ``volume_original`` (original units^3).
+    """
+    faces = np.asarray(trace.faces, dtype=np.int64)
+    v = np.asarray(trace.vertices, dtype=np.float64)
+    open_edges, nonmanifold, consistent = _edge_analysis(faces, len(v))
+    watertight = bool(len(faces) > 0 and open_edges == 0 and nonmanifold == 0)
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = float(0.5 * np.sum(np.linalg.norm(cross, axis=1)))
+    volume = None
+    if watertight and consistent:
+        volume = float(abs(np.sum(cross * a) / 6.0))
+    return {
+        "faces": int(len(faces)),
+        "vertices": int(len(v)),
+        "watertight": watertight,
+        "winding_consistent": consistent,
+        "bodies": int(trace.body_count) if len(faces) else 0,
+        "open_edges": open_edges,
+        "nonmanifold_edges": nonmanifold,
+        "duplicate_faces": int(_duplicate_faces_mask(faces).sum()) if len(faces) else 0,
+        "area": area,
+        "volume": volume,
+        "volume_original": None if volume is None else float(volume * scale ** 3),
+    }
+
+
+def _vertex_cluster(vertices, faces, max_faces):
+    """Vertex-clustering decimation to at most ``max_faces`` faces."""
+    edges = vertices[faces[:, [1, 2, 0]]] - vertices[faces]
+    h = float(np.mean(np.linalg.norm(edges, axis=-1))) * np.sqrt(len(faces) / max_faces)
+    h = max(h, 1e-9)
+    for _ in range(60):
+        keys = np.floor(vertices / h).astype(np.int64)
+        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.ravel()
+        sums = np.zeros((len(counts), 3))
+        np.add.at(sums, inv, vertices)
+        v = sums / counts[:, None]
+        f = inv[faces]
+        ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+        f = f[ok]
+        f = f[~_duplicate_faces_mask(f)] if len(f) else f
+        if len(f) <= max_faces:
+            return v, f
+        h *= 1.2
+    return v, f
+
+
+def _simplify(vertices, faces, max_faces) -> Tuple[np.ndarray, np.ndarray, str]:
+    if importlib.util.find_spec("fast_simplification") is not None:
+        m = trimesh.Trimesh(vertices, faces, process=False)
+        m = m.simplify_quadric_decimation(face_count=max_faces)
+        if 0 < len(m.faces) <= max_faces:
+            return (np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64),
+                    "quadric")
+    v, f = _vertex_cluster(vertices, faces, max_faces)
+    return v, f, "vertex_clustering"
+
+
+def _merge_positions(vertices: np.ndarray, faces: np.ndarray, dedupe: bool):
+    t = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
+    t.merge_vertices(merge_tex=True, merge_norm=True)
+    f = np.asarray(t.faces, dtype=np.int64)
+    ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    removed = int((~ok).sum())
+    f = f[ok]
+    dup_removed = 0
+    if dedupe and len(f):
+        dup = _duplicate_faces_mask(f)
+        dup_removed = int(dup.sum())
+        f = f[~dup]
+    v, f, _ = _compact(np.asarray(t.vertices, dtype=np.float64), f, {})
+    return trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False), removed, dup_removed
+
+
+def _relative_dependencies(path: str, files: Sequence[str]) -> List[str]:
+    if not files or not os.path.isfile(path):
+        return []
+    base = os.path.dirname(os.path.abspath(path))
+    return sorted({os.path.relpath(f, base).replace(os.sep, "/") for f in files})
+
+
+def _texture_of(part: trimesh.Trimesh):
+    return getattr(getattr(part.visual, "material", None), "baseColorTexture", None)
+
+
+def combine_parts(render: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:
+    """All render parts as one mesh (each part in its fallback colour).
+
+    One part is returned as is (same object, visuals kept).
+    """
+    if len(render) == 1:
+        return render[0]
+    offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
+    faces = np.concatenate([np.asarray(r.faces, dtype=np.int64) + o
+                            for r, o in zip(render, offsets)])
+    vertices = np.concatenate([r.vertices for r in render])
+    colours = np.concatenate([np.tile(np.asarray(r.metadata["fallback_color"], dtype=np.uint8),
+                                      (len(r.vertices), 1)) for r in render])
+    normals = np.concatenate([r.vertex_normals for r in render])
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals,
+                           vertex_colors=colours, process=False, validate=False)
+    mesh.metadata["visual_kind"] = "vertex"
+    return mesh
+
+
+def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
+                  options: PrepareOptions = PrepareOptions(), path: str = "<memory>",
+                  info: Optional[Dict[str, Any]] = None, record=None) -> LoadedMesh:
+    """Normalise raw parts into a :class:`LoadedMesh`.
+
+    Parameters
+    ----------
+    parts : list of trimesh.Trimesh
+        Raw meshes in file coordinates, with visuals.
+    axes : str or (3, 3) array
+        Axis conversion to +Y up, -Z front (see :func:`axis_matrix`).
+    options : PrepareOptions
+    path : str
+        For error messages.
+    info : dict, optional
+        From :func:`read_parts` (missing files are copied into ``stats``).
+    """
+    info = dict(info or {})
+    missing = list(info.get("missing_files", []))
+    rot = axis_matrix(axes)
+    raw = []
+    nonfinite = 0
+    for p in parts:
+        v = np.asarray(p.vertices, dtype=np.float64)
+        f = np.asarray(p.faces, dtype=np.int64).reshape(-1, 3)
+        if len(f) == 0:
+            continue
+        if f.min() < 0 or f.max() >= len(v):
+            raise MeshLoadError(path, f"face index out of range (0..{len(v) - 1})", stage="prepare")
+        kind, data = canonical_part(p, options, path, missing)
+        normals = None
+        cached = getattr(getattr(p, "_cache", None), "cache", {})
+        if "vertex_normals" in cached:  # normals from the file (not recomputed)
+            normals = np.asarray(cached["vertex_normals"], dtype=np.float64)
+            if normals.shape != v.shape or not np.all(np.isfinite(normals)):
+                normals = None
+        if kind == "face":  # unmerge so that colours become per-vertex (pyrender smooth shading)
+            fc = data.pop("face_colors")
+            v, f = v[f].reshape(-1, 3), np.arange(3 * len(f), dtype=np.int64).reshape(-1, 3)
+            normals = None
+            kind, data["vertex_colors"] = "vertex", np.repeat(fc, 3, axis=0)
+            data["per_face"] = True
+        bad = ~np.all(np.isfinite(v), axis=1)
+        if bad.any():
+            nonfinite += int(bad.sum())
+            if options.nonfinite == "error":
+                raise MeshLoadError(path, f"{int(bad.sum())} NaN/inf vertices", stage="prepare")
+            f = f[~np.any(bad[f], axis=1)]
+            if len(f) == 0:
+                continue
+        extra = {"uv": data.get("uv"), "vertex_colors": data.get("vertex_colors"),
+                 "normals": normals}
+        v, f, extra = _compact(v, f, extra)
+        for k in ("uv", "vertex_colors"):
+            if k in data:
+                data[k] = extra[k]
+        raw.append((v, f, extra["normals"], kind, data))
+    if not raw:
+        raise MeshLoadError(path, "zero vertices" if nonfinite == 0 else "no finite faces",
+                            stage="prepare")
+
+    total_faces = sum(len(r[1]) for r in raw)
+    over_limit = options.max_faces is not None and total_faces > options.max_faces
+    if over_limit and options.face_limit == "skip":
+        raise MeshLoadError(path, f"{total_faces} faces > max_faces {options.max_faces}",
+                            stage="prepare")
+    allv = np.concatenate([r[0] for r in raw]) @ rot.T
+    lo, hi = allv.min(axis=0), allv.max(axis=0)
+    centre = (lo + hi) / 2.0
+    radius = float(np.sqrt(np.max(np.sum((allv - centre) ** 2, axis=1))))
+    if not np.isfinite(radius) or radius <= 0.0:
+        raise MeshLoadError(path, "degenerate mesh: all vertices coincide", stage="prepare")
+    transform = np.eye(4)
+    transform[:3, :3] = rot / radius
+    transform[:3, 3] = -centre / radius
+
+    stats: Dict[str, Any] = {}
+    render = []
+    for v, f, n, kind, data in raw:
+        vn = (v @ rot.T - centre) / radius
+        nn = None if n is None else n @ rot.T
+        part = build_part(vn, f, nn, kind, data)
+        if not data.get("per_face"):
+            # triangle soups (STL) and split OBJ vertices share positions: merge them
+            # (UVs and file normals kept apart) so that pyrender shades smoothly
+            part.merge_vertices()
+        render.append(part)
+
+    if over_limit:  # face_limit == "simplify"
+        offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
+        allf = np.concatenate([r.faces + o for r, o in zip(render, offsets)])
+        merged, _, _ = _merge_positions(np.concatenate([r.vertices for r in render]), allf, True)
+        sv, sf, method = _simplify(np.asarray(merged.vertices), np.asarray(merged.faces),
+                                   options.max_faces)
+        main = int(np.argmax([len(r.faces) for r in render]))
+        colour = np.asarray(render[main].metadata["fallback_color"], dtype=np.uint8)
+        render = [build_part(sv, sf, None, "vertex",
+                             {"vertex_colors": np.tile(colour, (len(sv), 1)), "fallback": colour})]
+        stats["simplified"] = {"from": int(total_faces), "to": int(len(sf)), "method": method,
+                               "reason": f"{total_faces} faces > max_faces {options.max_faces}"}
+
+    offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
+    allf = np.concatenate([r.faces + o for r, o in zip(render, offsets)])
+    allv = np.concatenate([r.vertices for r in render])
+    trace, degenerate, dup_removed = _merge_positions(allv, allf, options.remove_duplicate_faces)
+    if len(trace.faces) == 0:
+        raise MeshLoadError(path, "no non-degenerate faces", stage="prepare")
+    mesh = combine_parts(render)
+
+    stats.update(mesh_stats(trace, radius))
+    uv_outside = False
+    for r in render:
+        uv = getattr(r.visual, "uv", None)
+        if uv is not None and len(uv) and (uv.min() < 0.0 or uv.max() > 1.0):
+            uv_outside = True
+    stats.update({
+        "render_faces": int(sum(len(r.faces) for r in render)),
+        "render_vertices": int(sum(len(r.vertices) for r in render)),
+        "parts": len(render),
+        "textured_parts": int(sum(1 for r in render if _texture_of(r) is not None)),
+        "uv_outside_unit": bool(uv_outside),
+        "degenerate_faces_removed": int(degenerate),
+        "duplicate_faces_removed": int(dup_removed),
+        "nonfinite_vertices_dropped": int(nonfinite),
+        "missing_files": sorted(set(missing)),
+        "scale": radius,
+        "center_original": [float(x) for x in centre],
+        "extents_original": [float(x) for x in (hi - lo)],
+        "format": info.get("format", "memory"),
+        "dependencies": _relative_dependencies(path, info.get("found_files", [])),
+    })
+    return LoadedMesh(record=record, mesh=mesh, render_meshes=tuple(render), trace_mesh=trace,
+                      scale=radius, transform=transform, stats=stats)
+
+
+def load_mesh_file(path: str, axes="y_up", options: PrepareOptions = PrepareOptions(),
+                   record=None) -> LoadedMesh:
+    """Read and prepare one mesh file (no cache).
+
+    Raises
+    ------
+    MeshLoadError
+        Empty or corrupt file, zero vertices, missing MTL, NaN vertices,
+        too many faces, time limit exceeded.
+    """
+    path = os.fspath(path)
+    start = time.perf_counter()
+    with time_limit(options.timeout_s, path):
+        parts, info = read_parts(path, options)
+        try:
+            loaded = prepare_parts(parts, axes=axes, options=options, path=path, info=info,
+                                   record=record)
+        except (MeshLoadError, _Timeout):
+            raise
+        except (ValueError, IndexError, TypeError) as exc:
+            raise MeshLoadError(path, f"cannot prepare mesh: {type(exc).__name__}: {exc}",
+                                stage="prepare") from exc
+    log.debug("%s: loaded in %.3f s", path, time.perf_counter() - start)
+    return loaded
+
+
+def with_record(loaded: LoadedMesh, record) -> LoadedMesh:
+    """The same prepared mesh with another record."""
+    return replace(loaded, record=record)
