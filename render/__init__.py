@@ -19,6 +19,9 @@ _LAZY = {
     # RGB (pyrender)
     "render_rgb": "render.rgb",
     "RGBRenderer": "render.rgb",
+    "RGBResult": "render.rgb",
+    "make_renderer": "render.rgb",
+    "RaycastRGBRenderer": "render.raycast_shading",
     "SceneOptions": "render.rgb",
     "sample_scene_options": "render.rgb",
     "setup_headless_gl": "render.gl",

@@ -1,0 +1,517 @@
+"""RGB views with pyrender, aligned pixel for pixel with the ray caster.
+
+All pyrender specifics live here (plus mesh/material conversion in
+:mod:`render.materials`).  One :class:`RGBRenderer` per worker process holds the
+OpenGL context; it is created lazily, reused across samples and resolutions (the
+offscreen viewport is resized, never recreated) and closed with :meth:`RGBRenderer.close`
+or a ``with`` block.
+
+Each view takes two passes over the same uploaded geometry:
+
+* a colour pass, multisampled (4x MSAA on EGL): anti-aliased ``rgb`` and the coverage
+  ``mask`` (the alpha channel, 0..255; 64/128/191 are partial coverage);
+* a single-sample depth pass (pyrender's segmentation pass, which disables
+  multisampling) giving ``depth`` sampled at pixel **centres** -- the same rays as
+  :meth:`render.camera.Camera.rays`, so ``depth > 0`` equals the ray caster's hit mask.
+
+The near/far planes sent to OpenGL are tightened to the mesh's depth range (within the
+camera's own ``znear``/``zfar``), which changes nothing visible but makes the 24-bit depth
+buffer precise.  pyrender linearises every depth buffer with the perspective formula; for
+orthographic cameras the value is re-linearised here (``d = n + w (f - n)``).
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import logging
+import os
+import shutil
+import tempfile
+import threading
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+
+from .camera import Camera, look_at
+from .gl import setup_headless_gl
+from .materials import as_parts, build_pyrender_meshes, srgb_to_shader_linear
+from .scene_options import DEFAULT_RANGES, SceneOptions, kelvin_to_rgb, sample_scene_options
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SceneOptions", "sample_scene_options", "RGBRenderer", "RGBResult", "render_rgb",
+           "default_renderer", "make_renderer", "BACKENDS", "kelvin_to_rgb", "pyrender_camera",
+           "DEFAULT_RANGES"]
+
+
+# ---------------------------------------------------------------------------- results
+@dataclass(frozen=True, eq=False)
+class RGBResult:
+    """One rendered view.
+
+    Attributes
+    ----------
+    rgb : (H, W, 3) uint8
+        Anti-aliased colour image over the background.
+    mask : (H, W) uint8
+        Coverage 0..255 from the multisampled alpha channel (255 = pixel fully covered).
+    depth : (H, W) float32
+        Camera-space depth at pixel centres (``-z_cam``), 0 where the centre ray misses.
+    camera : Camera
+    options : SceneOptions
+    platform : str
+        OpenGL platform that rendered it (e.g. ``'egl'``).
+    """
+
+    rgb: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray
+    camera: Camera
+    options: SceneOptions
+    platform: str = ""
+
+
+def _pyrender():
+    """Import pyrender after choosing the headless OpenGL platform."""
+    setup_headless_gl()
+    import pyrender
+
+    return pyrender
+
+
+# ---------------------------------------------------------------------------- camera
+def pyrender_camera(camera: Camera, znear: Optional[float] = None, zfar: Optional[float] = None):
+    """The pyrender camera of a :class:`Camera` (optionally with other clip planes).
+
+    Perspective: ``PerspectiveCamera(yfov, aspectRatio=W / H)``; orthographic:
+    ``OrthographicCamera(xmag, ymag)``.  The pose is the camera's ``pose`` (camera-to-world,
+    looking down -Z) and goes on the scene node.
+    """
+    pyrender = _pyrender()
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
+    n = camera.znear if znear is None else float(znear)
+    f = camera.zfar if zfar is None else float(zfar)
+    if camera.is_orthographic:
+        return pyrender.OrthographicCamera(xmag=camera.xmag, ymag=camera.ymag, znear=n, zfar=f)
+    return pyrender.PerspectiveCamera(yfov=camera.yfov, aspectRatio=camera.width / camera.height,
+                                      znear=n, zfar=f)
+
+
+def _clip_range(bounds: np.ndarray, camera: Camera) -> Tuple[float, float]:
+    """Tight near/far planes around the camera-space depth range of an AABB."""
+    lo, hi = bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    d = -camera.world_to_camera(corners)[:, 2]
+    dmin, dmax = float(d.min()), float(d.max())
+    pad = 1e-3 * max(dmax - dmin, 1e-6) + 1e-6 * max(abs(dmax), 1.0)
+    near = max(camera.znear, dmin - pad)
+    far = min(camera.zfar, dmax + pad)
+    if not far > near:  # the mesh lies outside the camera's clip range: nothing is visible
+        return camera.znear, camera.zfar
+    return near, far
+
+
+# ---------------------------------------------------------------------------- shaders
+_NORMAL_LINE = "vec3 n = normalize(get_normal());"
+_NORMAL_PATCH = (_NORMAL_LINE +
+                 "\n    if (dot(n, cam_pos - frag_position) < 0.0) { n = -n; }"
+                 "  // thickgen: two-sided lighting")
+
+
+_SRGB_LINE = ("vec3 lin_out = mix( srgb.xyz/vec3(12.92), pow((srgb.xyz+vec3(0.055))/vec3(1.055),"
+              "vec3(2.4)), b_less );")
+_SRGB_PATCH = "vec3 lin_out = pow(srgb.xyz, vec3(2.2));  // thickgen: inverse of the output pow(1/2.2)"
+
+
+_shader_dir_cache: Dict[str, Optional[str]] = {}
+
+
+def _patched_shader_dir() -> Optional[str]:
+    """A copy of pyrender's shaders with mesh.frag patched (None if pyrender changed).
+
+    Two changes: normals are turned towards the viewer (two-sided lighting of open
+    surfaces and flipped faces), and textures are decoded with ``pow(t, 2.2)``, the exact
+    inverse of pyrender's output encoding ``pow(c, 1/2.2)``, so that a texel under unit
+    white light shows its own value (pyrender decodes with the sRGB curve, which darkens
+    dark texels by up to ~6/255).
+
+    The folder is named after a digest of its contents in the temp directory, written once
+    (atomically) and shared by all processes; nothing is left per renderer.
+    """
+    if "dir" in _shader_dir_cache:
+        d = _shader_dir_cache["dir"]
+        if d is None or os.path.isdir(d):
+            return d
+    pyrender = _pyrender()
+    src = os.path.join(os.path.dirname(pyrender.__file__), "shaders")
+    with open(os.path.join(src, "mesh.frag")) as fh:
+        text = fh.read()
+    if _NORMAL_LINE not in text or _SRGB_LINE not in text:
+        log.warning("pyrender's mesh.frag changed; using it unpatched (one-sided lighting)")
+        _shader_dir_cache["dir"] = None
+        return None
+    text = text.replace(_NORMAL_LINE, _NORMAL_PATCH, 1).replace(_SRGB_LINE, _SRGB_PATCH, 1)
+    files = {}
+    for name in sorted(os.listdir(src)):
+        with open(os.path.join(src, name), "rb") as fh:
+            files[name] = fh.read()
+    files["mesh.frag"] = text.encode()
+    digest = hashlib.sha1(b"".join(k.encode() + v for k, v in files.items())).hexdigest()[:16]
+    out = os.path.join(tempfile.gettempdir(), f"thickgen-shaders-{digest}")
+    if not os.path.isfile(os.path.join(out, "mesh.frag")):
+        tmp = tempfile.mkdtemp(prefix=f"thickgen-shaders-{digest}.", dir=tempfile.gettempdir())
+        for name, data in files.items():
+            with open(os.path.join(tmp, name), "wb") as fh:
+                fh.write(data)
+        os.chmod(tmp, 0o755)  # shared by every user's processes
+        try:
+            os.rename(tmp, out)
+        except OSError:  # another process was faster
+            shutil.rmtree(tmp, ignore_errors=True)
+    _shader_dir_cache["dir"] = out
+    return out
+
+
+# ---------------------------------------------------------------------------- renderer
+_live_contexts = [0]  # OffscreenRenderers alive in this process
+
+
+def _delete_offscreen(offscreen) -> None:
+    """Free an OffscreenRenderer without breaking the other renderers of the process.
+
+    pyrender's ``EGLPlatform.delete_context`` calls ``eglTerminate`` on the display, which
+    EGL shares between all contexts of a device: any other live renderer would then fail
+    with ``EGL_BAD_DISPLAY``.  Here the display is terminated only with the last context.
+    """
+    platform = offscreen._platform
+    _live_contexts[0] = max(0, _live_contexts[0] - 1)
+    if platform is None:
+        return
+    platform.make_current()
+    offscreen._renderer.delete()
+    display = getattr(platform, "_egl_display", None)
+    if display is not None:
+        from OpenGL import EGL
+
+        EGL.eglMakeCurrent(display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+        if platform._egl_context is not None:
+            EGL.eglDestroyContext(display, platform._egl_context)
+            platform._egl_context = None
+        if _live_contexts[0] == 0:
+            EGL.eglTerminate(display)
+        platform._egl_display = None
+    else:
+        platform.delete_context()
+    offscreen._renderer = None
+    offscreen._platform = None
+
+
+class _CacheEntry:
+    __slots__ = ("refs", "color_mesh", "depth_mesh", "bounds", "looks")
+
+    def __init__(self, refs, color_mesh, depth_mesh, bounds, looks):
+        self.refs, self.color_mesh, self.depth_mesh = refs, color_mesh, depth_mesh
+        self.bounds, self.looks = bounds, looks
+
+
+def _set_material_factors(entry: _CacheEntry, options: SceneOptions) -> None:
+    """Per-view material uniforms of cached meshes: roughness, metallic, palette colour."""
+    palette = np.append(srgb_to_shader_linear(options.palette_color), 1.0)
+    for prim, look in zip(entry.color_mesh.primitives, entry.looks):
+        mat = prim.material
+        mat.roughnessFactor = options.roughness
+        mat.metallicFactor = options.metallic
+        if look.origin == "palette":
+            mat.baseColorFactor = palette
+
+
+class RGBRenderer:
+    """A reusable pyrender offscreen renderer (one per process; not thread-safe).
+
+    The OpenGL context is created on the first :meth:`render`; the viewport is resized
+    for every camera.  The uploaded geometry of the last ``cache_size`` meshes is kept, so
+    several views of one mesh upload it once.
+
+    Parameters
+    ----------
+    cache_size : int
+        Meshes whose GPU buffers are kept between renders (>= 1).
+
+    Examples
+    --------
+    >>> with RGBRenderer() as r:                                  # doctest: +SKIP
+    ...     res = r.render(mesh, camera, SceneOptions())
+    """
+
+    #: On OSMesa (Mesa 22.3 llvmpipe) every draw leaks ~3 MB inside Mesa, in stock pyrender
+    #: as here; deleting the context frees it, so an OSMesa context is recreated after this
+    #: many renders (costs one context + shader compilation, ~20 ms per view amortised).
+    OSMESA_RECYCLE = 50
+
+    def __init__(self, cache_size: int = 2):
+        if int(cache_size) < 1:
+            raise ValueError(f"cache_size must be >= 1, got {cache_size}")
+        self.cache_size = int(cache_size)
+        self._since_create = 0
+        self._offscreen = None
+        self._platform = None
+        self._cache: "OrderedDict[tuple, _CacheEntry]" = OrderedDict()
+        self._pid = os.getpid()
+        self.renders = 0
+
+    # -------------------------------------------------------------- lifecycle
+    @property
+    def platform(self) -> Optional[str]:
+        """The OpenGL platform in use, or None before the first render."""
+        return self._platform
+
+    def _recycle_if_needed(self) -> None:
+        if (self._offscreen is not None and self._platform == "osmesa"
+                and self._since_create >= self.OSMESA_RECYCLE):
+            log.debug("recreating the OSMesa context after %d renders", self._since_create)
+            self._cache.clear()  # buffers belong to the old context
+            _delete_offscreen(self._offscreen)
+            self._offscreen = None
+
+    def _ensure(self, width: int, height: int):
+        if self._offscreen is not None and self._pid != os.getpid():
+            # forked child: the parent's context is not ours to use or free
+            self._offscreen = None
+            self._cache.clear()
+            self._pid = os.getpid()
+        if self._offscreen is None:
+            self._since_create = 0
+            self._platform = setup_headless_gl().name
+            pyrender = _pyrender()
+            from pyrender.shader_program import ShaderProgramCache
+
+            self._offscreen = pyrender.OffscreenRenderer(width, height)
+            _live_contexts[0] += 1
+            if self._platform == "osmesa":
+                # pyrender renders OSMesa into the window buffer (RGB only, no MSAA, a new
+                # context per size); Mesa supports framebuffer objects, so use them.
+                self._offscreen._platform.supports_framebuffers = lambda: True
+            shader_dir = _patched_shader_dir()
+            if shader_dir is not None:
+                self._offscreen._renderer._program_cache = ShaderProgramCache(shader_dir)
+            log.debug("created pyrender OffscreenRenderer (%s)", self._platform)
+        self._offscreen.viewport_width = width
+        self._offscreen.viewport_height = height
+        return self._offscreen
+
+    def close(self) -> None:
+        """Free the OpenGL context and the uploaded meshes (safe to call twice)."""
+        self._cache.clear()
+        if self._offscreen is not None and self._pid == os.getpid():
+            try:
+                _delete_offscreen(self._offscreen)
+            except Exception as exc:  # the context may already be gone at exit
+                log.debug("error while deleting the renderer: %s", exc)
+        self._offscreen = None
+
+    def __enter__(self) -> "RGBRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # -------------------------------------------------------------- meshes
+    def _meshes(self, mesh, options: SceneOptions) -> _CacheEntry:
+        parts, source_color = as_parts(mesh)
+        src_key = None if source_color is None else tuple(np.round(source_color, 6))
+        key = (tuple((id(p), hash(p), hash(p.visual)) for p in parts), src_key,
+               options.geometry_key())
+        entry = self._cache.get(key)
+        if entry is not None and all(r() is p for r, p in zip(entry.refs, parts)):
+            self._cache.move_to_end(key)
+            _set_material_factors(entry, options)
+            return entry
+        color_mesh, depth_mesh, looks = build_pyrender_meshes(
+            parts, source_color, options.palette_color, two_sided=options.two_sided,
+            shading=options.shading, roughness=options.roughness, metallic=options.metallic)
+        lo = np.min([p.bounds[0] for p in parts], axis=0)
+        hi = np.max([p.bounds[1] for p in parts], axis=0)
+        entry = _CacheEntry([weakref.ref(p) for p in parts], color_mesh, depth_mesh,
+                            np.stack([lo, hi]), looks)
+        _set_material_factors(entry, options)
+        self._cache[key] = entry
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return entry
+
+    # -------------------------------------------------------------- render
+    def render(self, mesh, camera: Camera, options: Optional[SceneOptions] = None) -> RGBResult:
+        """Render one view.
+
+        Parameters
+        ----------
+        mesh : trimesh.Trimesh, list of trimesh.Trimesh, trimesh.Scene, or an object with
+            ``.mesh`` (and optionally ``.color``), e.g. ``Solid`` or ``LoadedMesh``.
+        camera : Camera
+        options : SceneOptions, optional
+            Defaults to ``SceneOptions()`` (white background, soft key + fill light).
+
+        Returns
+        -------
+        RGBResult
+        """
+        pyrender = _pyrender()
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
+        options = SceneOptions() if options is None else options
+        if not isinstance(options, SceneOptions):
+            raise TypeError(f"options must be SceneOptions, got {type(options).__name__}")
+        W, H = camera.width, camera.height
+        self._recycle_if_needed()
+        entry = self._meshes(mesh, options)
+        r = self._ensure(W, H)
+
+        near, far = _clip_range(entry.bounds, camera)
+        gains = np.asarray(options.color_gains) * options.exposure
+        bg = options.background
+        bg_rgba = (0.0, 0.0, 0.0, 0.0) if bg is None else (*bg, 0.0)
+        scene = pyrender.Scene(bg_color=bg_rgba,
+                               ambient_light=np.clip(options.ambient * gains, 0, None))
+        color_node = scene.add(entry.color_mesh)
+        depth_node = scene.add(entry.depth_mesh)
+        scene.add(pyrender_camera(camera, near, far), pose=np.asarray(camera.pose))
+        rot = np.asarray(camera.pose)[:3, :3]
+        for d, inten, temp in zip(options.light_directions, options.light_intensities,
+                                  options.light_temperatures):
+            towards = rot @ np.asarray(d) if options.light_frame == "camera" else np.asarray(d)
+            color = kelvin_to_rgb(temp) * gains
+            scale = float(color.max())
+            if scale <= 0 or inten <= 0:
+                continue
+            light = pyrender.DirectionalLight(color=color / scale, intensity=inten * scale)
+            scene.add(light, pose=look_at(towards, (0.0, 0.0, 0.0)))
+
+        entry.depth_mesh.is_visible = False
+        entry.color_mesh.is_visible = True
+        color, _ = r.render(scene, pyrender.RenderFlags.RGBA)
+        entry.depth_mesh.is_visible = True
+        _, depth = r.render(scene, pyrender.RenderFlags.SEG,
+                            seg_node_map={depth_node: (255, 255, 255)})
+        entry.depth_mesh.is_visible = False
+        scene.remove_node(color_node)
+        scene.remove_node(depth_node)
+        self.renders += 1
+        self._since_create += 1
+
+        depth = np.array(depth, dtype=np.float32)
+        if camera.is_orthographic:
+            depth = _relinearise_ortho(depth, near, far)
+        color = np.asarray(color)
+        mask = np.ascontiguousarray(color[..., 3])
+        rgb = np.ascontiguousarray(color[..., :3])
+        if bg is None:
+            a = mask.astype(np.float32)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                straight = np.where(a[..., None] > 0, rgb * (255.0 / a[..., None]), 0.0)
+            rgb = np.clip(np.round(straight), 0, 255).astype(np.uint8)
+        return RGBResult(rgb=rgb, mask=mask, depth=depth, camera=camera, options=options,
+                         platform=self._platform or "")
+
+
+def _relinearise_ortho(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """Undo pyrender's perspective linearisation and apply the orthographic one.
+
+    pyrender returns ``D = 2 n f / (f + n - z (f - n))`` with ``z = 2 w - 1`` for window
+    depth ``w``; an orthographic projection has ``d = n + w (f - n)``.
+    """
+    out = np.zeros(depth.shape, dtype=np.float32)
+    hit = depth > 0
+    D = depth[hit].astype(np.float64)
+    n, f = float(near), float(far)
+    z = (f + n - 2.0 * n * f / D) / (f - n)
+    w = 0.5 * (z + 1.0)
+    out[hit] = (n + w * (f - n)).astype(np.float32)
+    return out
+
+
+# ---------------------------------------------------------------------------- verbs
+_default_lock = threading.Lock()
+_default: Dict[int, RGBRenderer] = {}
+
+
+BACKENDS = ("auto", "pyrender", "raycast")
+
+
+def make_renderer(backend: str = "auto", **kwargs):
+    """A renderer: ``'pyrender'`` (:class:`RGBRenderer`), ``'raycast'``
+    (:class:`render.raycast_shading.RaycastRGBRenderer`, no OpenGL needed) or ``'auto'``
+    (pyrender when a headless OpenGL platform works, else ray casting, with a warning).
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        try:
+            setup_headless_gl()
+            backend = "pyrender"
+        except RuntimeError as exc:
+            log.warning("RGB views fall back to ray-cast shading: %s", exc)
+            backend = "raycast"
+    if backend == "pyrender":
+        return RGBRenderer(**kwargs)
+    from .raycast_shading import RaycastRGBRenderer
+
+    return RaycastRGBRenderer(**kwargs)
+
+
+def default_renderer():
+    """This process's shared renderer (created lazily, closed at exit; fork-aware).
+
+    The backend is ``$THICKGEN_RGB_BACKEND`` (``auto`` when unset, see :func:`make_renderer`).
+    """
+    pid = os.getpid()
+    with _default_lock:
+        r = _default.get(pid)
+        if r is None:
+            _default.clear()  # entries of a parent process after fork
+            r = _default[pid] = make_renderer(os.environ.get("THICKGEN_RGB_BACKEND", "auto"))
+        return r
+
+
+def _close_default() -> None:
+    r = _default.pop(os.getpid(), None)
+    if r is not None:
+        r.close()
+
+
+atexit.register(_close_default)
+
+
+def render_rgb(mesh_or_meshes, camera: Camera, options: Optional[SceneOptions] = None,
+               renderer: Optional[RGBRenderer] = None) -> RGBResult:
+    """Render the RGB view of a mesh that matches :func:`render.trace` pixel for pixel.
+
+    Parameters
+    ----------
+    mesh_or_meshes : trimesh.Trimesh, list of trimesh.Trimesh, trimesh.Scene, or an
+        object with ``.mesh`` (``Solid``, ``LoadedMesh``; ``.color`` is used for parts
+        without colours of their own).
+    camera : Camera
+    options : SceneOptions, optional
+    renderer : RGBRenderer or RaycastRGBRenderer, optional
+        Defaults to this process's shared renderer (:func:`default_renderer`).
+
+    Returns
+    -------
+    RGBResult
+        ``rgb`` (H, W, 3) uint8, ``mask`` (H, W) uint8 coverage, ``depth`` (H, W) float32.
+    """
+    if renderer is None:
+        renderer = default_renderer()
+    return renderer.render(mesh_or_meshes, camera, options)

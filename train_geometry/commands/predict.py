@@ -1,0 +1,110 @@
+"""``train-geometry predict``: thickness grids and geometric features from photos."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import sys
+
+import numpy as np
+
+HELP = "predict the thickness grid (and geometric features) of objects in photos"
+
+EXAMPLES = """\
+  train-geometry predict --checkpoint runs/geo/best.pt mug.jpg
+  train-geometry predict --checkpoint best.pt mug.jpg --dims 4.5 3.2 3.9 --overlay mug_overlay.png
+  train-geometry predict --checkpoint best.pt photos/*.jpg --dims 4 3 2 --json > grids.json
+  train-geometry predict --checkpoint best.pt a.png b.png --overlay overlays/   # one PNG each
+  train-geometry predict --checkpoint best.pt a.png --no-tta --device cuda --fill 0.8
+"""
+
+_logger = logging.getLogger(__name__)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("images", nargs="+", metavar="IMAGE", help="photos (any size)")
+    parser.add_argument("--checkpoint", required=True, help="geometry-module checkpoint (.pt)")
+    parser.add_argument("--dims", nargs=3, type=float, metavar=("L", "W", "H"),
+                        help="object dimensions (any length unit; the authors used inches), "
+                             "applied to every IMAGE; enables the features and the 35-vector")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON document (a list, one object per image)")
+    parser.add_argument("--overlay", metavar="PNG",
+                        help="write the photo with the predicted thickness and the fitted "
+                             "rectangle; a directory (or several IMAGEs) gives "
+                             "DIR/<image-stem>_overlay.png")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    parser.add_argument("--no-tta", action="store_true",
+                        help="disable the 8-way flip/rotation test-time augmentation")
+    parser.add_argument("--reduce", choices=("median", "mean"), default="median",
+                        help="how the 8 TTA predictions are combined (default median)")
+    parser.add_argument("--batch-size", type=int, default=16, help="images per forward pass")
+    parser.add_argument("--fill", type=float, default=None,
+                        help="override the framing: share of the frame the object's bounding "
+                             "square spans (default: from the checkpoint, else 0.775)")
+
+
+def _overlay_paths(target: str, images) -> list:
+    single_file = len(images) == 1 and target.lower().endswith(".png") and not os.path.isdir(target)
+    if single_file:
+        d = os.path.dirname(os.path.abspath(target))
+        os.makedirs(d, exist_ok=True)
+        return [target]
+    os.makedirs(target, exist_ok=True)
+    out, seen = [], {}
+    for im in images:
+        stem = os.path.splitext(os.path.basename(im))[0]
+        n = seen.get(stem, 0)
+        seen[stem] = n + 1
+        name = f"{stem}_overlay.png" if n == 0 else f"{stem}_{n}_overlay.png"
+        out.append(os.path.join(target, name))
+    return out
+
+
+def _write_png(path: str, rgb: np.ndarray) -> None:
+    """Atomic PNG write."""
+    from PIL import Image
+
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    Image.fromarray(rgb).save(tmp)
+    os.replace(tmp, path)
+
+
+def _text(pred) -> str:
+    lines = [f"{pred.source}: {pred.image_size[1]}x{pred.image_size[0]} px, "
+             f"crop x0={pred.box[0]} y0={pred.box[1]} side={pred.box[2]}"
+             + ("" if pred.found else " (no object found: whole image)"),
+             f"  max thickness {float(pred.grid.max()):.4f} photo widths "
+             f"({float(pred.grid_framed.max()):.4f} crop widths), "
+             f"{int(pred.grid_mask.sum())} foreground cells of {pred.grid.size}"]
+    if pred.features is not None:
+        lines.append("  features (grid cells; angle in degrees; volumes in dims units):")
+        for k, v in pred.features.items():
+            lines.append(f"    {k:<11} {v:.6g}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from train_geometry.predict import Predictor, render_overlay
+
+    try:
+        predictor = Predictor(args.checkpoint, device=args.device, tta=not args.no_tta,
+                              reduce=args.reduce, batch_size=args.batch_size)
+        if args.fill is not None:
+            predictor.framing = dataclasses.replace(predictor.framing, fill=args.fill)
+        preds = predictor.predict(args.images, dims=args.dims)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.overlay:
+        for path, image, pred in zip(_overlay_paths(args.overlay, args.images), args.images, preds):
+            _write_png(path, render_overlay(image, pred))
+            _logger.info("wrote %s", path)
+    if args.json:
+        json.dump([p.to_dict() for p in preds], sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print("\n".join(_text(p) for p in preds))
+    return 0
