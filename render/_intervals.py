@@ -1,0 +1,360 @@
+"""The re-cast loops of the thickness tracer (private to :mod:`render.raycast`).
+
+embreex casts one closest hit per ray and has no ``tnear``: every crossing is found by
+re-casting the live rays from just past the previous hit. The loops keep compact arrays of
+the live rays only (a ray leaves them at its first miss), advance float32 origins in place
+and do the interval bookkeeping with a winding counter clamped at zero, vectorised over
+the live rays. A hit on the same triangle as the ray's previous hit is skipped (a line
+crosses a triangle once; grazing rays can be returned the same face again).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ._prepare import Prepared
+from .camera import Camera
+
+log = logging.getLogger(__name__)
+
+
+def _ray_box(origins, directions, lo, hi):
+    """Slab test. Returns (t_enter, t_exit) float64 (n,); t_enter > t_exit = miss."""
+    d = directions.astype(np.float64)
+    d = np.where(d == 0.0, 1e-300, d)  # no nan: +-huge parameters for parallel slabs
+    inv = 1.0 / d
+    t1 = (lo - origins) * inv
+    t2 = (hi - origins) * inv
+    a = np.minimum(t1, t2)
+    b = np.maximum(t1, t2)
+    t_enter = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+    t_exit = np.minimum(np.minimum(b[:, 0], b[:, 1]), b[:, 2])
+    return np.maximum(t_enter, 0.0), t_exit
+
+
+def _tile_order(nr: int, nc: int, tile: int = 8):
+    """Row and column indices of an (nr, nc) block visited tile by tile (tile x tile
+    pixels, row-major inside each tile): neighbouring rays traverse the same BVH nodes,
+    which makes Embree's casts 5-10 % faster than plain row-major order."""
+    pr, pc = -(-nr // tile) * tile, -(-nc // tile) * tile
+    shape = (pr // tile, tile, pc // tile, tile)
+    r = np.broadcast_to(np.arange(pr).reshape(shape[0], tile, 1, 1), shape)
+    c = np.broadcast_to(np.arange(pc).reshape(1, 1, shape[2], tile), shape)
+    r = r.transpose(0, 2, 1, 3).ravel()
+    c = c.transpose(0, 2, 1, 3).ravel()
+    if pr == nr and pc == nc:
+        return r, c
+    keep = (r < nr) & (c < nc)
+    return r[keep], c[keep]
+
+
+def _camera_rays(camera: Camera, bounds, pad):
+    """Unit rays of the pixels whose rays can reach the mesh's bounding box.
+
+    Returns
+    -------
+    ids : (k,) int64
+        Row-major pixel indices (visited in tiles, see :func:`_tile_order`).
+    start : (k, 3) float32
+        Ray points advanced to just before the box (parameter ``t0``).
+    dirs : (k, 3) float32 or (1, 3) float64
+        Unit world directions ((1, 3) for orthographic cameras).
+    t0 : (k,) float64 or float
+    cos : (k,) float64 or float
+        Cosine between each ray and the viewing axis (depth = t * cos).
+    """
+    h, w = camera.height, camera.width
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    pix, depth = camera.project(corners)
+    rot = np.asarray(camera.pose[:3, :3])
+    pos = np.asarray(camera.pose[:3, 3])
+    zmin, zmax = float(depth.min()), float(depth.max())
+    if zmax <= 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((1, 3)), 0.0, 1.0
+    r0, r1, c0, c1 = 0, h, 0, w
+    if camera.is_orthographic or zmin > 0:
+        c0 = int(np.clip(np.floor(pix[:, 0].min() - 0.5), 0, w))
+        c1 = int(np.clip(np.ceil(pix[:, 0].max() + 0.5), 0, w))
+        r0 = int(np.clip(np.floor(pix[:, 1].min() - 0.5), 0, h))
+        r1 = int(np.clip(np.ceil(pix[:, 1].max() + 0.5), 0, h))
+    if c1 <= c0 or r1 <= r0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((1, 3)), 0.0, 1.0
+    hx, hy = camera._half_extent()
+    rows, cols = _tile_order(r1 - r0, c1 - c0)
+    rows += r0
+    cols += c0
+    ids = rows * w + cols
+    xg = ((cols + 0.5) * (2.0 / w) - 1.0) * hx
+    yg = (1.0 - (rows + 0.5) * (2.0 / h)) * hy
+    fwd = -rot[:, 2]
+    t0 = max(zmin - pad, 0.0)
+    if camera.is_orthographic:
+        base = pos + fwd * t0
+        start = np.empty((len(ids), 3), np.float32)
+        for k in range(3):
+            start[:, k] = xg * rot[k, 0] + yg * rot[k, 1] + base[k]
+        return ids, start, fwd[None, :], t0, 1.0
+    # perspective: unit directions; t >= depth along a unit ray, so start at zmin
+    inv = 1.0 / np.sqrt(xg * xg + yg * yg + 1.0)
+    dirs = np.empty((len(ids), 3), np.float32)
+    start = np.empty((len(ids), 3), np.float32)
+    for k in range(3):
+        dk = (xg * rot[k, 0] + yg * rot[k, 1] - rot[k, 2]) * inv
+        dirs[:, k] = dk
+        start[:, k] = dk * t0 + pos[k]
+    return ids, start, dirs, t0, inv
+
+
+def hull_signs(p: Prepared, robust: bool = True) -> np.ndarray:
+    """Which faces lie on the convex hull of the mesh, and which side faces out.
+
+    A face lies on the hull when a ray from just off its centroid, along its normal (or
+    against it), never meets the hull: then that side is outside. Exact up to
+    1e-5 x scale; faces that fail the test are simply re-cast past as usual.
+
+    Returns
+    -------
+    (nf,) int8
+        +1 (normal points out of the hull), -1 (reversed normal does), 0 (not on the hull).
+    """
+    out = np.zeros(len(p.faces), np.int8)
+    try:
+        import trimesh
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        hull = trimesh.convex.convex_hull(np.asarray(p.vertices, dtype=np.float64))
+        if len(hull.faces) < 4:
+            return out
+        scene = rtcore_scene.EmbreeScene(robust=robust)
+        TriangleMesh(scene, np.asarray(hull.vertices, np.float32),
+                     np.asarray(hull.faces, np.int32))
+    except Exception:  # a flat or degenerate point set has no hull: no shortcut
+        log.debug("no convex hull", exc_info=True)
+        return out
+    tri = p.vertices[p.faces].astype(np.float64)
+    c = tri.mean(axis=1)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    eps = 1e-5 * p.scale
+    for sign in (1, -1):
+        d = (sign * n).astype(np.float32)
+        miss = scene.run((c + d * eps).astype(np.float32), d) < 0
+        out[miss & (out == 0)] = sign
+    return out
+
+
+def _is_convex_solid(p: Prepared) -> bool:
+    """Whether the prepared mesh is a single closed solid whose every edge is convex."""
+    if p.info.get("bodies") != 1 or p.info.get("solid_bodies") != 1 or len(p.faces) < 4:
+        return False
+    import trimesh
+
+    m = trimesh.Trimesh(p.vertices.astype(np.float64), p.faces, process=False)
+    try:
+        return bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
+    except Exception:  # trimesh's adjacency code on an odd mesh: just take the general path
+        log.debug("convexity test failed", exc_info=True)
+        return False
+
+
+def _cast_convex(scene, org, dirs, t0, step, length):
+    """Two casts per ray for a single convex solid: forwards to the entry, backwards from
+    ``length`` past it to the exit.
+
+    Returns the same tuple as :func:`_cast` for all rays, and the indices of the rays whose
+    two hits are not an entry followed by an exit (they must go through :func:`_cast`).
+    """
+    n = len(org)
+    shared = dirs.shape[0] == 1
+    o_thick, o_first, o_last = np.zeros(n), np.zeros(n), np.zeros(n)
+    o_hits = np.zeros(n, np.int32)
+    o_bad = np.zeros(n, bool)
+    o_in = np.zeros(n, bool)
+    res = scene.run(org, dirs, output=1)
+    hit = np.flatnonzero(res["primID"] >= 0)
+    if not len(hit):
+        return (o_thick, o_first, o_last, o_hits, o_bad, o_in), hit
+    d = dirs if shared else dirs[hit]
+    tf = res["tfar"][hit]
+    ng = res["Ng"][hit]
+    enter = np.einsum("ij,ij->i", ng, np.broadcast_to(d, ng.shape)) < 0
+    far = np.float32(length)
+    back_org = org[hit] + d * (tf + far)[:, None]
+    rb = scene.run(back_org, -d, output=1)
+    pb = rb["primID"]
+    tb = rb["tfar"].astype(np.float64)
+    exit_ = np.einsum("ij,ij->i", rb["Ng"], np.broadcast_to(d, ng.shape)) > 0
+    span = float(far) - tb  # from the entry to the exit
+    # a line crosses a triangle once: the same triangle from both sides is a graze
+    ok = enter & (pb >= 0) & exit_ & (span > step) & (pb != res["primID"][hit])
+    t1 = t0[hit] + tf
+    good = hit[ok]
+    o_first[good] = t1[ok]
+    o_last[good] = t1[ok] + span[ok]
+    o_thick[good] = span[ok]
+    o_hits[good] = 2
+    return (o_thick, o_first, o_last, o_hits, o_bad, o_in), hit[~ok]
+
+
+def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None):
+    """The re-cast loop over compact arrays of live rays.
+
+    Parameters
+    ----------
+    scene : embreex EmbreeScene
+    solid_face : (nf,) bool or None
+        Which faces belong to solid bodies (None: all of them).
+    org : (n, 3) float32
+        Ray start points (already advanced towards the mesh); modified in place.
+    dirs : (n, 3) or (1, 3) float32
+        Unit directions.
+    t0 : (n,) float64 or float
+        Ray parameter of ``org`` along the original ray.
+    step, shell : float
+        Re-cast offset and nominal shell thickness, world units.
+    hull_sign : (nf,) int8 or None
+        +1 / -1 for faces on the mesh's convex hull whose normal / reversed normal points
+        out of the hull, 0 for the others. A ray that crosses such a face outwards has left
+        the hull for good: it is finished without another cast.
+
+    Returns
+    -------
+    thickness, first, last : (n,) float64
+    hits : (n,) int32
+    unresolved, origin_inside : (n,) bool
+    """
+    n = len(org)
+    shared = dirs.shape[0] == 1
+    o_thick = np.zeros(n)
+    o_first = np.zeros(n)
+    o_last = np.zeros(n)
+    o_hits = np.zeros(n, np.int32)
+    o_bad = np.zeros(n, bool)
+    o_in = np.zeros(n, bool)
+    step32 = np.float32(step)
+    d0 = dirs[0].astype(np.float64)
+    idx = None  # None = all rays, in order
+    tb = np.broadcast_to(np.asarray(t0, dtype=np.float64), (n,))
+    thick = tlast = w = net = flag = nh = lastp = None
+    for it in range(max_hits + 1):
+        res = scene.run(org, dirs, output=1)
+        prim = res["primID"]
+        tf = res["tfar"]
+        ng = res["Ng"]
+        hit = prim >= 0
+        nhit = int(np.count_nonzero(hit))
+        if it == max_hits:
+            ids = idx
+            o_thick[ids], o_last[ids], o_hits[ids] = thick, tlast, nh
+            o_in[ids] = net < 0
+            o_bad[ids] = (w != 0) | (flag != 0) | (net < 0) | hit
+            break
+        if nhit < len(prim):
+            if it > 0:
+                miss = ~hit
+                ids = idx[miss]
+                nm = net[miss]
+                o_thick[ids], o_last[ids], o_hits[ids] = thick[miss], tlast[miss], nh[miss]
+                o_in[ids] = nm < 0
+                o_bad[ids] = (w[miss] != 0) | (flag[miss] != 0) | (nm < 0)
+            if nhit == 0:
+                break
+            keep = np.flatnonzero(hit)
+            idx = keep if idx is None else idx[keep]
+            org = org[keep]
+            tb = tb[keep]
+            prim = prim[keep]
+            tf = tf[keep]
+            ng = ng[keep]
+            if not shared:
+                dirs = dirs[keep]
+            if it > 0:
+                thick, tlast, w, net, flag, nh, lastp = (
+                    thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
+                    lastp[keep])
+        elif idx is None:
+            idx = np.arange(n)
+        t = tb + tf
+        adv = tf + step32
+        if it > 0:
+            # a line crosses a triangle once: the same triangle again is a grazing ray
+            # stuck in float32 at its plane; skip it (no event) and step further
+            dup = prim == lastp
+            if dup.any():
+                t_real = t
+                t = np.where(dup, tlast, t_real)
+                adv = adv + np.where(dup, np.float32(15 * step), np.float32(0))
+        if shared:
+            dot = ng[:, 0] * d0[0] + ng[:, 1] * d0[1] + ng[:, 2] * d0[2]
+        else:
+            dot = np.einsum("ij,ij->i", ng, dirs)
+        enter = dot < 0
+        if it == 0:
+            # first crossing: the ray was outside (counter 0) until here
+            o_first[idx] = t
+            thick = np.zeros(len(t))
+            nh = np.ones(len(t), np.int32)
+            if solid_face is None:
+                w = enter.astype(np.int32)
+                net = w * 2 - 1
+                flag = (~enter).astype(np.int8) * 2
+            else:
+                solid = solid_face[prim]
+                w = (enter & solid).astype(np.int32)
+                net = np.where(solid, w * 2 - 1, 0).astype(np.int32)
+                flag = ((solid & ~enter).astype(np.int8) * 2) | (~solid).astype(np.int8)
+                thick[~solid] = shell
+        else:
+            inside = w > 0
+            np.add(thick, t - tlast, out=thick, where=inside)
+            if solid_face is None:
+                delta = enter.astype(np.int32) * 2 - 1
+            else:
+                solid = solid_face[prim]
+                delta = np.where(solid, enter.astype(np.int32) * 2 - 1, 0).astype(np.int32)
+                sh = ~solid
+                if dup.any():
+                    sh &= ~dup
+                    delta[dup] = 0
+                if sh.any():
+                    flag ^= sh.astype(np.int8)  # bit 0: odd number of shell crossings
+                    np.add(thick, shell, out=thick, where=sh & ~inside)
+            if solid_face is None and dup.any():
+                delta[dup] = 0
+            nh += 1 if not dup.any() else (~dup).astype(np.int32)
+            net += delta
+            w += delta
+            neg = w < 0
+            if neg.any():
+                flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
+                np.maximum(w, 0, out=w)
+        tlast = t
+        tb = tb + adv.astype(np.float64)
+        lastp = prim
+        org += dirs * adv[:, None]
+        if hull_sign is not None:
+            leave = (hull_sign[prim] * dot) > 0
+            if it > 0 and dup.any():
+                leave &= ~dup
+            if leave.any():
+                # left the convex hull through its boundary: nothing more can be hit
+                ids = idx[leave]
+                nl = net[leave]
+                o_thick[ids], o_last[ids], o_hits[ids] = thick[leave], tlast[leave], nh[leave]
+                o_in[ids] = nl < 0
+                o_bad[ids] = (w[leave] != 0) | (flag[leave] != 0) | (nl < 0)
+                keep = np.flatnonzero(~leave)
+                if not len(keep):
+                    break
+                idx, org, tb = idx[keep], org[keep], tb[keep]
+                thick, tlast, w, net, flag, nh, lastp = (
+                    thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
+                    lastp[keep])
+                if not shared:
+                    dirs = dirs[keep]
+    return o_thick, o_first, o_last, o_hits, o_bad, o_in

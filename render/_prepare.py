@@ -1,0 +1,385 @@
+"""Mesh preparation for the Embree thickness tracer (private to :mod:`render.raycast`).
+
+Turns an arbitrary triangle mesh into the arrays the tracer casts against, and decides
+for every face which inside rule applies:
+
+* vertices are merged by position (UV-seam splits do not break topology),
+* faces with a repeated vertex and duplicated faces (same three vertices, whatever their
+  order) are dropped; zero-area slivers are kept for the topology but not cast against,
+* faces are grouped into connected bodies (faces sharing a vertex),
+* a body that is closed once its "fins" (a face together with its reverse: zero volume,
+  typical of decimated scans) are removed loses them,
+* a body whose every undirected edge is used as often in one direction as in the other
+  (a closed, consistently oriented surface, possibly non-manifold) is **solid**; a body
+  that is closed and manifold but inconsistently wound is re-wound first, a body with
+  small holes (boundary loops shorter than ``fill_holes`` x the body's size) has them
+  filled with a fan first; closed bodies with negative volume are flipped unless they
+  lie inside another solid (then they are cavities, e.g. the inner wall of a shell),
+* every other body is an **open shell**: each crossing counts a nominal thickness.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Dict
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SOLID = 0
+SHELL = 1
+
+# at most this many bodies get the per-body (python-loop) repairs; the rest stay as found
+_MAX_REPAIR_BODIES = 2000
+
+
+@dataclass
+class Prepared:
+    """Arrays for the Embree scene and per-face classification.
+
+    Attributes
+    ----------
+    vertices : (nv, 3) float32
+    faces : (nf, 3) int32
+    kind : (nf,) int8
+        ``SOLID`` (0) or ``SHELL`` (1).
+    body : (nf,) int32
+        Connected body of each face.
+    scale : float
+        Length of the bounding-box diagonal.
+    bounds : (2, 3) float64
+    info : dict
+        Counts describing what was found and repaired.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    kind: np.ndarray
+    body: np.ndarray
+    scale: float
+    bounds: np.ndarray
+    info: Dict[str, int] = field(default_factory=dict)
+
+
+def _name(mesh) -> str:
+    meta = getattr(mesh, "metadata", None) or {}
+    for key in ("file_path", "file_name", "name"):
+        if meta.get(key):
+            return f"mesh {meta[key]!r}"
+    return "mesh"
+
+
+def check_mesh(mesh):
+    """Validate a mesh at entry; returns ``(vertices float64 (n,3), faces int64 (m,3))``."""
+    name = _name(mesh)
+    try:
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces)
+    except AttributeError:
+        raise ValueError(f"expected a trimesh.Trimesh with vertices and faces, got "
+                         f"{type(mesh).__name__}") from None
+    if vertices.size == 0 or faces.size == 0:
+        raise ValueError(f"{name} is empty ({len(vertices)} vertices, {len(faces)} faces)")
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"{name}: vertices must be (n, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{name}: faces must be (m, 3) triangles, got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{name}: faces must be integer indices, got {faces.dtype}")
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{name} has {int(bad.sum())} vertices with NaN or inf coordinates")
+    faces = faces.astype(np.int64)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"{name}: face indices out of range [0, {len(vertices)})")
+    return vertices, faces
+
+
+def _unique_rows(a):
+    """Unique rows of an integer array: ``(first index of each group, inverse)``."""
+    order = np.lexsort(a.T[::-1])
+    srt = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = (srt[1:] != srt[:-1]).any(axis=1)
+    group = np.cumsum(new) - 1
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = group
+    return order[new], inverse
+
+
+def _merge_by_position(vertices, faces):
+    """Merge vertices with identical positions (to ~1e-9 of the scale)."""
+    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
+    q = np.round(vertices / (scale * 1e-9)).astype(np.int64)
+    first, inverse = _unique_rows(q)
+    # keep the vertex order of first occurrence (stable, reproducible)
+    rank = np.argsort(first, kind="stable")
+    remap = np.empty(len(first), dtype=np.int64)
+    remap[rank] = np.arange(len(first))
+    return vertices[first[rank]], remap[inverse][faces]
+
+
+def _drop_bad_faces(vertices, faces, scale):
+    """Drop faces with a repeated vertex and duplicated faces (same three vertices in any
+    order; the first one is kept).
+
+    Returns
+    -------
+    faces : (m, 3) int64
+    flat : (m,) bool
+        Zero-area faces with three distinct vertices (collinear slivers). They are kept for
+        the topology (removing them would open holes in a closed surface) but left out of
+        the Embree scene (they can never be hit).
+    cancel : (m,) bool
+        Faces that came with their reverse (same vertices, opposite orientation, equal
+        numbers of each).
+    n_repeated, n_duplicate : int
+    """
+    f = faces
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    f = f[~repeated]
+    key = np.sort(f, axis=1)
+    first, inverse = _unique_rows(key)
+    # orientation of each face relative to its sorted vertices (+1 even, -1 odd)
+    inversions = ((f[:, 0] > f[:, 1]).astype(np.int8) + (f[:, 0] > f[:, 2]) + (f[:, 1] > f[:, 2]))
+    sign = 1 - 2 * (inversions % 2).astype(np.int64)
+    net = np.bincount(inverse, weights=sign, minlength=len(first))
+    count = np.bincount(inverse, minlength=len(first))
+    order = np.argsort(first, kind="stable")
+    first = first[order]
+    # a face and its reverse cancel (a zero-volume fin, e.g. from decimation, or a
+    # double-sided sheet): flagged, so that a body can drop them if that closes it
+    cancel = ((net == 0) & (count > 1))[order]
+    n_dup = int(len(key) - len(first))
+    f = f[first]
+    tri = vertices[f]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    flat = area2 <= (1e-12 * scale * scale)
+    return f, flat, cancel, int(repeated.sum()), n_dup
+
+
+def _components(faces, nv):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    # vertex-vertex adjacency through face edges
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    g = coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])), shape=(nv, nv))
+    _, labels = connected_components(g, directed=False)
+    body = labels[faces[:, 0]]
+    _, body = np.unique(body, return_inverse=True)
+    return body.astype(np.int64).reshape(-1)
+
+
+def _edge_balance(faces, nv):
+    """Per face: whether all its edges are balanced (as many uses u->v as v->u) and
+    whether all are manifold (used by at most two faces), and which edges are boundary
+    edges (used once)."""
+    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # directed edges, 3 per face
+    lo = np.minimum(d[:, 0], d[:, 1])
+    hi = np.maximum(d[:, 0], d[:, 1])
+    key = lo * nv + hi
+    sign = np.where(d[:, 0] < d[:, 1], 1, -1)
+    uniq, inv = np.unique(key, return_inverse=True)
+    inv = inv.reshape(-1)
+    net = np.bincount(inv, weights=sign, minlength=len(uniq))
+    use = np.bincount(inv, minlength=len(uniq))
+    balanced_edge = net[inv] == 0
+    manifold_edge = use[inv] <= 2
+    boundary_edge = use[inv] == 1
+    return (balanced_edge.reshape(-1, 3).all(1), manifold_edge.reshape(-1, 3).all(1),
+            boundary_edge.reshape(-1, 3))
+
+
+def _fix_winding(vertices, faces):
+    """Consistent winding of a manifold body by breadth-first propagation (trimesh)."""
+    import trimesh
+
+    sub = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.repair.fix_winding(sub)
+    return np.asarray(sub.faces, dtype=np.int64)
+
+
+def _fill_small_holes(vertices, faces, boundary, max_perimeter):
+    """Fan-fill boundary loops shorter than ``max_perimeter``.
+
+    Returns ``(new_vertices (k,3), new_faces (j,3) with indices >= len(vertices) for the
+    new vertices, n_filled, n_left)``; ``None`` when the boundary is not a set of simple
+    loops.
+    """
+    fe = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[boundary.reshape(-1)]
+    nxt = {}
+    for u, v in fe:
+        if u in nxt:
+            return None  # two boundary edges leave one vertex: ambiguous
+        nxt[u] = v
+    seen = set()
+    new_v, new_f, filled, left = [], [], 0, 0
+    base = len(vertices)
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        cur = nxt[start]
+        while cur != start:
+            if cur in seen or cur not in nxt:
+                return None
+            seen.add(cur)
+            loop.append(cur)
+            cur = nxt[cur]
+        pts = vertices[loop]
+        perimeter = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1).sum()
+        if perimeter >= max_perimeter:
+            left += 1
+            continue
+        filled += 1
+        if len(loop) == 3:
+            # the hole is one triangle: close it with the reversed boundary edges
+            new_f.append([loop[0], loop[2], loop[1]])
+            continue
+        c = base + len(new_v)
+        new_v.append(pts.mean(axis=0))
+        for a, b in zip(loop, loop[1:] + loop[:1]):
+            new_f.append([c, b, a])  # boundary edge a->b is used reversed
+    return (np.array(new_v, dtype=np.float64).reshape(-1, 3),
+            np.array(new_f, dtype=np.int64).reshape(-1, 3), filled, left)
+
+
+def _signed_volumes(vertices, faces, body, nbodies):
+    tri = vertices[faces]
+    vol6 = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    return np.bincount(body, weights=vol6, minlength=nbodies) / 6.0
+
+
+def winding_number(points, triangles, chunk=2_000_000):
+    """Generalised winding number of ``points`` (k, 3) w.r.t. ``triangles`` (m, 3, 3)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(points))
+    step = max(1, chunk // max(1, len(points)))
+    for s in range(0, len(triangles), step):
+        t = triangles[s:s + step][None] - points[:, None, None, :]  # (k, m, 3, 3)
+        a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        det = np.einsum("kmi,kmi->km", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("kmi,kmi->km", a, b) * lc
+               + np.einsum("kmi,kmi->km", b, c) * la + np.einsum("kmi,kmi->km", c, a) * lb)
+        out += 2.0 * np.arctan2(det, den).sum(axis=1)
+    return out / (4.0 * np.pi)
+
+
+def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
+    """Check, merge, clean and classify ``mesh``; see the module docstring."""
+    name = _name(mesh)
+    vertices, faces = check_mesh(mesh)
+    n_in = len(faces)
+    vertices, faces = _merge_by_position(vertices, faces)
+    bounds = np.array([vertices.min(0), vertices.max(0)])
+    scale = float(np.linalg.norm(bounds[1] - bounds[0]))
+    if not scale > 0:
+        raise ValueError(f"{name} has zero size (all vertices coincide)")
+    faces, flat, cancel, n_repeated, n_duplicate = _drop_bad_faces(vertices, faces, scale)
+    if len(faces) == 0 or flat.all():
+        raise ValueError(f"{name}: all {n_in} faces are degenerate (zero area)")
+    n_degenerate = n_repeated + int(flat.sum())
+    body = _components(faces, len(vertices))
+    nb = int(body.max()) + 1
+    balanced, manifold, boundary = _edge_balance(faces, len(vertices))
+    body_balanced = np.bincount(body, weights=~balanced, minlength=nb) == 0
+    body_manifold = np.bincount(body, weights=~manifold, minlength=nb) == 0
+    info = dict(faces_in=n_in, degenerate_dropped=n_degenerate, duplicates_dropped=n_duplicate,
+                bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
+
+    # --- per-body repairs for the bodies that are not balanced
+    todo = np.flatnonzero(~body_balanced)
+    if len(todo) > _MAX_REPAIR_BODIES:
+        log.warning("%s: %d unbalanced bodies; repairing the %d largest only", name, len(todo),
+                    _MAX_REPAIR_BODIES)
+        sizes = np.bincount(body, minlength=nb)[todo]
+        todo = todo[np.argsort(-sizes, kind="stable")[:_MAX_REPAIR_BODIES]]
+    extra_v = []
+    nv_total = len(vertices)
+    if len(todo):
+        order = np.argsort(body, kind="stable")
+        starts = np.searchsorted(body[order], np.arange(nb + 1))
+        faces = faces.copy()
+        new_faces, new_body = [], []
+        for b in todo:
+            fidx = order[starts[b]:starts[b + 1]]
+            f = faces[fidx]
+            c = cancel[fidx]
+            if c.any() and not c.all() and _edge_balance(f[~c], len(vertices))[0].all():
+                # the body is closed once its face/reverse-face fins are removed
+                flat[fidx[c]] = True
+                info["fins_dropped"] += int(c.sum())
+                body_balanced[b] = True
+                continue
+            if body_manifold[b]:
+                f2 = _fix_winding(vertices, f)
+                if not np.array_equal(f2, f):
+                    info["rewound"] += 1
+                f = f2
+                faces[fidx] = f
+            bal, _, bnd = _edge_balance(f, len(vertices))
+            if bal.all() or fill_holes <= 0 or not bnd.any():
+                body_balanced[b] = bal.all()
+                continue
+            fv = vertices[np.unique(f)]
+            size = float(np.linalg.norm(fv.max(0) - fv.min(0)))
+            filled = _fill_small_holes(vertices, f, bnd, fill_holes * size)
+            if filled is None or filled[2] == 0:
+                continue
+            nv_new, nf_new, n_filled, n_left = filled
+            if n_left:
+                continue  # a big opening stays open: the whole body is a shell
+            nf_new = nf_new.copy()
+            nf_new[nf_new >= len(vertices)] += nv_total - len(vertices)
+            # accept the fill only if it makes the body a balanced closed surface
+            bal2, _, _ = _edge_balance(np.concatenate([f, nf_new]), nv_total + len(nv_new))
+            if not bal2.all():
+                continue
+            body_balanced[b] = True
+            extra_v.append(nv_new)
+            nv_total += len(nv_new)
+            new_faces.append(nf_new)
+            new_body.append(np.full(len(nf_new), b))
+            info["holes_filled"] += n_filled
+        if new_faces:
+            faces = np.concatenate([faces] + new_faces)
+            body = np.concatenate([body] + new_body)
+            vertices = np.concatenate([vertices] + extra_v)
+
+    # --- orientation of solid bodies: negative volume = inverted, unless it is a cavity
+    vol = _signed_volumes(vertices, faces, body, nb)
+    solid_body = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
+    neg = np.flatnonzero(solid_body & (vol < 0))
+    if len(neg):
+        pos_faces = np.flatnonzero(solid_body[body] & (vol[body] > 0))
+        first_vertex = np.full(nb, -1)
+        first_vertex[body[::-1]] = faces[::-1, 0]
+        if len(pos_faces):
+            w = winding_number(vertices[first_vertex[neg]], vertices[faces[pos_faces]])
+        else:
+            w = np.zeros(len(neg))
+        flip = neg[w < 0.5]
+        info["cavities"] = int((w >= 0.5).sum())
+        info["flipped"] = int(len(flip))
+        if len(flip):
+            faces = faces.copy()
+            m = np.isin(body, flip)
+            faces[m] = faces[m][:, ::-1]
+    # zero-area slivers took part in the topology; the scene does without them
+    if len(faces) > len(flat):
+        flat = np.concatenate([flat, np.zeros(len(faces) - len(flat), bool)])
+    if flat.any():
+        faces, body = faces[~flat], body[~flat]
+    kind = np.where(solid_body[body], SOLID, SHELL).astype(np.int8)
+    info["solid_bodies"] = int(solid_body.sum())
+    info["shell_bodies"] = int(nb - solid_body.sum())
+    info["shell_faces"] = int((kind == SHELL).sum())
+    info["faces"] = int(len(faces))
+    return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
+                    kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
+                    info=info)

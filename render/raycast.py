@@ -1,0 +1,433 @@
+"""Embree (embreex) thickness renderer.
+
+Thickness at a pixel is the total length of the pixel's ray inside the material, front
+to back, in world units. embreex returns the first hit of each ray and has no ``tnear``,
+so all crossings are found by re-casting the live rays from just past each hit
+(a step of ``TraceOptions.step`` x the mesh scale).
+
+Inside rule (see docs/thickness.md):
+
+* faces of **solid** bodies (closed, consistently oriented; repaired when possible, see
+  :mod:`render._prepare`) drive a winding counter: +1 when the ray enters (the face
+  normal points against the ray), -1 when it leaves, clamped at 0. The ray is inside the
+  material while the counter is positive, so overlapping solids count their union once
+  and spurious exits of grazing rays cannot produce negative or bogus intervals.
+* every crossing of an **open shell** (a body with boundaries that are not small holes:
+  a sheet, a zero-thickness-wall mug, a lamp shade) adds ``shell_thickness`` x scale,
+  unless the ray is already inside a solid. A shell never makes the ray "inside", so a
+  container's cavity stays air and no ray can flood through the object.
+* a ray is **unresolved** when its crossings cannot be made consistent: the counter
+  ends above 0, an exit was clamped, it crossed open shells an odd number of times, it
+  started inside a solid, or it reached ``max_hits``.
+
+Mesh checking, cleaning and classification live in :mod:`render._prepare`, the re-cast
+loops in :mod:`render._intervals`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, fields
+from typing import Optional, Tuple, Union
+
+import numpy as np
+
+from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
+                         hull_signs)
+from ._prepare import SOLID, Prepared, prepare
+from .camera import Camera
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "to_image_width_units",
+           "area_downsample"]
+
+_BIG = np.float32(3.0e38)
+
+
+@dataclass(frozen=True)
+class TraceOptions:
+    """Options of the thickness tracer.
+
+    Attributes
+    ----------
+    step : float
+        Re-cast offset past each hit, relative to the mesh scale (bounding-box
+        diagonal). 1e-5 skips real thin air gaps, 1e-7 gets stuck in float32.
+    shell_thickness : float
+        Nominal material thickness counted per crossing of an open surface, relative
+        to the mesh scale.
+    fill_holes : float
+        Boundary loops shorter than this fraction of their body's size are filled
+        before classification (0 disables), so small holes do not turn a solid into a
+        shell.
+    max_hits : int
+        Crossings followed per ray; rays with more are cut there and marked unresolved.
+    robust : bool
+        Embree's robust (watertight) intersection mode. Keep it on.
+    threads : int
+        Threads casting ray chunks in parallel (Embree releases the GIL). 1 = serial.
+    inside_tolerance : float
+        A camera whose rays start inside a solid for more than this fraction of the rays
+        that hit is rejected with a ValueError.
+    convex_shortcut : bool
+        When the whole mesh is one closed convex solid, find each ray's exit with one cast
+        backwards from beyond the mesh instead of re-casting from the entry (a line meets
+        a convex body's boundary at most twice); rays whose two hits do not form an
+        entry/exit pair fall back to the general loop.
+    hull_exit : bool
+        A ray that leaves through a face on the mesh's convex hull cannot hit anything
+        more: finish it there instead of casting once more to see it miss.
+    """
+
+    step: float = 1e-6
+    shell_thickness: float = 0.01
+    fill_holes: float = 0.25
+    max_hits: int = 256
+    robust: bool = True
+    threads: int = 1
+    inside_tolerance: float = 0.01
+    convex_shortcut: bool = True
+    hull_exit: bool = True
+
+    def __post_init__(self):
+        if not (0 < self.step < 1e-2):
+            raise ValueError(f"TraceOptions.step must be in (0, 0.01), got {self.step}")
+        if not (0 <= self.shell_thickness < 1):
+            raise ValueError(f"TraceOptions.shell_thickness must be in [0, 1), got "
+                             f"{self.shell_thickness}")
+        if not (0 <= self.fill_holes):
+            raise ValueError(f"TraceOptions.fill_holes must be >= 0, got {self.fill_holes}")
+        if int(self.max_hits) != self.max_hits or self.max_hits < 1:
+            raise ValueError(f"TraceOptions.max_hits must be a positive integer, got "
+                             f"{self.max_hits}")
+        if int(self.threads) != self.threads or self.threads < 1:
+            raise ValueError(f"TraceOptions.threads must be a positive integer, got "
+                             f"{self.threads}")
+
+
+@dataclass(frozen=True, eq=False)
+class RayLayers:
+    """Per-ray results of :meth:`Tracer.trace_rays` (all (n,) arrays).
+
+    Attributes
+    ----------
+    thickness : (n,) float32
+        Path length inside the material (world units).
+    extent : (n,) float32
+        Last crossing minus first crossing (0 when nothing is hit).
+    distance : (n,) float32
+        Distance from the origin to the first crossing (0 when nothing is hit).
+    hits : (n,) int32
+        Surface crossings.
+    unresolved : (n,) bool
+        Rays whose inside/outside state could not be made consistent.
+    origin_inside : (n,) bool
+        Rays that started inside a solid (more exits than entries).
+    """
+
+    thickness: np.ndarray
+    extent: np.ndarray
+    distance: np.ndarray
+    hits: np.ndarray
+    unresolved: np.ndarray
+    origin_inside: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Layers:
+    """Thickness image of one camera (all (H, W) arrays, row 0 at the top).
+
+    Attributes
+    ----------
+    thickness : (H, W) float32
+        Total path length inside the material, world units.
+    extent : (H, W) float32
+        Last exit minus first entry (front-to-back extent, hollows included).
+    depth : (H, W) float32
+        Camera-space depth (-z_cam, as pyrender's depth) of the first hit; 0 = no hit.
+    hits : (H, W) int32
+        Surface crossings.
+    unresolved : (H, W) bool
+        Rays whose inside/outside state could not be made consistent.
+    camera : Camera
+    """
+
+    thickness: np.ndarray
+    extent: np.ndarray
+    depth: np.ndarray
+    hits: np.ndarray
+    unresolved: np.ndarray
+    camera: Camera = field(repr=False)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool: pixels whose ray hit the mesh."""
+        return self.hits > 0
+
+    @property
+    def num_unresolved(self) -> int:
+        return int(self.unresolved.sum())
+
+
+class Tracer:
+    """Thickness tracer for one mesh; the Embree scene is built lazily, once.
+
+    A Tracer pickles by its mesh and options only (Embree scenes are not picklable), so
+    it can be sent to worker processes, where the scene is rebuilt on first use.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Any triangle mesh (duplicated or flipped faces, open boundaries, several bodies
+        and UV-seam-split vertices are handled; see :mod:`render._prepare`).
+    options : TraceOptions, optional
+    """
+
+    def __init__(self, mesh, options: Optional[TraceOptions] = None):
+        self.mesh = mesh
+        self.options = options if options is not None else TraceOptions()
+        self._prepared: Optional[Prepared] = None
+        self._scene = None
+        self._lock = threading.Lock()
+        self._kind = None
+        self._convex = False
+        self._hull_sign = None
+        # check the mesh at entry (clear ValueErrors before any casting)
+        self._prepare()
+
+    def __getstate__(self):
+        return {"mesh": self.mesh, "options": self.options}
+
+    def __setstate__(self, state):
+        self.__init__(state["mesh"], state["options"])
+
+    def _prepare(self) -> Prepared:
+        if self._prepared is None:
+            self._prepared = prepare(self.mesh, fill_holes=self.options.fill_holes)
+            self._kind = self._prepared.kind
+            self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
+            self._prepared.info["convex"] = int(self._convex)
+        return self._prepared
+
+    @property
+    def info(self) -> dict:
+        """What mesh preparation found: bodies, solids, shells, repairs, dropped faces."""
+        return dict(self._prepare().info)
+
+    @property
+    def scale(self) -> float:
+        """Bounding-box diagonal of the mesh (world units)."""
+        return self._prepare().scale
+
+    def _get_scene(self):
+        with self._lock:
+            if self._scene is None:
+                from embreex import rtcore_scene
+                from embreex.mesh_construction import TriangleMesh
+
+                p = self._prepare()
+                scene = rtcore_scene.EmbreeScene(robust=self.options.robust)
+                TriangleMesh(scene, np.ascontiguousarray(p.vertices),
+                             np.ascontiguousarray(p.faces))
+                if self.options.hull_exit:
+                    self._hull_sign = hull_signs(p, self.options.robust)
+                self._scene = scene
+            return self._scene
+
+    # ------------------------------------------------------------------ casting
+    def trace_rays(self, origins, directions) -> RayLayers:
+        """Trace arbitrary rays.
+
+        Parameters
+        ----------
+        origins : (n, 3) float
+        directions : (n, 3) or (1, 3) float
+            Need not be unit length (they are normalised; distances are world units).
+
+        Returns
+        -------
+        RayLayers
+        """
+        origins = np.asarray(origins, dtype=np.float64)
+        directions = np.asarray(directions, dtype=np.float64)
+        if origins.ndim != 2 or origins.shape[1] != 3 or len(origins) == 0:
+            raise ValueError(f"origins must be a non-empty (n, 3) array, got {origins.shape}")
+        if directions.ndim != 2 or directions.shape[1] != 3 or \
+                len(directions) not in (1, len(origins)):
+            raise ValueError(f"directions must be (n, 3) or (1, 3), got {directions.shape}")
+        if not (np.isfinite(origins).all() and np.isfinite(directions).all()):
+            raise ValueError("ray origins and directions must be finite")
+        norm = np.linalg.norm(directions, axis=1, keepdims=True)
+        if (norm <= 0).any():
+            raise ValueError("ray directions must be non-zero")
+        directions = directions / norm
+        n = len(origins)
+        p = self._prepare()
+        pad = 1e-4 * p.scale
+        t_enter, t_exit = _ray_box(origins, directions, p.bounds[0] - pad, p.bounds[1] + pad)
+        live = np.flatnonzero(t_enter <= t_exit)
+        t0 = np.maximum(t_enter[live] - pad, 0.0)
+        dirs = directions if len(directions) == 1 else directions[live]
+        start = origins[live] + dirs * t0[:, None]
+        res = self._run(n, live, start, dirs, t0)
+        return _ray_layers(*res)
+
+    def _run(self, n, ids, start, dirs, t0):
+        """Cast rays ``ids`` (of n) from ``start`` (k, 3) along unit ``dirs`` ((k, 3) or
+        (1, 3)); ``t0`` (k,) or scalar is the parameter of ``start`` on each ray."""
+        p = self._prepare()
+        o = self.options
+        out = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
+               np.zeros(n, bool), np.zeros(n, bool))
+        if not len(ids):
+            return out
+        scene = self._get_scene()
+        solid_face = None if (self._kind == SOLID).all() else (self._kind == SOLID)
+        start = np.ascontiguousarray(start, dtype=np.float32)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+        t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (len(ids),))
+        shared = len(dirs) == 1
+        pieces = [np.arange(len(ids))]
+        if o.threads > 1 and len(ids) >= 4096:
+            pieces = np.array_split(pieces[0], o.threads * 4)
+
+        def work(sel):
+            dsel = dirs if shared else dirs[sel]
+            if self._convex:
+                res, redo = _cast_convex(scene, start[sel], dsel, t0[sel], o.step * p.scale,
+                                         1.01 * p.scale)
+                gid = ids[sel]
+                for arr, val in zip(out, res):
+                    arr[gid] = val
+                if not len(redo):
+                    return
+                sel = sel[redo]
+                dsel = dirs if shared else dirs[sel]
+            res = _cast(scene, solid_face, start[sel], dsel, t0[sel],
+                        o.step * p.scale, o.shell_thickness * p.scale, int(o.max_hits),
+                        self._hull_sign)
+            gid = ids[sel]
+            for arr, val in zip(out, res):
+                arr[gid] = val
+
+        if len(pieces) == 1:
+            work(pieces[0])
+        else:
+            with ThreadPoolExecutor(o.threads) as ex:
+                list(ex.map(work, pieces))
+        return out
+
+    def trace(self, camera: Camera) -> Layers:
+        """Thickness image of ``camera``.
+
+        Raises
+        ------
+        ValueError
+            If the image is empty or the camera (its rays' origins) is inside a solid
+            part of the mesh.
+        """
+        if not isinstance(camera, Camera):
+            raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
+        h, w = int(camera.height), int(camera.width)
+        if h <= 0 or w <= 0:
+            raise ValueError(f"camera image size must be positive, got {w} x {h}")
+        p = self._prepare()
+        ids, start, dirs, t0, cos = _camera_rays(camera, p.bounds, 1e-4 * p.scale)
+        thick, first, last, hits, unresolved, inside = self._run(h * w, ids, start, dirs, t0)
+        n_hit = int(np.count_nonzero(hits))
+        n_in = int(np.count_nonzero(inside))
+        if n_in > max(1, self.options.inside_tolerance * n_hit):
+            raise ValueError(
+                f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
+                f"{n_in} of {n_hit} rays that hit start inside a closed part "
+                f"({_describe(self.mesh)})")
+        hit = hits > 0
+        depth = np.zeros(h * w)
+        depth[ids] = first[ids] * cos
+        extent = np.where(hit, last - first, 0.0)
+        return Layers(thickness=thick.astype(np.float32).reshape(h, w),
+                      extent=extent.astype(np.float32).reshape(h, w),
+                      depth=depth.astype(np.float32).reshape(h, w),
+                      hits=hits.reshape(h, w), unresolved=unresolved.reshape(h, w),
+                      camera=camera)
+
+
+def _ray_layers(thick, first, last, hits, unresolved, inside) -> RayLayers:
+    hit = hits > 0
+    return RayLayers(thickness=thick.astype(np.float32),
+                     extent=np.where(hit, last - first, 0.0).astype(np.float32),
+                     distance=np.where(hit, first, 0.0).astype(np.float32), hits=hits,
+                     unresolved=unresolved, origin_inside=inside)
+
+
+def _describe(mesh) -> str:
+    meta = getattr(mesh, "metadata", None) or {}
+    return str(meta.get("file_path") or meta.get("file_name") or f"{len(mesh.faces)} faces")
+
+
+def trace(mesh, camera: Camera, **options) -> Layers:
+    """One-shot thickness image: ``Tracer(mesh, TraceOptions(**options)).trace(camera)``.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    camera : Camera
+    **options
+        Fields of :class:`TraceOptions`.
+    """
+    names = {f.name for f in fields(TraceOptions)}
+    unknown = set(options) - names
+    if unknown:
+        raise ValueError(f"unknown trace options {sorted(unknown)}; expected {sorted(names)}")
+    return Tracer(mesh, TraceOptions(**options)).trace(camera)
+
+
+def to_image_width_units(thickness, camera: Camera, depth: float):
+    """Thickness in image-width units (1 = the image's full width at ``depth``).
+
+    Parameters
+    ----------
+    thickness : array_like
+        World-unit thickness.
+    camera : Camera
+    depth : float
+        Camera-space depth of the object (e.g. of its centre); ignored for
+        orthographic cameras.
+    """
+    if not camera.is_orthographic and not (np.isfinite(depth) and depth > 0):
+        raise ValueError(f"depth must be positive for a perspective camera, got {depth}")
+    return np.asarray(thickness) / camera.image_width_at(depth)
+
+
+def _area_weights(n: int, g: int) -> np.ndarray:
+    """(g, n) matrix averaging n unit cells onto g equal cells by overlap length."""
+    edges = np.arange(g + 1) * (n / g)
+    lo = np.maximum(edges[:-1, None], np.arange(n)[None, :])
+    hi = np.minimum(edges[1:, None], np.arange(n)[None, :] + 1.0)
+    return np.clip(hi - lo, 0.0, None) * (g / n)
+
+
+def area_downsample(a, grid: Union[int, Tuple[int, int]]) -> np.ndarray:
+    """Exact area average of an (H, W) array onto a (grid, grid) (or (gh, gw)) grid.
+
+    Each output cell is the mean of the input over the cell's rectangle, with partly
+    covered input pixels weighted by their overlap, so H and W need not be multiples of
+    the grid.
+
+    Returns
+    -------
+    (gh, gw) float32 (float64 for float64 input)
+    """
+    a = np.asarray(a)
+    if a.ndim != 2 or a.size == 0:
+        raise ValueError(f"area_downsample expects a non-empty (H, W) array, got {a.shape}")
+    gh, gw = (grid, grid) if np.isscalar(grid) else tuple(grid)
+    if int(gh) != gh or int(gw) != gw or gh < 1 or gw < 1:
+        raise ValueError(f"grid must be positive integers, got {grid}")
+    ry = _area_weights(a.shape[0], int(gh))
+    rx = _area_weights(a.shape[1], int(gw))
+    out = ry @ a.astype(np.float64) @ rx.T
+    return out if a.dtype == np.float64 else out.astype(np.float32)

@@ -1,0 +1,291 @@
+"""Embree thickness against closed-form ground truth (thickgen.solids) and basic contracts."""
+
+import pickle
+
+import numpy as np
+import pytest
+import trimesh
+
+from render import Camera, look_at
+from render.raycast import (Layers, TraceOptions, Tracer, area_downsample, to_image_width_units,
+                            trace)
+from thickgen.solids import KINDS, make_solid, random_pose
+
+TOL = 1e-4  # x object size, on interior rays
+
+
+def _cameras(size, rng, px=48):
+    """An orthographic and a perspective camera looking at the origin from random sides."""
+    out = []
+    for proj in ("orthographic", "perspective"):
+        v = rng.normal(size=3)
+        v /= np.linalg.norm(v)
+        up = rng.normal(size=3)
+        if proj == "orthographic":
+            pose = look_at(3.0 * size * v, rng.normal(scale=0.05 * size, size=3), up)
+            out.append(Camera.orthographic(px, px, 0.75 * size, 0.75 * size, pose))
+        else:
+            pose = look_at(2.5 * size * v, rng.normal(scale=0.05 * size, size=3), up)
+            out.append(Camera.perspective(px, px, 0.75, pose))
+    return out
+
+
+# fine tessellation (<= 1e-4 x size from the surface); the costly kinds are covered by one
+# projection each to keep the suite fast
+@pytest.mark.parametrize("kind", KINDS)
+def test_analytic_solids_match_closed_form(kind):
+    rng = np.random.default_rng(KINDS.index(kind) + 11)
+    solid = make_solid(kind, rng, resolution="fine")
+    pose = random_pose(rng, translate=0.1 * solid.size)
+    tracer = Tracer(solid.mesh_at(pose))
+    for cam in _cameras(solid.size, rng):
+        layers = tracer.trace(cam)
+        o, d = cam.rays()
+        truth = solid.thickness(o, d, transform=pose).reshape(cam.height, cam.width)
+        interior = solid.interior_mask(o, d, margin=0.02 * solid.size,
+                                       transform=pose).reshape(truth.shape)
+        assert interior.sum() > 0.04 * interior.size
+        err = np.abs(layers.thickness - truth)
+        assert err[interior].max() <= TOL * solid.size, (kind, cam.projection)
+        assert not layers.unresolved[interior].any()
+        # nowhere a flood: never more material than the front-to-back extent
+        assert np.all(layers.thickness <= layers.extent + 1e-6 * solid.size)
+        assert np.all(layers.thickness[~layers.mask] == 0)
+        # hollows are excluded and interior crossings are complete (even counts)
+        assert np.all(layers.hits[interior] % 2 == 0)
+
+
+def test_box_closed_form_with_depth_and_extent():
+    mesh = trimesh.creation.box(extents=(0.6, 0.4, 0.8))
+    cam = Camera.orthographic(40, 40, 0.5, 0.5, look_at([0, 0, 3.0], [0, 0, 0]))
+    layers = trace(mesh, cam)
+    o, _ = cam.rays()
+    inside = (np.abs(o[:, 0]) < 0.3 - 1e-3) & (np.abs(o[:, 1]) < 0.2 - 1e-3)
+    inside = inside.reshape(40, 40)
+    np.testing.assert_allclose(layers.thickness[inside], 0.8, atol=1e-6)
+    np.testing.assert_allclose(layers.extent[inside], 0.8, atol=1e-6)
+    np.testing.assert_allclose(layers.depth[inside], 3.0 - 0.4, atol=1e-6)
+    assert np.all(layers.hits[inside] == 2)
+    assert np.all(layers.thickness[~layers.mask] == 0) and np.all(layers.depth[~layers.mask] == 0)
+    assert layers.thickness.dtype == np.float32 and layers.hits.dtype == np.int32
+    assert layers.unresolved.dtype == bool and layers.thickness.shape == (40, 40)
+
+
+def test_perspective_depth_is_camera_space_depth():
+    # a sphere of radius 0.5 at distance 4: the front point has camera depth 3.5 and the
+    # ray parameter there equals the depth divided by the cosine to the axis
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    pose = look_at([0, 0, 4.0], [0, 0, 0])
+    cam = Camera.perspective(33, 33, 0.4, pose)
+    layers = trace(mesh, cam)
+    assert layers.depth[16, 16] == pytest.approx(3.5, abs=2e-3)
+    o, d = cam.rays()
+    pts = o.astype(np.float64) + d.astype(np.float64) * (layers.depth.ravel() /
+                                                         (d.astype(np.float64) @ cam.forward))[:, None]
+    hit = layers.mask.ravel()
+    r = np.linalg.norm(pts[hit], axis=1)
+    np.testing.assert_allclose(r, 0.5, atol=2e-3)  # first hits lie on the sphere
+
+
+def test_box_hit_exactly_on_edges_vertices_and_diagonals():
+    # pixel centres fall exactly on the box's edges, corners and face diagonals
+    mesh = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    cam = Camera.orthographic(9, 9, 1.125, 1.125, look_at([0, 0, 5.0], [0, 0, 0]))
+    layers = trace(mesh, cam)
+    o, _ = cam.rays()
+    x, y = o[:, 0].reshape(9, 9), o[:, 1].reshape(9, 9)
+    interior = (np.abs(x) < 0.99) & (np.abs(y) < 0.99)
+    np.testing.assert_allclose(layers.thickness[interior], 2.0, atol=1e-5)
+    assert not layers.unresolved[interior].any()
+    # rays along the box's side faces see either the whole side or nothing: no partial,
+    # doubled or negative counts
+    edge = (np.abs(np.abs(x) - 1) < 1e-6) | (np.abs(np.abs(y) - 1) < 1e-6)
+    t = layers.thickness[edge]
+    assert np.all((np.abs(t) < 1e-5) | (np.abs(t - 2.0) < 1e-5) | layers.unresolved[edge])
+    assert np.all(t <= 2.0 + 1e-5)
+    # a tilted view puts rays exactly through the vertical edges' endpoints too
+    cam2 = Camera.orthographic(9, 9, 1.5, 1.5, look_at([5.0, 0, 5.0], [0, 0, 0]))
+    l2 = trace(mesh, cam2)
+    assert l2.thickness.max() <= 2 * np.sqrt(2) + 1e-5
+    o2, d2 = cam2.rays()
+    truth = _box_chord(o2, d2, 1.0).reshape(9, 9)
+    ok = ~l2.unresolved
+    assert np.abs(l2.thickness - truth)[ok].max() <= 2 * np.sqrt(2) + 1e-5
+    centre = np.abs(truth - 2 * np.sqrt(2)) < 1e-6
+    np.testing.assert_allclose(l2.thickness[centre & ok], 2 * np.sqrt(2), atol=1e-5)
+
+
+def _box_chord(o, d, h):
+    o, d = o.astype(np.float64), d.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-h - o) / d, (h - o) / d
+    lo = np.nanmax(np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2)), axis=1)
+    hi = np.nanmin(np.where(np.isnan(t2), np.inf, np.maximum(t1, t2)), axis=1)
+    return np.clip(hi - lo, 0, None)
+
+
+def test_two_disjoint_objects_on_one_ray_add_up():
+    a = trimesh.creation.box(extents=(1, 1, 0.3))
+    b = trimesh.creation.box(extents=(1, 1, 0.5))
+    b.apply_translation([0, 0, -1.0])
+    mesh = trimesh.util.concatenate([a, b])
+    cam = Camera.perspective(24, 24, 0.15, look_at([0, 0, 4.0], [0, 0, 0]))
+    layers = trace(mesh, cam)
+    o, d = cam.rays()
+    cosz = -d[:, 2].reshape(24, 24).astype(np.float64)
+    np.testing.assert_allclose(layers.thickness, 0.8 / cosz, rtol=1e-5)
+    np.testing.assert_allclose(layers.extent, (0.15 + 1.25) / cosz, rtol=1e-5)
+    assert np.all(layers.hits == 4)
+
+
+def test_nested_shells_and_a_ball_in_the_cavity():
+    rng = np.random.default_rng(5)
+    shell = make_solid("shell", rng, resolution="fine", radius=0.5, thickness=0.1)
+    ball = make_solid("sphere", rng, resolution="fine", radius=0.25)
+    mesh = trimesh.util.concatenate([shell.mesh, ball.mesh])
+    tracer = Tracer(mesh)
+    assert tracer.info["cavities"] == 1 and tracer.info["flipped"] == 0
+    cam = Camera.orthographic(32, 32, 0.55, 0.55, look_at([0.2, 0.3, 3.0], [0, 0, 0]))
+    layers = tracer.trace(cam)
+    o, d = cam.rays()
+    truth = shell.thickness(o, d) + ball.thickness(o, d)
+    interior = shell.interior_mask(o, d, 0.02) & ball.interior_mask(o, d, 0.02, hits_only=False)
+    err = np.abs(layers.thickness.ravel() - truth)[interior]
+    assert interior.sum() > 300 and err.max() <= TOL * shell.size
+    # rays through the ball cross 6 surfaces
+    assert layers.hits.max() == 6
+
+
+def test_duplicated_faces_are_not_counted_twice():
+    solid = make_solid("torus", np.random.default_rng(2), resolution=128)
+    m = solid.mesh
+    dup = trimesh.Trimesh(np.vstack([m.vertices, m.vertices]),
+                          np.vstack([m.faces, m.faces + len(m.vertices), m.faces[:, ::-1]]),
+                          process=False)
+    cam = Camera.perspective(40, 40, 0.7, look_at([1.0, 1.5, 2.0], [0, 0, 0]))
+    ref = trace(m, cam)
+    layers = trace(dup, cam)
+    np.testing.assert_allclose(layers.thickness, ref.thickness, atol=1e-6)
+    np.testing.assert_array_equal(layers.hits, ref.hits)
+    assert Tracer(dup).info["duplicates_dropped"] == 2 * len(m.faces)
+
+
+def test_tracer_is_reusable_picklable_and_thread_invariant():
+    solid = make_solid("cup", np.random.default_rng(3))
+    tracer = Tracer(solid.mesh)
+    cam = Camera.perspective(64, 64, 0.6, look_at([0.5, 0.8, 1.2], [0, 0, 0]))
+    a = tracer.trace(cam)
+    b = pickle.loads(pickle.dumps(tracer)).trace(cam)
+    c = Tracer(solid.mesh, TraceOptions(threads=2)).trace(cam)
+    for other in (b, c):
+        np.testing.assert_array_equal(a.thickness, other.thickness)
+        np.testing.assert_array_equal(a.hits, other.hits)
+        np.testing.assert_array_equal(a.depth, other.depth)
+    assert isinstance(a, Layers) and a.camera is cam
+
+
+def test_trace_rays_for_arbitrary_rays_and_origins_inside():
+    mesh = trimesh.creation.box(extents=(1, 1, 1))
+    tracer = Tracer(mesh)
+    origins = np.array([[0, 0, 2.0], [0, 0, 0.0], [3, 3, 3.0], [0.2, 0.1, -5]])
+    dirs = np.array([[0, 0, -2.0], [1, 0, 0], [1, 0, 0], [0, 0, 1]])
+    r = tracer.trace_rays(origins, dirs)
+    np.testing.assert_allclose(r.thickness, [1.0, 0.0, 0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(r.distance, [1.5, 0.5, 0.0, 4.5], atol=1e-6)
+    np.testing.assert_array_equal(r.hits, [2, 1, 0, 2])
+    np.testing.assert_array_equal(r.origin_inside, [False, True, False, False])
+    np.testing.assert_array_equal(r.unresolved, [False, True, False, False])
+
+
+def test_image_width_units_and_area_downsample():
+    cam = Camera.perspective(32, 32, 0.5, np.eye(4))
+    t = np.full((32, 32), 0.2)
+    np.testing.assert_allclose(to_image_width_units(t, cam, 2.0), 0.2 / cam.image_width_at(2.0))
+    ortho = Camera.orthographic(32, 32, 0.5, 0.5, np.eye(4))
+    np.testing.assert_allclose(to_image_width_units(t, ortho, 7.0), 0.2)
+    rng = np.random.default_rng(0)
+    for h, w, g in ((64, 64, 32), (101, 99, 19), (50, 37, 19), (10, 10, (3, 4))):
+        a = rng.random((h, w))
+        out = area_downsample(a, g)
+        gh, gw = (g, g) if np.isscalar(g) else g
+        assert out.shape == (gh, gw)
+        # exact area average: brute force by supersampling by the grid size
+        sup = np.repeat(np.repeat(a, gh, axis=0), gw, axis=1)
+        brute = sup.reshape(gh, h, gw, w).mean(axis=(1, 3))
+        np.testing.assert_allclose(out, brute, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError):
+        area_downsample(np.zeros((0, 4)), 2)
+
+
+def test_bad_input_raises_clear_errors():
+    box = trimesh.creation.box()
+    cam = Camera.orthographic(16, 16, 1, 1, look_at([0, 0, 3.0], [0, 0, 0]))
+    with pytest.raises(ValueError, match="empty"):
+        Tracer(trimesh.Trimesh())
+    bad = box.copy()
+    v = np.array(bad.vertices)
+    v[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        Tracer(trimesh.Trimesh(v, box.faces, process=False))
+    v = np.array(box.vertices)
+    v[5, 1] = np.inf
+    with pytest.raises(ValueError, match="inf"):
+        Tracer(trimesh.Trimesh(v, box.faces, process=False))
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2], [0, 0, 1]],
+                           process=False)
+    with pytest.raises(ValueError, match="degenerate"):
+        Tracer(flat)
+    # degenerate faces next to good ones are dropped
+    extra = trimesh.Trimesh(np.vstack([box.vertices, [[5, 5, 5]]]),
+                            np.vstack([box.faces, [[0, 0, 8], [1, 2, 2]]]), process=False)
+    t = Tracer(extra)
+    assert t.info["degenerate_dropped"] == 2
+    np.testing.assert_allclose(t.trace(cam).thickness, trace(box, cam).thickness)
+    # a camera inside a closed mesh
+    inside = Camera.perspective(16, 16, 1.0, look_at([0.1, 0, 0.2], [0, 0, -1]))
+    with pytest.raises(ValueError, match="inside"):
+        trace(box, inside)
+    with pytest.raises(ValueError, match="image size"):
+        Camera.orthographic(0, 16, 1, 1, np.eye(4))
+    with pytest.raises(ValueError, match="unknown trace options"):
+        trace(box, cam, stepp=1e-6)
+    with pytest.raises(ValueError):
+        TraceOptions(step=0)
+    with pytest.raises(ValueError):
+        Tracer(box).trace_rays(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def test_grazing_rays_do_not_count_a_triangle_twice():
+    # rays entering a sphere at |cos| ~ 1e-3 to the face normal: the re-cast step moves the
+    # origin less than float32 resolution off the face's plane, so Embree returns the same
+    # triangle again (without the same-triangle rule ~30 % of these rays are unresolved)
+    m = trimesh.creation.icosphere(subdivisions=5, radius=1.0)
+    m.apply_translation([0.3, -0.2, 0.5])
+    rng = np.random.default_rng(0)
+    n = 20000
+    fi = rng.integers(len(m.faces), size=n)
+    p = np.einsum("ij,ijk->ik", rng.dirichlet([1, 1, 1], size=n), m.triangles[fi])
+    nrm = m.face_normals[fi]
+    tang = np.cross(nrm, rng.normal(size=(n, 3)))
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    cos = rng.uniform(1e-3, 8e-3, n)
+    d = tang * np.sqrt(1 - cos ** 2)[:, None] - nrm * cos[:, None]
+    for opts in (TraceOptions(convex_shortcut=False), TraceOptions()):
+        r = Tracer(m, opts).trace_rays(p - 0.5 * d, d)
+        assert np.mean(r.hits == 2) > 0.995
+        assert r.unresolved.mean() < 0.005
+        assert r.thickness.max() <= 2.0
+
+
+@pytest.mark.parametrize("kind", ["torus", "cup"])
+def test_shortcuts_do_not_change_the_result(kind):
+    # the convex-hull exit and the convex shortcut only skip casts that cannot hit
+    solid = make_solid(kind, np.random.default_rng(4))
+    cam = Camera.perspective(48, 48, 0.7, look_at([0.4, 0.9, 1.3], [0, 0, 0]))
+    plain = Tracer(solid.mesh, TraceOptions(hull_exit=False, convex_shortcut=False)).trace(cam)
+    tracer = Tracer(solid.mesh)
+    fast = tracer.trace(cam)
+    assert 0 < np.count_nonzero(tracer._hull_sign) < len(tracer._hull_sign)  # in use
+    np.testing.assert_allclose(fast.thickness, plain.thickness, atol=1e-6)
+    np.testing.assert_array_equal(fast.hits, plain.hits)
+    np.testing.assert_array_equal(fast.unresolved, plain.unresolved)
