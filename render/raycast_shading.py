@@ -197,8 +197,9 @@ class RaycastRGBRenderer:
         sub = camera.with_size(camera.width * s, camera.height * s)
         return sub.rays(normalize=False)
 
-    def render(self, mesh, camera: Camera, options=None):
+    def render(self, mesh, camera: Camera, options=None, depth: bool = True):
         """Render one view; see :meth:`render.rgb.RGBRenderer.render`."""
+        want_depth = bool(depth)
         from .rgb import RGBResult
 
         if not isinstance(camera, Camera):
@@ -250,5 +251,5 @@ class RaycastRGBRenderer:
         rgb = np.clip(np.round(rgbf * 255.0), 0, 255).astype(np.uint8)
         mask = np.clip(np.round(cov * 255.0), 0, 255).astype(np.uint8)
         self.renders += 1
-        return RGBResult(rgb=rgb, mask=mask, depth=depth, camera=camera, options=options,
-                         platform=self.platform)
+        return RGBResult(rgb=rgb, mask=mask, depth=depth if want_depth else None,
+                         camera=camera, options=options, platform=self.platform)

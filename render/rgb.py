@@ -59,8 +59,9 @@ class RGBResult:
         Anti-aliased colour image over the background.
     mask : (H, W) uint8
         Coverage 0..255 from the multisampled alpha channel (255 = pixel fully covered).
-    depth : (H, W) float32
-        Camera-space depth at pixel centres (``-z_cam``), 0 where the centre ray misses.
+    depth : (H, W) float32 or None
+        Camera-space depth at pixel centres (``-z_cam``), 0 where the centre ray misses;
+        None when rendered with ``depth=False``.
     camera : Camera
     options : SceneOptions
     platform : str
@@ -69,7 +70,7 @@ class RGBResult:
 
     rgb: np.ndarray
     mask: np.ndarray
-    depth: np.ndarray
+    depth: Optional[np.ndarray]
     camera: Camera
     options: SceneOptions
     platform: str = ""
@@ -352,7 +353,8 @@ class RGBRenderer:
         return entry
 
     # -------------------------------------------------------------- render
-    def render(self, mesh, camera: Camera, options: Optional[SceneOptions] = None) -> RGBResult:
+    def render(self, mesh, camera: Camera, options: Optional[SceneOptions] = None,
+               depth: bool = True) -> RGBResult:
         """Render one view.
 
         Parameters
@@ -362,11 +364,15 @@ class RGBRenderer:
         camera : Camera
         options : SceneOptions, optional
             Defaults to ``SceneOptions()`` (white background, soft key + fill light).
+        depth : bool
+            Also run the single-sample depth pass (``RGBResult.depth``). Without it the view
+            costs about 40 % less on llvmpipe and ``depth`` is None.
 
         Returns
         -------
         RGBResult
         """
+        want_depth = bool(depth)
         pyrender = _pyrender()
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
@@ -401,18 +407,21 @@ class RGBRenderer:
         entry.depth_mesh.is_visible = False
         entry.color_mesh.is_visible = True
         color, _ = r.render(scene, pyrender.RenderFlags.RGBA)
-        entry.depth_mesh.is_visible = True
-        _, depth = r.render(scene, pyrender.RenderFlags.SEG,
-                            seg_node_map={depth_node: (255, 255, 255)})
-        entry.depth_mesh.is_visible = False
+        depth = None
+        if want_depth:
+            entry.depth_mesh.is_visible = True
+            _, depth = r.render(scene, pyrender.RenderFlags.SEG,
+                                seg_node_map={depth_node: (255, 255, 255)})
+            entry.depth_mesh.is_visible = False
         scene.remove_node(color_node)
         scene.remove_node(depth_node)
         self.renders += 1
         self._since_create += 1
 
-        depth = np.array(depth, dtype=np.float32)
-        if camera.is_orthographic:
-            depth = _relinearise_ortho(depth, near, far)
+        if depth is not None:
+            depth = np.array(depth, dtype=np.float32)
+            if camera.is_orthographic:
+                depth = _relinearise_ortho(depth, near, far)
         color = np.asarray(color)
         mask = np.ascontiguousarray(color[..., 3])
         rgb = np.ascontiguousarray(color[..., :3])
@@ -494,7 +503,7 @@ atexit.register(_close_default)
 
 
 def render_rgb(mesh_or_meshes, camera: Camera, options: Optional[SceneOptions] = None,
-               renderer: Optional[RGBRenderer] = None) -> RGBResult:
+               renderer: Optional[RGBRenderer] = None, depth: bool = True) -> RGBResult:
     """Render the RGB view of a mesh that matches :func:`render.trace` pixel for pixel.
 
     Parameters
@@ -506,12 +515,15 @@ def render_rgb(mesh_or_meshes, camera: Camera, options: Optional[SceneOptions] =
     options : SceneOptions, optional
     renderer : RGBRenderer or RaycastRGBRenderer, optional
         Defaults to this process's shared renderer (:func:`default_renderer`).
+    depth : bool
+        Compute ``depth`` (a second, single-sample pass); ``False`` skips it (depth is None).
 
     Returns
     -------
     RGBResult
-        ``rgb`` (H, W, 3) uint8, ``mask`` (H, W) uint8 coverage, ``depth`` (H, W) float32.
+        ``rgb`` (H, W, 3) uint8, ``mask`` (H, W) uint8 coverage, ``depth`` (H, W) float32
+        or None.
     """
     if renderer is None:
         renderer = default_renderer()
-    return renderer.render(mesh_or_meshes, camera, options)
+    return renderer.render(mesh_or_meshes, camera, options, depth=depth)

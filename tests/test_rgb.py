@@ -431,6 +431,20 @@ def test_renderer_reuse_across_resolutions_is_exact():
         np.testing.assert_array_equal(r.depth, f.depth)
 
 
+def test_skipping_the_depth_pass_keeps_colour_and_coverage():
+    mesh = _ycb("025_mug.stl")
+    rng = np.random.default_rng(4)
+    opts = sample_scene_options(rng)
+    with RGBRenderer() as r:
+        for proj in ("perspective", "orthographic"):
+            cam = random_camera(rng, 64, 48, proj)
+            full = r.render(mesh, cam, opts)
+            fast = r.render(mesh, cam, opts, depth=False)
+            assert fast.depth is None and full.depth.shape == (48, 64)
+            np.testing.assert_array_equal(fast.rgb, full.rgb)
+            np.testing.assert_array_equal(fast.mask, full.mask)
+
+
 def test_default_renderer_and_verb():
     cam = Camera.perspective(32, 32, 0.8, look_at([0, 0, 3.0]))
     r1 = default_renderer()

@@ -1,0 +1,542 @@
+"""Parallel shard generation: resume, crash tolerance, progress, manifest.
+
+:func:`generate` plans the split (:mod:`thickgen.plan`), skips shards that are already
+complete and valid, runs the rest as independent shard tasks (:func:`thickgen.worker.build_shard`)
+on a joblib backend, and rebuilds ``_info.json``.
+
+Backends
+--------
+* ``loky`` (default): a loky process pool driven directly (also for one worker), so that a
+  worker that dies (segfault in a native library, OOM kill) or hangs past the hard timeout
+  breaks only its shard: the shards that were in flight are rerun one at a time in a fresh
+  worker; a model that kills the worker again is excluded (recorded in ``failures.jsonl``)
+  and its shard is rebuilt without it.
+* any other joblib backend (``threading``, ``multiprocessing``, ``dask``, ...) through
+  ``joblib.parallel_config``. ``dask`` starts a ``distributed.LocalCluster`` with one
+  single-threaded process per worker, or connects to ``dask_scheduler``. If a task fails
+  by a worker's death, the unfinished shards fall back to the isolated loky path above.
+
+Output never depends on the backend, the number of workers or the shard range.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import os
+import signal
+import time
+from concurrent.futures import FIRST_COMPLETED, wait
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+from shards.manifest import build_manifest, parse_shard_name, write_manifest
+from shards.schema import SCHEMA_VERSION, sample_fields
+from shards.writer import sha256_file
+from thickgen.failures import FailureLog
+from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
+                           plan_shards, resolve_source, select_records)
+from thickgen.worker import (FAILURES_NAME, ShardTask, build_shard, read_done, read_progress,
+                             state_dir, write_json_atomic)
+
+__all__ = ["GenerateConfig", "GenerateSummary", "generate", "prepare_run", "shard_status",
+           "rebuild_manifest", "config_path", "save_config", "load_saved_config",
+           "dry_run", "load_config_file"]
+
+log = logging.getLogger(__name__)
+
+
+
+def config_path(out: str, split: str) -> str:
+    return os.path.join(out, f"config-{split}.json")
+
+
+def save_config(config: GenerateConfig) -> str:
+    """Save the resolved config beside the shards (refuses to mix different configs)."""
+    path = config_path(config.out, config.split)
+    old = load_saved_config(config.out, config.split)
+    if old is not None and old.fingerprint() != config.fingerprint():
+        diff = sorted(k for k, v in config.fingerprint_dict().items()
+                      if old.fingerprint_dict().get(k) != v)
+        raise ValueError(f"{path}: {config.out} holds split {config.split!r} generated with a "
+                         f"different configuration (differs in {diff}); use another --out or "
+                         f"delete the old shards")
+    if old is None:
+        write_json_atomic(path, dict(config.to_dict(), config_sha256=config.fingerprint()))
+    return path
+
+
+def load_saved_config(out: str, split: str) -> Optional[GenerateConfig]:
+    path = config_path(out, split)
+    if not os.path.isfile(path):
+        return None
+    d = load_config_file(path)
+    d.pop("config_sha256", None)
+    d["out"] = out
+    return GenerateConfig.from_dict(d)
+
+
+# ---------------------------------------------------------------------------- summary
+@dataclass
+class GenerateSummary:
+    """What a run did."""
+
+    planned_shards: int = 0
+    selected_shards: int = 0
+    written_shards: int = 0
+    skipped_shards: int = 0
+    written_samples: int = 0
+    skipped_samples: int = 0
+    failed_models: int = 0
+    crashes: int = 0
+    seconds: float = 0.0
+    timings: Dict[str, float] = field(default_factory=dict)
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.written_samples / self.seconds if self.seconds > 0 else 0.0
+
+    def line(self) -> str:
+        return (f"{self.written_samples} samples written in {self.written_shards} shards, "
+                f"{self.skipped_samples} skipped ({self.skipped_shards} shards already done), "
+                f"{self.failed_models} models failed, {self.seconds:.1f} s, "
+                f"{self.samples_per_s:.2f} samples/s")
+
+
+# ---------------------------------------------------------------------------- state
+def shard_status(config: GenerateConfig, plan: ShardPlan, check: str = "checksum") -> Optional[dict]:
+    """The done record of a shard when it is complete and valid for this plan, else None.
+
+    ``check``: ``'checksum'`` (sha256 of the tar), ``'size'`` or ``'exists'``.
+    """
+    rec = read_done(config.out, plan.name)
+    path = os.path.join(config.out, plan.name)
+    if rec is None or rec.get("fingerprint") != plan.fingerprint or not os.path.isfile(path):
+        return None
+    if check in ("size", "checksum") and os.path.getsize(path) != rec.get("size"):
+        return None
+    if check == "checksum" and sha256_file(path) != rec.get("sha256"):
+        return None
+    return rec
+
+
+def _exclusions_path(out: str, name: str) -> str:
+    return os.path.join(state_dir(out), f"{name}.exclude.json")
+
+
+def _load_exclusions(out: str, name: str) -> Dict[str, str]:
+    try:
+        with open(_exclusions_path(out, name), encoding="utf-8") as f:
+            return dict(json.load(f))
+    except (FileNotFoundError, ValueError):
+        return {}
+
+
+def _save_exclusion(out: str, name: str, model_id: str, reason: str) -> None:
+    ex = _load_exclusions(out, name)
+    ex[model_id] = reason
+    write_json_atomic(_exclusions_path(out, name), ex)
+
+
+def rebuild_manifest(out: str, plans: Optional[Sequence[ShardPlan]] = None,
+                     config: Optional[GenerateConfig] = None) -> Dict[str, Any]:
+    """Rebuild ``_info.json`` from the shards' done records.
+
+    With ``plans`` (one split's full plan), that split lists only the planned shards whose
+    record matches the plan; other splits are taken as recorded.
+    """
+    planned = {p.name: p for p in plans} if plans else {}
+    split_of_plan = plans[0].split if plans else None
+    entries = []
+    for path in sorted(glob.glob(os.path.join(state_dir(out), "*.done.json"))):
+        name = os.path.basename(path)[: -len(".done.json")]
+        parsed = parse_shard_name(name)
+        if parsed is None or not os.path.isfile(os.path.join(out, name)):
+            continue
+        split = parsed[0]
+        rec = read_done(out, name)
+        if rec is None:
+            continue
+        if split == split_of_plan:
+            p = planned.get(name)
+            if p is None or rec.get("fingerprint") != p.fingerprint:
+                continue
+        entries.append({"split": split, "name": name, "count": rec["count"],
+                        "sha256": rec["sha256"], "size": rec["size"]})
+    manifest = build_manifest(entries, name=config.name if config else "thickgen")
+    for split, info in manifest["splits"].items():
+        cfg = config if (config and split == config.split) else load_saved_config(out, split)
+        if cfg is not None:
+            info["thickgen"] = {
+                "schema_version": SCHEMA_VERSION,
+                "fields": sample_fields(cfg.grid, cfg.image_format),
+                "rgb_size": cfg.rgb_size, "thickness_size": cfg.thickness_size,
+                "grid": cfg.grid, "config_sha256": cfg.fingerprint(),
+            }
+        if plans and split == split_of_plan:
+            info["thickgen"]["planned_shards"] = len(plans)
+            info["thickgen"]["planned_samples"] = sum(len(p.items) for p in plans)
+            info["thickgen"]["complete"] = len(info["filenames"]) == len(plans)
+    write_manifest(out, manifest)
+    return manifest
+
+
+# ---------------------------------------------------------------------------- running
+class _Run:
+    """Bookkeeping shared by the backends: results, failures, progress bar."""
+
+    def __init__(self, config: GenerateConfig, summary: GenerateSummary, progress: bool,
+                 total: int):
+        from tqdm.auto import tqdm
+
+        self.config = config
+        self.summary = summary
+        self.flog = FailureLog(os.path.join(config.out, FAILURES_NAME))
+        self.bar = tqdm(total=total, unit="sample", disable=not progress, dynamic_ncols=True,
+                        desc=f"generate {config.split}", smoothing=0.1)
+        self.credited: Dict[str, int] = {}
+        self.hard_timeout = _hard_timeout(config)
+        self.failed_ids = set()
+
+    def credit(self, name: str, n: int) -> None:
+        d = n - self.credited.get(name, 0)
+        if d > 0:
+            self.bar.update(d)
+            self.credited[name] = n
+
+    def finished(self, plan: ShardPlan, rec: Dict[str, Any]) -> None:
+        self.credit(plan.name, len(plan.items))
+        s = self.summary
+        s.written_shards += 1
+        s.written_samples += int(rec["count"])
+        for k, v in (rec.get("timings") or {}).items():
+            s.timings[k] = s.timings.get(k, 0.0) + float(v)
+        for f in rec.get("failures", []):  # already in failures.jsonl (the worker wrote them)
+            self.fail(f["id"], f["stage"], f["error"], f.get("path", ""), f.get("source", ""),
+                      log_it=False)
+
+    def fail(self, model_id, stage, error, path="", source="", log_it=True) -> None:
+        if log_it:
+            self.flog.record(model_id, stage, error, path=path, source=source)
+        if model_id not in self.failed_ids:
+            self.failed_ids.add(model_id)
+            self.summary.failed_models += 1
+            self.bar.set_postfix(failed=self.summary.failed_models)
+
+    def poll(self, plans: Sequence[ShardPlan]) -> None:
+        for p in plans:
+            ev = read_progress(self.config.out, p.name)
+            done = [e for e in ev if e.get("event") == "done"]
+            if done:
+                self.credit(p.name, int(done[-1].get("samples", 0)))
+
+    def close(self):
+        self.bar.close()
+
+
+def _current_model(out: str, name: str):
+    """(model id, pid, start time) of the model being processed, or None."""
+    ev = read_progress(out, name)
+    if not ev or ev[-1].get("event") != "start":
+        return None
+    e = ev[-1]
+    return e.get("model"), e.get("pid"), float(e.get("t", 0.0))
+
+
+def _started_since(out: str, name: str, since: float, inside: bool = True) -> bool:
+    """Whether the last attempt at a shard began after ``since`` (and, with ``inside``, is
+    in the middle of a model)."""
+    ev = read_progress(out, name)
+    begin = [e for e in ev if e.get("event") == "begin"]
+    return bool(begin and float(begin[-1].get("t", 0)) >= since - 1.0
+                and (not inside or ev[-1].get("event") == "start"))
+
+
+def _hard_timeout(config: GenerateConfig) -> float:
+    return 0.0 if config.model_timeout_s <= 0 else 1.5 * config.model_timeout_s + 30.0
+
+
+def _run_loky(run: _Run, tasks: List[ShardTask], workers: int) -> List[Tuple[ShardTask, str]]:
+    """Run tasks on a loky pool; returns (task, reason) of tasks broken by a worker's death."""
+    from joblib.externals.loky import get_reusable_executor
+
+    cfg = run.config
+    executor = get_reusable_executor(max_workers=max(1, workers), timeout=60,
+                                     env=_worker_env(workers))
+    since = time.time()
+    futures = {executor.submit(build_shard, t): t for t in tasks}
+    broken: List[Tuple[ShardTask, str]] = []
+    pending = set(futures)
+    hard = run.hard_timeout
+    killed = {}
+    while pending:
+        done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+        for fut in done:
+            t = futures[fut]
+            exc = fut.exception()
+            if exc is None:
+                run.finished(t.plan, fut.result())
+            elif _is_worker_death(exc):
+                broken.append((t, str(exc)))
+            else:
+                raise exc
+        # only progress files of attempts begun in this round (not stale ones of a killed run)
+        running = [futures[f].plan for f in pending
+                   if _started_since(cfg.out, futures[f].plan.name, since, inside=False)]
+        run.poll(running)
+        if hard:
+            pids = set(getattr(executor, "_processes", {}) or {})
+            for p in running:
+                cur = _current_model(cfg.out, p.name)
+                if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
+                        and time.time() - cur[2] > hard):
+                    log.warning("model %s in %s exceeded the hard timeout (%.0f s): killing "
+                                "worker %s", cur[0], p.name, hard, cur[1])
+                    killed[p.name] = cur[0]
+                    _save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
+                    run.fail(cur[0], "timeout", f"worker killed after {hard:.0f} s (hard timeout)")
+                    try:
+                        os.kill(int(cur[1]), signal.SIGKILL)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+    return broken
+
+
+def _worker_env(workers: int) -> Dict[str, str]:
+    """Environment of loky workers: share the cores between the workers' software
+    rasterisers (Mesa llvmpipe spawns one thread per core in every process otherwise)."""
+    # one BLAS/OpenMP thread per worker (as Dask's nanny does): the parallelism is across
+    # workers, and results must not depend on a thread count
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    if "LP_NUM_THREADS" not in os.environ:
+        env["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    return env
+
+
+def _is_worker_death(exc: BaseException) -> bool:
+    names = {type(e).__name__ for e in _chain(exc)}
+    return bool(names & {"TerminatedWorkerError", "BrokenProcessPool", "KilledWorker",
+                         "ShutdownExecutorError", "CommClosedError"})
+
+
+def _chain(exc):
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+
+
+def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0) -> ShardTask:
+    return ShardTask(config, plan, frozenset(_load_exclusions(config.out, plan.name)), attempt)
+
+
+def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -> None:
+    """Rerun shards broken by a worker death one at a time; exclude models that kill again."""
+    cfg = run.config
+    for t, _ in tasks:
+        attempt = 0
+        while True:
+            attempt += 1
+            task = _task(cfg, t.plan, attempt)
+            broken = _run_loky(run, [task], 1)
+            if not broken:
+                break
+            run.summary.crashes += 1
+            cur = _current_model(cfg.out, t.plan.name)
+            if cur is None or attempt >= max_attempts:
+                raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times outside "
+                                   f"any model (last error: {_death_reason(broken[0][1])})")
+            model_id = cur[0]
+            rec = next(it.record for it in t.plan.items if it.record.id == model_id)
+            reason = f"worker process died while processing this model ({_death_reason(broken[0][1])})"
+            log.warning("model %s (%s) crashed its worker; rebuilding %s without it", model_id,
+                        rec.path, t.plan.name)
+            _save_exclusion(cfg.out, t.plan.name, model_id, reason)
+            run.fail(model_id, "crash", reason, str(rec.path), rec.source)
+
+
+def _death_reason(msg: str) -> str:
+    return " ".join(msg.split())[:200] or "terminated"
+
+
+def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
+                dask_scheduler: Optional[str]) -> List[Tuple[ShardTask, str]]:
+    """Run tasks on any joblib backend; returns the tasks left unfinished by an error."""
+    import joblib
+
+    client = cluster = None
+    if backend == "dask":
+        from distributed import Client, LocalCluster
+
+        if dask_scheduler:
+            client = Client(dask_scheduler)
+        else:
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                                   processes=True, dashboard_address=None)
+            client = Client(cluster)
+    left = {t.plan.name: t for t in tasks}
+    try:
+        with joblib.parallel_config(backend=backend, n_jobs=max(1, workers)):
+            gen = joblib.Parallel(return_as="generator_unordered")(
+                joblib.delayed(build_shard)(t) for t in tasks)
+            try:
+                for rec in gen:
+                    t = left.pop(rec["name"])
+                    run.finished(t.plan, rec)
+            except Exception as exc:  # a worker died (or the cluster went away)
+                if not _is_worker_death(exc):
+                    raise
+                log.warning("backend %s lost a worker (%s); finishing %d shards in isolated "
+                            "processes", backend, type(exc).__name__, len(left))
+                return [(t, f"{type(exc).__name__}: {exc}") for t in left.values()]
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    return []
+
+
+@dataclass
+class PreparedRun:
+    config: GenerateConfig
+    plans: List[ShardPlan]
+    selected: List[ShardPlan]
+    records: list
+
+
+def prepare_run(config: GenerateConfig, shard_range: Optional[str] = None) -> PreparedRun:
+    """Open the source, list its records and plan the shards (no output written)."""
+    source = resolve_source(config.source, **config.source_options)
+    records = select_records(source, config)
+    plans = plan_shards(config, records)
+    lo, hi = parse_shard_range(shard_range, len(plans))
+    return PreparedRun(config, plans, plans[lo:hi], records)
+
+
+def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: str = "loky",
+             shard_range: Optional[str] = None, dask_scheduler: Optional[str] = None,
+             check: str = "checksum", progress: bool = True,
+             max_crash_attempts: int = 20,
+             hard_timeout_s: Optional[float] = None) -> GenerateSummary:
+    """Generate (or resume) one split.
+
+    Parameters
+    ----------
+    config : GenerateConfig
+    workers : int, optional
+        Parallel workers (default: the CPU count).
+    backend : str
+        ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...).
+    shard_range : str, optional
+        ``'A:B'``: only shards A (inclusive) to B (exclusive) of the plan.
+    dask_scheduler : str, optional
+        Address of a running Dask scheduler (``tcp://host:8786``) for ``backend='dask'``.
+    check : {'checksum', 'size', 'exists'}
+        How existing shards are validated before being skipped.
+    hard_timeout_s : float, optional
+        Seconds after which a worker stuck in one model (in native code, where the soft
+        ``model_timeout_s`` alarm cannot interrupt it) is killed and the model recorded as
+        timed out (loky backend). Default ``1.5 * model_timeout_s + 30``; 0 disables.
+
+    Returns
+    -------
+    GenerateSummary
+    """
+    t0 = time.perf_counter()
+    workers = int(workers or os.cpu_count() or 1)
+    config = config.with_(out=os.path.abspath(config.out))  # workers may run elsewhere
+    os.makedirs(config.out, exist_ok=True)
+    os.makedirs(state_dir(config.out), exist_ok=True)
+    prep = prepare_run(config, shard_range)
+    save_config(config)
+    summary = GenerateSummary(planned_shards=len(prep.plans), selected_shards=len(prep.selected))
+    todo: List[ShardPlan] = []
+    for p in prep.selected:
+        rec = shard_status(config, p, check)
+        if rec is not None:
+            summary.skipped_shards += 1
+            summary.skipped_samples += int(rec["count"])
+        else:
+            todo.append(p)
+            for tmp in glob.glob(os.path.join(config.out, f".{p.name}.*.tmp")):
+                os.remove(tmp)  # left by a killed writer of this shard
+    log.info("%d shards planned, %d selected, %d to do", len(prep.plans), len(prep.selected),
+             len(todo))
+    run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
+    if hard_timeout_s is not None:
+        run.hard_timeout = float(hard_timeout_s)
+    try:
+        queue = [_task(config, p) for p in todo]
+        while queue:
+            round_start = time.time()
+            if backend == "loky":
+                broken = _run_loky(run, queue, workers)
+            else:
+                broken = _run_joblib(run, queue, workers, backend, dask_scheduler)
+            if not broken:
+                break
+            summary.crashes += 1
+            # shards that were being worked on when the worker died are suspects: rerun them
+            # one at a time; the others were only cancelled and go back to the pool
+            suspects = [(t, why) for t, why in broken if _started_since(config.out, t.plan.name,
+                                                                       round_start)]
+            rest = [t for t, why in broken if (t, why) not in suspects]
+            _isolate(run, suspects or broken, max_crash_attempts)
+            queue = [_task(config, t.plan) for t in rest] if suspects else []
+    finally:
+        run.close()
+    rebuild_manifest(config.out, prep.plans, config)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+# ---------------------------------------------------------------------------- dry run
+def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: Optional[int] = None,
+            measure: int = 4) -> Dict[str, Any]:
+    """The plan with estimates: shards, samples, models, disk and time from ``measure``
+    samples built in this process (0 skips the measurement)."""
+    import numpy as np
+
+    from thickgen.worker import _STATE
+
+    workers = int(workers or os.cpu_count() or 1)
+    prep = prepare_run(config, shard_range)
+    n = sum(len(p.items) for p in prep.selected)
+    info: Dict[str, Any] = {
+        "source": config.source, "models": len(prep.records),
+        "planned_shards": len(prep.plans), "selected_shards": len(prep.selected),
+        "samples": n, "workers": workers,
+        "first_shard": prep.selected[0].name if prep.selected else None,
+        "last_shard": prep.selected[-1].name if prep.selected else None,
+    }
+    if measure and prep.selected:
+        items = []
+        for p in prep.selected:
+            items.extend(p.items)
+            if len(items) >= measure:
+                break
+        items = sorted(items[:measure], key=lambda it: (it.record.id, it.view))
+        from thickgen.sample import make_sample, sample_view, view_rng
+
+        scfg = config.sample_config()
+        source = _STATE.source(config)
+        renderer = _STATE.get_renderer()
+        nbytes, times = 0, []
+        for it in items:
+            t = time.perf_counter()
+            loaded, tracer, pts = _STATE.model(source, it.record)
+            view = sample_view(pts, view_rng(it.seed), scfg.view, width=scfg.rgb_size,
+                               height=scfg.rgb_size)
+            s = make_sample(loaded, view, tracer, renderer, scfg, it.seed, view_index=it.view,
+                            run_seed=config.seed)
+            times.append(time.perf_counter() - t)
+            nbytes += sum(len(v) + 1024 for k, v in s.items() if not k.startswith("__"))
+        per_s = float(np.median(times[1:] if len(times) > 2 else times))
+        info.update(measured_samples=len(items), seconds_per_sample=per_s,
+                    bytes_per_sample=nbytes / len(items),
+                    estimated_bytes=int(nbytes / len(items) * n),
+                    estimated_seconds=per_s * n / workers)
+    return info

@@ -1,0 +1,331 @@
+"""Generation configuration and the deterministic plan of shards.
+
+The plan is a pure function of the configuration and the source's records: which model
+views go into which shard, in which order, with which seed. It never depends on the
+number of workers, the backend or the shard range being run, which is what makes the
+output bytes reproducible.
+
+* Models are sorted, shuffled within their category and interleaved across categories
+  proportionally (a seeded, stratified mix), so every shard holds a mix of categories.
+* Each model gets ``views_per_model`` views (or ``num_samples`` are spread evenly over the
+  models); the views of one model are consecutive in the plan, so a worker loads a mesh
+  and builds its Embree scene once per shard.
+* The flat list is cut into shards of ``samples_per_shard``; inside a shard the write
+  order is a seeded permutation (a shard is a mix even before the trainer's shuffle).
+* Sample seeds come from ``np.random.SeedSequence((seed, model id, view))``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field, fields, replace
+from importlib import import_module
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from shards.manifest import shard_name
+from shards.schema import make_key
+from thickgen.sample import SampleConfig, sample_seed
+from thickgen.views import ViewConfig
+
+__all__ = ["GenerateConfig", "PlanItem", "ShardPlan", "resolve_source", "select_records",
+           "plan_shards", "parse_shard_range", "load_config_file"]
+
+_PLAN_TAG = 0x7468696B  # "thik": separates the plan's random stream from sample seeds
+
+# fields that do not change the output bytes (left out of the fingerprint)
+RUNTIME_FIELDS = ("out",)
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything that determines a generated split (saved as ``config-{split}.json``).
+
+    Attributes
+    ----------
+    source : str
+        Source spec: ``solids``, ``meshes:PATH``, ``shapenet:PATH`` or
+        ``python:MODULE:FACTORY`` (a plugin: ``FACTORY(**source_options)`` returns an object
+        with ``records(split=None)`` and ``load(record)``).
+    out : str
+        Output folder.
+    split : str
+        Output split name (shards ``{split}-{index:06d}.tar``).
+    source_split : str or None
+        Which split of the source to draw models from: ``"auto"`` (default) uses ``split``
+        when the source's records carry splits and all records otherwise; ``None``: all.
+    source_options : dict
+        Keyword arguments for the source.
+    num_samples, views_per_model : int or None
+        Total samples, or views per model (default 10 views per model).
+    max_models : int or None
+        Use only the first N models of the seeded mix.
+    seed : int
+    rgb_size, thickness_size, grid, image_format, jpeg_quality, png_compression
+        See :class:`thickgen.sample.SampleConfig`.
+    view : ViewConfig
+    samples_per_shard : int
+    model_timeout_s : float
+        Per model and shard (load + its views); 0 disables.
+    name : str
+        Dataset name in the manifest.
+    """
+
+    source: str = "solids"
+    out: str = "shards"
+    split: str = "train"
+    source_split: Optional[str] = "auto"
+    source_options: Mapping[str, Any] = field(default_factory=dict)
+    num_samples: Optional[int] = None
+    views_per_model: Optional[int] = None
+    max_models: Optional[int] = None
+    seed: int = 0
+    rgb_size: int = 256
+    thickness_size: int = 152
+    grid: int = 19
+    image_format: str = "png"
+    jpeg_quality: int = 95
+    png_compression: int = 3
+    view: ViewConfig = field(default_factory=ViewConfig)
+    samples_per_shard: int = 1000
+    model_timeout_s: float = 600.0
+    name: str = "thickgen"
+
+    def __post_init__(self):
+        if isinstance(self.view, Mapping):
+            object.__setattr__(self, "view", ViewConfig.from_dict(dict(self.view)))
+        object.__setattr__(self, "source_options", dict(self.source_options or {}))
+        if not isinstance(self.source, str) or not self.source:
+            raise ValueError(f"source must be a non-empty spec string, got {self.source!r}")
+        shard_name(self.split, 0)  # validates the split name
+        if self.num_samples is not None and self.views_per_model is not None:
+            raise ValueError("give either num_samples or views_per_model, not both")
+        for name in ("num_samples", "views_per_model", "max_models"):
+            v = getattr(self, name)
+            if v is not None and (int(v) != v or v <= 0):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if int(self.samples_per_shard) != self.samples_per_shard or self.samples_per_shard <= 0:
+            raise ValueError(f"samples_per_shard must be a positive integer, "
+                             f"got {self.samples_per_shard!r}")
+        if self.model_timeout_s < 0:
+            raise ValueError(f"model_timeout_s must be >= 0, got {self.model_timeout_s}")
+        self.sample_config()  # validates sizes and formats
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def effective_views_per_model(self) -> Optional[int]:
+        if self.num_samples is None and self.views_per_model is None:
+            return 10
+        return self.views_per_model
+
+    def sample_config(self) -> SampleConfig:
+        return SampleConfig(rgb_size=self.rgb_size, thickness_size=self.thickness_size,
+                            grid=self.grid, image_format=self.image_format,
+                            jpeg_quality=self.jpeg_quality, png_compression=self.png_compression,
+                            view=self.view)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["view"] = self.view.to_dict()
+        d["source_options"] = dict(self.source_options)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "GenerateConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown configuration keys {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))
+
+    def fingerprint_dict(self) -> Dict[str, Any]:
+        d = self.to_dict()
+        for k in RUNTIME_FIELDS:
+            d.pop(k, None)
+        return d
+
+    def fingerprint(self) -> str:
+        """sha256 of everything that shapes the output bytes."""
+        return _sha(self.fingerprint_dict())
+
+    def with_(self, **changes) -> "GenerateConfig":
+        return replace(self, **changes)
+
+
+def _sha(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":"),
+                                     default=str).encode("utf-8")).hexdigest()
+
+
+def load_config_file(path: str) -> Dict[str, Any]:
+    """Read a JSON or YAML configuration file into a dict (``ValueError`` naming the file)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: configuration file not found")
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    try:
+        if path.endswith((".yaml", ".yml")):
+            import yaml
+
+            d = yaml.safe_load(text)
+        else:
+            d = json.loads(text)
+    except Exception as exc:  # yaml and json raise different error types
+        raise ValueError(f"{path}: cannot parse configuration ({exc})") from exc
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: configuration must be a mapping, got {type(d).__name__}")
+    return d
+
+
+# ---------------------------------------------------------------------------- sources
+def resolve_source(spec: str, **options):
+    """Open a source from its spec.
+
+    ``python:MODULE:FACTORY`` imports ``MODULE`` and calls ``FACTORY(**options)`` -- a plugin
+    hook for custom sources (the object needs ``records(split=None)`` and ``load(record)``);
+    every other spec goes to :func:`thickgen.sources.open_source`.
+    """
+    if spec.startswith("python:"):
+        parts = spec.split(":")
+        if len(parts) != 3 or not parts[1] or not parts[2]:
+            raise ValueError(f"source spec {spec!r}: expected python:MODULE:FACTORY")
+        try:
+            mod = import_module(parts[1])
+        except ImportError as exc:
+            raise ValueError(f"source spec {spec!r}: cannot import {parts[1]} ({exc})") from exc
+        factory = getattr(mod, parts[2], None)
+        if not callable(factory):
+            raise ValueError(f"source spec {spec!r}: {parts[1]} has no callable {parts[2]!r}")
+        src = factory(**options)
+        for meth in ("records", "load"):
+            if not callable(getattr(src, meth, None)):
+                raise ValueError(f"source spec {spec!r}: the factory's object has no {meth}()")
+        return src
+    from thickgen.sources import open_source
+
+    return open_source(spec, **options)
+
+
+def select_records(source, config: GenerateConfig) -> list:
+    """The source's records for this config, sorted by (category, id), keys checked unique."""
+    split = config.source_split
+    if split == "auto":
+        recs = list(source.records())
+        if any(getattr(r, "split", None) for r in recs):
+            recs = [r for r in recs if r.split == config.split]
+    elif split is None:
+        recs = list(source.records())
+    else:
+        recs = list(source.records(split=split))
+    recs.sort(key=lambda r: (str(r.category), str(r.id)))
+    seen: Dict[str, Any] = {}
+    for r in recs:
+        k = make_key(r.category, r.id, 0)
+        if k in seen:
+            raise ValueError(f"models {seen[k].id!r} ({seen[k].path}) and {r.id!r} ({r.path}) "
+                             f"give the same sample key {k[:-4]!r}; rename one")
+        seen[k] = r
+    return recs
+
+
+# ---------------------------------------------------------------------------- plan
+@dataclass(frozen=True)
+class PlanItem:
+    """One planned sample."""
+
+    record: Any  # MeshRecord
+    view: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return make_key(self.record.category, self.record.id, self.view)
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    """One shard: its index, file name and items in write order."""
+
+    split: str
+    index: int
+    items: Tuple[PlanItem, ...]
+    fingerprint: str
+    models: Tuple[str, ...] = ()  # model ids in processing (model-major plan) order
+
+    @property
+    def name(self) -> str:
+        return shard_name(self.split, self.index)
+
+
+
+def mix_models(records: Sequence, seed: int) -> list:
+    """Seeded stratified mix: shuffle within each category, then interleave categories in
+    proportion to their size (each category spread evenly through the list)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & (2**63 - 1), _PLAN_TAG]))
+    by_cat: Dict[str, list] = {}
+    for r in records:
+        by_cat.setdefault(str(r.category), []).append(r)
+    keyed = []
+    for ci, cat in enumerate(sorted(by_cat)):
+        rs = by_cat[cat]
+        perm = rng.permutation(len(rs))
+        offs = rng.uniform(size=len(rs))
+        for rank, (j, u) in enumerate(zip(perm, offs)):
+            keyed.append(((rank + u) / len(rs), ci, rs[j]))
+    keyed.sort(key=lambda t: (t[0], t[1]))
+    return [t[2] for t in keyed]
+
+
+def plan_shards(config: GenerateConfig, records: Sequence) -> List[ShardPlan]:
+    """The full, deterministic list of shards for ``config`` over ``records``."""
+    if not records:
+        raise ValueError(f"source {config.source!r} has no models"
+                         + (f" in split {config.split!r}" if config.source_split else ""))
+    models = mix_models(records, config.seed)
+    if config.max_models is not None:
+        models = models[: config.max_models]
+    m = len(models)
+    if config.num_samples is not None:
+        n = int(config.num_samples)
+        counts = [n // m + (1 if i < n % m else 0) for i in range(m)]
+    else:
+        counts = [int(config.effective_views_per_model)] * m
+    flat = [PlanItem(r, v, sample_seed(config.seed, r.id, v))
+            for r, c in zip(models, counts) for v in range(c)]
+    cfg_fp = config.fingerprint()
+    per = int(config.samples_per_shard)
+    out = []
+    for index, start in enumerate(range(0, len(flat), per)):
+        chunk = flat[start:start + per]
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [int(config.seed) & (2**63 - 1), _PLAN_TAG, 1, index]))
+        order = rng.permutation(len(chunk))
+        items = tuple(chunk[i] for i in order)
+        fp = _sha({"config": cfg_fp, "index": index,
+                   "items": [[it.record.id, it.view, it.seed] for it in items]})
+        models = tuple(dict.fromkeys(it.record.id for it in chunk))
+        out.append(ShardPlan(config.split, index, items, fp, models))
+    return out
+
+
+def parse_shard_range(text: Optional[str], n_shards: int) -> Tuple[int, int]:
+    """``'A:B'`` -> ``(A, B)`` half-open, clipped to ``[0, n_shards]``; ``A:`` and ``:B`` work;
+    a single ``'A'`` means ``A:A+1``."""
+    if text is None or text == "":
+        return 0, n_shards
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            lo = int(a) if a.strip() else 0
+            hi = int(b) if b.strip() else n_shards
+        else:
+            lo = int(text)
+            hi = lo + 1
+    except ValueError:
+        raise ValueError(f"--shard-range {text!r}: expected A:B with integers") from None
+    if lo < 0 or hi < lo:
+        raise ValueError(f"--shard-range {text!r}: need 0 <= A <= B")
+    return min(lo, n_shards), min(hi, n_shards)

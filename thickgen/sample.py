@@ -1,0 +1,288 @@
+"""Assemble one training sample (the flat webdataset dict of ``shards.schema``).
+
+:func:`make_sample` traces thickness with a reused :class:`render.raycast.Tracer`, renders
+RGB with a reused :class:`render.rgb.RGBRenderer`, and encodes everything to bytes. The
+per-sample random state comes from one integer seed (recorded in the metadata), split into
+two independent streams: one for the view (:func:`view_rng`) and one for the scene
+(lights, colours: :func:`scene_rng`), so a sample can be regenerated from its metadata.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from typing import Any, Dict, Optional
+
+import numpy as np
+
+from shards import schema
+from thickgen.views import View, ViewConfig, sample_view
+
+__all__ = ["SampleConfig", "sample_seed", "view_rng", "scene_rng", "object_points",
+           "make_sample", "render_sample", "package_versions"]
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """What one sample looks like.
+
+    Attributes
+    ----------
+    rgb_size : int
+        RGB image side in pixels.
+    thickness_size : int
+        Thickness map side; a multiple of ``grid`` so the grid target is an exact average.
+    grid : int
+        Side of the target grid (``thick{grid}.npy``).
+    image_format : {'png', 'jpg'}
+    jpeg_quality, png_compression : int
+    view : ViewConfig
+    """
+
+    rgb_size: int = 256
+    thickness_size: int = 152
+    grid: int = 19
+    image_format: str = "png"
+    jpeg_quality: int = 95
+    png_compression: int = 3
+    view: ViewConfig = field(default_factory=ViewConfig)
+
+    def __post_init__(self):
+        for name in ("rgb_size", "thickness_size", "grid"):
+            v = getattr(self, name)
+            if int(v) != v or v <= 0:
+                raise ValueError(f"SampleConfig.{name} must be a positive integer, got {v!r}")
+        if self.thickness_size % self.grid:
+            raise ValueError(f"thickness size {self.thickness_size} must be an integer multiple "
+                             f"of the grid {self.grid} (e.g. {self.grid * max(1, round(self.thickness_size / self.grid))})")
+        if self.image_format not in ("png", "jpg"):
+            raise ValueError(f"image_format must be 'png' or 'jpg', got {self.image_format!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+        if not 0 <= self.png_compression <= 9:
+            raise ValueError(f"png_compression must be in 0..9, got {self.png_compression}")
+        if isinstance(self.view, dict):
+            object.__setattr__(self, "view", ViewConfig.from_dict(self.view))
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = asdict(self)
+        d["view"] = self.view.to_dict()
+        return d
+
+
+# ---------------------------------------------------------------------------- seeds
+def _id_int(model_id: str) -> int:
+    return int.from_bytes(hashlib.sha256(str(model_id).encode("utf-8")).digest()[:8], "little")
+
+
+def sample_seed(run_seed: int, model_id: str, view_index: int) -> int:
+    """The 63-bit seed of one sample, from ``np.random.SeedSequence((run_seed, id, view))``.
+
+    Depends only on the run seed, the model id and the view index: never on the worker,
+    the shard layout or the order of work.
+    """
+    ss = np.random.SeedSequence([int(run_seed) & (2**63 - 1), _id_int(model_id),
+                                 int(view_index)])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def view_rng(seed: int) -> np.random.Generator:
+    """Random stream for the camera of the sample with this seed."""
+    return np.random.default_rng([int(seed), 0])
+
+
+def scene_rng(seed: int) -> np.random.Generator:
+    """Random stream for the scene (lights, materials) of the sample with this seed."""
+    return np.random.default_rng([int(seed), 1])
+
+
+def object_points(mesh) -> np.ndarray:
+    """(n, 3) float64 points bounding the object's silhouette: convex hull vertices, or the
+    bounding-box corners when the hull cannot be computed (flat or degenerate meshes)."""
+    try:
+        pts = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
+        if len(pts) >= 4 and np.all(np.isfinite(pts)):
+            return pts
+    except Exception:  # qhull raises assorted errors on degenerate input; fall back to the box
+        pass
+    return np.asarray(mesh.bounds, dtype=np.float64)
+
+
+@lru_cache(maxsize=1)
+def package_versions() -> Dict[str, str]:
+    """Versions of the packages that shape a sample's bytes."""
+    from importlib import metadata
+
+    out = {}
+    for name in ("thickgen", "numpy", "trimesh", "embreex", "pyrender", "pillow", "webdataset"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            if name == "thickgen":
+                import thickgen
+
+                out[name] = thickgen.__version__
+    return out
+
+
+def _json_safe(d):
+    if isinstance(d, dict):
+        return {str(k): _json_safe(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_json_safe(v) for v in d]
+    if isinstance(d, np.generic):
+        return d.item()
+    if isinstance(d, np.ndarray):
+        return d.tolist()
+    if isinstance(d, float) and not np.isfinite(d):
+        return None
+    return d
+
+
+def _stats(a: np.ndarray, mask: np.ndarray) -> Dict[str, float]:
+    v = a[mask]
+    if v.size == 0:
+        return {"max": 0.0, "mean": 0.0}
+    return {"max": float(v.max()), "mean": float(v.mean())}
+
+
+# ---------------------------------------------------------------------------- samples
+def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed: int, *,
+                view_index: int = 0, run_seed: Optional[int] = None,
+                timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
+    """Build one encoded sample.
+
+    Parameters
+    ----------
+    loaded : thickgen.sources.LoadedMesh
+        The model (``mesh`` for RGB, ``trace_mesh`` behind ``tracer``).
+    view : View
+        Camera at ``config.rgb_size`` (see :func:`thickgen.views.sample_view`).
+    tracer : render.raycast.Tracer
+        Built on ``loaded.trace_mesh``.
+    renderer : render.rgb.RGBRenderer
+    config : SampleConfig
+    seed : int
+        The sample seed (:func:`sample_seed`); the scene is drawn from :func:`scene_rng`.
+    timings : dict, optional
+        Seconds per stage (``thickness``, ``rgb``, ``encode``) are added to it.
+
+    Returns
+    -------
+    dict
+        ``__key__`` plus ``rgb.png``/``rgb.jpg``, ``thick.npy``, ``thick{grid}.npy``,
+        ``mask.png`` and ``json``, all bytes.
+    """
+    from render.raycast import to_image_width_units
+    from render.rgb import render_rgb, sample_scene_options
+
+    timings = timings if timings is not None else {}
+    rec = loaded.record
+    cam = view.camera
+    if cam.width != config.rgb_size or cam.height != config.rgb_size:
+        cam = cam.with_size(config.rgb_size, config.rgb_size)
+    tcam = cam.with_size(config.thickness_size, config.thickness_size)
+    depth = view.target_depth
+
+    t0 = time.perf_counter()
+    layers = tracer.trace(tcam)
+    thick_world = np.asarray(layers.thickness, dtype=np.float32)
+    thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
+    thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
+    # exact block mean (the size is a multiple of the grid); numpy's pairwise reduction gives
+    # the same bits on every machine and thread count, unlike a BLAS matrix product
+    target = schema.area_average(thick, config.grid).astype(np.float32)
+    t1 = time.perf_counter()
+    timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
+
+    options = sample_scene_options(scene_rng(seed))
+    # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
+    parts = getattr(loaded, "render_meshes", None)
+    res = render_rgb(list(parts) if parts else loaded.mesh, cam, options, renderer=renderer,
+                     depth=False)
+    rgb = np.ascontiguousarray(res.rgb, dtype=np.uint8)
+    mask = np.ascontiguousarray(res.mask, dtype=np.uint8)
+    t2 = time.perf_counter()
+    timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
+
+    width_world = float(tcam.image_width_at(depth))  # normalised-mesh units per image width
+    scale = float(getattr(loaded, "scale", 1.0) or 1.0)
+    hits = np.asarray(layers.hits)
+    hit = hits > 0
+    unresolved = np.asarray(layers.unresolved, dtype=bool)
+    extents = np.asarray(loaded.mesh.extents, dtype=np.float64)
+    key = schema.make_key(rec.category, rec.id, view_index)
+    opt_dict = options.to_dict() if hasattr(options, "to_dict") else asdict(options)
+    meta = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "key": key,
+        "model_id": rec.id,
+        "category": rec.category,
+        "source": rec.source,
+        "source_path": str(rec.path),
+        "split": rec.split,
+        "view_index": int(view_index),
+        "seed": {"sample": int(seed), "run": None if run_seed is None else int(run_seed)},
+        "camera": cam.to_dict(),
+        "thickness_camera": {"width": tcam.width, "height": tcam.height},
+        "view": view.to_dict(),
+        "units": {
+            "thickness": "image_width",
+            "image_width_world": width_world,
+            "image_width_source_units": width_world * scale,
+            "world_per_normalized_unit": 1.0,
+            "source_units_per_normalized_unit": scale,
+            "reference_depth": float(depth),
+        },
+        "object": {
+            "extents_world": extents.tolist(),
+            "extents_source_units": (extents * scale).tolist(),
+            "extents_image": (extents / width_world).tolist(),
+            "bounding_radius_world": float(view.params.get("object_radius", 0.0)),
+            "mask_coverage": float(mask.mean() / 255.0),
+        },
+        "thickness": {
+            "image": _stats(thick, hit),
+            "world": _stats(thick_world, hit),
+            "grid_max": float(target.max()),
+        },
+        "hits": {
+            "pixels": int(hit.sum()),
+            "fraction": float(hit.mean()),
+            "max_layers": int(hits.max()) if hits.size else 0,
+            "mean_layers": float(hits[hit].mean()) if hit.any() else 0.0,
+            "unresolved": int(unresolved.sum()),
+        },
+        "scene": opt_dict,
+        "mesh": dict(getattr(loaded, "stats", {}) or {}),
+        "versions": package_versions(),
+    }
+    meta = _json_safe(meta)
+    if config.image_format == "png":
+        rgb_bytes = schema.encode_png(rgb, config.png_compression)
+    else:
+        rgb_bytes = schema.encode_jpeg(rgb, config.jpeg_quality)
+    out = {
+        "__key__": key,
+        f"rgb.{config.image_format}": rgb_bytes,
+        schema.THICK_FIELD: schema.encode_npy(thick.astype(np.float16)),
+        schema.grid_field(config.grid): schema.encode_npy(target),
+        schema.MASK_FIELD: schema.encode_png(mask, config.png_compression),
+        schema.JSON_FIELD: schema.encode_json(meta),
+    }
+    timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
+    return out
+
+
+def render_sample(loaded, view_index: int, run_seed: int, tracer, renderer, config: SampleConfig,
+                  points: Optional[np.ndarray] = None,
+                  timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
+    """Sample the view and build the sample of ``(loaded model, view_index)`` for a run seed."""
+    seed = sample_seed(run_seed, loaded.record.id, view_index)
+    pts = object_points(loaded.mesh) if points is None else points
+    view = sample_view(pts, view_rng(seed), config.view, width=config.rgb_size,
+                       height=config.rgb_size)
+    return make_sample(loaded, view, tracer, renderer, config, seed, view_index=view_index,
+                       run_seed=run_seed, timings=timings)

@@ -1,0 +1,544 @@
+"""Data for the geometry module: joint image/thickness augmentation and shard loaders.
+
+Samples come from ``shards/`` (see ``shards/schema.py``): ``rgb.png`` (H, W, 3) uint8 on white,
+``thick.npy`` (T, T) float16 thickness in image-width units (T a multiple of the grid), ``json``.
+
+One affine transform, drawn per sample in *normalised* coordinates (units of the image width,
+about the image centre), is applied to the image (uint8, ``cv2.warpAffine``, white fill; the
+resize to the model input is folded into the same warp) and to the full-resolution thickness
+(float32, zero fill). The grid target is then the exact area average of the transformed
+thickness; thickness values are multiplied by the zoom factor, because a zoom by ``s`` makes
+one image width span ``1/s`` of the world it spanned before. Colour shifts touch the image only.
+
+Loaders yield dicts of batched tensors::
+
+    image    (B, S, S, 3) uint8     RGB, see :func:`normalize_images` for the model input
+    target   (B, G, G) float32      thickness grid (image-width units)
+    fg_sum, fg_count (B,) float32   foreground (> 1/32) sum and count of the *unaugmented* grid
+    silhouette (B, G, G) float32    share of non-white pixels per cell (eval loaders only)
+    key      list[str]
+
+Training streams are infinite (the trainer counts steps, so every DDP rank runs the same number
+of steps and nothing hangs at epoch ends): shards are drawn with replacement (``resampled``)
+or cycled (each rank/worker owning ``files[i::world*workers]``), from a generator seeded by
+``(seed, start_step, rank, worker)``. Evaluation streams read every sample of a split once,
+shards split by rank and worker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import logging
+import math
+import os
+import random
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import IterableDataset, get_worker_info
+
+from shards import manifest as _manifest
+from shards import reader as _reader
+from shards import schema as _schema
+
+
+__all__ = [
+    "FOREGROUND",
+    "AugmentConfig",
+    "LoaderConfig",
+    "SplitInfo",
+    "split_info",
+    "sample_affine",
+    "affine_to_pixels",
+    "warp_pair",
+    "area_average",
+    "color_jitter",
+    "silhouette_grid",
+    "SampleTransform",
+    "collate",
+    "make_train_loader",
+    "make_eval_loader",
+    "normalize_images",
+    "measure_framing",
+]
+
+_logger = logging.getLogger(__name__)
+cv2.setNumThreads(1)  # one core per loader worker
+
+#: thickness above which a grid cell is foreground (image-width units), as in image2mass
+FOREGROUND = 1.0 / 32.0
+
+RGB_FIELDS = tuple(_schema.RGB_FIELDS)
+THICK_KEY = _schema.THICK_FIELD
+
+
+# --------------------------------------------------------------------------- configuration
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """The paper's augmentations (defaults) plus colour shifts.
+
+    rotation : maximum rotation in degrees (uniform in ``[-r/2, r/2]``; 360 = any angle).
+    translate : maximum shift as a fraction of the image width, per axis.
+    scale : zoom range ``(lo, hi)``; 1 = unchanged, < 1 shrinks the object.
+    mirror : probability of a horizontal flip.
+    brightness, contrast, saturation : maximum relative change (uniform in ``1 +- x``).
+    color_cast : maximum per-channel gain change (white balance shift).
+    color_prob : probability that colour shifts are applied at all.
+    """
+
+    rotation: float = 360.0
+    translate: float = 0.12
+    scale: Tuple[float, float] = (0.8, 1.07)
+    mirror: float = 0.5
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.3
+    color_cast: float = 0.05
+    color_prob: float = 0.8
+
+    def __post_init__(self):
+        lo, hi = self.scale
+        if not 0 < lo <= hi:
+            raise ValueError(f"scale range must satisfy 0 < lo <= hi, got {self.scale}")
+        if not 0 <= self.mirror <= 1 or not 0 <= self.color_prob <= 1:
+            raise ValueError("mirror and color_prob are probabilities in [0, 1]")
+
+
+@dataclass(frozen=True)
+class LoaderConfig:
+    """Loader options (explicit arguments; nothing read from a CLI namespace).
+
+    input_size : model input side S; grid : target side G.
+    augment : apply :class:`AugmentConfig` (training) or not (validation).
+    shuffle_buffer : samples held by the shuffle buffer (per worker; 0 = off).
+    resampled : draw shards with replacement (True) or cycle rank/worker-owned shards (False).
+    white_tol : a pixel is background when all channels are >= 255 - white_tol.
+    """
+
+    input_size: int = 299
+    grid: int = 19
+    batch_size: int = 32
+    num_workers: int = 4
+    shuffle_buffer: int = 1000
+    resampled: bool = True
+    augment: bool = True
+    aug: AugmentConfig = field(default_factory=AugmentConfig)
+    seed: int = 0
+    white_tol: int = 8
+    pin_memory: bool = False
+    prefetch_factor: int = 4
+
+
+# --------------------------------------------------------------------------- manifest
+
+@dataclass(frozen=True)
+class SplitInfo:
+    """Shards of one split: absolute ``files``, ``lengths`` (samples per shard), ``num_samples``."""
+
+    name: str
+    files: Tuple[str, ...]
+    lengths: Tuple[int, ...]
+    num_samples: int
+
+
+def split_info(data_dir: str, split: str) -> SplitInfo:
+    """Shard list of ``split`` from the manifest (``shards.manifest``, timm's ``_info.json``)."""
+    data_dir = os.fspath(data_dir)
+    s = _manifest.split_info(data_dir, split)
+    files = tuple(_manifest.split_urls(data_dir, split))
+    if not files:
+        raise ValueError(f"{data_dir}: split {split!r} has no shards")
+    missing = [f for f in files if not os.path.isfile(f)]
+    if missing:
+        raise ValueError(f"{data_dir}: split {split!r}: missing shard files {missing[:3]}")
+    lengths = tuple(int(n) for n in s.get("shard_lengths", [0] * len(files)))
+    return SplitInfo(split, files, lengths, int(s.get("num_samples", sum(lengths))))
+
+
+# --------------------------------------------------------------------------- geometry
+
+def sample_affine(rng: np.random.Generator, cfg: AugmentConfig) -> Tuple[np.ndarray, float]:
+    """Draw one augmentation as a 2x3 affine in normalised coordinates.
+
+    Normalised coordinates measure both axes in image widths from the image centre
+    (``u = (x - W/2) / W``, ``v = (y - H/2) / W``). ``p' = s R M p + t``.
+
+    Returns
+    -------
+    A : (2, 3) float64 normalised affine (source -> destination).
+    s : float, the zoom factor (thickness values scale by it).
+    """
+    theta = math.radians(rng.uniform(-cfg.rotation / 2, cfg.rotation / 2))
+    s = float(rng.uniform(*cfg.scale))
+    t = rng.uniform(-cfg.translate, cfg.translate, size=2)
+    flip = -1.0 if rng.random() < cfg.mirror else 1.0
+    c, si = math.cos(theta), math.sin(theta)
+    lin = s * np.array([[c, -si], [si, c]]) @ np.diag([flip, 1.0])
+    return np.concatenate([lin, t[:, None]], axis=1), s
+
+
+def affine_to_pixels(A: np.ndarray, src_wh: Tuple[int, int], dst_wh: Tuple[int, int]) -> np.ndarray:
+    """Express a normalised affine ``A`` as an OpenCV pixel matrix (pixel centres at integers).
+
+    Parameters
+    ----------
+    A : (2, 3) normalised affine; src_wh, dst_wh : (width, height) of source and destination.
+
+    Returns
+    -------
+    (2, 3) float64 forward matrix for ``cv2.warpAffine``.
+    """
+    (ws, hs), (wd, hd) = src_wh, dst_wh
+    # source pixel -> normalised: u = (x + 0.5 - ws/2) / ws
+    S = np.array([[1 / ws, 0, (0.5 - ws / 2) / ws], [0, 1 / ws, (0.5 - hs / 2) / ws], [0, 0, 1]])
+    # normalised -> destination pixel: x = u * wd + wd/2 - 0.5
+    D = np.array([[wd, 0, wd / 2 - 0.5], [0, wd, hd / 2 - 0.5], [0, 0, 1]])
+    A3 = np.vstack([A, [0, 0, 1]])
+    return (D @ A3 @ S)[:2]
+
+
+def area_average(a: np.ndarray, grid: int) -> np.ndarray:
+    """Exact area average of (H, W) ``a`` onto (grid, grid): a block mean when H and W are
+    multiples of ``grid``, OpenCV's area resampling otherwise. Returns float32."""
+    a = np.asarray(a, dtype=np.float32)
+    h, w = a.shape
+    if h % grid == 0 and w % grid == 0:
+        return a.reshape(grid, h // grid, grid, w // grid).mean(axis=(1, 3), dtype=np.float32)
+    return cv2.resize(a, (grid, grid), interpolation=cv2.INTER_AREA)
+
+
+def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom: float,
+              out_size: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Apply one normalised affine to an image and its full-resolution thickness.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) uint8; thick : (T, T') float; A : (2, 3) normalised affine or None (identity).
+    zoom : the affine's scale factor; out_size : output image side.
+
+    Returns
+    -------
+    image : (out_size, out_size, 3) uint8, white outside the source.
+    thick : (T, T') float32, zero outside, values multiplied by ``zoom``.
+    """
+    h, w = rgb.shape[:2]
+    if A is None:
+        if (h, w) == (out_size, out_size):
+            img = rgb
+        else:
+            interp = cv2.INTER_AREA if max(h, w) > out_size else cv2.INTER_LINEAR
+            img = cv2.resize(rgb, (out_size, out_size), interpolation=interp)
+        return np.ascontiguousarray(img), np.asarray(thick, dtype=np.float32)
+    if max(h, w) > 1.25 * out_size:  # anti-alias large sources before the warp
+        f = out_size / max(h, w)
+        rgb = cv2.resize(rgb, (max(1, round(w * f)), max(1, round(h * f))),
+                         interpolation=cv2.INTER_AREA)
+        h, w = rgb.shape[:2]
+    M = affine_to_pixels(A, (w, h), (out_size, out_size))
+    img = cv2.warpAffine(rgb, M, (out_size, out_size), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
+    th, tw = thick.shape
+    Mt = affine_to_pixels(A, (tw, th), (tw, th))
+    t = cv2.warpAffine(np.asarray(thick, dtype=np.float32), Mt, (tw, th), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    t *= np.float32(zoom)
+    return img, t
+
+
+def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Brightness, contrast, per-channel gain (one LUT pass) and saturation on (H, W, 3) uint8."""
+    if rng.random() >= cfg.color_prob:
+        return rgb
+    b = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)
+    c = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
+    gains = b * rng.uniform(1 - cfg.color_cast, 1 + cfg.color_cast, size=3)
+    v = np.arange(256, dtype=np.float32) / 255.0
+    lut = ((v[:, None] - 0.5) * c + 0.5) * gains[None, :].astype(np.float32)
+    lut = np.clip(lut * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(1, 256, 3)
+    out = cv2.LUT(rgb, lut)
+    s = rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)
+    if abs(s - 1) > 1e-3:
+        gray = cv2.cvtColor(cv2.cvtColor(out, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+        out = cv2.addWeighted(out, s, gray, 1 - s, 0)
+    return out
+
+
+def silhouette_grid(rgb: np.ndarray, grid: int, white_tol: int = 8) -> np.ndarray:
+    """Share of non-white pixels of (H, W, 3) uint8 ``rgb`` in each of (grid, grid) cells."""
+    fg = (rgb.min(axis=2) < 255 - white_tol).astype(np.float32)
+    return area_average(fg, grid)
+
+
+# --------------------------------------------------------------------------- decoding
+
+def _decode_rgb(v, where: str) -> np.ndarray:
+    if isinstance(v, np.ndarray):
+        a = v
+    else:
+        a = cv2.imdecode(np.frombuffer(v, np.uint8), cv2.IMREAD_UNCHANGED)
+        if a is None:
+            raise ValueError(f"{where}: rgb image is not a decodable image")
+        if a.ndim == 3 and a.shape[2] == 4:
+            a = cv2.cvtColor(a, cv2.COLOR_BGRA2RGB)
+        elif a.ndim == 3:
+            a = cv2.cvtColor(a, cv2.COLOR_BGR2RGB)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{where}: rgb image must be (H, W, 3), got {a.shape}")
+    if a.dtype != np.uint8:
+        if a.dtype == np.uint16:
+            a = (a >> 8).astype(np.uint8)
+        elif np.issubdtype(a.dtype, np.floating):  # PIL/"rgb" style decodes in [0, 1]
+            a = np.clip(a * 255 + 0.5, 0, 255).astype(np.uint8)
+        else:
+            raise ValueError(f"{where}: rgb image has unsupported dtype {a.dtype}")
+    return a
+
+
+def _decode_npy(v, key: str, where: str) -> np.ndarray:
+    if isinstance(v, np.ndarray):
+        a = v
+    elif isinstance(v, torch.Tensor):
+        a = v.numpy()
+    else:
+        try:
+            a = np.load(io.BytesIO(v), allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{where}: {key} is not a valid .npy: {exc}") from exc
+    if a.ndim != 2:
+        raise ValueError(f"{where}: {key} must be 2-D, got shape {a.shape}")
+    return a
+
+
+# --------------------------------------------------------------------------- sample transform
+
+class SampleTransform:
+    """Decode + (augment) + target one shard sample.
+
+    Parameters
+    ----------
+    input_size, grid : model input side and target grid side.
+    augment : None (validation) or an :class:`AugmentConfig`.
+    with_silhouette : also return the silhouette grid of the unaugmented image.
+    """
+
+    def __init__(self, input_size: int, grid: int, augment: Optional[AugmentConfig] = None,
+                 with_silhouette: bool = False, white_tol: int = 8):
+        self.input_size = int(input_size)
+        self.grid = int(grid)
+        self.augment = augment
+        self.with_silhouette = with_silhouette
+        self.white_tol = int(white_tol)
+
+    def __call__(self, sample: Dict[str, Any], rng: Optional[np.random.Generator] = None) -> Dict[str, Any]:
+        key = sample.get("__key__", "?")
+        where = f"{sample.get('__url__', '?')}:{key}"
+        rgb_key = next((k for k in RGB_FIELDS if k in sample), None)
+        if rgb_key is None or THICK_KEY not in sample:
+            raise ValueError(f"{where}: sample needs {' or '.join(RGB_FIELDS)} and {THICK_KEY} "
+                             f"(has {sorted(sample)})")
+        rgb = _decode_rgb(sample[rgb_key], where)
+        thick = _decode_npy(sample[THICK_KEY], THICK_KEY, where).astype(np.float32)
+        if not np.all(np.isfinite(thick)):
+            raise ValueError(f"{where}: {THICK_KEY} contains NaN or inf")
+        base = area_average(thick, self.grid)
+        fg = base > FOREGROUND
+        out = {"__key__": key, "fg_sum": np.float32(base[fg].sum()),
+               "fg_count": np.float32(fg.sum())}
+        if self.with_silhouette:
+            out["silhouette"] = silhouette_grid(rgb, self.grid, self.white_tol)
+        if self.augment is not None:
+            if rng is None:
+                raise ValueError("augmenting needs an explicit np.random.Generator")
+            A, zoom = sample_affine(rng, self.augment)
+            img, t = warp_pair(rgb, thick, A, zoom, self.input_size)
+            img = color_jitter(img, rng, self.augment)
+            target = area_average(t, self.grid)
+        else:
+            img, _ = warp_pair(rgb, thick, None, 1.0, self.input_size)
+            target = base
+        out["image"] = img
+        out["target"] = target
+        return out
+
+
+def collate(samples: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    """Stack transformed samples into tensors (images stay uint8 HWC; see module docstring)."""
+    batch = {"key": [s["__key__"] for s in samples],
+             "image": torch.from_numpy(np.stack([s["image"] for s in samples])),
+             "target": torch.from_numpy(np.stack([s["target"] for s in samples])),
+             "fg_sum": torch.tensor([s["fg_sum"] for s in samples]),
+             "fg_count": torch.tensor([s["fg_count"] for s in samples])}
+    if "silhouette" in samples[0]:
+        batch["silhouette"] = torch.from_numpy(np.stack([s["silhouette"] for s in samples]))
+    return batch
+
+
+def normalize_images(images: torch.Tensor, mean: Sequence[float], std: Sequence[float],
+                     device=None, channels_last: bool = True) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float32 ``(x / 255 - mean) / std`` on ``device``
+    (channels_last memory: the HWC batch is permuted, not copied)."""
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be (B, H, W, 3), got {tuple(images.shape)}")
+    x = images.to(device, non_blocking=True).permute(0, 3, 1, 2).float()
+    m = torch.tensor(mean, device=x.device, dtype=x.dtype).view(1, 3, 1, 1) * 255.0
+    s = torch.tensor(std, device=x.device, dtype=x.dtype).view(1, 3, 1, 1) * 255.0
+    x = (x - m) / s
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x.contiguous()
+
+
+# --------------------------------------------------------------------------- streams
+
+def _worker() -> Tuple[int, int]:
+    wi = get_worker_info()
+    return (wi.id, wi.num_workers) if wi is not None else (0, 1)
+
+
+def _seed_of(*parts) -> List[int]:
+    return [int(p) & 0xFFFFFFFF for p in parts]
+
+
+class _ShardStream(IterableDataset):
+    """Yields ``dict(url=...)`` for the shards one rank/worker reads (see module docstring)."""
+
+    def __init__(self, files: Sequence[str], *, infinite: bool, resampled: bool, seed: int,
+                 start: int, rank: int, world: int, shuffle: bool):
+        self.files = list(files)
+        self.infinite, self.resampled, self.shuffle = infinite, resampled, shuffle
+        self.seed, self.start, self.rank, self.world = seed, start, rank, world
+
+    def __iter__(self):
+        wid, nw = _worker()
+        rng = np.random.default_rng(_seed_of(self.seed, self.start, self.rank, wid, 7))
+        if self.infinite and self.resampled:
+            while True:
+                yield {"url": self.files[int(rng.integers(len(self.files)))]}
+        slot, nslots = self.rank * nw + wid, self.world * nw
+        mine = self.files[slot::nslots]
+        if self.infinite and not mine:
+            raise ValueError(f"{len(self.files)} shards cannot feed {nslots} rank x worker "
+                             "slots without resampling: use resampled=True or more shards")
+        while True:
+            order = rng.permutation(len(mine)) if self.shuffle else range(len(mine))
+            for i in order:
+                yield {"url": mine[i]}
+            if not self.infinite:
+                return
+
+
+def _read_shards(src):
+    """``dict(url=...)`` stream -> raw samples (``shards.reader.iter_raw_samples``)."""
+    for item in src:
+        yield from _reader.iter_raw_samples(item["url"])
+
+
+def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int):
+    def stage(src):
+        wid, _ = _worker()
+        rng = np.random.default_rng(_seed_of(seed, start, rank, wid, 11))
+        for sample in src:
+            yield transform(sample, rng)
+    return stage
+
+
+def _make_shuffle_stage(bufsize: int, seed: int, start: int, rank: int):
+    def stage(src):
+        wid, _ = _worker()
+        rng = random.Random(zlib.crc32(repr((seed, start, rank, wid)).encode()))
+        yield from wds.shuffle(bufsize, initial=min(bufsize, 100), rng=rng)(src)
+    return stage
+
+
+def _loader(pipeline, cfg: LoaderConfig):
+    kw = dict(batch_size=None, num_workers=cfg.num_workers, pin_memory=cfg.pin_memory)
+    if cfg.num_workers > 0:
+        kw["prefetch_factor"] = cfg.prefetch_factor
+    return torch.utils.data.DataLoader(pipeline, **kw)
+
+
+def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int = 0,
+                      world: int = 1, start_step: int = 0):
+    """Infinite training loader over ``split`` (batches as in the module docstring).
+
+    Parameters
+    ----------
+    data_dir : shard folder with ``_info.json``; split : e.g. ``"train"``.
+    cfg : loader options; rank, world : DDP position; start_step : the optimizer step the stream
+        starts at (seeds the stream, so a resumed run continues deterministically).
+    """
+    info = split_info(data_dir, split)
+    slots = world * max(1, cfg.num_workers)
+    if not cfg.resampled and len(info.files) < slots:
+        raise ValueError(f"{data_dir}: split {split!r} has {len(info.files)} shards, fewer than "
+                         f"the {world} ranks x {max(1, cfg.num_workers)} loader workers that "
+                         "would each own some: use resampled shards or fewer workers")
+    tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
+                         white_tol=cfg.white_tol)
+    stages = [
+        _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
+                     start=start_step, rank=rank, world=world, shuffle=True),
+        _read_shards,
+    ]
+    if cfg.shuffle_buffer > 0:
+        stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
+    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank),
+               wds.batched(cfg.batch_size, collation_fn=collate, partial=False)]
+    return _loader(wds.DataPipeline(*stages), cfg)
+
+
+def make_eval_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int = 0,
+                     world: int = 1, with_silhouette: bool = True):
+    """One pass over every sample of ``split`` (no augmentation, no shuffling); under DDP each
+    rank reads ``files[rank::world]`` (split further by worker). Partial last batches kept."""
+    info = split_info(data_dir, split)
+    tf = SampleTransform(cfg.input_size, cfg.grid, None, with_silhouette=with_silhouette,
+                         white_tol=cfg.white_tol)
+    files = info.files[rank::world]
+    if not files:
+        return []
+    nw = min(cfg.num_workers, len(files))
+    pipe = wds.DataPipeline(
+        _ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0, rank=0,
+                     world=1, shuffle=False),
+        _read_shards,
+        wds.map(tf),
+        wds.batched(cfg.batch_size, collation_fn=collate, partial=True),
+    )
+    return _loader(pipe, dataclasses.replace(cfg, num_workers=nw))
+
+
+def measure_framing(data_dir: str, split: str = "train", max_samples: int = 256,
+                    threshold: int = 250) -> Dict[str, Any]:
+    """How the (unaugmented) views of ``split`` frame their objects, for ``train_geometry.predict``.
+
+    ``fill`` is the median over up to ``max_samples`` samples (manifest order) of the object's
+    bounding-square side over the image side, the object being the pixels whose mean RGB is
+    below ``threshold``. Returns ``{"fill": float, "threshold": int, "samples": int,
+    "fill_p10": float, "fill_p90": float}``.
+    """
+    fills = []
+    for raw in _reader.iter_samples(data_dir, split, decode=False):
+        rgb_key = next((k for k in RGB_FIELDS if k in raw), None)
+        if rgb_key is None:
+            continue
+        rgb = _decode_rgb(raw[rgb_key], f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}")
+        fg = rgb.mean(axis=2) < threshold
+        rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
+        if len(rows):
+            side = max(rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1)
+            fills.append(side / max(rgb.shape[:2]))
+        if len(fills) >= max_samples:
+            break
+    if not fills:
+        raise ValueError(f"{data_dir}: split {split!r} has no samples with a foreground")
+    f = np.asarray(fills)
+    return {"fill": float(np.median(f)), "threshold": int(threshold), "samples": int(len(f)),
+            "fill_p10": float(np.percentile(f, 10)), "fill_p90": float(np.percentile(f, 90))}

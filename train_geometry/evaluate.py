@@ -1,0 +1,221 @@
+"""Evaluate a geometry checkpoint on a shard split, with two baselines in the same pass.
+
+Metrics (all on the G x G grid, thickness in image-width units, foreground = cell > 1/32):
+
+``mae``            mean |pred - target| over all cells of all samples
+``fg_mae``         the same over cells whose *target* is foreground
+``rmse``           root mean squared error over all cells
+``iou``            foreground IoU pooled over all cells (pred > 1/32 vs target > 1/32)
+``iou_mean``       per-sample foreground IoU, averaged (1 when both are empty)
+``sum_rel_err``    mean over samples of |sum(pred) - sum(target)| / sum(target) (volume proxy;
+                   samples with an empty target are skipped)
+``sum_rel_bias``   the signed version (over- or under-estimation on average)
+``max_err``        mean over samples of |max(pred) - max(target)|
+
+Baselines: ``zeros`` (predict nothing) and ``silhouette``: the share of non-white pixels of each
+cell times the training set's mean foreground thickness (``extra["train_fg_mean"]`` stored in
+the checkpoint by ``train.fit``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+import torch
+
+from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images
+from .model import load_checkpoint
+
+__all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
+
+_logger = logging.getLogger(__name__)
+
+METRICS = ("mae", "fg_mae", "rmse", "iou", "iou_mean", "sum_rel_err", "sum_rel_bias", "max_err")
+
+# accumulator slots (sums; summed across DDP ranks with one all_reduce)
+_SLOTS = ("cells", "abs", "sq", "fg_cells", "fg_abs", "inter", "union", "samples",
+          "iou_sum", "rel_n", "rel_abs", "rel_signed", "max_abs")
+
+
+class GridMetrics:
+    """Streaming grid metrics (see the module docstring); ``state`` is a float64 vector that
+    can be summed across processes (``torch.distributed.all_reduce``) before :meth:`result`."""
+
+    def __init__(self, threshold: float = FOREGROUND):
+        self.threshold = float(threshold)
+        self.state = torch.zeros(len(_SLOTS), dtype=torch.float64)
+
+    def update(self, pred, target) -> torch.Tensor:
+        """Add a batch; ``pred``, ``target`` (B, G, G). Returns per-sample MAE (B,)."""
+        p = torch.as_tensor(pred).detach().double().cpu()
+        t = torch.as_tensor(target).detach().double().cpu()
+        if p.shape != t.shape or p.ndim != 3:
+            raise ValueError(f"pred and target must both be (B, G, G), got {tuple(p.shape)} "
+                             f"and {tuple(t.shape)}")
+        err = (p - t).abs()
+        pf, tf = p > self.threshold, t > self.threshold
+        inter = (pf & tf).sum(dim=(1, 2)).double()
+        union = (pf | tf).sum(dim=(1, 2)).double()
+        ps, ts = p.sum(dim=(1, 2)), t.sum(dim=(1, 2))
+        ok = ts > 0
+        rel = torch.where(ok, (ps - ts) / ts.clamp_min(1e-12), torch.zeros_like(ts))
+        iou = torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
+        add = torch.stack([
+            torch.tensor(float(err.numel())), err.sum(), (err ** 2).sum(),
+            tf.sum().double(), err[tf].sum(), inter.sum(), union.sum(),
+            torch.tensor(float(p.shape[0])), iou.sum(), ok.sum().double(), rel.abs()[ok].sum(),
+            rel[ok].sum(),
+            (p.amax(dim=(1, 2)) - t.amax(dim=(1, 2))).abs().sum(),
+        ]).double()
+        self.state += add
+        return err.mean(dim=(1, 2))
+
+    def result(self) -> Dict[str, float]:
+        s = dict(zip(_SLOTS, self.state.tolist()))
+        div = lambda a, b: float(a / b) if b > 0 else float("nan")  # noqa: E731
+        return {
+            "mae": div(s["abs"], s["cells"]),
+            "fg_mae": div(s["fg_abs"], s["fg_cells"]),
+            "rmse": float(np.sqrt(div(s["sq"], s["cells"]))),
+            "iou": div(s["inter"], s["union"]),
+            "iou_mean": div(s["iou_sum"], s["samples"]),
+            "sum_rel_err": div(s["rel_abs"], s["rel_n"]),
+            "sum_rel_bias": div(s["rel_signed"], s["rel_n"]),
+            "max_err": div(s["max_abs"], s["samples"]),
+            "samples": int(s["samples"]),
+        }
+
+
+@torch.no_grad()
+def predict_batches(model, batches, device, amp_dtype=None, channels_last=True):
+    """Yield ``(batch, pred)`` with ``pred`` (B, G, G) float32 on the CPU."""
+    cfg = model.config
+    for batch in batches:
+        x = normalize_images(batch["image"], cfg.mean, cfg.std, device, channels_last)
+        with torch.autocast(device_type=torch.device(device).type, dtype=amp_dtype,
+                            enabled=amp_dtype is not None):
+            pred = model(x)
+        yield batch, pred.float().cpu()
+
+
+def _resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: int = 32,
+             num_workers: int = 2, device: str = "auto", fg_mean: Optional[float] = None,
+             out_json: Optional[str] = None, worst_png: Optional[str] = None,
+             worst_k: int = 8, max_samples: Optional[int] = None) -> Dict[str, Any]:
+    """Evaluate ``checkpoint`` on ``split`` of ``data_dir`` (see the module docstring).
+
+    Parameters
+    ----------
+    fg_mean : override the silhouette baseline's foreground thickness (default: the checkpoint's
+        ``extra["train_fg_mean"]``).
+    out_json : write the result there (atomically). worst_png : write the ``worst_k`` samples
+        with the largest model MAE (image, target, prediction) there.
+    max_samples : stop after this many samples (quick looks).
+
+    Returns
+    -------
+    dict with ``model``, ``baselines`` (``zeros``, ``silhouette``), each a metrics dict, plus
+    ``checkpoint``, ``data``, ``split``, ``grid``, ``num_samples``, ``train_fg_mean``.
+    """
+    dev = _resolve_device(device)
+    model, config, extra = load_checkpoint(checkpoint, map_location=dev)
+    if fg_mean is None:
+        fg_mean = extra.get("train_fg_mean")
+        if fg_mean is None:
+            raise ValueError(f"{checkpoint}: no train_fg_mean stored; pass fg_mean=")
+    fg_mean = float(fg_mean)
+    model.to(dev).eval()
+    if dev.type == "cuda":
+        model.to(memory_format=torch.channels_last)
+    amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
+    lcfg = LoaderConfig(input_size=config.input_size, grid=config.grid, batch_size=batch_size,
+                        num_workers=num_workers, augment=False, shuffle_buffer=0)
+    loader = make_eval_loader(data_dir, split, lcfg, with_silhouette=True)
+    metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
+    worst: List[tuple] = []
+    n = 0
+    for batch, pred in predict_batches(model, loader, dev, amp, channels_last=dev.type == "cuda"):
+        t = batch["target"]
+        if max_samples is not None and n + len(t) > max_samples:
+            keep = max_samples - n
+            batch = {k: v[:keep] for k, v in batch.items()}
+            pred, t = pred[:keep], t[:keep]
+        per = metrics["model"].update(pred, t)
+        metrics["zeros"].update(torch.zeros_like(t), t)
+        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
+        for i, e in enumerate(per.tolist()):
+            if worst_png and (len(worst) < worst_k or e > worst[-1][0]):
+                worst.append((e, batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
+                              pred[i].numpy()))
+                worst.sort(key=lambda w: -w[0])
+                del worst[worst_k:]
+        n += len(t)
+        if max_samples is not None and n >= max_samples:
+            break
+    if n == 0:
+        raise ValueError(f"{data_dir}: split {split!r} has no samples")
+    result = {
+        "checkpoint": os.path.abspath(checkpoint), "data": os.path.abspath(data_dir),
+        "split": split, "grid": config.grid, "backbone": config.backbone,
+        "input_size": config.input_size, "num_samples": n, "foreground_threshold": FOREGROUND,
+        "train_fg_mean": fg_mean,
+        "model": metrics["model"].result(),
+        "baselines": {"zeros": metrics["zeros"].result(),
+                      "silhouette": metrics["silhouette"].result()},
+    }
+    if worst_png:
+        save_worst_cases(worst_png, worst)
+        result["worst_png"] = os.path.abspath(worst_png)
+    if out_json:
+        d = os.path.dirname(os.path.abspath(out_json))
+        os.makedirs(d, exist_ok=True)
+        tmp = f"{out_json}.tmp{os.getpid()}"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, out_json)
+    return result
+
+
+def save_worst_cases(path: str, worst) -> str:
+    """PNG with one row per case: image, target grid, predicted grid (shared colour scale).
+
+    ``worst``: list of ``(mae, key, image (S, S, 3) uint8, target (G, G), pred (G, G))``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    rows = max(1, len(worst))
+    fig, axes = plt.subplots(rows, 3, figsize=(7.5, 2.5 * rows), squeeze=False)
+    for r, (e, key, img, t, p) in enumerate(worst):
+        vmax = float(max(t.max(), p.max(), 1e-6))
+        axes[r, 0].imshow(img)
+        axes[r, 0].set_title(key, fontsize=7)
+        axes[r, 1].imshow(t, vmin=0, vmax=vmax, cmap="viridis")
+        axes[r, 1].set_title(f"target (max {t.max():.3f})", fontsize=7)
+        im = axes[r, 2].imshow(p, vmin=0, vmax=vmax, cmap="viridis")
+        axes[r, 2].set_title(f"prediction (MAE {e:.4f})", fontsize=7)
+        fig.colorbar(im, ax=axes[r, 2], fraction=0.046)
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

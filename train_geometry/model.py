@@ -1,0 +1,386 @@
+"""The geometry module: a timm ``features_only`` backbone and a small head that
+predicts a non-negative thickness grid (image-width units) from an RGB image.
+
+Public API (kept stable; ``train_geometry.predict`` relies on it)::
+
+    model = create_geometry_model("xception41", grid=19)          # -> GeometryModel
+    y = model(x)            # x: (B, 3, S, S) float, normalised with model.config.mean/std
+                            # y: (B, grid, grid) float, >= 0
+    save_checkpoint(path, model, extra={...})
+    model, config, extra = load_checkpoint(path, map_location="cpu")
+
+Checkpoint format (``torch.save`` of a plain dict, loadable with ``weights_only=True``)::
+
+    {
+      "format": "thickgen.geometry/1",
+      "model_config": dict(GeometryConfig),   # everything needed to rebuild the module
+      "state_dict": model.state_dict(),       # EMA weights when EMA was used
+      "extra": {...},                         # trainer data (see train.py), plain python types
+                                              # and tensors; e.g. "train_fg_mean",
+                                              # "optimizer", "step", "epoch", "metrics"
+    }
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Tuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+__all__ = [
+    "GeometryConfig",
+    "GeometryModel",
+    "create_geometry_model",
+    "save_checkpoint",
+    "load_checkpoint",
+    "CHECKPOINT_FORMAT",
+]
+
+_logger = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "thickgen.geometry/1"
+_ACTIVATIONS = ("softplus", "relu")
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Everything needed to rebuild a :class:`GeometryModel` (saved in checkpoints).
+
+    Attributes
+    ----------
+    backbone : timm model name.
+    grid : output grid size (``grid x grid`` cells).
+    input_size : square input side in pixels.
+    feature_index : index into the backbone's feature levels (``feature_info``) used by the head.
+    feature_channels, feature_reduction : channels and stride of that level.
+    head_channels : width of the head's hidden conv layers.
+    activation : ``"softplus"`` or ``"relu"``: makes the output non-negative.
+    softplus_beta : sharpness of the softplus, ``log(1 + exp(beta x)) / beta``. Thickness is
+        ~0.01-0.5 image widths, so beta = 10 lets background cells reach ~0 after small weight
+        changes (beta = 1 needs the last bias to travel ~5 units, thousands of Adam steps).
+    mean, std : per-channel normalisation of ``[0, 1]`` RGB input (timm's data config).
+    interpolation : timm's resize interpolation name (informational).
+    """
+
+    backbone: str = "xception41"
+    grid: int = 19
+    input_size: int = 299
+    feature_index: int = 3
+    feature_channels: int = 1024
+    feature_reduction: int = 16
+    head_channels: int = 256
+    activation: str = "softplus"
+    softplus_beta: float = 10.0
+    mean: Tuple[float, float, float] = (0.5, 0.5, 0.5)
+    std: Tuple[float, float, float] = (0.5, 0.5, 0.5)
+    interpolation: str = "bicubic"
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["mean"] = list(self.mean)
+        d["std"] = list(self.std)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "GeometryConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown GeometryConfig fields: {sorted(unknown)}")
+        d = dict(d)
+        for k in ("mean", "std"):
+            if k in d:
+                d[k] = tuple(float(v) for v in d[k])
+        return cls(**d)
+
+    @property
+    def feature_size(self) -> int:
+        """Nominal side of the backbone feature map at ``input_size``."""
+        return int(math.ceil(self.input_size / self.feature_reduction))
+
+
+class GeometryHead(nn.Module):
+    """1x1 reduce -> 3x3 conv -> 1x1 to one channel -> non-negative -> area resize to the grid.
+
+    The activation is applied before pooling, so every grid cell is an average of
+    non-negative values.
+    """
+
+    def __init__(self, in_channels: int, grid: int, hidden: int = 256, activation: str = "softplus",
+                 beta: float = 10.0):
+        super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
+        self.grid = int(grid)
+        self.activation = activation
+        self.beta = float(beta)
+        self.body = nn.Sequential(
+            nn.Conv2d(in_channels, hidden, 1, bias=False),
+            nn.BatchNorm2d(hidden),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(hidden, hidden, 3, padding=1, bias=False),
+            nn.BatchNorm2d(hidden),
+            nn.ReLU(inplace=True),
+        )
+        self.out = nn.Conv2d(hidden, 1, 1)
+        nn.init.normal_(self.out.weight, std=1e-3)
+        # start near 0.07 image widths everywhere (softplus: log(2) / beta)
+        nn.init.constant_(self.out.bias, 0.0 if activation == "softplus" else 0.07)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        y = self.out(self.body(feat)).float()
+        y = F.softplus(y, beta=self.beta) if self.activation == "softplus" else F.relu(y)
+        h, w = y.shape[-2:]
+        if (h, w) != (self.grid, self.grid):
+            if h >= self.grid and w >= self.grid:
+                y = F.adaptive_avg_pool2d(y, self.grid)
+            else:  # feature map smaller than the grid: smooth upsampling (stays >= 0)
+                y = F.interpolate(y, size=(self.grid, self.grid), mode="bilinear",
+                                  align_corners=False).clamp_min(0)
+        return y[:, 0]
+
+
+class GeometryModel(nn.Module):
+    """timm backbone truncated at one feature level plus :class:`GeometryHead`.
+
+    ``forward(x)``: ``x`` (B, 3, S, S) float normalised with ``config.mean``/``config.std``;
+    returns (B, grid, grid) float32 thickness in image-width units.
+    """
+
+    def __init__(self, config: GeometryConfig, backbone: nn.Module):
+        super().__init__()
+        self.config = config
+        self.backbone = backbone
+        self.head = GeometryHead(config.feature_channels, config.grid, config.head_channels,
+                                 config.activation, config.softplus_beta)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feats = self.backbone(x)
+        return self.head(feats[-1])
+
+    @property
+    def data_config(self) -> Dict[str, Any]:
+        """timm-style data config: ``input_size`` (3, S, S), ``mean``, ``std``, ``interpolation``."""
+        c = self.config
+        return {"input_size": (3, c.input_size, c.input_size), "mean": c.mean, "std": c.std,
+                "interpolation": c.interpolation, "crop_pct": 1.0}
+
+
+def _timm():
+    try:
+        import timm
+    except ImportError as exc:  # pragma: no cover - environment problem
+        raise ImportError("train_geometry needs timm: pip install 'thickgen[train]'") from exc
+    return timm
+
+
+def _nearest_level(reductions, channels, input_size: int, grid: int) -> int:
+    """Index of the feature level whose map side is nearest ``grid`` (ties: the deeper level)."""
+    best, best_d = 0, None
+    for i, r in enumerate(reductions):
+        d = abs(math.ceil(input_size / r) - grid)
+        if best_d is None or d <= best_d:
+            best, best_d = i, d
+    return best
+
+
+def create_geometry_model(
+    backbone: str = "xception41",
+    grid: int = 19,
+    pretrained: bool = False,
+    pretrained_file: Optional[str] = None,
+    input_size: Optional[int] = None,
+    feature_index: Optional[int] = None,
+    head_channels: int = 256,
+    activation: str = "softplus",
+    config: Optional[GeometryConfig] = None,
+    **kw,
+) -> GeometryModel:
+    """Build the geometry module.
+
+    Parameters
+    ----------
+    backbone : any timm model name that supports ``features_only=True``.
+    grid : output grid side (19 in image2mass).
+    pretrained : load timm's pretrained weights through its normal mechanism (hub or cache).
+    pretrained_file : path to a local timm-format state dict of the *classification* model
+        (what ``timm.create_model(backbone).state_dict()`` saves; ``{"state_dict": ...}`` and
+        ``{"model": ...}`` wrappers and ``.safetensors`` also work). Implies pretrained weights.
+    input_size : square input side; default the backbone's pretrained input size (299 for xception).
+    feature_index : feature level for the head; default the level whose map is nearest ``grid``
+        at ``input_size`` (xception41 at 299: level 3, stride 16, 1024 x 19 x 19).
+    head_channels, activation : head options (see :class:`GeometryHead`).
+    config : rebuild exactly from a saved :class:`GeometryConfig` (other options ignored).
+    **kw : passed to ``timm.create_model`` (e.g. ``drop_path_rate``).
+
+    Returns
+    -------
+    GeometryModel
+    """
+    timm = _timm()
+    if config is not None:
+        return _build(config, pretrained=pretrained, pretrained_file=pretrained_file, **kw)
+    if int(grid) != grid or grid < 1:
+        raise ValueError(f"grid must be a positive integer, got {grid!r}")
+    if pretrained_file is not None and not os.path.isfile(pretrained_file):
+        raise ValueError(f"pretrained file {pretrained_file!r} does not exist")
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
+    if not timm.is_model(backbone):
+        raise ValueError(f"unknown timm backbone {backbone!r}")
+    # a randomly initialised features model tells us the levels and the data config
+    probe = timm.create_model(backbone, pretrained=False, features_only=True, **kw)
+    reductions = probe.feature_info.reduction()
+    channels = probe.feature_info.channels()
+    data_cfg = timm.data.resolve_data_config({}, model=probe)
+    del probe
+    size = int(input_size or data_cfg["input_size"][-1])
+    if size < 8:
+        raise ValueError(f"input_size must be >= 8, got {size}")
+    if feature_index is None:
+        feature_index = _nearest_level(reductions, channels, size, int(grid))
+    if not 0 <= feature_index < len(reductions):
+        raise ValueError(f"feature_index {feature_index} out of range for {backbone} "
+                         f"({len(reductions)} levels)")
+    config = GeometryConfig(
+        backbone=backbone, grid=int(grid), input_size=size, feature_index=int(feature_index),
+        feature_channels=int(channels[feature_index]),
+        feature_reduction=int(reductions[feature_index]), head_channels=int(head_channels),
+        activation=activation, mean=tuple(float(v) for v in data_cfg["mean"]),
+        std=tuple(float(v) for v in data_cfg["std"]),
+        interpolation=str(data_cfg.get("interpolation", "bilinear")),
+    )
+    return _build(config, pretrained=pretrained, pretrained_file=pretrained_file, **kw)
+
+
+def _build(config: GeometryConfig, pretrained=False, pretrained_file=None, **kw) -> GeometryModel:
+    timm = _timm()
+    if pretrained_file is not None:
+        if not os.path.isfile(pretrained_file):
+            raise ValueError(f"pretrained file {pretrained_file!r} does not exist")
+        kw["pretrained_cfg_overlay"] = dict(file=os.fspath(pretrained_file))
+        pretrained = True
+    watch = _MissingKeys()
+    tlog = logging.getLogger("timm.models._builder")
+    old_level = tlog.level
+    if pretrained:
+        tlog.addHandler(watch)
+        tlog.setLevel(min(old_level or logging.WARNING, logging.INFO))
+    try:
+        backbone = timm.create_model(config.backbone, pretrained=pretrained, features_only=True,
+                                     out_indices=(config.feature_index,), **kw)
+    except (RuntimeError, KeyError) as exc:
+        if pretrained_file is not None:
+            raise ValueError(f"cannot load pretrained file {pretrained_file!r} into "
+                             f"{config.backbone}: {exc}") from exc
+        raise
+    except OSError as exc:  # hub unreachable and nothing cached
+        if pretrained and pretrained_file is None:
+            raise ValueError(f"timm cannot fetch pretrained weights for {config.backbone} "
+                             f"(offline and not cached?): {exc}. Fill timm's cache or pass "
+                             "pretrained_file / --pretrained-file") from exc
+        raise
+    finally:
+        if pretrained:
+            tlog.removeHandler(watch)
+            tlog.setLevel(old_level)
+    # timm loads features_only models non-strictly: refuse weights that leave the kept part
+    # of the backbone randomly initialised (keys beyond the truncation point do not matter)
+    used = set(backbone.state_dict())
+    missing = [k for k in watch.missing if k in used]
+    if missing:
+        src = pretrained_file or "timm pretrained weights"
+        raise ValueError(f"pretrained weights {src!r} do not fit {config.backbone}: "
+                         f"{len(missing)} backbone tensors missing (e.g. {missing[:3]})")
+    got = backbone.feature_info.channels()[-1]
+    if got != config.feature_channels:
+        raise ValueError(f"{config.backbone} level {config.feature_index} has {got} channels, "
+                         f"config says {config.feature_channels}")
+    return GeometryModel(config, backbone)
+
+
+class _MissingKeys(logging.Handler):
+    """Collects the tensor names timm reports as missing while loading pretrained weights."""
+
+    def __init__(self):
+        super().__init__(level=logging.INFO)
+        self.missing: list = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Missing keys (") and ")" in msg:
+            self.missing += [k.strip() for k in msg[len("Missing keys ("):msg.index(")")].split(",")]
+
+
+def _plain(obj):
+    """Convert dataclasses / tuples / numpy scalars to plain python for ``weights_only`` loads."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _plain(dataclasses.asdict(obj))
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, torch.Tensor) and getattr(obj, "ndim", 1) == 0:
+        return obj.item()
+    return obj
+
+
+def save_checkpoint(path, model: GeometryModel, extra: Optional[Dict[str, Any]] = None,
+                    state_dict: Optional[Dict[str, torch.Tensor]] = None) -> str:
+    """Write a checkpoint atomically (temp file + rename).
+
+    Parameters
+    ----------
+    path : destination file.
+    model : the model (unwrapped: not DDP / compiled); its config is saved.
+    extra : anything else (plain python, tensors, state dicts), stored under ``"extra"``.
+    state_dict : weights to save instead of ``model.state_dict()`` (e.g. EMA weights).
+    """
+    path = os.fspath(path)
+    sd = state_dict if state_dict is not None else model.state_dict()
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "model_config": model.config.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
+        "extra": _plain(extra or {}),
+    }
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path, map_location="cpu") -> Tuple[GeometryModel, GeometryConfig, Dict[str, Any]]:
+    """Load a checkpoint written by :func:`save_checkpoint`.
+
+    Returns
+    -------
+    model : GeometryModel in eval mode, on ``map_location``.
+    config : its GeometryConfig.
+    extra : the ``"extra"`` dict (e.g. ``extra["train_fg_mean"]``; see train.py).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path!r} does not exist")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"checkpoint {path!r} cannot be read: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path!r} is not a {CHECKPOINT_FORMAT} checkpoint")
+    config = GeometryConfig.from_dict(payload["model_config"])
+    model = create_geometry_model(config=config)
+    model.load_state_dict(payload["state_dict"])
+    if isinstance(map_location, (str, torch.device)):
+        model.to(map_location)
+    model.eval()
+    return model, config, payload.get("extra", {})

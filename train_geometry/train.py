@@ -1,0 +1,542 @@
+"""Train the geometry module on thickgen shards: ``fit(TrainConfig(...)) -> FitResult``.
+
+Loss (on the G x G grid, thickness in image-width units)::
+
+    loss = L(pred, target) + fg_weight * L(pred, target | target cell > 1/32)
+
+``L`` is the mean absolute error by default (``loss="l1"``: robust, in the units the metrics
+report; ``"mse"`` and ``"smooth_l1"`` are available). Background cells are most of the grid, so
+the optional foreground term (mean over foreground cells only) keeps thin parts of the object
+from being traded for a clean background.
+
+Optimisation: AdamW (default) with linear warmup and cosine decay to ``min_lr_ratio * lr``, or
+Adadelta (the paper's choice, ``optimizer="adadelta"``, ``lr=1``), gradient clipping, optional
+EMA of the weights (validated, saved as the model weights), bf16 autocast on CUDA,
+channels_last, optional ``torch.compile``.
+
+Distributed: run under ``torchrun`` (``WORLD_SIZE`` > 1) and each process trains one rank
+(NCCL on CUDA, gloo on CPU). Every rank runs exactly ``steps_per_epoch`` steps per epoch from
+an infinite, per-rank-seeded stream (see :mod:`train_geometry.data`); validation is split by
+rank and reduced with one ``all_reduce``.
+
+Outputs in ``out_dir``: ``config.yaml`` (resolved configuration), ``metrics.csv``,
+``tb/`` (TensorBoard, when installed), ``last.pt`` (model + optimizer + scheduler + step +
+data position, for ``resume``), ``best.pt`` (best validation ``val_metric``). Checkpoints
+follow :func:`train_geometry.model.save_checkpoint`; their ``extra`` holds ``train_fg_mean``
+(mean foreground grid thickness of the training samples seen, for the silhouette baseline),
+``framing`` (how the training views frame their objects, :func:`data.measure_framing`; read by
+``train_geometry.predict``),
+``train_config``, ``step``, ``epoch``, ``step_in_epoch``, ``metrics`` and, in ``last.pt``,
+``optimizer``, ``scheduler``, ``raw_state_dict`` (non-EMA weights when EMA is on).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Tuple
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+from .data import FOREGROUND, AugmentConfig, LoaderConfig, make_eval_loader, make_train_loader
+from .data import measure_framing, normalize_images, split_info
+from .evaluate import GridMetrics
+from .model import GeometryModel, create_geometry_model, save_checkpoint
+
+__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda"]
+
+_logger = logging.getLogger(__name__)
+
+_CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "fg_mae", "iou",
+               "sum_rel_err", "max_err", "time_s")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything :func:`fit` needs (saved as ``config.yaml`` beside the outputs)."""
+
+    data_dir: str
+    out_dir: str
+    train_split: str = "train"
+    val_split: Optional[str] = "val"
+    # model
+    backbone: str = "xception41"
+    grid: int = 19
+    input_size: Optional[int] = None          # default: the backbone's pretrained input size
+    feature_index: Optional[int] = None       # default: level nearest the grid
+    head_channels: int = 256
+    pretrained: bool = False
+    pretrained_file: Optional[str] = None
+    # schedule
+    epochs: int = 10
+    steps_per_epoch: Optional[int] = None     # default: train samples // (world * batch)
+    batch_size: int = 32                      # per rank
+    optimizer: str = "adamw"                  # "adamw" | "adadelta"
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.01
+    grad_clip: float = 1.0                    # 0 = off
+    ema_decay: float = 0.0                    # 0 = off, e.g. 0.999
+    # loss
+    loss: str = "l1"                          # "l1" | "mse" | "smooth_l1"
+    fg_weight: float = 0.5
+    # data
+    augment: bool = True
+    aug: AugmentConfig = field(default_factory=AugmentConfig)
+    shuffle_buffer: int = 1000
+    resampled: bool = True
+    num_workers: int = 4
+    val_batch_size: Optional[int] = None
+    # runtime
+    device: str = "auto"                      # "auto" | "cpu" | "cuda" | "cuda:N"
+    amp: str = "auto"                         # "auto" (bf16 on CUDA) | "bf16" | "off"
+    channels_last: bool = True
+    compile: bool = False
+    seed: int = 0
+    val_every: Optional[int] = None           # steps; default once per epoch
+    save_every: Optional[int] = None          # steps; default once per epoch (and at the end)
+    log_every: int = 50
+    val_metric: str = "mae"
+    resume: bool = False                      # continue from out_dir/last.pt when it exists
+    stop_after: Optional[int] = None          # end this invocation after N steps (time-limited
+                                              # jobs); last.pt is saved, --resume continues
+    progress: bool = True
+    tensorboard: bool = True
+    threads: Optional[int] = None             # torch CPU threads per process
+
+    def __post_init__(self):
+        if self.optimizer not in ("adamw", "adadelta"):
+            raise ValueError(f"optimizer must be 'adamw' or 'adadelta', got {self.optimizer!r}")
+        if self.loss not in ("l1", "mse", "smooth_l1"):
+            raise ValueError(f"loss must be 'l1', 'mse' or 'smooth_l1', got {self.loss!r}")
+        if self.amp not in ("auto", "bf16", "off"):
+            raise ValueError(f"amp must be 'auto', 'bf16' or 'off', got {self.amp!r}")
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.val_metric not in ("mae", "fg_mae", "sum_rel_err", "max_err", "loss"):
+            raise ValueError(f"val_metric {self.val_metric!r} not supported")
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["aug"]["scale"] = list(self.aug.scale)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
+        d = dict(d)
+        if isinstance(d.get("aug"), dict):
+            a = dict(d["aug"])
+            if "scale" in a:
+                a["scale"] = tuple(a["scale"])
+            d["aug"] = AugmentConfig(**a)
+        return cls(**d)
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` did (rank 0's view; ``steps_per_rank`` gathered from every rank)."""
+
+    out_dir: str
+    last_checkpoint: str
+    best_checkpoint: Optional[str]
+    step: int
+    epoch: int
+    steps_per_epoch: int
+    world_size: int
+    steps_per_rank: List[int]
+    train_fg_mean: float
+    best_val: Optional[float]
+    history: List[Dict[str, Any]]
+    resumed_from_step: int = 0
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
+              fg_weight: float = 0.0) -> torch.Tensor:
+    """Loss on (B, G, G) grids (see the module docstring)."""
+    if kind == "l1":
+        e = (pred - target).abs()
+    elif kind == "mse":
+        e = (pred - target) ** 2
+    else:
+        e = F.smooth_l1_loss(pred, target, reduction="none", beta=0.05)
+    loss = e.mean()
+    if fg_weight > 0:
+        fg = target > FOREGROUND
+        loss = loss + fg_weight * (e * fg).sum() / fg.sum().clamp_min(1)
+    return loss
+
+
+def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """Linear warmup to 1 over ``warmup`` steps, then cosine decay to ``min_ratio`` at ``total``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    span = max(1, total - warmup)
+    p = min(1.0, (step - warmup) / span)
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+class _EMA:
+    """Exponential moving average of a model's parameters and float buffers."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module):
+        for k, v in model.state_dict().items():
+            s = self.shadow[k]
+            if v.dtype.is_floating_point:
+                s.lerp_(v.detach(), 1 - self.decay)
+            else:
+                s.copy_(v)
+
+
+def _dist_setup(config: TrainConfig) -> Tuple[int, int, torch.device, bool]:
+    """(rank, world, device, we_initialised)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if config.device == "auto":
+        use_cuda = torch.cuda.is_available()
+    else:
+        use_cuda = config.device.startswith("cuda")
+    init = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+        init = True
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    if use_cuda:
+        if config.device.startswith("cuda:"):
+            dev = torch.device(config.device)
+        else:
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(dev)
+    else:
+        dev = torch.device("cpu")
+    return rank, world, dev, init
+
+
+def _all_reduce(t: torch.Tensor, world: int, device) -> torch.Tensor:
+    if world == 1:
+        return t
+    x = t.to(device)
+    dist.all_reduce(x)
+    return x.cpu()
+
+
+class _Logs:
+    """metrics.csv + TensorBoard (rank 0 only)."""
+
+    def __init__(self, out_dir: str, enabled: bool, tensorboard: bool, append: bool):
+        self.enabled = enabled
+        self.tb = None
+        self.f = None
+        if not enabled:
+            return
+        path = os.path.join(out_dir, "metrics.csv")
+        new = not (append and os.path.exists(path))
+        self.f = open(path, "w" if new else "a", newline="")
+        self.w = csv.DictWriter(self.f, fieldnames=_CSV_FIELDS, extrasaction="ignore")
+        if new:
+            self.w.writeheader()
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.tb = SummaryWriter(os.path.join(out_dir, "tb"))
+            except ImportError as exc:  # tensorboard is optional
+                _logger.warning("TensorBoard logging off (%s)", exc)
+
+    def log(self, row: Dict[str, Any]):
+        if not self.enabled:
+            return
+        self.w.writerow(row)
+        self.f.flush()
+        if self.tb is not None:
+            for k, v in row.items():
+                if k not in ("step", "epoch", "split") and isinstance(v, (int, float)):
+                    self.tb.add_scalar(f"{row['split']}/{k}", v, row["step"])
+
+    def close(self):
+        if self.f:
+            self.f.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _save_yaml(path: str, data: Dict[str, Any]):
+    import yaml
+
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        yaml.safe_dump(data, f, sort_keys=False)
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------ fit
+
+def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank: int,
+             world: int, device, amp_dtype) -> Dict[str, float]:
+    """Validation metrics of ``model`` on ``config.val_split`` (all ranks take part)."""
+    model.eval()
+    m = GridMetrics()
+    loss_sum = torch.zeros(2, dtype=torch.float64)
+    vcfg = dataclasses.replace(lcfg, batch_size=config.val_batch_size or lcfg.batch_size,
+                               augment=False)
+    with torch.no_grad():
+        for batch in make_eval_loader(config.data_dir, config.val_split, vcfg, rank=rank,
+                                      world=world, with_silhouette=False):
+            x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
+                                 config.channels_last)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                pred = model(x).float()
+            t = batch["target"].to(device)
+            loss_sum += torch.tensor([grid_loss(pred, t, config.loss, config.fg_weight).item()
+                                      * len(t), len(t)], dtype=torch.float64)
+            m.update(pred, t)
+    m.state = _all_reduce(m.state, world, device)
+    loss_sum = _all_reduce(loss_sum, world, device)
+    out = m.result()
+    out["loss"] = float(loss_sum[0] / max(loss_sum[1], 1))
+    model.train()
+    return out
+
+
+def fit(config: TrainConfig) -> FitResult:
+    """Train (or resume) the geometry module; see the module docstring for the outputs."""
+    rank, world, device, we_init = _dist_setup(config)
+    try:
+        return _fit(config, rank, world, device)
+    finally:
+        if we_init:
+            dist.destroy_process_group()
+
+
+def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> FitResult:
+    if config.threads:
+        torch.set_num_threads(int(config.threads))
+    torch.manual_seed(config.seed)  # same initial weights on every rank
+    out_dir = os.path.abspath(config.out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    is_main = rank == 0
+    last_path, best_path = os.path.join(out_dir, "last.pt"), os.path.join(out_dir, "best.pt")
+
+    info = split_info(config.data_dir, config.train_split)
+    if config.val_split:
+        split_info(config.data_dir, config.val_split)  # fail early on a missing split
+    steps_per_epoch = (config.steps_per_epoch
+                       or max(1, info.num_samples // (world * config.batch_size)))
+    total_steps = steps_per_epoch * config.epochs
+
+    resuming = config.resume and os.path.exists(last_path)
+    model = create_geometry_model(  # no pretrained download when the weights come from last.pt
+        config.backbone, grid=config.grid, pretrained=config.pretrained and not resuming,
+        pretrained_file=None if resuming else config.pretrained_file,
+        input_size=config.input_size, feature_index=config.feature_index,
+        head_channels=config.head_channels)
+    mcfg = model.config
+    model.to(device)
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)
+    amp_dtype = None
+    if config.amp == "bf16" or (config.amp == "auto" and device.type == "cuda"
+                                and torch.cuda.is_bf16_supported()):
+        amp_dtype = torch.bfloat16
+
+    if config.optimizer == "adamw":
+        decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+        no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
+        opt = torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
+                                 {"params": no_decay, "weight_decay": 0.0}], lr=config.lr)
+    else:
+        opt = torch.optim.Adadelta(model.parameters(), lr=config.lr,
+                                   weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_lambda(s, config.warmup_steps, total_steps, config.min_lr_ratio))
+    ema = _EMA(model, config.ema_decay) if config.ema_decay > 0 else None
+
+    step = epoch = step_in_epoch = 0
+    best_val: Optional[float] = None
+    fg = torch.zeros(2, dtype=torch.float64)  # this rank's foreground sum / count since start
+    history: List[Dict[str, Any]] = []
+    resumed_from = 0
+    if resuming:
+        ck = torch.load(last_path, map_location="cpu", weights_only=True)
+        ex = ck["extra"]
+        if ck.get("model_config") != mcfg.to_dict():
+            raise ValueError(f"{last_path}: saved model {ck.get('model_config')} differs from "
+                             f"this run's {mcfg.to_dict()}")
+        if ex.get("steps_per_epoch") != steps_per_epoch:
+            raise ValueError(f"{last_path}: saved with {ex.get('steps_per_epoch')} steps per "
+                             f"epoch, this run has {steps_per_epoch} (same data, batch, world?)")
+        model.load_state_dict(ex.get("raw_state_dict") or ck["state_dict"])
+        opt.load_state_dict(ex["optimizer"])
+        sched.load_state_dict(ex["scheduler"])
+        if ema is not None:
+            ema.shadow = {k: v.to(device) for k, v in ck["state_dict"].items()}
+        step, epoch, step_in_epoch = int(ex["step"]), int(ex["epoch"]), int(ex["step_in_epoch"])
+        best_val = ex.get("best_val")
+        if is_main:
+            fg = torch.tensor([ex["fg_sum"], ex["fg_count"]], dtype=torch.float64)
+        history = list(ex.get("history", []))
+        resumed_from = step
+        _logger.info("resumed from %s at step %d (epoch %d, step %d in epoch)", last_path,
+                     step, epoch, step_in_epoch)
+
+    train_model = model
+    if world > 1:
+        train_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    if config.compile:
+        train_model = torch.compile(train_model)
+
+    lcfg = LoaderConfig(input_size=mcfg.input_size, grid=mcfg.grid, batch_size=config.batch_size,
+                        num_workers=config.num_workers, shuffle_buffer=config.shuffle_buffer,
+                        resampled=config.resampled, augment=config.augment, aug=config.aug,
+                        seed=config.seed, pin_memory=device.type == "cuda")
+    framing = measure_framing(config.data_dir, config.train_split)  # cheap, same on all ranks
+    if is_main:
+        resolved = {"train": config.to_dict(), "model": mcfg.to_dict(), "framing": framing,
+                    "resolved": {"world_size": world, "device": str(device),
+                                 "amp": str(amp_dtype) if amp_dtype else "off",
+                                 "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,
+                                 "train_samples": info.num_samples,
+                                 "global_batch": config.batch_size * world}}
+        _save_yaml(os.path.join(out_dir, "config.yaml"), resolved)
+    logs = _Logs(out_dir, is_main, config.tensorboard, append=resumed_from > 0)
+
+    def checkpoint_extra(for_resume: bool, metrics=None) -> Dict[str, Any]:
+        tot = _all_reduce(fg.clone(), world, device)
+        ex = {"train_config": config.to_dict(), "step": step, "epoch": epoch,
+              "step_in_epoch": step_in_epoch, "steps_per_epoch": steps_per_epoch,
+              "world_size": world, "fg_sum": float(tot[0]), "fg_count": float(tot[1]),
+              "train_fg_mean": float(tot[0] / tot[1]) if tot[1] > 0 else float("nan"),
+              "best_val": best_val, "metrics": metrics or {}, "history": history,
+              "framing": framing,
+              "data_position": {"epoch": epoch, "step_in_epoch": step_in_epoch,
+                                "stream_seed": [config.seed, step]}}
+        if for_resume:
+            ex["optimizer"] = opt.state_dict()
+            ex["scheduler"] = sched.state_dict()
+            if ema is not None:
+                ex["raw_state_dict"] = model.state_dict()
+        return ex
+
+    def save(path, for_resume=True, metrics=None):
+        ex = checkpoint_extra(for_resume, metrics)  # collective: every rank calls it
+        if is_main:
+            save_checkpoint(path, model, ex, state_dict=ema.shadow if ema else None)
+
+    def eval_model():
+        if ema is None:
+            return model
+        m = create_geometry_model(config=mcfg).to(device)
+        if config.channels_last:
+            m.to(memory_format=torch.channels_last)
+        m.load_state_dict(ema.shadow)
+        return m
+
+    pbar = None
+    if is_main and config.progress:
+        from tqdm.auto import tqdm
+        pbar = tqdm(total=total_steps, initial=step, unit="step", dynamic_ncols=True)
+    stream = iter(make_train_loader(config.data_dir, config.train_split, lcfg, rank=rank,
+                                    world=world, start_step=step))
+    steps_done = 0
+    model.train()
+    t_log, n_log = time.perf_counter(), 0
+    loss_log = torch.zeros((), device=device)  # summed on the device: no sync every step
+    t0 = time.perf_counter()
+    try:
+        while epoch < config.epochs:
+            while step_in_epoch < steps_per_epoch:
+                batch = next(stream)
+                x = normalize_images(batch["image"], mcfg.mean, mcfg.std, device,
+                                     config.channels_last)
+                t = batch["target"].to(device, non_blocking=True)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                    pred = train_model(x)
+                loss = grid_loss(pred.float(), t, config.loss, config.fg_weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                opt.step()
+                sched.step()
+                if ema is not None:
+                    ema.update(model)
+                fg += torch.stack([batch["fg_sum"].double().sum(), batch["fg_count"].double().sum()])
+                step += 1
+                step_in_epoch += 1
+                steps_done += 1
+                n_log += len(t)
+                loss_log += loss.detach()
+                if pbar is not None:
+                    pbar.update(1)
+                if step % config.log_every == 0 or step_in_epoch == steps_per_epoch:
+                    dt = time.perf_counter() - t_log
+                    ips = n_log * world / max(dt, 1e-9)
+                    k = max(1, n_log // len(t))
+                    row = {"step": step, "epoch": epoch, "split": "train",
+                           "loss": float(loss_log) / k, "lr": sched.get_last_lr()[0],
+                           "images_per_s": ips, "time_s": time.perf_counter() - t0}
+                    logs.log(row)
+                    history.append(row)
+                    if pbar is not None:
+                        pbar.set_postfix(loss=f"{row['loss']:.4f}", img_s=f"{ips:.1f}")
+                    t_log, n_log = time.perf_counter(), 0
+                    loss_log.zero_()
+                end_of_epoch = step_in_epoch == steps_per_epoch
+                if config.val_split and ((config.val_every and step % config.val_every == 0)
+                                         or (not config.val_every and end_of_epoch)):
+                    vm = validate(eval_model(), config, lcfg, rank, world, device, amp_dtype)
+                    row = {"step": step, "epoch": epoch, "split": "val",
+                           "time_s": time.perf_counter() - t0, **vm}
+                    logs.log(row)
+                    history.append(row)
+                    v = vm[config.val_metric]
+                    if best_val is None or v < best_val:
+                        best_val = v
+                        save(best_path, for_resume=False, metrics=vm)
+                if end_of_epoch:
+                    epoch, step_in_epoch = epoch + 1, 0
+                if (config.save_every and step % config.save_every == 0) or end_of_epoch:
+                    save(last_path)
+                if config.stop_after and steps_done >= config.stop_after:
+                    if not end_of_epoch:
+                        save(last_path)
+                    break
+                if end_of_epoch:
+                    break
+            if config.stop_after and steps_done >= config.stop_after:
+                break
+        steps_per_rank = [steps_done]
+        if world > 1:
+            gathered: List[Any] = [None] * world
+            dist.all_gather_object(gathered, steps_done)
+            steps_per_rank = [int(g) for g in gathered]
+        extra = checkpoint_extra(False)
+    finally:
+        if pbar is not None:
+            pbar.close()
+        logs.close()
+        del stream
+    if not config.val_split and is_main:  # no validation: the last weights are the best we know
+        shutil.copyfile(last_path, best_path)
+    return FitResult(out_dir=out_dir, last_checkpoint=last_path,
+                     best_checkpoint=best_path if os.path.exists(best_path) else None,
+                     step=step, epoch=epoch, steps_per_epoch=steps_per_epoch, world_size=world,
+                     steps_per_rank=steps_per_rank, train_fg_mean=extra["train_fg_mean"],
+                     best_val=best_val, history=history, resumed_from_step=resumed_from)
