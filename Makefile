@@ -27,8 +27,21 @@ system-deps:
 	  fi; \
 	fi
 
+# Small CPU settings: a resnet18 at 76 px learns the demo solids in a couple of minutes.
+DEMO_FIT ?= --backbone resnet18 --input-size 76 --head-channels 64 --batch-size 16 --lr 3e-3 \
+	--warmup-steps 20 --epochs 30 --threads 2 --workers 1
+
 demo: $(STAMP)
 	$(VENV)/bin/thickgen demo --out $(DEMO_DIR)
+	$(VENV)/bin/train-geometry fit --data $(DEMO_DIR)/shards --out $(DEMO_DIR)/run $(DEMO_FIT)
+	$(VENV)/bin/train-geometry eval --checkpoint $(DEMO_DIR)/run/best.pt --data $(DEMO_DIR)/shards \
+	  --split val --out $(DEMO_DIR)/eval.json
+	@echo
+	@echo "demo outputs:"
+	@echo "  shards       $(DEMO_DIR)/shards (thickgen verify / stats / preview read them)"
+	@echo "  preview      $(DEMO_DIR)/preview.png"
+	@echo "  checkpoint   $(DEMO_DIR)/run/best.pt (config: $(DEMO_DIR)/run/config.yaml, metrics: $(DEMO_DIR)/run/metrics.csv)"
+	@echo "  evaluation   $(DEMO_DIR)/eval.json (worst cases: $(DEMO_DIR)/eval_worst.png)"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

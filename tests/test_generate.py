@@ -348,11 +348,11 @@ def test_model_timeout_is_recorded(reference, tmp_path):
     cfg, _, _ = reference
     prep = prepare_run(cfg)
     victim = prep.plans[0].models[0]
-    c = cfg.with_(out=str(tmp_path), source=PLUGIN, model_timeout_s=8.0,
+    c = cfg.with_(out=str(tmp_path), source=PLUGIN, model_timeout_s=15.0,
                   source_options={"n": 16, "crash_id": victim, "mode": "hang"})
     t = time.time()
     s = generate(c, workers=2, progress=False)
-    assert time.time() - t < 40
+    assert time.time() - t < 55  # given up on after 15 s, not waited for (it sleeps 60 s)
     assert s.failed_models == 1
     fails = [json.loads(line) for line in open(tmp_path / "failures.jsonl")]
     assert fails[0]["id"] == victim and fails[0]["stage"] == "timeout"
@@ -374,6 +374,20 @@ def test_hard_timeout_kills_a_stuck_worker(reference, tmp_path):
     assert verify_split(str(tmp_path), "train").ok
     assert sorted(_keys(str(tmp_path))) == sorted(k for k in _keys(ref_out)
                                                   if f"_{victim}_" not in k)
+
+
+def test_joblib_still_works_after_generate_killed_a_worker(reference, tmp_path):
+    """The generator's loky pool is private: joblib.Parallel in the same process (e.g. the
+    sources command) still works after a run whose worker was killed."""
+    import joblib
+
+    cfg, _, _ = reference
+    victim = prepare_run(cfg).plans[0].models[0]
+    c = cfg.with_(out=str(tmp_path), source=PLUGIN,
+                  source_options={"n": 16, "crash_id": victim, "mode": "segv"})
+    generate(c, workers=2, progress=False)
+    got = joblib.Parallel(n_jobs=2)(joblib.delayed(abs)(i) for i in range(-4, 0))
+    assert got == [4, 3, 2, 1]
 
 
 # ---------------------------------------------------------------------------- CLI

@@ -259,11 +259,22 @@ def _hard_timeout(config: GenerateConfig) -> float:
 
 def _run_loky(run: _Run, tasks: List[ShardTask], workers: int) -> List[Tuple[ShardTask, str]]:
     """Run tasks on a loky pool; returns (task, reason) of tasks broken by a worker's death."""
-    from joblib.externals.loky import get_reusable_executor
+    from joblib.externals.loky import ProcessPoolExecutor
 
     cfg = run.config
-    executor = get_reusable_executor(max_workers=max(1, workers), timeout=60,
-                                     env=_worker_env(workers))
+    # a private pool, not loky's process-wide reusable executor: joblib.Parallel reuses that
+    # one and breaks on an executor it did not create (and a worker killed here must not
+    # break someone else's pool)
+    executor = ProcessPoolExecutor(max_workers=max(1, workers), timeout=60,
+                                   env=_worker_env(workers))
+    try:
+        return _drive_loky(run, executor, tasks)
+    finally:
+        executor.shutdown(wait=True, kill_workers=True)
+
+
+def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[ShardTask, str]]:
+    cfg = run.config
     since = time.time()
     futures = {executor.submit(build_shard, t): t for t in tasks}
     broken: List[Tuple[ShardTask, str]] = []
