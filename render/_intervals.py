@@ -10,6 +10,7 @@ crosses a triangle once; grazing rays can be returned the same face again).
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import numpy as np
@@ -34,10 +35,21 @@ def _ray_box(origins, directions, lo, hi):
     return np.maximum(t_enter, 0.0), t_exit
 
 
+@functools.lru_cache(maxsize=32)
 def _tile_order(nr: int, nc: int, tile: int = 8):
     """Row and column indices of an (nr, nc) block visited tile by tile (tile x tile
     pixels, row-major inside each tile): neighbouring rays traverse the same BVH nodes,
-    which makes Embree's casts 5-10 % faster than plain row-major order."""
+    which makes Embree's casts 5-10 % faster than plain row-major order.
+
+    Cached (a tracer sees the same few block sizes again and again): the arrays are
+    read-only."""
+    r, c = _tile_order_uncached(nr, nc, tile)
+    r.flags.writeable = False
+    c.flags.writeable = False
+    return r, c
+
+
+def _tile_order_uncached(nr: int, nc: int, tile: int):
     pr, pc = -(-nr // tile) * tile, -(-nc // tile) * tile
     shape = (pr // tile, tile, pc // tile, tile)
     r = np.broadcast_to(np.arange(pr).reshape(shape[0], tile, 1, 1), shape)
@@ -45,13 +57,15 @@ def _tile_order(nr: int, nc: int, tile: int = 8):
     r = r.transpose(0, 2, 1, 3).ravel()
     c = c.transpose(0, 2, 1, 3).ravel()
     if pr == nr and pc == nc:
-        return r, c
+        return r.copy(), c.copy()
     keep = (r < nr) & (c < nc)
     return r[keep], c[keep]
 
 
-def _camera_rays(camera: Camera, bounds, pad):
-    """Unit rays of the pixels whose rays can reach the mesh's bounding box.
+def _camera_rays(camera: Camera, bounds, pad, sphere=None):
+    """Unit rays of the pixels whose rays can reach the mesh's bounding box (and, when
+    ``sphere`` = (centre (3,), radius) is given, its bounding sphere: a ray that passes
+    farther than radius + ``pad`` from the centre cannot hit anything and is not cast).
 
     Returns
     -------
@@ -84,12 +98,35 @@ def _camera_rays(camera: Camera, bounds, pad):
     if c1 <= c0 or r1 <= r0:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((1, 3)), 0.0, 1.0
     hx, hy = camera._half_extent()
-    rows, cols = _tile_order(r1 - r0, c1 - c0)
-    rows += r0
-    cols += c0
+    rows, cols = _tile_order(r1 - r0, c1 - c0)  # local to the block, read-only
+    # image-plane coordinates per column / row of the block
+    xs = ((np.arange(c0, c1) + 0.5) * (2.0 / w) - 1.0) * hx
+    ys = (1.0 - (np.arange(r0, r1) + 0.5) * (2.0 / h)) * hy
+    if sphere is not None:
+        # camera-frame position of the centre; the ray of (x, y) misses the sphere when
+        # its distance to the centre exceeds the radius (conservative by `pad`)
+        cc = rot.T @ (np.asarray(sphere[0], dtype=np.float64) - pos)
+        r2 = (float(sphere[1]) + pad) ** 2
+        near = None
+        if camera.is_orthographic:
+            near = (xs[None, :] - cc[0]) ** 2 + (ys[:, None] - cc[1]) ** 2 <= r2
+        else:
+            # unit direction u = (x, y, -1) / |.|: distance^2 = |c|^2 - (c . u)^2 where
+            # the centre is in front (c . u > 0); a camera inside the sphere keeps all rays
+            c2 = float(cc @ cc)
+            if c2 > r2:
+                cu = (xs[None, :] * cc[0] - cc[2]) + ys[:, None] * cc[1]
+                near = (cu > 0) & (cu * cu >= (c2 - r2) * (
+                    (xs * xs)[None, :] + (ys * ys + 1.0)[:, None]))
+        if near is not None and not near.all():
+            sel = np.flatnonzero(near.ravel()[rows * (c1 - c0) + cols])
+            if not len(sel):
+                return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((1, 3)), 0.0, 1.0
+            rows, cols = rows[sel], cols[sel]
+    xg, yg = xs[cols], ys[rows]
+    rows = rows + r0
+    cols = cols + c0
     ids = rows * w + cols
-    xg = ((cols + 0.5) * (2.0 / w) - 1.0) * hx
-    yg = (1.0 - (rows + 0.5) * (2.0 / h)) * hy
     fwd = -rot[:, 2]
     t0 = max(zmin - pad, 0.0)
     if camera.is_orthographic:
@@ -162,6 +199,26 @@ def _is_convex_solid(p: Prepared) -> bool:
         return False
 
 
+def _dot(a, d):
+    """Row-wise dot products of (n, 3) ``a`` with (n, 3) or (1, 3) ``d`` (per column:
+    much faster than einsum or broadcasting on rows of three)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # a may hold a miss's garbage
+        if d.shape[0] == 1:
+            return a[:, 0] * d[0, 0] + a[:, 1] * d[0, 1] + a[:, 2] * d[0, 2]
+        return a[:, 0] * d[:, 0] + a[:, 1] * d[:, 1] + a[:, 2] * d[:, 2]
+
+
+def _advance(org, dirs, dist):
+    """``org += dirs * dist[:, None]`` in place, column by column (same float32 result,
+    several times faster than broadcasting a (1, 3) or (n, 3) direction)."""
+    if dirs.shape[0] == 1:
+        for j in range(3):
+            org[:, j] += dist * dirs[0, j]
+    else:
+        for j in range(3):
+            org[:, j] += dirs[:, j] * dist
+
+
 def _cast_convex(scene, org, dirs, t0, step, length):
     """Two casts per ray for a single convex solid: forwards to the entry, backwards from
     ``length`` past it to the exit.
@@ -179,16 +236,17 @@ def _cast_convex(scene, org, dirs, t0, step, length):
     hit = np.flatnonzero(res["primID"] >= 0)
     if not len(hit):
         return (o_thick, o_first, o_last, o_hits, o_bad, o_in), hit
-    d = dirs if shared else dirs[hit]
+    d = dirs if shared else np.take(dirs, hit, axis=0)
     tf = res["tfar"][hit]
-    ng = res["Ng"][hit]
-    enter = np.einsum("ij,ij->i", ng, np.broadcast_to(d, ng.shape)) < 0
+    ng = np.take(res["Ng"], hit, axis=0)
+    enter = _dot(ng, d) < 0
     far = np.float32(length)
-    back_org = org[hit] + d * (tf + far)[:, None]
+    back_org = np.take(org, hit, axis=0)
+    _advance(back_org, d, tf + far)
     rb = scene.run(back_org, -d, output=1)
     pb = rb["primID"]
     tb = rb["tfar"].astype(np.float64)
-    exit_ = np.einsum("ij,ij->i", rb["Ng"], np.broadcast_to(d, ng.shape)) > 0
+    exit_ = _dot(rb["Ng"], d) > 0
     span = float(far) - tb  # from the entry to the exit
     # a line crosses a triangle once: the same triangle from both sides is a graze
     ok = enter & (pb >= 0) & exit_ & (span > step) & (pb != res["primID"][hit])
@@ -256,7 +314,8 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             break
         if nhit < len(prim):
             if it > 0:
-                miss = ~hit
+                # integer positions: much faster gathers than a boolean mask
+                miss = np.flatnonzero(~hit)
                 ids = idx[miss]
                 nm = net[miss]
                 o_thick[ids], o_last[ids], o_hits[ids] = thick[miss], tlast[miss], nh[miss]
@@ -266,20 +325,22 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 break
             keep = np.flatnonzero(hit)
             idx = keep if idx is None else idx[keep]
-            org = org[keep]
+            # np.take: several times faster than fancy indexing on (n, 3) arrays
+            org = np.take(org, keep, axis=0)
             tb = tb[keep]
             prim = prim[keep]
             tf = tf[keep]
-            ng = ng[keep]
+            ng = np.take(ng, keep, axis=0)
             if not shared:
-                dirs = dirs[keep]
+                dirs = np.take(dirs, keep, axis=0)
             if it > 0:
                 thick, tlast, w, net, flag, nh, lastp = (
                     thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
                     lastp[keep])
         elif idx is None:
             idx = np.arange(n)
-        t = tb + tf
+        t = tf.astype(np.float64)
+        t += tb
         adv = tf + step32
         if it > 0:
             # a line crosses a triangle once: the same triangle again is a grazing ray
@@ -290,9 +351,9 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 t = np.where(dup, tlast, t_real)
                 adv = adv + np.where(dup, np.float32(15 * step), np.float32(0))
         if shared:
-            dot = ng[:, 0] * d0[0] + ng[:, 1] * d0[1] + ng[:, 2] * d0[2]
+            dot = ng @ d0  # float64 (ng is upcast); only its sign is used
         else:
-            dot = np.einsum("ij,ij->i", ng, dirs)
+            dot = ng[:, 0] * dirs[:, 0] + ng[:, 1] * dirs[:, 1] + ng[:, 2] * dirs[:, 2]
         enter = dot < 0
         if it == 0:
             # first crossing: the ray was outside (counter 0) until here
@@ -334,27 +395,30 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
                 np.maximum(w, 0, out=w)
         tlast = t
-        tb = tb + adv.astype(np.float64)
+        tb_next = adv.astype(np.float64)
+        tb_next += tb
+        tb = tb_next
         lastp = prim
-        org += dirs * adv[:, None]
+        _advance(org, dirs, adv)
         if hull_sign is not None:
             leave = (hull_sign[prim] * dot) > 0
             if it > 0 and dup.any():
                 leave &= ~dup
             if leave.any():
                 # left the convex hull through its boundary: nothing more can be hit
-                ids = idx[leave]
-                nl = net[leave]
-                o_thick[ids], o_last[ids], o_hits[ids] = thick[leave], tlast[leave], nh[leave]
+                gone = np.flatnonzero(leave)
+                ids = idx[gone]
+                nl = net[gone]
+                o_thick[ids], o_last[ids], o_hits[ids] = thick[gone], tlast[gone], nh[gone]
                 o_in[ids] = nl < 0
-                o_bad[ids] = (w[leave] != 0) | (flag[leave] != 0) | (nl < 0)
+                o_bad[ids] = (w[gone] != 0) | (flag[gone] != 0) | (nl < 0)
                 keep = np.flatnonzero(~leave)
                 if not len(keep):
                     break
-                idx, org, tb = idx[keep], org[keep], tb[keep]
+                idx, org, tb = idx[keep], np.take(org, keep, axis=0), tb[keep]
                 thick, tlast, w, net, flag, nh, lastp = (
                     thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
                     lastp[keep])
                 if not shared:
-                    dirs = dirs[keep]
+                    dirs = np.take(dirs, keep, axis=0)
     return o_thick, o_first, o_last, o_hits, o_bad, o_in

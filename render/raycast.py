@@ -195,6 +195,8 @@ class Tracer:
         self._kind = None
         self._convex = False
         self._hull_sign = None
+        self._solid_face = None
+        self._sphere = None
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -210,6 +212,12 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
+            solid = self._kind == SOLID
+            self._solid_face = None if solid.all() else solid
+            # bounding sphere (about the box centre) for culling rays that cannot hit
+            centre = self._prepared.bounds.mean(axis=0)
+            radius = float(np.sqrt(((self._prepared.vertices - centre) ** 2).sum(1).max()))
+            self._sphere = (centre, radius)
         return self._prepared
 
     @property
@@ -273,51 +281,60 @@ class Tracer:
         dirs = directions if len(directions) == 1 else directions[live]
         start = origins[live] + dirs * t0[:, None]
         res = self._run(n, live, start, dirs, t0)
-        return _ray_layers(*res)
+        full = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
+                np.zeros(n, bool), np.zeros(n, bool))
+        for arr, val in zip(full, res):
+            arr[live] = val
+        return _ray_layers(*full)
 
     def _run(self, n, ids, start, dirs, t0):
         """Cast rays ``ids`` (of n) from ``start`` (k, 3) along unit ``dirs`` ((k, 3) or
-        (1, 3)); ``t0`` (k,) or scalar is the parameter of ``start`` on each ray."""
+        (1, 3)); ``t0`` (k,) or scalar is the parameter of ``start`` on each ray.
+
+        Returns the six (k,) result arrays of :func:`render._intervals._cast`, in the order
+        of ``ids`` (compact: the caller scatters them into its image or ray arrays)."""
         p = self._prepare()
         o = self.options
-        out = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
-               np.zeros(n, bool), np.zeros(n, bool))
-        if not len(ids):
-            return out
+        k = len(ids)
+        if not k:
+            return (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, np.int32),
+                    np.zeros(0, bool), np.zeros(0, bool))
         scene = self._get_scene()
-        solid_face = None if (self._kind == SOLID).all() else (self._kind == SOLID)
+        solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
-        t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (len(ids),))
+        t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
-        pieces = [np.arange(len(ids))]
-        if o.threads > 1 and len(ids) >= 4096:
-            pieces = np.array_split(pieces[0], o.threads * 4)
+        step, shell = o.step * p.scale, o.shell_thickness * p.scale
 
         def work(sel):
+            org, tsel = start[sel], t0[sel]
             dsel = dirs if shared else dirs[sel]
-            if self._convex:
-                res, redo = _cast_convex(scene, start[sel], dsel, t0[sel], o.step * p.scale,
-                                         1.01 * p.scale)
-                gid = ids[sel]
-                for arr, val in zip(out, res):
-                    arr[gid] = val
-                if not len(redo):
-                    return
-                sel = sel[redo]
-                dsel = dirs if shared else dirs[sel]
-            res = _cast(scene, solid_face, start[sel], dsel, t0[sel],
-                        o.step * p.scale, o.shell_thickness * p.scale, int(o.max_hits),
-                        self._hull_sign)
-            gid = ids[sel]
-            for arr, val in zip(out, res):
-                arr[gid] = val
+            if not self._convex:
+                return _cast(scene, solid_face, org, dsel, tsel, step, shell,
+                             int(o.max_hits), self._hull_sign)
+            res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
+            if len(redo):
+                sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
+                            dsel if shared else np.take(dsel, redo, axis=0),
+                            tsel[redo], step, shell, int(o.max_hits), self._hull_sign)
+                for arr, val in zip(res, sub):
+                    arr[redo] = val
+            return res
 
-        if len(pieces) == 1:
-            work(pieces[0])
-        else:
-            with ThreadPoolExecutor(o.threads) as ex:
-                list(ex.map(work, pieces))
+        if o.threads == 1 or k < 4096:
+            return work(slice(0, k))
+        out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
+               np.zeros(k, bool), np.zeros(k, bool))
+        bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
+        pieces = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+        def work_into(sel):
+            for arr, val in zip(out, work(sel)):
+                arr[sel] = val
+
+        with ThreadPoolExecutor(o.threads) as ex:
+            list(ex.map(work_into, pieces))
         return out
 
     def trace(self, camera: Camera) -> Layers:
@@ -335,7 +352,8 @@ class Tracer:
         if h <= 0 or w <= 0:
             raise ValueError(f"camera image size must be positive, got {w} x {h}")
         p = self._prepare()
-        ids, start, dirs, t0, cos = _camera_rays(camera, p.bounds, 1e-4 * p.scale)
+        ids, start, dirs, t0, cos = _camera_rays(camera, p.bounds, 1e-4 * p.scale,
+                                                 self._sphere)
         thick, first, last, hits, unresolved, inside = self._run(h * w, ids, start, dirs, t0)
         n_hit = int(np.count_nonzero(hits))
         n_in = int(np.count_nonzero(inside))
@@ -344,15 +362,19 @@ class Tracer:
                 f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
                 f"{n_in} of {n_hit} rays that hit start inside a closed part "
                 f"({_describe(self.mesh)})")
-        hit = hits > 0
-        depth = np.zeros(h * w)
-        depth[ids] = first[ids] * cos
-        extent = np.where(hit, last - first, 0.0)
-        return Layers(thickness=thick.astype(np.float32).reshape(h, w),
-                      extent=extent.astype(np.float32).reshape(h, w),
-                      depth=depth.astype(np.float32).reshape(h, w),
-                      hits=hits.reshape(h, w), unresolved=unresolved.reshape(h, w),
-                      camera=camera)
+        # compact results -> images (float64 -> float32 on assignment)
+        n = h * w
+        img_thick, img_extent, img_depth = (np.zeros(n, np.float32), np.zeros(n, np.float32),
+                                            np.zeros(n, np.float32))
+        img_hits, img_bad = np.zeros(n, np.int32), np.zeros(n, bool)
+        img_thick[ids] = thick
+        img_extent[ids] = last - first  # both 0 where nothing was hit
+        img_depth[ids] = first * cos
+        img_hits[ids] = hits
+        img_bad[ids] = unresolved
+        return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
+                      depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
+                      unresolved=img_bad.reshape(h, w), camera=camera)
 
 
 def _ray_layers(thick, first, last, hits, unresolved, inside) -> RayLayers:

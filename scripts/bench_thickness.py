@@ -143,14 +143,16 @@ def bench_case(name, mesh, tracer, intersector, o3d_scene, o3d, projection, px, 
     scene = tracer._get_scene()
     normals = np.asarray(mesh.face_normals)
     tracer.trace(cam)  # warm-up (scene built before)
-    t_first, _ = best_of(lambda: scene.run(o, d, output=1), repeats)
     results = {}
-    # interleave the methods so that machine load hits them alike
-    times = {"ours": np.inf, "trimesh": np.inf, "open3d": np.inf}
+    # interleave the methods (and the first-hit cast that defines the ideal) so that
+    # machine load hits them alike; best of `repeats` each
+    times = {"first": np.inf, "ours": np.inf, "trimesh": np.inf, "open3d": np.inf}
     rays_t = None
     if o3d_scene is not None:
         rays_t = o3d.core.Tensor(np.hstack([o, d]).astype(np.float32))
     for _ in range(repeats):
+        t, _ = best_of(lambda: scene.run(o, d, output=1), 1)
+        times["first"] = min(times["first"], t)
         t, layers = best_of(lambda: tracer.trace(cam), 1)
         times["ours"] = min(times["ours"], t)
         results["ours"] = layers
@@ -161,6 +163,7 @@ def bench_case(name, mesh, tracer, intersector, o3d_scene, o3d, projection, px, 
             t, res = best_of(lambda: run_open3d(o3d, o3d_scene, normals, rays_t, d), 1)
             times["open3d"] = min(times["open3d"], t)
             results["open3d"] = res
+    t_first = times["first"]
     ours = results["ours"]
     total_hits = int(ours.hits.sum())
     ideal = total_hits * t_first / n

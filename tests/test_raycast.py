@@ -289,3 +289,43 @@ def test_shortcuts_do_not_change_the_result(kind):
     np.testing.assert_allclose(fast.thickness, plain.thickness, atol=1e-6)
     np.testing.assert_array_equal(fast.hits, plain.hits)
     np.testing.assert_array_equal(fast.unresolved, plain.unresolved)
+
+
+@pytest.mark.parametrize("kind", ["sphere", "torus"])
+def test_threaded_chunks_match_one_thread(kind):
+    # >= 4096 rays reach the box, so the threaded path really splits them into chunks
+    # (the sphere takes the convex shortcut, the torus the general loop)
+    solid = make_solid(kind, np.random.default_rng(5))
+    cam = Camera.perspective(96, 96, 0.7, look_at([0.4, 0.9, 1.3], [0, 0, 0]))
+    one = Tracer(solid.mesh).trace(cam)
+    assert np.count_nonzero(one.hits) >= 4096
+    many = Tracer(solid.mesh, TraceOptions(threads=3)).trace(cam)
+    for f in ("thickness", "extent", "depth", "hits", "unresolved"):
+        np.testing.assert_array_equal(getattr(one, f), getattr(many, f))
+
+
+def test_bounding_sphere_culling_keeps_every_hit():
+    # trace() skips pixels whose ray passes outside the mesh's bounding sphere; the same
+    # rays through trace_rays() (no culling) must give the same image, also for a camera
+    # inside the bounding sphere (in a torus's hole), an object partly out of frame and
+    # an off-centre, elongated mesh
+    torus = make_solid("torus", np.random.default_rng(6)).mesh
+    bar = trimesh.creation.box(extents=(2.0, 0.2, 0.3))
+    bar.apply_transform(trimesh.transformations.rotation_matrix(0.6, [0.3, 1.0, 0.2]))
+    bar.apply_translation([0.7, -0.4, 0.2])
+    cases = [
+        (torus, Camera.perspective(48, 40, 0.8, look_at([0.3, 0.8, 1.1], [0, 0, 0]))),
+        (torus, Camera.orthographic(40, 48, 0.6, 0.7, look_at([0.9, 0.7, 0.4], [0, 0, 0]))),
+        (torus, Camera.perspective(48, 48, 1.6, look_at([0.0, 0.02, 0.0], [0.3, 0.0, 0.0]))),
+        (torus, Camera.perspective(48, 48, 0.5, look_at([0.4, 0.6, 1.4], [0.5, 0.0, 0.2]))),
+        (bar, Camera.perspective(48, 48, 0.9, look_at([0.2, 1.5, 2.5], [0.5, -0.3, 0.0]))),
+        (bar, Camera.orthographic(48, 48, 1.2, 1.2, look_at([2.0, 1.0, 1.5], [0.0, 0.0, 0.0]))),
+    ]
+    for mesh, cam in cases:
+        tracer = Tracer(mesh)
+        img = tracer.trace(cam)
+        o, d = cam.rays()
+        rays = tracer.trace_rays(o, d)
+        assert np.count_nonzero(img.hits) > 50
+        np.testing.assert_array_equal(img.hits.ravel(), rays.hits)
+        np.testing.assert_allclose(img.thickness.ravel(), rays.thickness, atol=1e-5)
