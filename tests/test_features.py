@@ -274,3 +274,30 @@ def test_image2mass_vector_resamples_other_grids():
                           fit_mask=g)
     np.testing.assert_allclose(a, b, rtol=1e-9)
     assert a[9] >= -90 and a[9] < 0
+
+
+def test_holes_blobs_rows_and_dtypes():
+    g = 19
+    ring = np.zeros((g, g))
+    ring[4:15, 4:15] = 0.2
+    ring[7:12, 7:12] = 0.0                      # a hole: the rectangle still spans the ring
+    f = geometric_features(ring, (1, 1, 1))
+    assert (f["length"], f["width"], f["nonzero"]) == (11.0, 11.0, 96.0)
+    assert f["o2"] == pytest.approx(96 / 121)
+    two = np.zeros((g, g))
+    two[2:5, 2:5] = two[14:17, 14:17] = 0.2     # two blobs on a diagonal: one rectangle
+    f = geometric_features(two, None)
+    assert f["length"] == pytest.approx(15 * np.sqrt(2), rel=1e-5)
+    assert f["width"] == pytest.approx(3 * np.sqrt(2), rel=1e-5)
+    assert f["angle"] == pytest.approx(45.0, abs=1e-4)
+    row = np.zeros((g, g))
+    row[9, 3:16] = 0.1
+    f = geometric_features(row, (1, 1, 1))
+    assert (f["length"], f["width"], f["angle"], f["o2"]) == (13.0, 1.0, 0.0, 1.0)
+    assert f["o1"] == pytest.approx(1.0)
+    # float16 / float32 grids give the features of their float64 values
+    f16 = ring.astype(np.float16)
+    assert geometric_features(f16, (1, 2, 3)) == geometric_features(f16.astype(np.float64),
+                                                                     (1, 2, 3))
+    with pytest.raises(ValueError, match="square"):
+        geometric_features(np.zeros((19, 20)), (1, 1, 1))

@@ -90,3 +90,42 @@ def test_bad_arguments():
         create_geometry_model("resnet18", grid=0)
     with pytest.raises(ValueError, match="activation"):
         create_geometry_model("resnet18", activation="tanh")
+
+
+def test_nhwc_feature_maps_are_permuted():
+    # swin / mambaout / sequencer features come out (B, H, W, C) from timm's wrappers
+    torch.manual_seed(0)
+    m = create_geometry_model("mambaout_femto", grid=8, input_size=64, head_channels=8).eval()
+    assert str(m.backbone.output_fmt.value) == "NHWC"
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        y = m(x)
+        f = m.backbone(x)[-1]
+    assert y.shape == (2, 8, 8) and (y >= 0).all()
+    assert f.shape[-1] == m.config.feature_channels       # channels last, as timm says
+
+
+def test_pretrained_file_of_another_architecture_is_refused(tmp_path):
+    # resnet34's first blocks have resnet18's shapes: timm would load them silently
+    sd = timm.create_model("resnet18").state_dict()
+    other = dict(sd)
+    for k, v in sd.items():
+        if k.startswith("layer1.1."):
+            other[k.replace("layer1.1.", "layer1.2.")] = v.clone()
+    torch.save(other, tmp_path / "resnet34ish.pth")
+    with pytest.raises(ValueError, match="resnet34ish.pth.*another architecture"):
+        create_geometry_model("resnet18", input_size=64,
+                              pretrained_file=str(tmp_path / "resnet34ish.pth"))
+    # the classification head of the same architecture is not "another architecture", even
+    # when the features model has no such layers (mobilenetv3's conv_head)
+    ref = timm.create_model("mobilenetv3_small_050")
+    torch.save(ref.state_dict(), tmp_path / "mnv3.pth")
+    m = create_geometry_model("mobilenetv3_small_050", input_size=64, head_channels=8,
+                              pretrained_file=str(tmp_path / "mnv3.pth"))
+    torch.testing.assert_close(m.backbone.conv_stem.weight, ref.conv_stem.weight)
+
+
+def test_backbone_without_features_only_support_is_a_clear_error():
+    # inception_v3 with its auxiliary classifier refuses features_only (an assert in timm)
+    with pytest.raises(ValueError, match="inception_v3.*features_only"):
+        create_geometry_model("inception_v3", aux_logits=True)

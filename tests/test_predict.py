@@ -23,7 +23,7 @@ from train_geometry.features import geometric_features, image2mass_vector
 from train_geometry.model import create_geometry_model, save_checkpoint
 from train_geometry.predict import (
     DEFAULT_FRAMING, Framing, Predictor, crop_square, find_foreground, frame_box, load_image,
-    render_overlay,
+    render_overlay, whiten_background,
 )
 from train_geometry.tta import N_TRANSFORMS, dihedral, dihedral_inverse, reduce_stack, tta_predict
 
@@ -293,3 +293,62 @@ def test_overlay_and_cli(checkpoint, tmp_path, capsys):
     assert sorted(os.listdir(tmp_path / "ovs")) == ["obj_1_overlay.png", "obj_overlay.png"]
     assert train_cli.main(["predict", "--checkpoint", checkpoint, str(tmp_path / "nope.png")]) == 1
     assert "nope.png" in capsys.readouterr().err
+
+
+def test_load_image_16_bit_and_grey(tmp_path):
+    img = drawn_object()
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    want = np.repeat(grey[..., None], 3, axis=2)
+    g16 = grey.astype(np.uint16) * 257
+    cv2.imwrite(str(tmp_path / "g16.png"), g16)                  # PIL opens it as I;16
+    cv2.imwrite(str(tmp_path / "rgb16.png"), (img.astype(np.uint16) * 257)[..., ::-1])
+    Image.fromarray(grey).save(tmp_path / "g8.png")
+    for x in (str(tmp_path / "g16.png"), Image.open(tmp_path / "g16.png"), g16,
+              str(tmp_path / "g8.png"), grey):
+        got, _ = load_image(x)
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(load_image(str(tmp_path / "rgb16.png"))[0], img)
+    with pytest.raises(ValueError, match="integer image values"):
+        load_image(np.full((8, 8), -3, np.int32))
+
+
+def test_grey_background_is_found_like_white(predictor):
+    img = drawn_object((120, 200))
+    assert whiten_background(img) is img                      # white photos are untouched
+    rng = np.random.default_rng(0)
+    obj = img.min(axis=2) < 250
+    grey = img.astype(np.int16)
+    grey[~obj] = (228, 226, 222)
+    grey = np.clip(grey + rng.integers(-5, 6, grey.shape), 0, 255).astype(np.uint8)
+    a, b = predictor.predict([img, grey])
+    assert b.found and b.box == a.box and (b.grid_mask == a.grid_mask).all()
+    assert rel_l1(b.grid_framed, a.grid_framed) < 0.05    # pixel noise on the object only
+    # without the background step the whole grey photo is "the object"
+    raw = Predictor(predictor.model, framing=Framing(fill=0.7, background=False))(grey)
+    assert raw.box[2] > 1.5 * a.box[2]
+
+
+def test_cli_rejects_bad_dims(checkpoint, tmp_path, capsys):
+    p = tmp_path / "obj.png"
+    Image.fromarray(drawn_object()).save(p)
+    for dims in (["0", "3", "2"], ["-1", "3", "2"], ["nan", "1", "1"]):
+        rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(p), "--dims", *dims])
+        assert rc == 1 and "--dims" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_cli.main(["predict", "--checkpoint", checkpoint, str(p), "--dims", "1", "2"])
+
+
+def test_cli_json_has_one_schema(checkpoint, tmp_path, capsys):
+    p, blank = tmp_path / "obj.png", tmp_path / "blank.png"
+    Image.fromarray(drawn_object()).save(p)
+    Image.fromarray(np.full((40, 60, 3), 255, np.uint8)).save(blank)
+    rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(p), str(blank), "--json",
+                         "--no-tta"])
+    assert rc == 0
+    obj, empty = json.loads(capsys.readouterr().out)
+    keys = {"source", "image_size", "found", "box", "scale", "grid", "grid_framed", "rect",
+            "features", "vector"}
+    assert set(obj) == set(empty) == keys
+    assert obj["rect"] is not None and obj["features"] is None and obj["vector"] is None
+    assert not empty["found"] and empty["rect"] is None
+    assert np.asarray(empty["grid"]).shape == (19, 19) and not np.any(empty["grid"])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -180,3 +181,51 @@ def test_fit_and_eval_on_generator_shards(tmp_path):
     assert ev["model"]["mae"] < ev["baselines"]["zeros"]["mae"]
     assert 0 < ev["train_fg_mean"] < 1
     assert set(METRICS) <= set(ev["baselines"]["silhouette"])
+
+
+def test_resume_follows_new_options_and_refuses_another_optimizer(shards, tmp_path, caplog):
+    out = str(tmp_path / "r")
+    kw = dict(val_split=None, epochs=2, steps_per_epoch=3, batch_size=4, warmup_steps=0,
+              log_every=1, tensorboard=False, input_size=64, head_channels=8)
+    fit(small_config(shards, out, stop_after=2, **kw))
+    with caplog.at_level(logging.WARNING, logger="train_geometry.train"):
+        res = fit(small_config(shards, out, resume=True, lr=0.02, weight_decay=0.1, **kw))
+    assert res.resumed_from_step == 2 and res.step == 6
+    # the saved optimizer/scheduler carried lr 3e-3 and weight decay 0.01: this run's win
+    lr = {h["step"]: h["lr"] for h in res.history if h["split"] == "train"}
+    assert lr[1] == pytest.approx(3e-3 * lr_lambda(1, 0, 6, 0.01))
+    assert lr[3] == pytest.approx(0.02 * lr_lambda(3, 0, 6, 0.01))
+    groups = torch.load(res.last_checkpoint, map_location="cpu",
+                        weights_only=True)["extra"]["optimizer"]["param_groups"]
+    assert [g["weight_decay"] for g in groups] == [0.1, 0.0]
+    assert "lr: 0.003 -> 0.02" in caplog.text
+    with pytest.raises(ValueError, match="optimizer 'adamw'.*'adadelta'"):
+        fit(small_config(shards, out, resume=True, optimizer="adadelta", **kw))
+
+
+def test_grid_defaults_to_the_shards_grid(tmp_path):
+    data = write_fixture_shards(str(tmp_path / "g16"), {"train": (1, 8)}, rgb_size=32,
+                                thick_size=48, grid=16)
+    # the generator records its grid in the manifest (the fixture writer does not)
+    path = os.path.join(data, "_info.json")
+    with open(path) as f:
+        info = json.load(f)
+    info["splits"]["train"]["thickgen"] = {"grid": 16}
+    with open(path, "w") as f:
+        json.dump(info, f)
+    kw = dict(val_split=None, epochs=1, steps_per_epoch=1, batch_size=4, input_size=64,
+              head_channels=8, tensorboard=False)
+    res = fit(small_config(data, str(tmp_path / "a"), **kw))
+    assert load_checkpoint(res.best_checkpoint)[1].grid == 16
+    res = fit(small_config(data, str(tmp_path / "b"), grid=19, **kw))   # explicit wins
+    assert load_checkpoint(res.best_checkpoint)[1].grid == 19
+
+
+def test_eval_without_worst_cases_and_bad_arguments(trained, shards, tmp_path):
+    best = os.path.join(trained[0], "best.pt")
+    png = str(tmp_path / "w.png")
+    res = evaluate(best, shards, "val", num_workers=0, worst_png=png, worst_k=0, max_samples=8)
+    assert res["num_samples"] == 8 and "worst_png" not in res and not os.path.exists(png)
+    for kw in ({"worst_k": -1}, {"max_samples": 0}, {"batch_size": 0}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            evaluate(best, shards, "val", num_workers=0, **kw)

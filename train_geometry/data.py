@@ -146,10 +146,12 @@ class SplitInfo:
     files: Tuple[str, ...]
     lengths: Tuple[int, ...]
     num_samples: int
+    grid: Optional[int] = None      # the generator's target grid (manifest), when recorded
 
 
 def split_info(data_dir: str, split: str) -> SplitInfo:
-    """Shard list of ``split`` from the manifest (``shards.manifest``, timm's ``_info.json``)."""
+    """Shard list of ``split`` from the manifest (``shards.manifest``, timm's ``_info.json``),
+    with the generator's grid when the manifest records it."""
     data_dir = os.fspath(data_dir)
     s = _manifest.split_info(data_dir, split)
     files = tuple(_manifest.split_urls(data_dir, split))
@@ -159,7 +161,9 @@ def split_info(data_dir: str, split: str) -> SplitInfo:
     if missing:
         raise ValueError(f"{data_dir}: split {split!r}: missing shard files {missing[:3]}")
     lengths = tuple(int(n) for n in s.get("shard_lengths", [0] * len(files)))
-    return SplitInfo(split, files, lengths, int(s.get("num_samples", sum(lengths))))
+    grid = (s.get("thickgen") or {}).get("grid") if isinstance(s, dict) else None
+    return SplitInfo(split, files, lengths, int(s.get("num_samples", sum(lengths))),
+                     int(grid) if grid else None)
 
 
 # --------------------------------------------------------------------------- geometry

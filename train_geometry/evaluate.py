@@ -127,6 +127,14 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
     dict with ``model``, ``baselines`` (``zeros``, ``silhouette``), each a metrics dict, plus
     ``checkpoint``, ``data``, ``split``, ``grid``, ``num_samples``, ``train_fg_mean``.
     """
+    if int(worst_k) < 0:
+        raise ValueError(f"worst_k must be >= 0, got {worst_k}")
+    if max_samples is not None and int(max_samples) < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if worst_k == 0:
+        worst_png = None          # nothing to show
     dev = _resolve_device(device)
     model, config, extra = load_checkpoint(checkpoint, map_location=dev)
     if fg_mean is None:

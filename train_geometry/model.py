@@ -158,12 +158,18 @@ class GeometryModel(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = backbone
+        # timm's feature wrappers say how their maps are laid out (NCHW unless told otherwise)
+        self._nhwc = str(getattr(getattr(backbone, "output_fmt", "NCHW"), "value",
+                                 getattr(backbone, "output_fmt", "NCHW"))).upper() == "NHWC"
         self.head = GeometryHead(config.feature_channels, config.grid, config.head_channels,
                                  config.activation, config.softplus_beta)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = self.backbone(x)
-        return self.head(feats[-1])
+        f = feats[-1]
+        if self._nhwc:  # e.g. swin, mambaout, sequencer: timm returns (B, H, W, C) maps
+            f = f.permute(0, 3, 1, 2)
+        return self.head(f)
 
     @property
     def data_config(self) -> Dict[str, Any]:
@@ -236,7 +242,13 @@ def create_geometry_model(
     if not timm.is_model(backbone):
         raise ValueError(f"unknown timm backbone {backbone!r}")
     # a randomly initialised features model tells us the levels and the data config
-    probe = timm.create_model(backbone, pretrained=False, features_only=True, **kw)
+    try:
+        probe = timm.create_model(backbone, pretrained=False, features_only=True, **kw)
+    except (RuntimeError, AssertionError, NotImplementedError, TypeError, KeyError,
+            AttributeError) as exc:
+        raise ValueError(f"timm backbone {backbone!r} cannot be built with features_only=True "
+                         f"({type(exc).__name__}: {exc}); pick a backbone with feature "
+                         "extraction support (most CNNs and ViTs in timm have it)") from exc
     reductions = probe.feature_info.reduction()
     channels = probe.feature_info.channels()
     data_cfg = timm.data.resolve_data_config({}, model=probe)
@@ -295,15 +307,36 @@ def _build(config: GeometryConfig, pretrained=False, pretrained_file=None, **kw)
     # of the backbone randomly initialised (keys beyond the truncation point do not matter)
     used = set(backbone.state_dict())
     missing = [k for k in watch.missing if k in used]
+    src = pretrained_file or "timm pretrained weights"
     if missing:
-        src = pretrained_file or "timm pretrained weights"
         raise ValueError(f"pretrained weights {src!r} do not fit {config.backbone}: "
                          f"{len(missing)} backbone tensors missing (e.g. {missing[:3]})")
+    if pretrained_file is not None and watch.unexpected:
+        # a checkpoint of the same architecture has only tensors of the full classification
+        # model (the features model may lack its head); others mean another architecture whose
+        # first layers merely happen to have the same shapes (resnet34 weights in a resnet18)
+        full = _classification_keys(config.backbone, kw)
+        foreign = [k for k in watch.unexpected if full is not None and k not in full]
+        if foreign:
+            raise ValueError(f"pretrained file {src!r} does not fit {config.backbone}: it has "
+                             f"{len(foreign)} tensors that {config.backbone} does not (e.g. "
+                             f"{foreign[:3]}); is it a checkpoint of another architecture?")
     got = backbone.feature_info.channels()[-1]
     if got != config.feature_channels:
         raise ValueError(f"{config.backbone} level {config.feature_index} has {got} channels, "
                          f"config says {config.feature_channels}")
     return GeometryModel(config, backbone)
+
+
+def _classification_keys(name: str, kw: Dict[str, Any]):
+    """State-dict keys of the full (classification) timm model, built on the meta device."""
+    timm = _timm()
+    kw = {k: v for k, v in kw.items() if k != "pretrained_cfg_overlay"}
+    try:
+        with torch.device("meta"):
+            return set(timm.create_model(name, pretrained=False, **kw).state_dict())
+    except Exception:  # noqa: BLE001 - a model that cannot be built on meta: skip the check
+        return None
 
 
 class _MissingKeys(logging.Handler):
@@ -312,11 +345,13 @@ class _MissingKeys(logging.Handler):
     def __init__(self):
         super().__init__(level=logging.INFO)
         self.missing: list = []
+        self.unexpected: list = []
 
     def emit(self, record):
         msg = record.getMessage()
-        if msg.startswith("Missing keys (") and ")" in msg:
-            self.missing += [k.strip() for k in msg[len("Missing keys ("):msg.index(")")].split(",")]
+        for prefix, out in (("Missing keys (", self.missing), ("Unexpected keys (", self.unexpected)):
+            if msg.startswith(prefix) and ")" in msg:
+                out += [k.strip() for k in msg[len(prefix):msg.index(")")].split(",")]
 
 
 def _plain(obj):

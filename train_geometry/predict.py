@@ -3,10 +3,11 @@
 Pipeline of :class:`Predictor` for each image (any size, path / PIL image / array):
 
 1. **Load** as RGB uint8 (alpha composited onto white, grey expanded, float ``[0, 1]`` scaled).
-2. **Find the object** (:func:`find_foreground`): pixels whose mean RGB is below ``threshold``
-   (250, the authors' non-white test), cleaned with the authors' morphology (close with a 13 px
-   ellipse, erode 5 px, open 4 px) at their working resolution (the image's longer side scaled to
-   256 px, aspect kept); the exact raw pixels next to the cleaned blob are added back, so the
+2. **Find the object** (:func:`find_foreground`), after turning a uniform non-white
+   background white (:func:`whiten_background`; photos on white are untouched): pixels whose
+   mean RGB is below ``threshold`` (250, the authors' non-white test), cleaned with the
+   authors' morphology (close with a 13 px ellipse, erode 5 px, open 4 px) at their working
+   resolution (the image's longer side scaled to 256 px, aspect kept); the exact raw pixels next to the cleaned blob are added back, so the
    bounding box is pixel-exact and independent of the working scale.
 3. **Frame** (:func:`frame_box`) as the training data is framed: a square crop centred on the
    object's bounding box whose side is ``max(box_w, box_h) / fill``; parts outside the photo are
@@ -46,7 +47,7 @@ from train_geometry.tta import N_TRANSFORMS, tta_predict
 
 __all__ = [
     "Framing", "DEFAULT_FRAMING", "Prediction", "Predictor", "load_image", "find_foreground",
-    "find_object", "frame_box", "crop_square", "render_overlay",
+    "find_object", "frame_box", "crop_square", "render_overlay", "whiten_background",
 ]
 
 _logger = logging.getLogger(__name__)
@@ -69,12 +70,18 @@ class Framing:
         Apply the authors' morphological clean-up (close 13, erode 5, open 4 px at 256 px).
     work_size : int
         Longer image side, in pixels, at which the clean-up kernels are applied.
+    background : bool
+        When the photo's border is a uniform colour that is not white (a grey or coloured
+        studio background), turn the pixels of that colour white before finding the object
+        (:func:`whiten_background`), as the model was trained on white backgrounds. Photos on
+        white are left exactly as they are.
     """
 
     fill: float = 0.775
     threshold: int = 250
     clean: bool = True
     work_size: int = 256
+    background: bool = True
 
     def __post_init__(self):
         if not 0.0 < float(self.fill) <= 1.0:
@@ -91,7 +98,8 @@ class Framing:
 
     def to_dict(self) -> dict:
         return {"fill": float(self.fill), "threshold": int(self.threshold),
-                "clean": bool(self.clean), "work_size": int(self.work_size)}
+                "clean": bool(self.clean), "work_size": int(self.work_size),
+                "background": bool(self.background)}
 
 
 DEFAULT_FRAMING = Framing()
@@ -161,13 +169,12 @@ class Prediction:
             "grid": np.round(self.grid.astype(np.float64), 6).tolist(),
             "grid_framed": np.round(self.grid_framed.astype(np.float64), 6).tolist(),
         }
-        if self.rect is not None:
-            d["rect"] = {"center": list(self.rect.center), "length": self.rect.length,
-                         "width": self.rect.width, "angle": self.rect.angle}
-        if self.features is not None:
-            d["features"] = dict(self.features)
-        if self.vector is not None:
-            d["vector"] = [float(v) for v in self.vector]
+        # every key is always present (null when not computed), so consumers see one schema
+        d["rect"] = None if self.rect is None else {
+            "center": list(self.rect.center), "length": self.rect.length,
+            "width": self.rect.width, "angle": self.rect.angle}
+        d["features"] = None if self.features is None else dict(self.features)
+        d["vector"] = None if self.vector is None else [float(v) for v in self.vector]
         return d
 
 
@@ -189,17 +196,19 @@ def load_image(image) -> tuple:
         try:
             with Image.open(source) as im:
                 im.load()
-                image = im.convert("RGBA") if im.mode in ("RGBA", "LA", "P") else im.convert("RGB")
+                image = _pil_to_array(im)
         except (UnidentifiedImageError, OSError) as exc:
             raise ValueError(f"{source}: cannot read image: {exc}") from exc
     if type(image).__module__.startswith("PIL"):
-        image = image.convert("RGBA") if image.mode in ("RGBA", "LA", "P") else image.convert("RGB")
+        image = _pil_to_array(image)
     a = np.asarray(image)
     name = source or "image"
     if a.ndim == 2:
         a = a[..., None]
     if a.ndim != 3 or a.shape[2] not in (1, 3, 4) or a.shape[0] < 1 or a.shape[1] < 1:
         raise ValueError(f"{name}: expected (H, W), (H, W, 3) or (H, W, 4), got {a.shape}")
+    if a.dtype == np.bool_:
+        a = a.astype(np.uint8) * 255
     if a.dtype != np.uint8:
         f = a.astype(np.float64)
         if not np.all(np.isfinite(f)):
@@ -208,8 +217,13 @@ def load_image(image) -> tuple:
             if f.min() < 0 or f.max() > 1:
                 raise ValueError(f"{name}: float images must be in [0, 1]")
             f = f * 255.0
-        elif f.max() > 255:
-            f = f * (255.0 / np.iinfo(a.dtype).max)
+        elif a.dtype == np.uint16:       # 16-bit images (PNG, cv2.IMREAD_UNCHANGED)
+            f = f * (255.0 / 65535.0)
+        elif f.min() < 0 or f.max() > 65535:
+            raise ValueError(f"{name}: integer image values must be in 0..255 (8 bit) or "
+                             f"0..65535 (16 bit), got {f.min():g}..{f.max():g}")
+        elif f.max() > 255:              # e.g. PIL's 32-bit "I" mode holding 16-bit data
+            f = f * (255.0 / 65535.0)
         a = np.clip(np.rint(f), 0, 255).astype(np.uint8)
     if a.shape[2] == 1:
         a = np.repeat(a, 3, axis=2)
@@ -217,6 +231,23 @@ def load_image(image) -> tuple:
         alpha = a[..., 3:4].astype(np.float32) / 255.0
         a = np.rint(a[..., :3] * alpha + 255.0 * (1.0 - alpha)).astype(np.uint8)
     return np.ascontiguousarray(a), source
+
+
+def _pil_to_array(im) -> np.ndarray:
+    """PIL image -> array for :func:`load_image`: RGB(A) uint8, or 16-bit grey as uint16.
+
+    ``convert("RGB")`` clips 16-bit grey (modes ``I;16*`` and ``I``) at 255, which turns a
+    16-bit photo white; those are returned as uint16 and rescaled by :func:`load_image`.
+    """
+    if im.mode.startswith("I;16") or im.mode == "I":
+        a = np.asarray(im)
+        return np.clip(a, 0, 65535).astype(np.uint16)
+    if im.mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        return a / 255.0 if a.max(initial=0.0) > 1.0 else a
+    if im.mode in ("RGBA", "LA", "PA", "La") or (im.mode == "P" and "transparency" in im.info):
+        return np.asarray(im.convert("RGBA"))
+    return np.asarray(im.convert("RGB"))
 
 
 def _ellipse(k: int) -> np.ndarray:
@@ -227,6 +258,32 @@ def _nonwhite(rgb: np.ndarray, threshold: int) -> np.ndarray:
     """``R + G + B < 3 * threshold`` (element-wise adds: much faster than a sum over axis 2)."""
     total = rgb[..., 0].astype(np.uint16) + rgb[..., 1] + rgb[..., 2]
     return total < 3 * int(threshold)
+
+
+def whiten_background(rgb: np.ndarray, threshold: int = 250, min_share: float = 0.75,
+                      min_tol: float = 10.0) -> np.ndarray:
+    """(H, W, 3) uint8 photo with a uniform non-white background turned white.
+
+    The background colour is the median of the 1-pixel border. ``rgb`` itself is returned when
+    that is white already (mean >= ``threshold``) or fewer than ``min_share`` of the border
+    pixels are within the tolerance of it (clutter, or the object fills the border); otherwise
+    every pixel within the tolerance (max channel difference <= ``max(min_tol, 4 * MAD)`` of
+    the border) becomes white.
+    """
+    if rgb.shape[0] < 3 or rgb.shape[1] < 3:
+        return rgb
+    border = np.concatenate([rgb[0], rgb[-1], rgb[1:-1, 0], rgb[1:-1, -1]]).astype(np.float32)
+    bg = np.median(border, axis=0)
+    if float(bg.mean()) >= threshold:
+        return rgb
+    dev = np.abs(border - bg).max(axis=1)
+    tol = max(float(min_tol), 4.0 * float(np.median(dev)) * 1.4826)
+    if float(np.mean(dev <= tol)) < min_share:
+        return rgb
+    near = np.abs(rgb.astype(np.int16) - bg.astype(np.int16)).max(axis=2) <= tol
+    out = rgb.copy()
+    out[near] = 255
+    return out
 
 
 def find_foreground(rgb: np.ndarray, framing: Framing = DEFAULT_FRAMING) -> np.ndarray:
@@ -406,7 +463,11 @@ class Predictor:
     # -- preprocessing --------------------------------------------------------------------
     def prepare(self, image) -> dict:
         """Load, find, frame and resize one image; returns a dict used by :meth:`predict`."""
-        rgb, source = load_image(image)
+        photo, source = load_image(image)
+        rgb = (whiten_background(photo, self.framing.threshold) if self.framing.background
+               else photo)
+        if rgb is not photo:
+            _logger.info("%s: non-white background turned white", source or "image")
         mask, box = find_object(rgb, self.framing)
         found = box is not None
         if not found:

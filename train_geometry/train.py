@@ -55,6 +55,10 @@ __all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda"]
 
 _logger = logging.getLogger(__name__)
 
+# options that may change between a run and its --resume without a warning
+_RUNTIME_FIELDS = ("resume", "stop_after", "progress", "tensorboard", "threads", "log_every",
+                   "num_workers", "device", "out_dir", "data_dir")
+
 _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "fg_mae", "iou",
                "sum_rel_err", "max_err", "time_s")
 
@@ -69,7 +73,7 @@ class TrainConfig:
     val_split: Optional[str] = "val"
     # model
     backbone: str = "xception41"
-    grid: int = 19
+    grid: Optional[int] = None                # default: the shards' grid (manifest), else 19
     input_size: Optional[int] = None          # default: the backbone's pretrained input size
     feature_index: Optional[int] = None       # default: level nearest the grid
     head_channels: int = 256
@@ -335,14 +339,19 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
 
     info = split_info(config.data_dir, config.train_split)
     if config.val_split:
-        split_info(config.data_dir, config.val_split)  # fail early on a missing split
+        try:
+            split_info(config.data_dir, config.val_split)  # fail early on a missing split
+        except ValueError as exc:
+            raise ValueError(f"{exc} (validation split; val_split=None / --val-split '' "
+                             "trains without validation)") from exc
     steps_per_epoch = (config.steps_per_epoch
                        or max(1, info.num_samples // (world * config.batch_size)))
     total_steps = steps_per_epoch * config.epochs
 
     resuming = config.resume and os.path.exists(last_path)
     model = create_geometry_model(  # no pretrained download when the weights come from last.pt
-        config.backbone, grid=config.grid, pretrained=config.pretrained and not resuming,
+        config.backbone, grid=config.grid or info.grid or 19,
+        pretrained=config.pretrained and not resuming,
         pretrained_file=None if resuming else config.pretrained_file,
         input_size=config.input_size, feature_index=config.feature_index,
         head_channels=config.head_channels)
@@ -381,9 +390,33 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
         if ex.get("steps_per_epoch") != steps_per_epoch:
             raise ValueError(f"{last_path}: saved with {ex.get('steps_per_epoch')} steps per "
                              f"epoch, this run has {steps_per_epoch} (same data, batch, world?)")
+        saved_tc = ex.get("train_config") or {}
+        if saved_tc.get("optimizer", config.optimizer) != config.optimizer:
+            raise ValueError(f"{last_path}: saved with optimizer {saved_tc.get('optimizer')!r}, "
+                             f"this run asks for {config.optimizer!r}: resume with the same "
+                             "optimizer or train into a new --out")
+        changed = sorted(k for k in saved_tc if k not in _RUNTIME_FIELDS
+                         and saved_tc[k] != config.to_dict().get(k, saved_tc[k]))
+        if changed and is_main:
+            _logger.warning("%s: resuming with changed options %s (the schedule, lr and weight "
+                            "decay follow this run's values)", last_path,
+                            ", ".join(f"{k}: {saved_tc[k]!r} -> {config.to_dict().get(k)!r}"
+                                      for k in changed))
         model.load_state_dict(ex.get("raw_state_dict") or ck["state_dict"])
         opt.load_state_dict(ex["optimizer"])
         sched.load_state_dict(ex["scheduler"])
+        # the saved optimizer/scheduler state carries the old run's lr and weight decay: keep
+        # the moments and the step, but follow this run's options (lr, warmup, epochs, ...)
+        wds = ([config.weight_decay, 0.0] if config.optimizer == "adamw"
+               else [config.weight_decay])
+        sched.base_lrs = [float(config.lr)] * len(opt.param_groups)
+        factor = lr_lambda(sched.last_epoch, config.warmup_steps, total_steps,
+                           config.min_lr_ratio)
+        for g, wd in zip(opt.param_groups, wds):
+            g["initial_lr"] = float(config.lr)
+            g["lr"] = float(config.lr) * factor
+            g["weight_decay"] = wd
+        sched._last_lr = [g["lr"] for g in opt.param_groups]
         if ema is not None:
             ema.shadow = {k: v.to(device) for k, v in ck["state_dict"].items()}
         step, epoch, step_in_epoch = int(ex["step"]), int(ex["epoch"]), int(ex["step_in_epoch"])

@@ -38,6 +38,8 @@ def run(args) -> int:
     worst = args.worst
     if worst is None and args.out:
         worst = os.path.splitext(args.out)[0] + "_worst.png"
+    if args.worst_k == 0:
+        worst = None
     try:
         res = evaluate(args.checkpoint, args.data, args.split, batch_size=args.batch_size,
                        num_workers=args.workers, device=args.device, fg_mean=args.fg_mean,

@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-split", default=d["val_split"], help="'' for no validation")
     g = p.add_argument_group("model")
     g.add_argument("--backbone", default=d["backbone"], help="any timm model name")
-    g.add_argument("--grid", type=int, default=d["grid"])
+    g.add_argument("--grid", type=int, default=None,
+                   help="output grid side (default: the shards' grid from _info.json, else 19)")
     g.add_argument("--input-size", type=int, default=None,
                    help="input side in px (default: the backbone's, 299 for xception)")
     g.add_argument("--feature-index", type=int, default=None,

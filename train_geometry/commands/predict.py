@@ -41,6 +41,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reduce", choices=("median", "mean"), default="median",
                         help="how the 8 TTA predictions are combined (default median)")
     parser.add_argument("--batch-size", type=int, default=16, help="images per forward pass")
+    parser.add_argument("--keep-background", action="store_true",
+                        help="do not turn a uniform non-white background white before finding "
+                             "the object (photos on white are never changed)")
     parser.add_argument("--fill", type=float, default=None,
                         help="override the framing: share of the frame the object's bounding "
                              "square spans (default: from the checkpoint, else 0.775)")
@@ -89,11 +92,23 @@ def _text(pred) -> str:
 def run(args) -> int:
     from train_geometry.predict import Predictor, render_overlay
 
+    if args.dims is not None and not all(np.isfinite(v) and v > 0 for v in args.dims):
+        print(f"error: --dims: the object's L W H must be finite and > 0, got "
+              f"{' '.join(f'{v:g}' for v in args.dims)}", file=sys.stderr)
+        return 1
+    if args.fill is not None and not 0 < args.fill <= 1:
+        print(f"error: --fill must be in (0, 1], got {args.fill:g}", file=sys.stderr)
+        return 1
+    if args.batch_size < 1:
+        print(f"error: --batch-size must be >= 1, got {args.batch_size}", file=sys.stderr)
+        return 1
     try:
         predictor = Predictor(args.checkpoint, device=args.device, tta=not args.no_tta,
                               reduce=args.reduce, batch_size=args.batch_size)
         if args.fill is not None:
             predictor.framing = dataclasses.replace(predictor.framing, fill=args.fill)
+        if args.keep_background:
+            predictor.framing = dataclasses.replace(predictor.framing, background=False)
         preds = predictor.predict(args.images, dims=args.dims)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
