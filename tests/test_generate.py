@@ -411,3 +411,97 @@ def test_cli_dry_run_and_preview(reference, tmp_path):
     assert a.std() > 20  # not a blank page
     r = _cli("generate", "solids", "--out", str(tmp_path / "bad"), "--thickness-size", "40")
     assert r.returncode == 2 and "multiple" in r.stdout
+
+
+# ---------------------------------------------------------------------------- review fixes
+@pytest.mark.parametrize("sig,group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
+def test_ctrl_c_keeps_committed_shards_and_resumes(reference, tmp_path, sig, group):
+    """SIGINT to the whole process group (Ctrl-C in a terminal) or SIGTERM to the driver
+    (kill, a batch system's time limit): the run stops promptly with exit status 128 + signal,
+    its workers gone, only complete shards visible and listed in the manifest; the rerun
+    completes byte-identically to an uninterrupted run."""
+    cfg, _, ref_out = reference
+    out = tmp_path / "c"
+    cfg_path = tmp_path / "gen.json"
+    cfg_path.write_text(json.dumps(cfg.with_(out=str(out)).to_dict()))
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    proc = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config",
+                             str(cfg_path), "--workers", "2", "--no-progress"], cwd=ROOT,
+                            env=env, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 90
+    try:
+        while time.time() < deadline and not glob.glob(str(out / "_state" / "*.done.json")):
+            time.sleep(0.05)
+        (os.killpg if group else os.kill)(proc.pid, sig)
+        stdout, stderr = proc.communicate(timeout=30)
+        for _ in range(50):  # the workers go with the driver
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError("worker processes outlived the interrupted run")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    n_total = len(read_manifest(ref_out)["splits"]["train"]["filenames"])
+    visible = sorted(os.path.basename(p) for p in glob.glob(str(out / "*.tar")))
+    assert len(visible) < n_total, "the run finished before it was interrupted"
+    assert proc.returncode == 128 + sig, stdout + stderr
+    assert "interrupted" in stdout and "resume" in stdout
+    assert "KeyboardInterrupt" not in stderr, stderr
+    assert sorted(read_manifest(str(out))["splits"]["train"]["filenames"]) == visible
+    ref = _tree_bytes(ref_out)
+    for name in visible:
+        with open(out / name, "rb") as f:
+            assert f.read() == ref[name]
+    if sig == signal.SIGINT:  # resuming is the same after either signal
+        generate(cfg.with_(out=str(out)), workers=1, progress=False)
+        _assert_same(_tree_bytes(out), ref)
+
+
+def test_discovery_failures_are_recorded(tmp_path):
+    """A model found but unusable at discovery (manifest entry without its file) ends up in
+    failures.jsonl, once, and the run completes with the others."""
+    import trimesh
+
+    from thickgen.failures import FailureLog
+
+    root = tmp_path / "m"
+    (root / "box").mkdir(parents=True)
+    trimesh.creation.box().export(str(root / "box" / "a.stl"))
+    (root / "manifest.csv").write_text("path,category\nbox/a.stl,box\nbox/gone.stl,box\n")
+    cfg = GenerateConfig(source=f"meshes:{root}", source_split=None, out=str(tmp_path / "o"),
+                         views_per_model=1, rgb_size=32, thickness_size=19, grid=19)
+    s = generate(cfg, workers=1, progress=False)
+    assert s.written_samples == 1 and s.failed_models == 1
+    generate(cfg, workers=1, progress=False)  # resume: not logged twice
+    fails = FailureLog(str(tmp_path / "o" / "failures.jsonl")).read()
+    assert [(f.id, f.stage) for f in fails] == [("box_gone", "discover")]
+    assert fails[0].path.endswith("gone.stl") and "not found" in fails[0].error
+
+
+def test_cli_errors_are_clean(tmp_path, capsys):
+    """Bad options give exit status 2 and a one-line message naming the problem."""
+    from thickgen import cli
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    common = ["--views-per-model", "1", "--rgb-size", "32", "--thickness-size", "19"]
+    for args, words in [
+        (["solids:2", "--out", str(f)], ["afile", "not a folder"]),
+        (["solids:2", "--out", str(tmp_path / "o"), "--workers", "0"], ["--workers"]),
+        (["solids:2", "--out", str(tmp_path / "o"), "--source-option", "bogus=1"], ["bogus"]),
+        (["meshs:/x", "--out", str(tmp_path / "o"), "--dry-run"], ["unknown source"]),
+        (["meshes:/nonexistent/x", "--out", str(tmp_path / "o"), "--dry-run"], ["not found"]),
+        (["solids:2", "--out", str(tmp_path / "o"), "--shard-range", "3-5", "--dry-run"],
+         ["--shard-range"]),
+    ]:
+        rc = cli.main(["generate", *args, *common, "--no-progress"])
+        out = capsys.readouterr().out
+        assert rc == 2, (args, out)
+        assert all(w in out for w in words), (args, out)

@@ -380,3 +380,36 @@ def test_time_limit_restores_an_outer_timer_and_works_in_threads():
     t.start()
     t.join()
     assert len(errors) == 1 and errors[0].stage == "timeout"
+
+
+def test_unusable_paths_give_clear_reasons(tmp_path):
+    """Broken links, link loops and folders named like meshes fail with a reason naming
+    what is wrong (and the file), never a bare 'file not found'."""
+    from thickgen.failures import MeshLoadError
+    from thickgen.meshes import load_mesh_file
+
+    os.symlink(str(tmp_path / "gone.stl"), str(tmp_path / "dangling.stl"))
+    os.symlink(str(tmp_path / "l2.obj"), str(tmp_path / "l1.obj"))
+    os.symlink(str(tmp_path / "l1.obj"), str(tmp_path / "l2.obj"))
+    (tmp_path / "folder.ply").mkdir()
+    (tmp_path / "holes.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n")
+    for name, words in [("dangling.stl", "broken symbolic link"), ("l1.obj", "link loop"),
+                        ("holes.obj", "faces reference vertices that do not exist"),
+                        ("folder.ply", "is a directory"), ("none.off", "file not found")]:
+        with pytest.raises(MeshLoadError) as exc:
+            load_mesh_file(str(tmp_path / name))
+        assert words in exc.value.reason and exc.value.path.endswith(name)
+
+
+def test_zero_area_mesh_fails_at_prepare(tmp_path):
+    """Faces with distinct but collinear vertices survive index-based cleaning; the model is
+    refused while loading (stage 'prepare', naming the file), not later in the tracer."""
+    from thickgen.failures import MeshLoadError
+    from thickgen.meshes import load_mesh_file
+
+    p = tmp_path / "line.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n")
+    with pytest.raises(MeshLoadError) as exc:
+        load_mesh_file(str(p))
+    assert exc.value.stage == "prepare" and "zero area" in exc.value.reason
+    assert exc.value.path == str(p)

@@ -320,3 +320,57 @@ def test_cli_sources_json_and_inspect(v2_tree, capsys, tmp_path):
     assert "zero vertices" in capsys.readouterr().out
     assert cli.main(["inspect", f"shapenet:{v2_tree}", "nope"]) == 2
     assert cli.main(["sources", "solids:20", "--synsets", "mug"]) == 2
+
+
+def test_source_options_are_checked_and_prepare_takes_a_dict(tmp_path):
+    """Options from JSON configs / --source-option: unknown names and bad values are clear
+    errors; ``prepare`` may be a plain dict (as a config file gives it)."""
+    with pytest.raises(ValueError, match="unknown option.*bogus"):
+        open_source("solids:3", bogus=1)
+    with pytest.raises(ValueError, match="unknown option.*synsets"):
+        open_source(f"meshes:{tmp_path}", synsets="mug")
+    with pytest.raises(ValueError, match="positive integer, got 'abc'"):
+        open_source("solids", n="abc")
+    root = tmp_path / "m"
+    (root / "a").mkdir(parents=True)
+    trimesh.creation.icosphere(subdivisions=3).export(str(root / "a" / "ball.stl"))  # 1280 faces
+    src = open_source(f"meshes:{root}", prepare={"max_faces": 1000})
+    with pytest.raises(MeshLoadError, match="1280 faces > max_faces 1000"):
+        src.load(src.records()[0])
+    src = open_source(f"meshes:{root}", prepare={"max_faces": 1000, "face_limit": "simplify"})
+    assert src.load(src.records()[0]).stats["simplified"]["to"] <= 1000
+    with pytest.raises(ValueError, match="unknown options.*max_face"):
+        open_source(f"meshes:{root}", prepare={"max_face": 10})
+
+
+def test_user_paths_in_options_are_expanded(tmp_path, monkeypatch):
+    """``~`` in cache, split-file, denylist and manifest options (JSON configs and
+    --source-option do not go through a shell) means the home folder, not a folder '~'."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    root = tmp_path / "m"
+    (root / "a").mkdir(parents=True)
+    trimesh.creation.box().export(str(root / "a" / "b.stl"))
+    (tmp_path / "deny.txt").write_text("nothing here\n")
+    (tmp_path / "split.csv").write_text("a_b,val\n")
+    src = open_source("meshes:~/m", cache="~/cache", denylist="~/deny.txt",
+                      split_file="~/split.csv")
+    assert src.cache.root == str(tmp_path / "cache")
+    assert [r.split for r in src.records()] == ["val"]
+    src.load(src.records()[0])
+    assert os.listdir(tmp_path / "cache")
+
+
+def test_mesh_folder_follows_folder_links_without_looping(tmp_path):
+    """A category folder that is a symbolic link is walked; a link back to an ancestor
+    (a loop) is walked once, not forever."""
+    data = tmp_path / "elsewhere" / "mugs"
+    data.mkdir(parents=True)
+    trimesh.creation.box().export(str(data / "m1.stl"))
+    root = tmp_path / "root"
+    (root / "boxes").mkdir(parents=True)
+    trimesh.creation.box().export(str(root / "boxes" / "b1.stl"))
+    os.symlink(str(data), str(root / "mugs"))
+    os.symlink(str(root), str(root / "boxes" / "loop"))
+    src = open_source(f"meshes:{root}")
+    assert [(r.id, r.category) for r in src.records()] == [("boxes_b1", "boxes"),
+                                                         ("mugs_m1", "mugs")]

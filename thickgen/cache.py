@@ -179,7 +179,8 @@ class MeshCache:
     def __init__(self, root: Optional[str] = None, fingerprint: str = "content"):
         if fingerprint not in ("content", "stat"):
             raise ValueError(f"fingerprint must be 'content' or 'stat', got {fingerprint!r}")
-        self.root = os.path.abspath(os.fspath(root) if root is not None else default_cache_dir())
+        self.root = os.path.abspath(os.path.expanduser(
+            os.fspath(root) if root is not None else default_cache_dir()))
         self.fingerprint = fingerprint
         self.hits = 0
         self.misses = 0

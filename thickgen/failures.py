@@ -113,7 +113,7 @@ def read_denylist(paths: Union[None, PathLike, Iterable[PathLike]],
         paths = [paths]
     out: Dict[str, str] = {}
     for path in paths:
-        path = os.fspath(path)
+        path = os.path.expanduser(os.fspath(path))
         if not os.path.isfile(path):
             raise ValueError(f"{path}: denylist file not found")
         with open(path, encoding="utf-8") as f:

@@ -38,10 +38,10 @@ from thickgen.failures import FailureLog
 from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
                            plan_shards, resolve_source, select_records)
 from thickgen.worker import (FAILURES_NAME, ShardTask, build_shard, read_done, read_progress,
-                             state_dir, write_json_atomic)
+                             state_dir, worker_init, write_json_atomic)
 
-__all__ = ["GenerateConfig", "GenerateSummary", "generate", "prepare_run", "shard_status",
-           "rebuild_manifest", "config_path", "save_config", "load_saved_config",
+__all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "generate", "prepare_run",
+           "shard_status", "rebuild_manifest", "config_path", "save_config", "load_saved_config",
            "dry_run", "load_config_file"]
 
 log = logging.getLogger(__name__)
@@ -90,6 +90,7 @@ class GenerateSummary:
     skipped_samples: int = 0
     failed_models: int = 0
     crashes: int = 0
+    interrupted: bool = False
     seconds: float = 0.0
     timings: Dict[str, float] = field(default_factory=dict)
 
@@ -102,6 +103,14 @@ class GenerateSummary:
                 f"{self.skipped_samples} skipped ({self.skipped_shards} shards already done), "
                 f"{self.failed_models} models failed, {self.seconds:.1f} s, "
                 f"{self.samples_per_s:.2f} samples/s")
+
+
+class GenerateInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`generate`; ``summary`` says what was committed before it."""
+
+    def __init__(self, summary: GenerateSummary):
+        super().__init__("generation interrupted")
+        self.summary = summary
 
 
 # ---------------------------------------------------------------------------- state
@@ -266,7 +275,7 @@ def _run_loky(run: _Run, tasks: List[ShardTask], workers: int) -> List[Tuple[Sha
     # one and breaks on an executor it did not create (and a worker killed here must not
     # break someone else's pool)
     executor = ProcessPoolExecutor(max_workers=max(1, workers), timeout=60,
-                                   env=_worker_env(workers))
+                                   env=_worker_env(workers), initializer=worker_init)
     try:
         return _drive_loky(run, executor, tasks)
     finally:
@@ -416,6 +425,7 @@ class PreparedRun:
     plans: List[ShardPlan]
     selected: List[ShardPlan]
     records: list
+    discovery_failures: list = field(default_factory=list)  # thickgen.failures.Failure
 
 
 def prepare_run(config: GenerateConfig, shard_range: Optional[str] = None) -> PreparedRun:
@@ -424,7 +434,36 @@ def prepare_run(config: GenerateConfig, shard_range: Optional[str] = None) -> Pr
     records = select_records(source, config)
     plans = plan_shards(config, records)
     lo, hi = parse_shard_range(shard_range, len(plans))
-    return PreparedRun(config, plans, plans[lo:hi], records)
+    try:  # models found but unusable at discovery (e.g. a model folder without its file)
+        found_bad = list(getattr(source, "failures", None) or [])
+    except Exception as exc:  # a plugin's property: never fatal
+        log.warning("%s: cannot read discovery failures (%s)", config.source, exc)
+        found_bad = []
+    return PreparedRun(config, plans, plans[lo:hi], records, found_bad)
+
+
+def _record_discovery_failures(run: "_Run", failures: Sequence[Any]) -> None:
+    """Put the source's discovery failures into ``failures.jsonl`` (once per output folder)."""
+    if not failures:
+        return
+    logged = {(f.id, f.stage) for f in run.flog.read()}
+    for f in failures:
+        fid, stage = str(getattr(f, "id", "")), str(getattr(f, "stage", "discover"))
+        run.fail(fid, stage, str(getattr(f, "error", "")), str(getattr(f, "path", "")),
+                 str(getattr(f, "source", "")), log_it=(fid, stage) not in logged)
+        logged.add((fid, stage))
+
+
+def _make_out(out: str) -> None:
+    """Create the output folder (and ``_state``), or a ``ValueError`` naming the path."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"output {out} exists and is not a folder")
+    try:
+        os.makedirs(state_dir(out), exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create output folder {out}: {exc.strerror or exc}") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder {out} is not writable")
 
 
 def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: str = "loky",
@@ -457,10 +496,13 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     GenerateSummary
     """
     t0 = time.perf_counter()
+    if workers is not None and int(workers) < 0:
+        raise ValueError(f"workers must be a positive integer (0 or None: the CPU count), "
+                         f"got {workers}")
     workers = int(workers or os.cpu_count() or 1)
-    config = config.with_(out=os.path.abspath(config.out))  # workers may run elsewhere
-    os.makedirs(config.out, exist_ok=True)
-    os.makedirs(state_dir(config.out), exist_ok=True)
+    # an absolute path: workers may run elsewhere
+    config = config.with_(out=os.path.abspath(os.path.expanduser(config.out)))
+    _make_out(config.out)
     prep = prepare_run(config, shard_range)
     save_config(config)
     summary = GenerateSummary(planned_shards=len(prep.plans), selected_shards=len(prep.selected))
@@ -474,9 +516,13 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
             todo.append(p)
             for tmp in glob.glob(os.path.join(config.out, f".{p.name}.*.tmp")):
                 os.remove(tmp)  # left by a killed writer of this shard
+    if not prep.selected:
+        log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)", shard_range,
+                    len(prep.plans), len(prep.plans))
     log.info("%d shards planned, %d selected, %d to do", len(prep.plans), len(prep.selected),
              len(todo))
     run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
+    _record_discovery_failures(run, prep.discovery_failures)
     if hard_timeout_s is not None:
         run.hard_timeout = float(hard_timeout_s)
     try:
@@ -497,6 +543,15 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
             rest = [t for t, why in broken if (t, why) not in suspects]
             _isolate(run, suspects or broken, max_crash_attempts)
             queue = [_task(config, t.plan) for t in rest] if suspects else []
+    except KeyboardInterrupt:
+        # Ctrl-C: the workers are gone (their pool was shut down on the way out) and shards
+        # in flight never became visible; list the committed ones so the output is usable,
+        # then let the interrupt through (rerunning the command resumes)
+        summary.interrupted = True
+        run.close()
+        rebuild_manifest(config.out, prep.plans, config)
+        summary.seconds = time.perf_counter() - t0
+        raise GenerateInterrupted(summary) from None
     finally:
         run.close()
     rebuild_manifest(config.out, prep.plans, config)

@@ -13,6 +13,7 @@ colours) or ``"none"``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import re
@@ -247,6 +248,22 @@ def _mtl_libs(path: str) -> List[str]:
     return [m.decode("utf-8", "replace") for m in _MTLLIB.findall(data)]
 
 
+def _not_a_file(path: str) -> str:
+    """Why ``path`` is not a readable regular file."""
+    if os.path.islink(path):
+        try:
+            os.stat(path)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                return "symbolic link loop"
+            return f"broken symbolic link (target {os.readlink(path)!r} not found)"
+    if os.path.isdir(path):
+        return "is a directory, not a mesh file"
+    if os.path.exists(path):
+        return "not a regular file"
+    return "file not found"
+
+
 def read_parts(path: str, options: PrepareOptions = PrepareOptions()
                ) -> Tuple[List[trimesh.Trimesh], Dict[str, Any]]:
     """Read a mesh file into raw parts (file coordinates, visuals as loaded).
@@ -261,7 +278,9 @@ def read_parts(path: str, options: PrepareOptions = PrepareOptions()
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise MeshLoadError(path, "file not found")
+        raise MeshLoadError(path, _not_a_file(path))
+    if not os.access(path, os.R_OK):
+        raise MeshLoadError(path, "permission denied (file not readable)")
     ext = os.path.splitext(path)[1].lower()
     if ext not in MESH_EXTENSIONS:
         raise MeshLoadError(path, f"unsupported extension {ext!r}; "
@@ -282,7 +301,9 @@ def read_parts(path: str, options: PrepareOptions = PrepareOptions()
     except (MeshLoadError, _Timeout):
         raise
     except Exception as exc:  # any parser error means a corrupt file
-        raise MeshLoadError(path, f"corrupt or unreadable {ext[1:].upper()} file: "
+        hint = ("faces reference vertices that do not exist; "
+                if isinstance(exc, IndexError) and "out of bounds" in str(exc) else "")
+        raise MeshLoadError(path, f"corrupt or unreadable {ext[1:].upper()} file: {hint}"
                             f"{type(exc).__name__}: {exc}") from exc
     parts = _scene_parts(loaded)
     parts = [p for p in parts if len(p.faces) > 0 or len(p.vertices) > 0]

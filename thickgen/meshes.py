@@ -375,6 +375,8 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
     mesh = combine_parts(render)
 
     stats.update(mesh_stats(trace, radius))
+    if not stats["area"] > 0.0:  # e.g. collinear vertices: nothing a ray can hit
+        raise MeshLoadError(path, f"all {len(trace.faces)} faces have zero area", stage="prepare")
     uv_outside = False
     for r in render:
         uv = getattr(r.visual, "uv", None)

@@ -199,7 +199,11 @@ def resolve_source(spec: str, **options):
         factory = getattr(mod, parts[2], None)
         if not callable(factory):
             raise ValueError(f"source spec {spec!r}: {parts[1]} has no callable {parts[2]!r}")
-        src = factory(**options)
+        try:
+            src = factory(**options)
+        except TypeError as exc:  # wrong or missing options
+            raise ValueError(f"source spec {spec!r}: {parts[2]}(**{sorted(options)}) failed: "
+                             f"{exc}") from exc
         for meth in ("records", "load"):
             if not callable(getattr(src, meth, None)):
                 raise ValueError(f"source spec {spec!r}: the factory's object has no {meth}()")

@@ -155,8 +155,9 @@ class Source:
         Explicit ``id -> split`` (overrides fractions).
     denylist : path or list of paths, optional
         Models to leave out (see :mod:`thickgen.failures`).
-    prepare : PrepareOptions, optional
-        Loading and preparation options.
+    prepare : PrepareOptions or dict, optional
+        Loading and preparation options (a dict gives the fields of
+        :class:`~thickgen.meshes.PrepareOptions`, e.g. ``{"max_faces": 500000}``).
     cache : MeshCache or path, optional
         On-disk cache of prepared meshes (file sources only).
     """
@@ -167,9 +168,16 @@ class Source:
                  denylist=None, prepare: Optional[PrepareOptions] = None, cache=None):
         self.split_seed = int(split_seed)
         self.split_fractions = _check_fractions(split_fractions)
-        self.split_file = os.fspath(split_file) if split_file is not None else None
+        self.split_file = (os.path.expanduser(os.fspath(split_file)) if split_file is not None
+                           else None)
         self._split_map = read_split_file(self.split_file) if self.split_file else None
         self.denied: Dict[str, str] = read_denylist(denylist, source_kind=self.kind)
+        if isinstance(prepare, Mapping):  # from JSON/YAML configs and --source-option
+            unknown = sorted(set(prepare) - set(PrepareOptions.__dataclass_fields__))
+            if unknown:
+                raise ValueError(f"prepare: unknown options {unknown}; known: "
+                                 f"{sorted(PrepareOptions.__dataclass_fields__)}")
+            prepare = PrepareOptions(**prepare)
         self.prepare = prepare if prepare is not None else PrepareOptions()
         if not isinstance(self.prepare, PrepareOptions):
             raise ValueError(f"prepare must be a PrepareOptions, got {type(self.prepare).__name__}")

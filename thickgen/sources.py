@@ -71,8 +71,12 @@ class SolidsSource(Source):
                  kinds: Optional[Sequence[str]] = None, **opts):
         from . import solids
 
-        if int(n) != n or n < 1:
-            raise ValueError(f"solids: number of models must be a positive integer, got {n}")
+        try:
+            ok = not isinstance(n, bool) and int(n) == n and n >= 1
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ValueError(f"solids: number of models must be a positive integer, got {n!r}")
         kinds = tuple(solids.KINDS if kinds is None else kinds)
         unknown = [k for k in kinds if k not in solids.KINDS]
         if unknown or not kinds:
@@ -114,10 +118,26 @@ class SolidsSource(Source):
 
 # --------------------------------------------------------------------------- folders
 
-def _walk_files(root: str) -> List[str]:
+def _walk_files(root: str, errors: Optional[List[OSError]] = None) -> List[str]:
+    """Mesh files under ``root`` (sorted, hidden entries skipped); folders that cannot be
+    listed are appended to ``errors``.
+
+    Symbolic links to folders are followed (datasets are often linked into a folder); a
+    folder reached a second time (a link loop, or two links to one folder) is walked once,
+    under the first path in sorted order.
+    """
     out = []
-    for dirpath, dirnames, files in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+    seen = {os.path.realpath(root)}
+    for dirpath, dirnames, files in os.walk(root, followlinks=True,
+                                            onerror=(errors.append if errors is not None
+                                                     else None)):
+        keep = []
+        for d in sorted(d for d in dirnames if not d.startswith(".")):
+            real = os.path.realpath(os.path.join(dirpath, d))
+            if real not in seen:
+                seen.add(real)
+                keep.append(d)
+        dirnames[:] = keep
         for name in sorted(files):
             if not name.startswith(".") and os.path.splitext(name)[1].lower() in MESH_EXTENSIONS:
                 out.append(os.path.join(dirpath, name))
@@ -166,14 +186,14 @@ class MeshFolderSource(Source):
                  axes="y_up", **opts):
         from .meshes import axis_matrix
 
-        self.root = os.path.abspath(os.fspath(root))
+        self.root = os.path.abspath(os.path.expanduser(os.fspath(root)))
         if not os.path.isdir(self.root):
             raise ValueError(f"{self.root}: mesh folder not found")
         if category_from not in ("top", "parent"):
             raise ValueError(f"category_from must be 'top' or 'parent', got {category_from!r}")
         if manifest is None and os.path.isfile(os.path.join(self.root, "manifest.csv")):
             manifest = os.path.join(self.root, "manifest.csv")
-        self.manifest = os.path.abspath(manifest) if manifest else None
+        self.manifest = os.path.abspath(os.path.expanduser(manifest)) if manifest else None
         if self.manifest and not os.path.isfile(self.manifest):
             raise ValueError(f"{self.manifest}: manifest not found")
         self.category_from = category_from
@@ -213,7 +233,14 @@ class MeshFolderSource(Source):
                     continue
                 entries.append((p, sanitize_id(r[1].strip())))
         else:
-            entries = [(p, self._category(p)) for p in _walk_files(self.root)]
+            errors: List[OSError] = []
+            entries = [(p, self._category(p)) for p in _walk_files(self.root, errors)]
+            for exc in errors:
+                where = exc.filename or self.root
+                rel = os.path.relpath(where, self.root).replace(os.sep, "/")
+                failures.append(Failure(id=sanitize_id(rel), stage="discover", path=where,
+                                        source=str(self),
+                                        error=f"cannot list folder: {exc.strerror or exc}"))
         items = []
         for p, _ in entries:
             rel = os.path.relpath(p, self.root).replace(os.sep, "/")
@@ -393,6 +420,13 @@ class ShapeNetSource(Source):
 
 # --------------------------------------------------------------------------- factory
 
+_COMMON_OPTIONS = frozenset({"split_seed", "split_fractions", "split_file", "denylist", "prepare",
+                             "cache"})
+_KIND_OPTIONS = {"solids": frozenset({"n", "seed", "kinds"}),
+                 "meshes": frozenset({"manifest", "category_from", "axes"}),
+                 "shapenet": frozenset({"synsets", "version"})}
+
+
 def parse_spec(spec: str) -> Tuple[str, Optional[str]]:
     """``"meshes:/data/x"`` -> ``("meshes", "/data/x")``; ``"solids"`` -> ``("solids", None)``."""
     if not isinstance(spec, str) or not spec.strip():
@@ -418,6 +452,10 @@ def open_source(spec: Union[str, Source], **opts) -> Source:
         return spec
     opts = {k: v for k, v in opts.items() if v is not None}
     kind, arg = parse_spec(spec)
+    unknown = sorted(set(opts) - _COMMON_OPTIONS - _KIND_OPTIONS[kind])
+    if unknown:
+        raise ValueError(f"source {spec!r}: unknown option(s) {unknown}; "
+                         f"{kind} takes {sorted(_COMMON_OPTIONS | _KIND_OPTIONS[kind])}")
     if kind == "solids":
         if arg is not None:
             try:

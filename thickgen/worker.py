@@ -32,7 +32,7 @@ from shards.writer import ShardWriter
 from thickgen.plan import GenerateConfig, ShardPlan, resolve_source
 from thickgen.sample import make_sample, object_points, sample_view, view_rng
 
-__all__ = ["ShardTask", "build_shard", "state_dir", "progress_path", "done_path",
+__all__ = ["ShardTask", "build_shard", "worker_init", "state_dir", "progress_path", "done_path",
            "read_progress", "read_done", "ModelTimeout"]
 
 log = logging.getLogger(__name__)
@@ -83,6 +83,18 @@ def read_progress(out: str, name: str) -> List[Dict[str, Any]]:
     except FileNotFoundError:
         pass
     return events
+
+
+def worker_init() -> None:
+    """Initializer of the driver's worker processes: ignore SIGINT.
+
+    A Ctrl-C in a terminal reaches the whole process group; the driver handles it (shuts the
+    pool down, keeps the committed shards), so the workers must not die half-way with a
+    traceback each. A worker killed mid-shard leaves only a hidden temporary file, which the
+    next run removes.
+    """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class ModelTimeout(Exception):

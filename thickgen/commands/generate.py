@@ -6,6 +6,8 @@ import argparse
 import json
 import logging
 import os
+import signal
+import threading
 from dataclasses import fields
 
 HELP = "generate thickness + RGB training shards from a mesh source"
@@ -148,15 +150,18 @@ def _duration(s: float) -> str:
 
 
 def run(args) -> int:
-    from thickgen.generate import dry_run, generate
+    from thickgen.generate import GenerateInterrupted, dry_run, generate
 
     try:
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers must be a positive integer, got {args.workers}")
         cfg = config_from_args(args)
+        if args.dry_run:
+            info = dry_run(cfg, args.shard_range, args.workers)
     except ValueError as exc:
         print(f"thickgen generate: error: {exc}")
         return 2
     if args.dry_run:
-        info = dry_run(cfg, args.shard_range, args.workers)
         print(f"plan for {cfg.source} -> {cfg.out} (split {cfg.split}):")
         print(f"  models      {info['models']}")
         print(f"  shards      {info['selected_shards']} of {info['planned_shards']} "
@@ -169,6 +174,14 @@ def run(args) -> int:
             print(f"  estimate    {_size(info['estimated_bytes'])} on disk, "
                   f"{_duration(info['estimated_seconds'])} with {info['workers']} workers")
         return 0
+    got = [signal.SIGINT]
+
+    def _terminate(signum, frame):  # SIGTERM (kill, SLURM time limit): stop like Ctrl-C
+        got[0] = signum
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _terminate) if main else None
     try:
         summary = generate(cfg, workers=args.workers, backend=args.backend,
                            shard_range=args.shard_range, dask_scheduler=args.dask_scheduler,
@@ -176,6 +189,18 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"thickgen generate: error: {exc}")
         return 2
+    except GenerateInterrupted as exc:
+        s = exc.summary
+        print(f"interrupted: {s.written_samples} samples written in {s.written_shards} shards "
+              f"this run ({s.skipped_shards} shards were already done); shards in progress "
+              f"were discarded. Rerun the same command to resume.")
+        return 128 + int(got[0])
+    except KeyboardInterrupt:
+        print("interrupted before any shard was started; nothing was written")
+        return 128 + int(got[0])
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)
     print(summary.line())
     print(f"output: {os.path.abspath(cfg.out)}")
     return 0

@@ -11,7 +11,7 @@ from .sources import add_source_arguments, open_from_args
 HELP = "print the quality statistics of one model (faces, watertight, bodies, volume...)"
 
 EXAMPLES = """\
-  thickgen inspect solids cup_0004
+  thickgen inspect solids cup_0007
   thickgen inspect shapenet:/data/ShapeNetCore.v2 1a2b3c4d5e6f7a8b9c0d --json
   thickgen inspect meshes:~/scans mugs_mug01 --axes z_up
 """

@@ -47,7 +47,10 @@ def contact_sheet(directory: str, out_png: str, split: str = "train", num: int =
         a0, a1, a2 = axes[r]
         a0.imshow(s["rgb"])
         cam = meta.get("camera", {})
-        a0.set_title(f"{s['__key__']}\n{cam.get('projection', '')}", fontsize=8)
+        key = s["__key__"]
+        if len(key) > 40:  # long ShapeNet keys would run off the page: wrap them
+            key = "\n".join(key[i:i + 40] for i in range(0, len(key), 40))
+        a0.set_title(f"{key}\n{cam.get('projection', '')}", fontsize=8)
         t = s["thick"]
         im = a1.imshow(t, cmap="magma", vmin=0.0, vmax=max(float(t.max()), 1e-6))
         a1.set_title(f"thickness (image widths), max {t.max():.3f}", fontsize=8)

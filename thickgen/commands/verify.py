@@ -33,6 +33,10 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"thickgen verify: error: {exc}")
         return 2
+    if not reports:  # a manifest without splits: nothing was ever committed
+        print(f"thickgen verify: {args.dir}: the manifest lists no shards (no split was "
+              f"generated, or every shard is still missing)")
+        return 1
     if args.json:
         print(json.dumps([r.to_dict() for r in reports], indent=1))
     else:
