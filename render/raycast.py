@@ -437,7 +437,9 @@ def area_downsample(a, grid: Union[int, Tuple[int, int]]) -> np.ndarray:
 
     Each output cell is the mean of the input over the cell's rectangle, with partly
     covered input pixels weighted by their overlap, so H and W need not be multiples of
-    the grid.
+    the grid. Computed in float64 without BLAS (a block mean when H and W are multiples of
+    the grid, plain einsum loops otherwise), so the result has the same bits on every
+    machine, process and thread count: shard targets depend on it.
 
     Returns
     -------
@@ -449,7 +451,12 @@ def area_downsample(a, grid: Union[int, Tuple[int, int]]) -> np.ndarray:
     gh, gw = (grid, grid) if np.isscalar(grid) else tuple(grid)
     if int(gh) != gh or int(gw) != gw or gh < 1 or gw < 1:
         raise ValueError(f"grid must be positive integers, got {grid}")
-    ry = _area_weights(a.shape[0], int(gh))
-    rx = _area_weights(a.shape[1], int(gw))
-    out = ry @ a.astype(np.float64) @ rx.T
+    gh, gw = int(gh), int(gw)
+    h, w = a.shape
+    a64 = a.astype(np.float64)
+    if h % gh == 0 and w % gw == 0:
+        out = a64.reshape(gh, h // gh, gw, w // gw).mean(axis=(1, 3))
+    else:
+        out = np.einsum("ih,hw,jw->ij", _area_weights(h, gh), a64, _area_weights(w, gw),
+                        optimize=False)
     return out if a.dtype == np.float64 else out.astype(np.float32)

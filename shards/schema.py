@@ -102,14 +102,15 @@ def area_average(a: np.ndarray, grid: int) -> np.ndarray:
     -------
     (grid, grid) float64
     """
+    from render.raycast import area_downsample
+
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise ValueError(f"expected a square 2-D array, got shape {a.shape}")
     s = a.shape[0]
     if s % grid:
         raise ValueError(f"size {s} is not a multiple of grid {grid}")
-    f = s // grid
-    return a.reshape(grid, f, grid, f).mean(axis=(1, 3))
+    return area_downsample(a, grid)  # block mean, bit-reproducible
 
 
 # ---------------------------------------------------------------------------- encoding

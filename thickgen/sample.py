@@ -191,8 +191,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     thick_world = np.asarray(layers.thickness, dtype=np.float32)
     thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
     thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
-    # exact block mean (the size is a multiple of the grid); numpy's pairwise reduction gives
-    # the same bits on every machine and thread count, unlike a BLAS matrix product
+    # exact block mean (the size is a multiple of the grid), the same bits on every machine
     target = schema.area_average(thick, config.grid).astype(np.float32)
     t1 = time.perf_counter()
     timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)

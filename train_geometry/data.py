@@ -209,13 +209,11 @@ def affine_to_pixels(A: np.ndarray, src_wh: Tuple[int, int], dst_wh: Tuple[int, 
 
 
 def area_average(a: np.ndarray, grid: int) -> np.ndarray:
-    """Exact area average of (H, W) ``a`` onto (grid, grid): a block mean when H and W are
-    multiples of ``grid``, OpenCV's area resampling otherwise. Returns float32."""
-    a = np.asarray(a, dtype=np.float32)
-    h, w = a.shape
-    if h % grid == 0 and w % grid == 0:
-        return a.reshape(grid, h // grid, grid, w // grid).mean(axis=(1, 3), dtype=np.float32)
-    return cv2.resize(a, (grid, grid), interpolation=cv2.INTER_AREA)
+    """Exact area average of (H, W) ``a`` onto (grid, grid) (``render.area_downsample``:
+    a block mean when H and W are multiples of ``grid``). Returns float32."""
+    from render.raycast import area_downsample
+
+    return area_downsample(np.asarray(a, dtype=np.float32), grid)
 
 
 def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom: float,
