@@ -1,4 +1,6 @@
-"""``thickgen`` command line.
+"""thickgen: per-pixel thickness + RGB views of 3D meshes, written as webdataset shards.
+
+The ``thickgen`` command line.
 
 Each sub-command lives in its own module, which provides::
 
@@ -32,6 +34,8 @@ def build_parser(commands=COMMANDS, prog="thickgen", description=None) -> argpar
     parser = argparse.ArgumentParser(
         prog=prog,
         description=description or __doc__.splitlines()[0],
+        epilog=("run 'COMMAND --help' for a command's options and examples; "
+                "the README and docs/ describe the pipeline"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="count", default=0,

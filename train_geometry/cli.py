@@ -1,4 +1,4 @@
-"""``train-geometry`` command line: fit, eval and predict the geometry module."""
+"""train-geometry: fit, evaluate and use the image2mass geometry module (RGB -> thickness grid)."""
 
 from __future__ import annotations
 
