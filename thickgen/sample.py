@@ -18,6 +18,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from shards import schema
+from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
 __all__ = ["SampleConfig", "sample_seed", "view_rng", "scene_rng", "object_points",
@@ -241,6 +242,8 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             "extents_image": (extents / width_world).tolist(),
             "bounding_radius_world": float(view.params.get("object_radius", 0.0)),
             "mask_coverage": float(mask.mean() / 255.0),
+            # volume (world units) and hollowness where known (thickgen.object_info)
+            **object_fields(rec.category, getattr(loaded, "stats", None)),
         },
         "thickness": {
             "image": _stats(thick, hit),

@@ -17,6 +17,8 @@ Loaders yield dicts of batched tensors::
     fg_sum, fg_count (B,) float32   foreground (> 1/32) sum and count of the *unaugmented* grid
     silhouette (B, G, G) float32    share of non-white pixels per cell (eval loaders only)
     key      list[str]
+    meta     list[dict]             the samples' JSON metadata ({} when absent; ``with_meta``)
+    thick_max (B,) float32          full-resolution maximum thickness (``with_meta``)
 
 Training streams are infinite (the trainer counts steps, so every DDP rank runs the same number
 of steps and nothing hangs at epoch ends): shards are drawn with replacement (``resampled``)
@@ -29,13 +31,14 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import logging
 import math
 import os
 import random
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -60,6 +63,7 @@ __all__ = [
     "area_average",
     "color_jitter",
     "silhouette_grid",
+    "sample_meta",
     "SampleTransform",
     "collate",
     "make_train_loader",
@@ -320,6 +324,24 @@ def _decode_npy(v, key: str, where: str) -> np.ndarray:
     return a
 
 
+def sample_meta(sample: Dict[str, Any]) -> Dict[str, Any]:
+    """The JSON metadata of a raw sample (``json`` bytes) as a dict; ``{}`` when it has none."""
+    v = sample.get(_schema.JSON_FIELD)
+    if v is None:
+        return {}
+    if isinstance(v, dict):
+        return v
+    try:
+        m = json.loads(v.decode("utf-8") if isinstance(v, (bytes, bytearray)) else v)
+    except ValueError as exc:
+        raise ValueError(f"{sample.get('__url__', '?')}:{sample.get('__key__', '?')}: json "
+                         f"metadata is not valid JSON ({exc})") from exc
+    if not isinstance(m, dict):
+        raise ValueError(f"{sample.get('__url__', '?')}:{sample.get('__key__', '?')}: json "
+                         "metadata is not an object")
+    return m
+
+
 # --------------------------------------------------------------------------- sample transform
 
 class SampleTransform:
@@ -330,15 +352,18 @@ class SampleTransform:
     input_size, grid : model input side and target grid side.
     augment : None (validation) or an :class:`AugmentConfig`.
     with_silhouette : also return the silhouette grid of the unaugmented image.
+    with_meta : also return ``meta`` (the parsed JSON) and ``thick_max`` (the unaugmented
+        full-resolution maximum thickness).
     """
 
     def __init__(self, input_size: int, grid: int, augment: Optional[AugmentConfig] = None,
-                 with_silhouette: bool = False, white_tol: int = 8):
+                 with_silhouette: bool = False, white_tol: int = 8, with_meta: bool = False):
         self.input_size = int(input_size)
         self.grid = int(grid)
         self.augment = augment
         self.with_silhouette = with_silhouette
         self.white_tol = int(white_tol)
+        self.with_meta = with_meta
 
     def __call__(self, sample: Dict[str, Any], rng: Optional[np.random.Generator] = None) -> Dict[str, Any]:
         key = sample.get("__key__", "?")
@@ -357,6 +382,9 @@ class SampleTransform:
                "fg_count": np.float32(fg.sum())}
         if self.with_silhouette:
             out["silhouette"] = silhouette_grid(rgb, self.grid, self.white_tol)
+        if self.with_meta:
+            out["meta"] = sample_meta(sample)
+            out["thick_max"] = np.float32(thick.max()) if thick.size else np.float32(0)
         if self.augment is not None:
             if rng is None:
                 raise ValueError("augmenting needs an explicit np.random.Generator")
@@ -381,6 +409,9 @@ def collate(samples: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
              "fg_count": torch.tensor([s["fg_count"] for s in samples])}
     if "silhouette" in samples[0]:
         batch["silhouette"] = torch.from_numpy(np.stack([s["silhouette"] for s in samples]))
+    if "meta" in samples[0]:
+        batch["meta"] = [s["meta"] for s in samples]
+        batch["thick_max"] = torch.tensor([s["thick_max"] for s in samples])
     return batch
 
 
@@ -442,6 +473,17 @@ def _read_shards(src):
         yield from _reader.iter_raw_samples(item["url"])
 
 
+def _keep_categories(categories: Sequence[str]):
+    """Stage keeping the raw samples whose ``json["category"]`` is one of ``categories``."""
+    wanted = frozenset(str(c) for c in categories)
+
+    def stage(src):
+        for sample in src:
+            if str(sample_meta(sample).get("category")) in wanted:
+                yield sample
+    return stage
+
+
 def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int):
     def stage(src):
         wid, _ = _worker()
@@ -496,25 +538,33 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
     return _loader(wds.DataPipeline(*stages), cfg)
 
 
-def make_eval_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int = 0,
-                     world: int = 1, with_silhouette: bool = True):
+def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: LoaderConfig, *,
+                     rank: int = 0, world: int = 1, with_silhouette: bool = True,
+                     categories: Optional[Sequence[str]] = None, with_meta: bool = False):
     """One pass over every sample of ``split`` (no augmentation, no shuffling); under DDP each
-    rank reads ``files[rank::world]`` (split further by worker). Partial last batches kept."""
-    info = split_info(data_dir, split)
+    rank reads ``files[rank::world]`` (split further by worker). Partial last batches kept.
+
+    ``data_dir`` is one shard folder or a sequence of them (their splits read one after the
+    other, in the order given); ``categories`` keeps only the samples whose
+    ``json["category"]`` is listed; ``with_meta`` adds ``meta`` and ``thick_max`` to the
+    batches (see :class:`SampleTransform`)."""
+    dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
+    if not dirs:
+        raise ValueError("make_eval_loader: no shard folder given")
+    all_files = tuple(f for d in dirs for f in split_info(d, split).files)
     tf = SampleTransform(cfg.input_size, cfg.grid, None, with_silhouette=with_silhouette,
-                         white_tol=cfg.white_tol)
-    files = info.files[rank::world]
+                         white_tol=cfg.white_tol, with_meta=with_meta)
+    files = all_files[rank::world]
     if not files:
         return []
     nw = min(cfg.num_workers, len(files))
-    pipe = wds.DataPipeline(
-        _ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0, rank=0,
-                     world=1, shuffle=False),
-        _read_shards,
-        wds.map(tf),
-        wds.batched(cfg.batch_size, collation_fn=collate, partial=True),
-    )
-    return _loader(pipe, dataclasses.replace(cfg, num_workers=nw))
+    stages = [_ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0,
+                           rank=0, world=1, shuffle=False),
+              _read_shards]
+    if categories is not None:
+        stages.append(_keep_categories(categories))
+    stages += [wds.map(tf), wds.batched(cfg.batch_size, collation_fn=collate, partial=True)]
+    return _loader(wds.DataPipeline(*stages), dataclasses.replace(cfg, num_workers=nw))
 
 
 def measure_framing(data_dir: str, split: str = "train", max_samples: int = 256,

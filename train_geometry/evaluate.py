@@ -15,6 +15,10 @@ Metrics (all on the G x G grid, thickness in image-width units, foreground = cel
 Baselines: ``zeros`` (predict nothing) and ``silhouette``: the share of non-white pixels of each
 cell times the training set's mean foreground thickness (``extra["train_fg_mean"]`` stored in
 the checkpoint by ``train.fit``).
+
+Beyond the pooled metrics, :mod:`train_geometry.metrics` reports per category, on hollow and
+thin objects, the shares of empty predicted masks and the calibrated volume metric
+(``categories``, ``hollow``, ``thin``, ``masks``, ``volume``).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -108,25 +112,34 @@ def _resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: int = 32,
-             num_workers: int = 2, device: str = "auto", fg_mean: Optional[float] = None,
-             out_json: Optional[str] = None, worst_png: Optional[str] = None,
-             worst_k: int = 8, max_samples: Optional[int] = None) -> Dict[str, Any]:
+def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = "val", *,
+             batch_size: int = 32, num_workers: int = 2, device: str = "auto",
+             fg_mean: Optional[float] = None, out_json: Optional[str] = None,
+             worst_png: Optional[str] = None, worst_k: int = 8,
+             max_samples: Optional[int] = None,
+             categories: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     """Evaluate ``checkpoint`` on ``split`` of ``data_dir`` (see the module docstring).
 
     Parameters
     ----------
+    data_dir : one shard folder or a sequence of them (every sample of each read once).
+    categories : evaluate only the samples whose ``json["category"]`` is listed.
     fg_mean : override the silhouette baseline's foreground thickness (default: the checkpoint's
         ``extra["train_fg_mean"]``).
     out_json : write the result there (atomically). worst_png : write the ``worst_k`` samples
-        with the largest model MAE (image, target, prediction) there.
+        with the largest model MAE (image, target, prediction) there, and those of each
+        category beside it (``{stem}_{category}.png``, listed in ``categories``).
     max_samples : stop after this many samples (quick looks).
 
     Returns
     -------
     dict with ``model``, ``baselines`` (``zeros``, ``silhouette``), each a metrics dict, plus
-    ``checkpoint``, ``data``, ``split``, ``grid``, ``num_samples``, ``train_fg_mean``.
+    ``checkpoint``, ``data``, ``split``, ``grid``, ``num_samples``, ``train_fg_mean``, and
+    :meth:`train_geometry.metrics.EvalReport.result`'s ``masks``, ``volume``, ``categories``,
+    ``hollow``, ``thin``.
     """
+    from .metrics import EvalReport
+
     if int(worst_k) < 0:
         raise ValueError(f"worst_k must be >= 0, got {worst_k}")
     if max_samples is not None and int(max_samples) < 1:
@@ -148,8 +161,15 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
     amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
     lcfg = LoaderConfig(input_size=config.input_size, grid=config.grid, batch_size=batch_size,
                         num_workers=num_workers, augment=False, shuffle_buffer=0)
-    loader = make_eval_loader(data_dir, split, lcfg, with_silhouette=True)
+    dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
+    if categories is not None:
+        categories = sorted({str(c) for c in categories})
+        if not categories:
+            raise ValueError("categories: give at least one category (or None for all)")
+    loader = make_eval_loader(dirs, split, lcfg, with_silhouette=True, categories=categories,
+                              with_meta=True)
     metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
+    report = EvalReport(worst_k if worst_png else 0)
     worst: List[tuple] = []
     n = 0
     for batch, pred in predict_batches(model, loader, dev, amp, channels_last=dev.type == "cuda"):
@@ -161,6 +181,7 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
         per = metrics["model"].update(pred, t)
         metrics["zeros"].update(torch.zeros_like(t), t)
         metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
+        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
         for i, e in enumerate(per.tolist()):
             if worst_png and (len(worst) < worst_k or e > worst[-1][0]):
                 worst.append((e, batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
@@ -170,20 +191,30 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
         n += len(t)
         if max_samples is not None and n >= max_samples:
             break
+    where = ", ".join(os.fspath(d) for d in dirs)
     if n == 0:
-        raise ValueError(f"{data_dir}: split {split!r} has no samples")
+        which = f" of categories {categories}" if categories is not None else ""
+        raise ValueError(f"{where}: split {split!r} has no samples{which}")
     result = {
-        "checkpoint": os.path.abspath(checkpoint), "data": os.path.abspath(data_dir),
-        "split": split, "grid": config.grid, "backbone": config.backbone,
+        "checkpoint": os.path.abspath(checkpoint),
+        "data": (os.path.abspath(dirs[0]) if len(dirs) == 1
+                 else [os.path.abspath(d) for d in dirs]),
+        "categories_filter": categories, "split": split, "grid": config.grid, "backbone": config.backbone,
         "input_size": config.input_size, "num_samples": n, "foreground_threshold": FOREGROUND,
         "train_fg_mean": fg_mean,
         "model": metrics["model"].result(),
         "baselines": {"zeros": metrics["zeros"].result(),
                       "silhouette": metrics["silhouette"].result()},
+        **report.result(),
     }
     if worst_png:
         save_worst_cases(worst_png, worst)
         result["worst_png"] = os.path.abspath(worst_png)
+        stem = os.path.splitext(worst_png)[0]
+        for cat, items in report.worst_cases().items():
+            path = f"{stem}_{_sanitize(cat)}.png"
+            save_worst_cases(path, items)
+            result["categories"][cat]["worst_png"] = os.path.abspath(path)
     if out_json:
         d = os.path.dirname(os.path.abspath(out_json))
         os.makedirs(d, exist_ok=True)
@@ -193,6 +224,15 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
             f.write("\n")
         os.replace(tmp, out_json)
     return result
+
+
+def _sanitize(name: str) -> str:
+    from shards.schema import sanitize
+
+    try:
+        return sanitize(name)
+    except ValueError:
+        return "unnamed"
 
 
 def save_worst_cases(path: str, worst) -> str:

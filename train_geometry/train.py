@@ -19,7 +19,12 @@ Distributed: run under ``torchrun`` (``WORLD_SIZE`` > 1) and each process trains
 an infinite, per-rank-seeded stream (see :mod:`train_geometry.data`); validation is split by
 rank and reduced with one ``all_reduce``.
 
-Outputs in ``out_dir``: ``config.yaml`` (resolved configuration), ``metrics.csv``,
+Data: ``data_dir`` is one shard folder or a sequence of ``PATH[:WEIGHT]`` sources mixed by
+:mod:`train_geometry.mixing` (per-draw probabilities, epoch length); validation reads every
+sample of every source's ``val_split`` once.
+
+Outputs in ``out_dir``: ``config.yaml`` (resolved configuration; ``resolved.sources`` lists each
+source's path, weight, probability, samples and passes per epoch), ``metrics.csv``,
 ``tb/`` (TensorBoard, when installed), ``last.pt`` (model + optimizer + scheduler + step +
 data position, for ``resume``), ``best.pt`` (best validation ``val_metric``). Checkpoints
 follow :func:`train_geometry.model.save_checkpoint`; their ``extra`` holds ``train_fg_mean``
@@ -40,14 +45,15 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
-from .data import FOREGROUND, AugmentConfig, LoaderConfig, make_eval_loader, make_train_loader
-from .data import measure_framing, normalize_images, split_info
+from . import mixing
+from .data import FOREGROUND, AugmentConfig, LoaderConfig, make_eval_loader
+from .data import normalize_images, split_info
 from .evaluate import GridMetrics
 from .model import GeometryModel, create_geometry_model, save_checkpoint
 
@@ -67,7 +73,7 @@ _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "f
 class TrainConfig:
     """Everything :func:`fit` needs (saved as ``config.yaml`` beside the outputs)."""
 
-    data_dir: str
+    data_dir: Union[str, Tuple[str, ...]]     # a folder, or PATH[:WEIGHT] sources (mixing)
     out_dir: str
     train_split: str = "train"
     val_split: Optional[str] = "val"
@@ -118,6 +124,9 @@ class TrainConfig:
     threads: Optional[int] = None             # torch CPU threads per process
 
     def __post_init__(self):
+        if isinstance(self.data_dir, (list, tuple)):
+            object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
+        mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
         if self.optimizer not in ("adamw", "adadelta"):
             raise ValueError(f"optimizer must be 'adamw' or 'adadelta', got {self.optimizer!r}")
         if self.loss not in ("l1", "mse", "smooth_l1"):
@@ -134,6 +143,8 @@ class TrainConfig:
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
         d["aug"]["scale"] = list(self.aug.scale)
+        if isinstance(self.data_dir, tuple):
+            d["data_dir"] = list(self.data_dir)
         return d
 
     @classmethod
@@ -300,8 +311,8 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
     vcfg = dataclasses.replace(lcfg, batch_size=config.val_batch_size or lcfg.batch_size,
                                augment=False)
     with torch.no_grad():
-        for batch in make_eval_loader(config.data_dir, config.val_split, vcfg, rank=rank,
-                                      world=world, with_silhouette=False):
+        for batch in make_eval_loader(mixing.source_paths(config.data_dir), config.val_split,
+                                      vcfg, rank=rank, world=world, with_silhouette=False):
             x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
                                  config.channels_last)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
@@ -337,20 +348,22 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
     is_main = rank == 0
     last_path, best_path = os.path.join(out_dir, "last.pt"), os.path.join(out_dir, "best.pt")
 
-    info = split_info(config.data_dir, config.train_split)
+    mix = mixing.resolve_mix(config.data_dir, config.train_split)
     if config.val_split:
         try:
-            split_info(config.data_dir, config.val_split)  # fail early on a missing split
+            for path in mix.paths:
+                split_info(path, config.val_split)  # fail early on a missing split
         except ValueError as exc:
             raise ValueError(f"{exc} (validation split; val_split=None / --val-split '' "
                              "trains without validation)") from exc
     steps_per_epoch = (config.steps_per_epoch
-                       or max(1, info.num_samples // (world * config.batch_size)))
+                       or max(1, mix.num_samples // (world * config.batch_size)))
     total_steps = steps_per_epoch * config.epochs
+    sources = mix.describe(steps_per_epoch * world * config.batch_size)
 
     resuming = config.resume and os.path.exists(last_path)
     model = create_geometry_model(  # no pretrained download when the weights come from last.pt
-        config.backbone, grid=config.grid or info.grid or 19,
+        config.backbone, grid=config.grid or mix.grid or 19,
         pretrained=config.pretrained and not resuming,
         pretrained_file=None if resuming else config.pretrained_file,
         input_size=config.input_size, feature_index=config.feature_index,
@@ -397,6 +410,10 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
                              "optimizer or train into a new --out")
         changed = sorted(k for k in saved_tc if k not in _RUNTIME_FIELDS
                          and saved_tc[k] != config.to_dict().get(k, saved_tc[k]))
+        saved_p = [round(s["probability"], 9) for s in ex.get("data_sources") or []]
+        if saved_p and saved_p != [round(s["probability"], 9) for s in sources] and is_main:
+            _logger.warning("%s: resuming with another data mix: probabilities %s -> %s",
+                            last_path, saved_p, [s["probability"] for s in sources])
         if changed and is_main:
             _logger.warning("%s: resuming with changed options %s (the schedule, lr and weight "
                             "decay follow this run's values)", last_path,
@@ -439,14 +456,15 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
                         num_workers=config.num_workers, shuffle_buffer=config.shuffle_buffer,
                         resampled=config.resampled, augment=config.augment, aug=config.aug,
                         seed=config.seed, pin_memory=device.type == "cuda")
-    framing = measure_framing(config.data_dir, config.train_split)  # cheap, same on all ranks
+    framing = mixing.measure_framing(mix, config.train_split)  # cheap, same on all ranks
     if is_main:
         resolved = {"train": config.to_dict(), "model": mcfg.to_dict(), "framing": framing,
                     "resolved": {"world_size": world, "device": str(device),
                                  "amp": str(amp_dtype) if amp_dtype else "off",
                                  "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,
-                                 "train_samples": info.num_samples,
-                                 "global_batch": config.batch_size * world}}
+                                 "train_samples": mix.num_samples,
+                                 "global_batch": config.batch_size * world,
+                                 "sources": sources}}
         _save_yaml(os.path.join(out_dir, "config.yaml"), resolved)
     logs = _Logs(out_dir, is_main, config.tensorboard, append=resumed_from > 0)
 
@@ -457,7 +475,7 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
               "world_size": world, "fg_sum": float(tot[0]), "fg_count": float(tot[1]),
               "train_fg_mean": float(tot[0] / tot[1]) if tot[1] > 0 else float("nan"),
               "best_val": best_val, "metrics": metrics or {}, "history": history,
-              "framing": framing,
+              "framing": framing, "data_sources": sources,
               "data_position": {"epoch": epoch, "step_in_epoch": step_in_epoch,
                                 "stream_seed": [config.seed, step]}}
         if for_resume:
@@ -485,8 +503,8 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
     if is_main and config.progress:
         from tqdm.auto import tqdm
         pbar = tqdm(total=total_steps, initial=step, unit="step", dynamic_ncols=True)
-    stream = iter(make_train_loader(config.data_dir, config.train_split, lcfg, rank=rank,
-                                    world=world, start_step=step))
+    stream = iter(mixing.make_train_loader(mix, config.train_split, lcfg, rank=rank,
+                                           world=world, start_step=step))
     steps_done = 0
     model.train()
     t_log, n_log = time.perf_counter(), 0

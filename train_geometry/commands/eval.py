@@ -7,22 +7,31 @@ import json
 import logging
 import os
 
-HELP = "evaluate a geometry checkpoint on a shard split (MAE, IoU, volume error, baselines)"
+HELP = ("evaluate a geometry checkpoint on shard splits (MAE, IoU, per category, volume "
+        "metric, baselines)")
 
 EXAMPLES = """\
   train-geometry eval --checkpoint demo/run/best.pt --data demo/shards --out demo/eval.json
   train-geometry eval --checkpoint runs/x41/best.pt --data /data/shards --split test \\
       --out runs/x41/test.json --worst runs/x41/test_worst.png --batch-size 128
+  # two folders, only their mugs and bowls (one worst-case sheet per category)
+  train-geometry eval --checkpoint runs/mix/best.pt --data /data/scans --data /data/ycb \
+      --split test --categories mug,bowl --out runs/mix/containers.json
 """
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="checkpoint from train-geometry fit")
-    p.add_argument("--data", required=True, help="shard folder with _info.json")
+    p.add_argument("--data", required=True, action="append", metavar="PATH",
+                   help="shard folder with _info.json; repeat to evaluate several (every "
+                        "sample of each is read once)")
+    p.add_argument("--categories", default=None,
+                   help="comma-separated categories (json 'category') to keep; default all")
     p.add_argument("--split", default="val")
     p.add_argument("--out", default=None, help="JSON output (default: print only)")
     p.add_argument("--worst", default=None,
-                   help="PNG of the worst cases (default: beside --out as *_worst.png)")
+                   help="PNG of the worst cases, plus one per category beside it as "
+                        "*_{category}.png (default: beside --out as *_worst.png)")
     p.add_argument("--worst-k", type=int, default=8)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--workers", type=int, default=2)
@@ -32,9 +41,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-samples", type=int, default=None)
 
 
+def _fmt(v, spec=".4f") -> str:
+    return "-" if v is None or v != v else format(v, spec)
+
+
+def _print_report(res) -> None:
+    cols = ("mae", "fg_mae", "iou", "sum_rel_err", "max_err")
+    print(f"{'':12s}" + "".join(f"{c:>12s}" for c in cols))
+    for name, m in (("model", res["model"]), ("zeros", res["baselines"]["zeros"]),
+                    ("silhouette", res["baselines"]["silhouette"])):
+        print(f"{name:12s}" + "".join(f"{_fmt(m[c]):>12s}" for c in cols))
+    masks = res["masks"]
+    print(f"empty predicted masks: {_fmt(masks['model']['empty_pred_share'], '.1%')} of "
+          f"{masks['nonempty_true']} views with a true mask (silhouette "
+          f"{_fmt(masks['silhouette']['empty_pred_share'], '.1%')})")
+    vol = res.get("volume")
+    if vol:
+        e = vol["error"]
+        print(f"volume, calibrated mean |ln V_hat/V| on {vol['views']} views: model "
+              f"{_fmt(e['model'])}, true mask {_fmt(e['true'])}, L*W*H {_fmt(e['lwh'])}, "
+              f"silhouette {_fmt(e['silhouette'])}; gap closed {_fmt(vol['gap_closed'], '.1%')}")
+    print(f"{'group':24s}{'views':>7s}{'mae':>9s}{'fg_mae':>9s}{'sil_mae':>9s}{'empty':>8s}"
+          f"{'vol_err':>9s}{'gap':>8s}")
+    groups = [(f"  {c}", g) for c, g in res["categories"].items()]
+    groups += [(f"hollow", res["hollow"]), ("thin", res["thin"])]
+    for name, g in groups:
+        if g is None:
+            continue
+        v = g["volume"] or {}
+        print(f"{name[:24]:24s}{g['num_samples']:7d}{_fmt(g['model']['mae']):>9s}"
+              f"{_fmt(g['model']['fg_mae']):>9s}{_fmt(g['baselines']['silhouette']['mae']):>9s}"
+              f"{_fmt(g['masks']['model']['empty_pred_share'], '.1%'):>8s}"
+              f"{_fmt((v.get('error') or {}).get('model')):>9s}"
+              f"{_fmt(v.get('gap_closed'), '.0%'):>8s}")
+
+
 def run(args) -> int:
     from train_geometry.evaluate import evaluate
+    from train_geometry.mixing import parse_source
 
+    log = logging.getLogger("train_geometry")
+    for spec in args.data:
+        if parse_source(spec).weight is not None:
+            log.error("--data %s: eval reads every sample of every folder once; weights "
+                      "apply to fit only", spec)
+            return 2
+    categories = None
+    if args.categories is not None:
+        categories = [c.strip() for c in args.categories.split(",") if c.strip()]
     worst = args.worst
     if worst is None and args.out:
         worst = os.path.splitext(args.out)[0] + "_worst.png"
@@ -44,17 +98,12 @@ def run(args) -> int:
         res = evaluate(args.checkpoint, args.data, args.split, batch_size=args.batch_size,
                        num_workers=args.workers, device=args.device, fg_mean=args.fg_mean,
                        out_json=args.out, worst_png=worst, worst_k=args.worst_k,
-                       max_samples=args.max_samples)
+                       max_samples=args.max_samples, categories=categories)
     except ValueError as exc:
-        logging.getLogger("train_geometry").error("%s", exc)
+        log.error("%s", exc)
         return 2
-    rows = [("model", res["model"]), ("zeros", res["baselines"]["zeros"]),
-            ("silhouette", res["baselines"]["silhouette"])]
-    cols = ("mae", "fg_mae", "iou", "sum_rel_err", "max_err")
-    print(f"{res['num_samples']} samples of {args.data} ({args.split})")
-    print(f"{'':12s}" + "".join(f"{c:>12s}" for c in cols))
-    for name, m in rows:
-        print(f"{name:12s}" + "".join(f"{m[c]:12.4f}" for c in cols))
+    print(f"{res['num_samples']} samples of {', '.join(args.data)} ({args.split})")
+    _print_report(res)
     if args.out:
         print(f"metrics: {args.out}")
     if worst:

@@ -20,6 +20,10 @@ EXAMPLES = """\
       --pretrained --batch-size 64 --ema 0.999 --compile
   # continue an interrupted run
   train-geometry fit --data /data/shards --out runs/x41 --resume
+  # a mix: 30 % of the samples from the scans, the rest from the other two folders in
+  # proportion to their sizes (see docs/train.md, "Training on a mix")
+  train-geometry fit --data /data/shapenet --data /data/solids --data /data/scans:0.3 \
+      --out runs/mix --backbone resnet18 --input-size 128
 """
 
 
@@ -28,7 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     d = {f.name: f.default for f in dataclasses.fields(TrainConfig)
          if f.default is not dataclasses.MISSING}
-    p.add_argument("--data", required=True, help="shard folder with _info.json")
+    p.add_argument("--data", required=True, action="append", metavar="PATH[:WEIGHT]",
+                   help="shard folder with _info.json; repeat to train on a mix. WEIGHT is "
+                        "the share of samples drawn from it (the unweighted folders share the "
+                        "rest by size; when every folder has one they are relative weights)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, logs, config.yaml)")
     p.add_argument("--train-split", default=d["train_split"])
     p.add_argument("--val-split", default=d["val_split"], help="'' for no validation")
@@ -86,7 +93,7 @@ def config_from_args(args):
     from train_geometry.train import TrainConfig
 
     return TrainConfig(
-        data_dir=args.data, out_dir=args.out, train_split=args.train_split,
+        data_dir=args.data[0] if len(args.data) == 1 else tuple(args.data), out_dir=args.out, train_split=args.train_split,
         val_split=args.val_split or None, backbone=args.backbone, grid=args.grid,
         input_size=args.input_size, feature_index=args.feature_index,
         head_channels=args.head_channels, pretrained=args.pretrained,

@@ -1,0 +1,245 @@
+"""What ``train-geometry eval`` reports beyond the pooled grid metrics: groups and volumes.
+
+Groups
+------
+Every view belongs to its **category** (``json["category"]``; ``"unknown"`` without one) and
+possibly to **hollow** (the object is hollow, :func:`thickgen.object_info.read_object`) and
+**thin** (the view's true maximum thickness, at full resolution, is below 1/32 image widths:
+its true grid mask is empty). Each group gets the grid metrics of
+:class:`train_geometry.evaluate.GridMetrics` for the model and both baselines, the mask
+shares below, and the volume metric on the views that have one.
+
+Masks
+-----
+A grid mask is *empty* when no cell exceeds 1/32. ``empty_pred_share``: share of the views
+whose true mask is not empty where the prediction is empty; ``false_fg_share``: share of the
+views whose true mask is empty where the prediction is not.
+
+Volume
+------
+For views whose JSON records the object's extents ``L, W, H`` (``object.extents_world``) and
+volume ``V`` (``object.volume_world``, world units), each estimator gives
+``V_hat = o1(mask) * L * W * H`` with ``o1`` the occupied share of the mask's box
+(:func:`train_geometry.features.geometric_features`): ``model`` (the predicted mask),
+``true`` (the true grid mask), ``silhouette`` (the silhouette baseline's mask) and ``lwh``
+(``o1 = 1``: the box alone). ``o1 * L * W * H`` is a volume in units of the box, so each
+estimator is **calibrated** by one global log-scale factor fitted on the evaluated views:
+``c = median(ln V - ln V_hat)``, the factor that minimises the metric itself,
+``err = mean |ln V_hat + c - ln V|`` (reported per estimator with its ``log_scale`` c).
+Groups use the factors of the whole evaluated set. ``gap_closed = (err_lwh - err_model) /
+(err_lwh - err_true)``: the share of the gap between the box and the true mask that the
+predicted masks close (None when the true mask does not beat the box).
+
+The views compared are those with a volume and extents whose true *and* predicted masks are
+not empty (an empty mask has no box and no volume estimate). The others are counted under
+``excluded``: ``no_volume`` (no volume or extents recorded), ``empty_true`` (the true mask is
+empty: thin views), ``empty_model`` (a true mask but an empty prediction; these also make
+``empty_pred_share``). The silhouette estimator is scored on the
+subset where its mask is not empty too (``silhouette_views``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from thickgen.object_info import read_object
+
+from .data import FOREGROUND
+from .features import geometric_features
+
+__all__ = ["ESTIMATORS", "EvalReport", "occupancy", "volume_errors"]
+
+#: Volume estimators, in report order.
+ESTIMATORS = ("model", "true", "silhouette", "lwh")
+
+
+def occupancy(mask: np.ndarray) -> float:
+    """o1 of a (G, G) thickness grid (0 for an empty mask)."""
+    return float(geometric_features(mask)["o1"])
+
+
+def volume_errors(log_est: np.ndarray, log_true: np.ndarray,
+                  offsets: Optional[np.ndarray] = None):
+    """Calibrated absolute log errors.
+
+    Parameters
+    ----------
+    log_est : (n, k) float, ``ln V_hat`` of k estimators; log_true : (n,) float, ``ln V``.
+    offsets : (k,) float, the calibration ``c``; default ``median(ln V - ln V_hat)`` per column.
+
+    Returns
+    -------
+    errors : (n, k) float ``|ln V_hat + c - ln V|``; offsets : (k,) float.
+    """
+    r = np.asarray(log_true, dtype=np.float64)[:, None] - np.asarray(log_est, dtype=np.float64)
+    if offsets is None:
+        offsets = np.median(r, axis=0) if len(r) else np.zeros(r.shape[1])
+    return np.abs(r - offsets[None, :]), np.asarray(offsets, dtype=np.float64)
+
+
+class _Worst:
+    """The ``k`` views with the largest model MAE: ``(mae, key, image, target, pred)``."""
+
+    def __init__(self, k: int):
+        self.k, self.items = int(k), []
+
+    def push(self, e: float, make):
+        if self.k > 0 and (len(self.items) < self.k or e > self.items[-1][0]):
+            self.items.append((e, *make()))
+            self.items.sort(key=lambda w: -w[0])
+            del self.items[self.k:]
+
+
+class EvalReport:
+    """Per-view records and per-group grid metrics of one evaluation pass.
+
+    Parameters
+    ----------
+    worst_k : views kept per category for the contact sheets (0 = none).
+    """
+
+    def __init__(self, worst_k: int = 0):
+        from .evaluate import GridMetrics  # evaluate imports this module
+
+        self._new = GridMetrics
+        self.worst_k = int(worst_k)
+        self.groups: Dict[str, Dict[str, Any]] = {}
+        self.rows: List[Dict[str, Any]] = []
+        self.worst: Dict[str, _Worst] = {}
+
+    def _group(self, name: str):
+        if name not in self.groups:
+            self.groups[name] = {k: self._new() for k in ("model", "zeros", "silhouette")}
+        return self.groups[name]
+
+    def update(self, batch: Dict[str, Any], pred: torch.Tensor, silhouette: torch.Tensor,
+               per_sample_mae: Sequence[float]):
+        """Add one batch: ``batch`` from an eval loader with ``with_meta``, ``pred`` and
+        ``silhouette`` (B, G, G) (the silhouette baseline's prediction)."""
+        t = batch["target"]
+        metas = batch.get("meta") or [{}] * len(t)
+        tmax = batch.get("thick_max")
+        members: Dict[str, List[int]] = {}
+        for i in range(len(t)):
+            obj = read_object(metas[i])
+            cat = obj["category"] or "unknown"
+            ti, pi, si = t[i].numpy(), pred[i].numpy(), silhouette[i].numpy()
+            true_max = float(tmax[i]) if tmax is not None else float(ti.max())
+            row = {"key": batch["key"][i], "category": cat, "hollow": obj["hollow"],
+                   "thin": true_max < FOREGROUND, "volume": obj["volume"],
+                   "box": float(np.prod(obj["extents"])) if obj["extents"] else None,
+                   "empty": {"true": not (ti > FOREGROUND).any(),
+                             "model": not (pi > FOREGROUND).any(),
+                             "silhouette": not (si > FOREGROUND).any()}}
+            if row["volume"] and row["box"]:
+                row["o1"] = {"model": occupancy(pi), "true": occupancy(ti),
+                             "silhouette": occupancy(si), "lwh": 1.0}
+            self.rows.append(row)
+            names = [f"category:{cat}"]
+            if row["hollow"]:
+                names.append("hollow")
+            if row["thin"]:
+                names.append("thin")
+            for n in names:
+                members.setdefault(n, []).append(i)
+            if self.worst_k:
+                img = batch["image"][i]
+                self.worst.setdefault(cat, _Worst(self.worst_k)).push(
+                    float(per_sample_mae[i]),
+                    lambda: (batch["key"][i], img.numpy(), ti, pi))
+        for name, idx in members.items():
+            g = self._group(name)
+            ix = torch.as_tensor(idx)
+            g["model"].update(pred[ix], t[ix])
+            g["zeros"].update(torch.zeros_like(t[ix]), t[ix])
+            g["silhouette"].update(silhouette[ix], t[ix])
+
+    # ------------------------------------------------------------------ results
+
+    def _masks(self, rows) -> Dict[str, Any]:
+        full = [r for r in rows if not r["empty"]["true"]]
+        empty = [r for r in rows if r["empty"]["true"]]
+        share = lambda sel, est, want: (  # noqa: E731
+            float(np.mean([r["empty"][est] == want for r in sel])) if sel else None)
+        return {"nonempty_true": len(full), "empty_true": len(empty),
+                **{est: {"empty_pred_share": share(full, est, True),
+                         "false_fg_share": share(empty, est, False)}
+                   for est in ("model", "silhouette")}}
+
+    def _volume_rows(self):
+        with_v = [r for r in self.rows if "o1" in r]
+        keep = [r for r in with_v if r["o1"]["true"] > 0 and r["o1"]["model"] > 0]
+        excluded = {"empty_true": sum(r["o1"]["true"] <= 0 for r in with_v),
+                    "empty_model": sum(r["o1"]["true"] > 0 >= r["o1"]["model"]
+                                       for r in with_v),
+                    "no_volume": len(self.rows) - len(with_v)}
+        return keep, excluded
+
+    def _volume(self, rows, offsets) -> Optional[Dict[str, Any]]:
+        if not rows:
+            return None
+        logv = np.log([r["volume"] for r in rows])
+        est = np.log([[r["o1"][e] * r["box"] if r["o1"][e] > 0 else math.nan
+                       for e in ESTIMATORS] for r in rows])
+        err, _ = volume_errors(np.nan_to_num(est, nan=0.0), logv, offsets)
+        sil_ok = np.isfinite(est[:, ESTIMATORS.index("silhouette")])
+        mean = {}
+        for j, e in enumerate(ESTIMATORS):
+            col = err[sil_ok, j] if e == "silhouette" else err[:, j]
+            mean[e] = float(col.mean()) if len(col) else None
+        gap = mean["lwh"] - mean["true"]
+        return {"views": len(rows), "silhouette_views": int(sil_ok.sum()), "error": mean,
+                "gap_closed": (mean["lwh"] - mean["model"]) / gap if gap > 1e-12 else None}
+
+    def _offsets(self, rows) -> np.ndarray:
+        logv = np.log([r["volume"] for r in rows])
+        est = np.log([[max(r["o1"][e], 1e-300) * r["box"] for e in ESTIMATORS] for r in rows])
+        off = np.median(logv[:, None] - est, axis=0)
+        j = ESTIMATORS.index("silhouette")
+        ok = [r["o1"]["silhouette"] > 0 for r in rows]
+        if any(ok):
+            off[j] = float(np.median((logv[:, None] - est)[ok, j]))
+        return off
+
+    def _summary(self, name: str, rows, keep_ids, offsets) -> Dict[str, Any]:
+        g = self.groups[name]
+        return {"num_samples": len(rows), "model": g["model"].result(),
+                "baselines": {"zeros": g["zeros"].result(),
+                              "silhouette": g["silhouette"].result()},
+                "masks": self._masks(rows),
+                "volume": (self._volume([r for r in rows if id(r) in keep_ids], offsets)
+                           if offsets is not None else None)}
+
+    def result(self) -> Dict[str, Any]:
+        """``masks``, ``volume`` (None without volumes), ``categories`` (name -> group),
+        ``hollow`` and ``thin`` (groups, None when no view belongs): see the module docstring.
+        A group holds ``num_samples``, ``model`` and ``baselines`` (grid metrics), ``masks``
+        and ``volume``."""
+        keep, excluded = self._volume_rows()
+        offsets = self._offsets(keep) if keep else None
+        ids = {id(r) for r in keep}
+        out: Dict[str, Any] = {"masks": self._masks(self.rows)}
+        if keep:
+            vol = self._volume(keep, offsets)
+            vol["log_scale"] = {e: float(c) for e, c in zip(ESTIMATORS, offsets)}
+            vol["excluded"] = excluded
+            vol["calibration"] = "median(ln V - ln V_hat) per estimator, fitted on these views"
+            out["volume"] = vol
+        else:
+            out["volume"] = None
+        cats = sorted({r["category"] for r in self.rows})
+        out["categories"] = {c: self._summary(f"category:{c}",
+                                              [r for r in self.rows if r["category"] == c],
+                                              ids, offsets) for c in cats}
+        for flag in ("hollow", "thin"):
+            rows = [r for r in self.rows if r[flag]]
+            out[flag] = self._summary(flag, rows, ids, offsets) if rows else None
+        return out
+
+    def worst_cases(self) -> Dict[str, list]:
+        """Category -> worst views (``(mae, key, image, target, pred)``, largest MAE first)."""
+        return {c: w.items for c, w in sorted(self.worst.items())}
