@@ -41,7 +41,7 @@ demo: $(STAMP)
 	@echo "  shards       $(DEMO_DIR)/shards (thickgen verify / stats / preview read them)"
 	@echo "  preview      $(DEMO_DIR)/preview.png"
 	@echo "  checkpoint   $(DEMO_DIR)/run/best.pt (config: $(DEMO_DIR)/run/config.yaml, metrics: $(DEMO_DIR)/run/metrics.csv)"
-	@echo "  evaluation   $(DEMO_DIR)/eval.json (worst cases: $(DEMO_DIR)/eval_worst.png)"
+	@echo "  evaluation   $(DEMO_DIR)/eval.json (worst cases: $(DEMO_DIR)/eval_worst.png, per category $(DEMO_DIR)/eval_worst_<kind>.png)"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

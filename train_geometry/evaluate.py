@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -138,7 +138,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     :meth:`train_geometry.metrics.EvalReport.result`'s ``masks``, ``volume``, ``categories``,
     ``hollow``, ``thin``.
     """
-    from .metrics import EvalReport
+    from .metrics import EvalReport, WorstCases
 
     if int(worst_k) < 0:
         raise ValueError(f"worst_k must be >= 0, got {worst_k}")
@@ -170,7 +170,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
                               with_meta=True)
     metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
     report = EvalReport(worst_k if worst_png else 0)
-    worst: List[tuple] = []
+    worst = WorstCases(worst_k if worst_png else 0)
     n = 0
     for batch, pred in predict_batches(model, loader, dev, amp, channels_last=dev.type == "cuda"):
         t = batch["target"]
@@ -183,11 +183,8 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
         report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
         for i, e in enumerate(per.tolist()):
-            if worst_png and (len(worst) < worst_k or e > worst[-1][0]):
-                worst.append((e, batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
-                              pred[i].numpy()))
-                worst.sort(key=lambda w: -w[0])
-                del worst[worst_k:]
+            worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
+                                   pred[i].numpy()))
         n += len(t)
         if max_samples is not None and n >= max_samples:
             break
@@ -199,7 +196,8 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         "checkpoint": os.path.abspath(checkpoint),
         "data": (os.path.abspath(dirs[0]) if len(dirs) == 1
                  else [os.path.abspath(d) for d in dirs]),
-        "categories_filter": categories, "split": split, "grid": config.grid, "backbone": config.backbone,
+        "categories_filter": categories, "split": split, "grid": config.grid,
+        "backbone": config.backbone,
         "input_size": config.input_size, "num_samples": n, "foreground_threshold": FOREGROUND,
         "train_fg_mean": fg_mean,
         "model": metrics["model"].result(),
@@ -208,7 +206,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         **report.result(),
     }
     if worst_png:
-        save_worst_cases(worst_png, worst)
+        save_worst_cases(worst_png, worst.items)
         result["worst_png"] = os.path.abspath(worst_png)
         stem = os.path.splitext(worst_png)[0]
         for cat, items in report.worst_cases().items():

@@ -51,7 +51,7 @@ from thickgen.object_info import read_object
 from .data import FOREGROUND
 from .features import geometric_features
 
-__all__ = ["ESTIMATORS", "EvalReport", "occupancy", "volume_errors"]
+__all__ = ["ESTIMATORS", "EvalReport", "WorstCases", "occupancy", "volume_errors"]
 
 #: Volume estimators, in report order.
 ESTIMATORS = ("model", "true", "silhouette", "lwh")
@@ -81,13 +81,16 @@ def volume_errors(log_est: np.ndarray, log_true: np.ndarray,
     return np.abs(r - offsets[None, :]), np.asarray(offsets, dtype=np.float64)
 
 
-class _Worst:
-    """The ``k`` views with the largest model MAE: ``(mae, key, image, target, pred)``."""
+class WorstCases:
+    """The ``k`` views with the largest model MAE: ``items`` of ``(mae, key, image, target,
+    pred)``, largest first (what :func:`train_geometry.evaluate.save_worst_cases` draws)."""
 
     def __init__(self, k: int):
         self.k, self.items = int(k), []
 
     def push(self, e: float, make):
+        """Offer a view with MAE ``e``; ``make()`` returns its ``(key, image, target, pred)``
+        and is only called when the view is kept."""
         if self.k > 0 and (len(self.items) < self.k or e > self.items[-1][0]):
             self.items.append((e, *make()))
             self.items.sort(key=lambda w: -w[0])
@@ -109,7 +112,7 @@ class EvalReport:
         self.worst_k = int(worst_k)
         self.groups: Dict[str, Dict[str, Any]] = {}
         self.rows: List[Dict[str, Any]] = []
-        self.worst: Dict[str, _Worst] = {}
+        self.worst: Dict[str, WorstCases] = {}
 
     def _group(self, name: str):
         if name not in self.groups:
@@ -148,7 +151,7 @@ class EvalReport:
                 members.setdefault(n, []).append(i)
             if self.worst_k:
                 img = batch["image"][i]
-                self.worst.setdefault(cat, _Worst(self.worst_k)).push(
+                self.worst.setdefault(cat, WorstCases(self.worst_k)).push(
                     float(per_sample_mae[i]),
                     lambda: (batch["key"][i], img.numpy(), ti, pi))
         for name, idx in members.items():

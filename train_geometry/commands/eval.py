@@ -64,7 +64,7 @@ def _print_report(res) -> None:
     print(f"{'group':24s}{'views':>7s}{'mae':>9s}{'fg_mae':>9s}{'sil_mae':>9s}{'empty':>8s}"
           f"{'vol_err':>9s}{'gap':>8s}")
     groups = [(f"  {c}", g) for c, g in res["categories"].items()]
-    groups += [(f"hollow", res["hollow"]), ("thin", res["thin"])]
+    groups += [("hollow", res["hollow"]), ("thin", res["thin"])]
     for name, g in groups:
         if g is None:
             continue
