@@ -160,6 +160,36 @@ def test_object_volume_and_hollow_rules():
     assert read_object({})["extents"] is None
 
 
+def test_traced_volume_for_meshes_that_are_not_watertight():
+    import trimesh
+    from render.raycast import Tracer
+    from thickgen.meshes import mesh_stats
+    from thickgen.object_info import object_fields
+
+    sphere = trimesh.creation.icosphere(4, radius=0.8)
+    holed = sphere.copy()
+    holed.update_faces(np.arange(len(holed.faces)) != 5)   # one triangle missing
+    holed.remove_unreferenced_vertices()
+    far = sphere.copy()
+    far.apply_translation([2.0, 0.0, 0.0])
+    pair = trimesh.util.concatenate([sphere, far])           # watertight, two bodies
+    sheet = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]])
+    for mesh, want in ((holed, sphere.volume), (pair, 2 * sphere.volume), (sheet, None)):
+        stats = mesh_stats(mesh)
+        assert stats["volume"] is None or stats["bodies"] != 1
+        tracer = Tracer(mesh)
+        got = object_fields("thing", stats, tracer)
+        if want is None:   # a sheet is a shell: no volume
+            assert (got["volume_world"], got["volume_method"]) == (None, None)
+        else:
+            assert got["volume_method"] == "traced"
+            assert got["volume_world"] == pytest.approx(want, rel=2e-4)
+        assert object_fields("thing", stats, tracer) == got   # cached per tracer
+    # a watertight one-body mesh keeps its enclosed volume; without a tracer nothing is traced
+    assert object_fields("x", mesh_stats(sphere), Tracer(sphere))["volume_method"] == "mesh"
+    assert object_fields("x", mesh_stats(holed))["volume_world"] is None
+
+
 @pytest.fixture(scope="module")
 def solids_shards(tmp_path_factory):
     """Real generator shards: 10 built-in solids (one of each kind), 2 views each."""

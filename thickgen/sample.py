@@ -243,7 +243,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             "bounding_radius_world": float(view.params.get("object_radius", 0.0)),
             "mask_coverage": float(mask.mean() / 255.0),
             # volume (world units) and hollowness where known (thickgen.object_info)
-            **object_fields(rec.category, getattr(loaded, "stats", None)),
+            **object_fields(rec.category, getattr(loaded, "stats", None), tracer),
         },
         "thickness": {
             "image": _stats(thick, hit),
