@@ -93,7 +93,8 @@ def config_from_args(args):
     from train_geometry.train import TrainConfig
 
     return TrainConfig(
-        data_dir=args.data[0] if len(args.data) == 1 else tuple(args.data), out_dir=args.out, train_split=args.train_split,
+        data_dir=args.data[0] if len(args.data) == 1 else tuple(args.data), out_dir=args.out,
+        train_split=args.train_split,
         val_split=args.val_split or None, backbone=args.backbone, grid=args.grid,
         input_size=args.input_size, feature_index=args.feature_index,
         head_channels=args.head_channels, pretrained=args.pretrained,
