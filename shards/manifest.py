@@ -29,6 +29,8 @@ import os
 import re
 from typing import Any, Dict, Iterable, List, Mapping, Optional
 
+from .atomic import atomic_write
+
 __all__ = ["MANIFEST_NAME", "shard_name", "parse_shard_name", "build_manifest",
            "write_manifest", "read_manifest", "split_info", "split_urls"]
 
@@ -98,15 +100,12 @@ def build_manifest(entries: Iterable[Mapping[str, Any]], *, name: str = "thickge
 
 
 def write_manifest(directory: str, manifest: Mapping[str, Any]) -> str:
-    """Write ``directory/_info.json`` atomically; returns its path."""
+    """Write ``directory/_info.json`` atomically (:func:`shards.atomic.atomic_write`; a full
+    disk raises ``DiskFullError``); returns its path."""
     path = os.path.join(directory, MANIFEST_NAME)
-    tmp = os.path.join(directory, f".{MANIFEST_NAME}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
+    with atomic_write(path, "w") as f:
         json.dump(manifest, f, indent=1, sort_keys=True)
         f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
     return path
 
 

@@ -12,6 +12,17 @@ Two entry points:
 * :func:`iter_samples` -- a plain, ordered iterator over a split (manifest order, tar order).
 * :func:`open_split` -- a ``webdataset.WebDataset`` pipeline with shard/sample shuffling,
   resampling, epoch length and node/worker splitting, to wrap in a DataLoader.
+
+Damaged data
+------------
+Every read error is a :class:`ShardError` (a ``ValueError``) naming the shard, the sample key
+when one is known, the reason, and how many samples it cost (``lost``, from the manifest's
+shard length). :func:`read_shards` is a webdataset-style stage with a ``handler=`` error policy
+(webdataset's convention: the handler gets the exception and returns True to go on, False to
+stop, or raises); it also reports a shard that ends early without a tar error (``tarfile``
+stops silently at an invalid header) by comparing the samples read with the manifest.
+:class:`SkipLog` is a handler that records each error and goes on, for callers that count
+skipped samples (``train_geometry.data`` ships the records back from loader workers).
 """
 
 from __future__ import annotations
@@ -19,15 +30,83 @@ from __future__ import annotations
 import logging
 import os
 import tarfile
-from typing import Any, Callable, Dict, Iterator, List, Optional
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional
 
 from .manifest import read_manifest, split_info, split_urls
 from .schema import decode_sample
 
 __all__ = ["open_split", "iter_samples", "iter_raw_samples", "split_urls", "split_info",
-           "num_samples"]
+           "num_samples", "ShardError", "SkipLog", "read_shards", "reraise"]
 
 log = logging.getLogger(__name__)
+
+
+class ShardError(ValueError):
+    """Damaged shard data: ``str()`` is one line naming the shard (and key) and the reason.
+
+    Attributes
+    ----------
+    path : str
+        The shard.
+    reason : str
+        What is wrong (``corrupt tar (unexpected end of data)``, ``file is missing``...).
+    key : str or None
+        The sample concerned, when known.
+    lost : int or None
+        Samples this error cost (1 for one bad sample; for a shard that cannot be read to its
+        end, the manifest's length minus the samples read), when known.
+    """
+
+    def __init__(self, path: str, reason: str, key: Optional[str] = None,
+                 lost: Optional[int] = None):
+        self.path, self.reason, self.key, self.lost = path, reason, key, lost
+        super().__init__(self._message())
+
+    def _message(self) -> str:
+        where = self.path + (f": sample {self.key}" if self.key else "")
+        return f"{where}: {self.reason}"
+
+    def __str__(self) -> str:  # ``lost`` may be filled in after construction
+        return self._message()
+
+    def __reduce__(self):     # picklable across DataLoader workers
+        return (type(self), (self.path, self.reason, self.key, self.lost))
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"shard": self.path, "key": self.key, "reason": self.reason, "lost": self.lost}
+
+
+def reraise(exn):
+    """webdataset's default policy: re-raise."""
+    raise exn
+
+
+class SkipLog:
+    """A ``handler=`` that records every :class:`ShardError` and goes on.
+
+    ``records`` holds one :meth:`ShardError.to_dict` per error; :meth:`drain` returns them
+    and starts a new list. Anything other than a ``ShardError`` is re-raised: only damaged
+    data is skipped, never a bug or an environment fault.
+    """
+
+    def __init__(self):
+        self.records: List[Dict[str, Any]] = []
+
+    def __call__(self, exn) -> bool:
+        if not isinstance(exn, ShardError):
+            raise exn
+        self.records.append(exn.to_dict())
+        return True
+
+    def drain(self) -> List[Dict[str, Any]]:
+        out, self.records = self.records, []
+        return out
+
+
+def _os_reason(exc: OSError) -> str:
+    if isinstance(exc, FileNotFoundError):
+        return "file is missing"
+    return exc.strerror or str(exc)
 
 
 def num_samples(directory: str, split: str = "train") -> int:
@@ -95,35 +174,90 @@ def open_split(directory: str, split: str = "train", *, shuffle: bool = False, s
     return ds
 
 
-def iter_raw_samples(path: str) -> Iterator[Dict[str, Any]]:
+def iter_raw_samples(path: str, fields: Optional[Iterable[str]] = None
+                     ) -> Iterator[Dict[str, Any]]:
     """Raw samples (``__key__``, ``__url__``, field -> bytes) of one tar, in order.
 
-    Plain ``tarfile`` grouping of consecutive members by key (the writer's layout);
-    raises ``ValueError`` naming the file on a corrupt tar or a member name without a
-    field extension.
+    Plain ``tarfile`` grouping of consecutive members by key (the writer's layout). With
+    ``fields``, only those members are read (a sample holding none of them comes out with
+    just its key and url), which spares reading the images for metadata-only tools. Raises
+    :class:`ShardError` (a ``ValueError``) naming the file on a missing, unreadable, empty or
+    corrupt tar, or a member name without a field extension; the samples before the damage
+    have been yielded by then.
     """
     cur: Optional[Dict[str, Any]] = None
+    member = None
+    wanted = None if fields is None else frozenset(fields)
     try:
         with tarfile.open(path, "r:") as tf:
             for ti in tf:
+                member = ti.name
                 if not ti.isfile():
                     continue
                 base = os.path.basename(ti.name)
                 if "." not in base:
-                    raise ValueError(f"{path}: member {ti.name!r} has no field extension")
+                    raise ShardError(path, f"member {ti.name!r} has no field extension")
                 key, field = base.split(".", 1)
-                data = tf.extractfile(ti).read()
                 if cur is None or cur["__key__"] != key:
                     if cur is not None:
                         yield cur
                     cur = {"__key__": key, "__url__": path}
                 if field in cur:
-                    raise ValueError(f"{path}: sample {key!r} has field {field!r} twice")
-                cur[field] = data
+                    raise ShardError(path, f"field {field!r} twice", key=key)
+                if wanted is None or field in wanted:
+                    cur[field] = tf.extractfile(ti).read()
     except tarfile.TarError as exc:
-        raise ValueError(f"{path}: corrupt tar ({exc})") from exc
+        reason = str(exc) or type(exc).__name__
+        if member is None:
+            reason = f"not a readable tar ({reason})"
+        else:
+            reason = f"corrupt tar ({reason}) at or after member {member!r}"
+        raise ShardError(path, reason) from exc
+    except OSError as exc:
+        raise ShardError(path, _os_reason(exc)) from exc
     if cur is not None:
         yield cur
+
+
+def read_shards(src, lengths: Optional[Dict[str, int]] = None, handler: Callable = reraise,
+                fields: Optional[Iterable[str]] = None):
+    """Stage: ``dict(url=..., [length=...])`` stream -> raw samples, with a ``handler=`` policy.
+
+    Parameters
+    ----------
+    src : iterable of dicts
+        ``url`` (shard path) and optionally ``length`` (the manifest's sample count).
+    lengths : dict, optional
+        url -> manifest sample count, for items without ``length``.
+    handler : callable
+        Called with a :class:`ShardError` when a shard cannot be read to its end (``lost`` =
+        manifest length - samples read) or holds another number of samples than the manifest
+        lists; returns True to go on with the next shard, False to stop, or raises.
+    fields : iterable of str, optional
+        Read only these members (see :func:`iter_raw_samples`).
+    """
+    lengths = lengths or {}
+    for item in src:
+        url = item["url"]
+        want = item.get("length", lengths.get(url))
+        n = 0
+        try:
+            for raw in iter_raw_samples(url, fields):
+                n += 1
+                yield raw
+        except ShardError as exn:
+            if exn.lost is None and want is not None:
+                exn.lost = max(1, int(want) - n)
+            if not handler(exn):
+                return
+            continue
+        if want is not None and n != int(want):
+            exn = ShardError(url, f"{n} samples, the manifest lists {int(want)} (damaged tar: "
+                             "reading stopped early)" if n < int(want) else
+                             f"{n} samples, the manifest lists {int(want)}",
+                             lost=max(0, int(want) - n))
+            if not handler(exn):
+                return
 
 
 def iter_samples(directory: str, split: str = "train", *, decode: bool = True

@@ -21,6 +21,8 @@ import tarfile
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional
 
+from .atomic import temp_path
+
 __all__ = ["MTIME", "ShardInfo", "ShardWriter", "write_shard", "sha256_file",
            "remove_stale_temporaries", "temp_path"]
 
@@ -54,12 +56,6 @@ def sha256_file(path: str, chunk: int = 1 << 20) -> str:
                 break
             h.update(b)
     return h.hexdigest()
-
-
-def temp_path(path: str) -> str:
-    """The hidden temporary name used while ``path`` is being written by this process."""
-    d, name = os.path.split(os.path.abspath(path))
-    return os.path.join(d, f".{name}.{os.getpid()}.tmp")
 
 
 def remove_stale_temporaries(directory: str) -> int:

@@ -17,6 +17,18 @@ Loaders yield dicts of batched tensors::
     fg_sum, fg_count (B,) float32   foreground (> 1/32) sum and count of the *unaugmented* grid
     silhouette (B, G, G) float32    share of non-white pixels per cell (eval loaders only)
     key      list[str]
+    skipped  list[dict]             damaged samples this loader worker skipped since its last
+                                    batch: ``shard``, ``key`` (or None), ``reason``, ``lost``
+                                    (samples lost); see below
+
+Damaged data never kills a loader worker: a shard that cannot be read to its end, a shard with
+fewer samples than the manifest lists, or a sample that does not decode is skipped and
+recorded (``shards.reader.SkipLog``, webdataset's ``handler=`` convention); the records travel
+to the main process inside the next batch (``skipped``), so counts from every worker arrive
+where the policy is applied (``train_geometry.train`` stops past ``max_bad_samples``;
+``train_geometry.evaluate`` refuses unless ``skip_bad``). At the end of an evaluation stream,
+records with no batch left to carry them come in a batch with no samples (``key == []``).
+Other exceptions (bugs, environment faults) are raised as before.
 
 Training streams are infinite (the trainer counts steps, so every DDP rank runs the same number
 of steps and nothing hangs at epoch ends): shards are drawn with replacement (``resampled``)
@@ -28,6 +40,7 @@ shards split by rank and worker.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import logging
 import math
@@ -436,18 +449,56 @@ class _ShardStream(IterableDataset):
                 return
 
 
-def _read_shards(src):
-    """``dict(url=...)`` stream -> raw samples (``shards.reader.iter_raw_samples``)."""
-    for item in src:
-        yield from _reader.iter_raw_samples(item["url"])
+def _read_stage(info: SplitInfo, handler):
+    """``dict(url=...)`` stream -> raw samples (``shards.reader.read_shards``: a damaged shard,
+    or one shorter than the manifest says, goes to ``handler``)."""
+    return functools.partial(_reader.read_shards, lengths=dict(zip(info.files, info.lengths)),
+                             handler=handler)
 
 
-def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int):
+def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int,
+                          handler=None):
+    """Stage applying ``transform``; a sample that does not decode (``ValueError``) goes to
+    ``handler`` as a :class:`shards.reader.ShardError` naming shard and key (True: skip it,
+    False: end the stream; no handler: raise)."""
     def stage(src):
         wid, _ = _worker()
         rng = np.random.default_rng(_seed_of(seed, start, rank, wid, 11))
         for sample in src:
-            yield transform(sample, rng)
+            try:
+                out = transform(sample, rng)
+            except ValueError as exc:
+                if handler is None:
+                    raise
+                url, key = sample.get("__url__", "?"), sample.get("__key__")
+                reason = str(exc)
+                if reason.startswith(f"{url}:{key}: "):   # SampleTransform's own prefix
+                    reason = reason[len(f"{url}:{key}: "):]
+                err = _reader.ShardError(url, reason, key=key, lost=1)
+                if not handler(err):
+                    return
+                continue
+            yield out
+    return stage
+
+
+def _make_batch_stage(batch_size: int, partial: bool, log: "_reader.SkipLog"):
+    """Batches with ``skipped`` = the records ``log`` gathered since the previous batch."""
+    def stage(src):
+        buf = []
+        for sample in src:
+            buf.append(sample)
+            if len(buf) == batch_size:
+                batch = collate(buf)
+                batch["skipped"] = log.drain()
+                yield batch
+                buf = []
+        if buf and partial:
+            batch = collate(buf)
+            batch["skipped"] = log.drain()
+            yield batch
+        if log.records:
+            yield {"key": [], "skipped": log.drain()}
     return stage
 
 
@@ -484,15 +535,16 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
                          "would each own some: use resampled shards or fewer workers")
     tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
                          white_tol=cfg.white_tol)
+    log = _reader.SkipLog()
     stages = [
         _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
                      start=start_step, rank=rank, world=world, shuffle=True),
-        _read_shards,
+        _read_stage(info, log),
     ]
     if cfg.shuffle_buffer > 0:
         stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank),
-               wds.batched(cfg.batch_size, collation_fn=collate, partial=False)]
+    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=log),
+               _make_batch_stage(cfg.batch_size, False, log)]
     return _loader(wds.DataPipeline(*stages), cfg)
 
 
@@ -507,12 +559,13 @@ def make_eval_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int 
     if not files:
         return []
     nw = min(cfg.num_workers, len(files))
+    log = _reader.SkipLog()
     pipe = wds.DataPipeline(
         _ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0, rank=0,
                      world=1, shuffle=False),
-        _read_shards,
-        wds.map(tf),
-        wds.batched(cfg.batch_size, collation_fn=collate, partial=True),
+        _read_stage(info, log),
+        _make_transform_stage(tf, cfg.seed, 0, 0, handler=log),
+        _make_batch_stage(cfg.batch_size, True, log),
     )
     return _loader(pipe, dataclasses.replace(cfg, num_workers=nw))
 

@@ -24,6 +24,7 @@ Checkpoint format (``torch.save`` of a plain dict, loadable with ``weights_only=
 from __future__ import annotations
 
 import dataclasses
+import io
 import logging
 import math
 import os
@@ -34,12 +35,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from shards.atomic import write_bytes
+
 __all__ = [
     "GeometryConfig",
     "GeometryModel",
     "create_geometry_model",
     "save_checkpoint",
     "load_checkpoint",
+    "read_checkpoint",
     "CHECKPOINT_FORMAT",
 ]
 
@@ -369,7 +373,8 @@ def _plain(obj):
 
 def save_checkpoint(path, model: GeometryModel, extra: Optional[Dict[str, Any]] = None,
                     state_dict: Optional[Dict[str, torch.Tensor]] = None) -> str:
-    """Write a checkpoint atomically (temp file + rename).
+    """Write a checkpoint atomically (:func:`shards.atomic.atomic_write`: temp file + rename;
+    a full disk raises :class:`shards.atomic.DiskFullError` and leaves no temporary file).
 
     Parameters
     ----------
@@ -388,10 +393,33 @@ def save_checkpoint(path, model: GeometryModel, extra: Optional[Dict[str, Any]] 
     }
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()           # serialise in memory: torch's zip writer turns a full disk
+    torch.save(payload, buf)     # into "unexpected pos"; a plain write says ENOSPC
+    write_bytes(path, buf.getbuffer())
     return path
+
+
+def read_checkpoint(path, map_location="cpu") -> Dict[str, Any]:
+    """The raw checkpoint dict (``format``, ``model_config``, ``state_dict``, ``extra``).
+
+    Raises ``ValueError`` with one line naming the file and the reason when it is missing,
+    truncated, corrupt or not a geometry checkpoint.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path!r} does not exist")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"checkpoint {path!r} cannot be read (truncated or corrupt?): "
+                         f"{type(exc).__name__}: {reason}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path!r} is not a {CHECKPOINT_FORMAT} checkpoint")
+    missing = [k for k in ("model_config", "state_dict") if not isinstance(payload.get(k), dict)]
+    if missing:
+        raise ValueError(f"checkpoint {path!r} has no {' or '.join(missing)}")
+    return payload
 
 
 def load_checkpoint(path, map_location="cpu") -> Tuple[GeometryModel, GeometryConfig, Dict[str, Any]]:
@@ -403,15 +431,7 @@ def load_checkpoint(path, map_location="cpu") -> Tuple[GeometryModel, GeometryCo
     config : its GeometryConfig.
     extra : the ``"extra"`` dict (e.g. ``extra["train_fg_mean"]``; see train.py).
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"checkpoint {path!r} does not exist")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"checkpoint {path!r} cannot be read: {exc}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path!r} is not a {CHECKPOINT_FORMAT} checkpoint")
+    payload = read_checkpoint(path, map_location)
     config = GeometryConfig.from_dict(payload["model_config"])
     model = create_geometry_model(config=config)
     model.load_state_dict(payload["state_dict"])

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import logging
 import math
 import os
@@ -46,10 +47,13 @@ import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
+from shards.atomic import DiskFullError, append_bytes, atomic_write, is_disk_full, write_bytes
+
 from .data import FOREGROUND, AugmentConfig, LoaderConfig, make_eval_loader, make_train_loader
 from .data import measure_framing, normalize_images, split_info
 from .evaluate import GridMetrics
-from .model import GeometryModel, create_geometry_model, save_checkpoint
+from .model import GeometryModel, create_geometry_model, read_checkpoint, save_checkpoint
+from .skips import BadSampleBudget
 
 __all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda"]
 
@@ -57,7 +61,11 @@ _logger = logging.getLogger(__name__)
 
 # options that may change between a run and its --resume without a warning
 _RUNTIME_FIELDS = ("resume", "stop_after", "progress", "tensorboard", "threads", "log_every",
-                   "num_workers", "device", "out_dir", "data_dir")
+                   "num_workers", "device", "out_dir", "data_dir", "overwrite",
+                   "max_bad_samples", "max_bad_fraction")
+
+# the files of a run in out_dir (a new run refuses to replace them without overwrite)
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.yaml")
 
 _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "fg_mae", "iou",
                "sum_rel_err", "max_err", "time_s")
@@ -116,6 +124,10 @@ class TrainConfig:
     progress: bool = True
     tensorboard: bool = True
     threads: Optional[int] = None             # torch CPU threads per process
+    overwrite: bool = False                   # replace a run already in out_dir (else refuse)
+    # damaged data: skip, count, stop past max(max_bad_samples, max_bad_fraction * read)
+    max_bad_samples: int = 100
+    max_bad_fraction: float = 0.01
 
     def __post_init__(self):
         if self.optimizer not in ("adamw", "adadelta"):
@@ -130,6 +142,18 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.val_metric not in ("mae", "fg_mae", "sum_rel_err", "max_err", "loss"):
             raise ValueError(f"val_metric {self.val_metric!r} not supported")
+        for name in ("steps_per_epoch", "val_every", "save_every", "stop_after", "log_every",
+                     "val_batch_size"):
+            v = getattr(self, name)
+            if v is not None and int(v) < 1:   # 0 must not quietly mean "default" / "off"
+                raise ValueError(f"{name} must be >= 1 (leave it unset for the default), "
+                                 f"got {v}")
+        if self.resume and self.overwrite:
+            raise ValueError("resume and overwrite exclude each other: resume continues the "
+                             "run in out_dir, overwrite replaces it")
+        if int(self.max_bad_samples) < 0 or not 0 <= float(self.max_bad_fraction) <= 1:
+            raise ValueError(f"max_bad_samples must be >= 0 and max_bad_fraction in [0, 1], "
+                             f"got {self.max_bad_samples} and {self.max_bad_fraction}")
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -163,6 +187,7 @@ class FitResult:
     best_val: Optional[float]
     history: List[Dict[str, Any]]
     resumed_from_step: int = 0
+    bad_samples: int = 0          # damaged samples skipped (lost), over the whole run
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -247,15 +272,11 @@ class _Logs:
     def __init__(self, out_dir: str, enabled: bool, tensorboard: bool, append: bool):
         self.enabled = enabled
         self.tb = None
-        self.f = None
         if not enabled:
             return
-        path = os.path.join(out_dir, "metrics.csv")
-        new = not (append and os.path.exists(path))
-        self.f = open(path, "w" if new else "a", newline="")
-        self.w = csv.DictWriter(self.f, fieldnames=_CSV_FIELDS, extrasaction="ignore")
-        if new:
-            self.w.writeheader()
+        self.path = os.path.join(out_dir, "metrics.csv")
+        if not (append and os.path.exists(self.path)):
+            write_bytes(self.path, self._csv(None), fsync=False)
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -263,19 +284,24 @@ class _Logs:
             except ImportError as exc:  # tensorboard is optional
                 _logger.warning("TensorBoard logging off (%s)", exc)
 
+    @staticmethod
+    def _csv(row: Optional[Dict[str, Any]]) -> bytes:
+        """The header (``row=None``) or one row, as CSV bytes."""
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=_CSV_FIELDS, extrasaction="ignore")
+        w.writeheader() if row is None else w.writerow(row)
+        return buf.getvalue().encode("utf-8")
+
     def log(self, row: Dict[str, Any]):
         if not self.enabled:
             return
-        self.w.writerow(row)
-        self.f.flush()
+        append_bytes(self.path, self._csv(row))   # all or nothing, even on a full disk
         if self.tb is not None:
             for k, v in row.items():
                 if k not in ("step", "epoch", "split") and isinstance(v, (int, float)):
                     self.tb.add_scalar(f"{row['split']}/{k}", v, row["step"])
 
     def close(self):
-        if self.f:
-            self.f.close()
         if self.tb is not None:
             self.tb.close()
 
@@ -283,17 +309,53 @@ class _Logs:
 def _save_yaml(path: str, data: Dict[str, Any]):
     import yaml
 
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
+    with atomic_write(path, "w") as f:
         yaml.safe_dump(data, f, sort_keys=False)
-    os.replace(tmp, path)
+
+
+def _claim_out_dir(config: TrainConfig, out_dir: str, is_main: bool, world: int) -> None:
+    """Refuse to replace a run in ``out_dir`` unless resuming or ``overwrite`` (which removes
+    the old run's files first, so no stale ``best.pt`` survives)."""
+    existing = [f for f in RUN_FILES if os.path.exists(os.path.join(out_dir, f))]
+    if existing and not (config.resume or config.overwrite):
+        raise ValueError(f"{out_dir} already holds a run ({', '.join(existing)}): resume it "
+                         "(--resume), replace it (--overwrite) or choose another --out")
+    if config.resume and existing and "last.pt" not in existing and is_main:
+        _logger.warning("%s: --resume but no last.pt: starting a new run (replacing %s)",
+                        out_dir, ", ".join(existing))
+    if world > 1:
+        dist.barrier()                  # every rank has looked before rank 0 changes anything
+    if config.overwrite and existing and is_main:
+        _logger.warning("%s: --overwrite: removing the previous run (%s)", out_dir,
+                        ", ".join(existing))
+        for f in existing:
+            os.remove(os.path.join(out_dir, f))
+        shutil.rmtree(os.path.join(out_dir, "tb"), ignore_errors=True)
+
+
+_LAST_KEYS = ("optimizer", "scheduler", "step", "epoch", "step_in_epoch", "steps_per_epoch",
+              "fg_sum", "fg_count")
+
+
+def _read_last(path: str) -> Dict[str, Any]:
+    """``last.pt`` for resuming; ``ValueError`` naming the file and the reason when it is
+    truncated, corrupt or lacks the trainer's state."""
+    ck = read_checkpoint(path)
+    ex = ck.get("extra")
+    missing = [k for k in _LAST_KEYS if not isinstance(ex, dict) or k not in ex]
+    if missing:
+        raise ValueError(f"checkpoint {path!r} cannot be resumed: no {', '.join(missing)} "
+                         "(not a last.pt written by train-geometry fit?)")
+    return ck
 
 
 # ------------------------------------------------------------------------------------ fit
 
 def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank: int,
-             world: int, device, amp_dtype) -> Dict[str, float]:
-    """Validation metrics of ``model`` on ``config.val_split`` (all ranks take part)."""
+             world: int, device, amp_dtype,
+             budget: Optional[BadSampleBudget] = None) -> Dict[str, float]:
+    """Validation metrics of ``model`` on ``config.val_split`` (all ranks take part); damaged
+    validation samples are skipped and counted in ``budget`` (when given)."""
     model.eval()
     m = GridMetrics()
     loss_sum = torch.zeros(2, dtype=torch.float64)
@@ -302,6 +364,10 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
     with torch.no_grad():
         for batch in make_eval_loader(config.data_dir, config.val_split, vcfg, rank=rank,
                                       world=world, with_silhouette=False):
+            if budget is not None:
+                budget.add(batch["skipped"], len(batch["key"]), "validation")
+            if not batch["key"]:
+                continue
             x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
                                  config.channels_last)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
@@ -323,6 +389,10 @@ def fit(config: TrainConfig) -> FitResult:
     rank, world, device, we_init = _dist_setup(config)
     try:
         return _fit(config, rank, world, device)
+    except OSError as exc:   # a full disk anywhere (checkpoints, logs, TensorBoard): one line
+        if is_disk_full(exc) and not isinstance(exc, DiskFullError):
+            raise DiskFullError(exc.filename or os.path.abspath(config.out_dir)) from exc
+        raise
     finally:
         if we_init:
             dist.destroy_process_group()
@@ -336,6 +406,7 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
     os.makedirs(out_dir, exist_ok=True)
     is_main = rank == 0
     last_path, best_path = os.path.join(out_dir, "last.pt"), os.path.join(out_dir, "best.pt")
+    _claim_out_dir(config, out_dir, is_main, world)
 
     info = split_info(config.data_dir, config.train_split)
     if config.val_split:
@@ -381,8 +452,9 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
     fg = torch.zeros(2, dtype=torch.float64)  # this rank's foreground sum / count since start
     history: List[Dict[str, Any]] = []
     resumed_from = 0
+    budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction)
     if resuming:
-        ck = torch.load(last_path, map_location="cpu", weights_only=True)
+        ck = _read_last(last_path)
         ex = ck["extra"]
         if ck.get("model_config") != mcfg.to_dict():
             raise ValueError(f"{last_path}: saved model {ck.get('model_config')} differs from "
@@ -424,6 +496,8 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
         if is_main:
             fg = torch.tensor([ex["fg_sum"], ex["fg_count"]], dtype=torch.float64)
         history = list(ex.get("history", []))
+        budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction,
+                                 int(ex.get("bad_samples", 0)), int(ex.get("samples_read", 0)))
         resumed_from = step
         _logger.info("resumed from %s at step %d (epoch %d, step %d in epoch)", last_path,
                      step, epoch, step_in_epoch)
@@ -457,7 +531,7 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
               "world_size": world, "fg_sum": float(tot[0]), "fg_count": float(tot[1]),
               "train_fg_mean": float(tot[0] / tot[1]) if tot[1] > 0 else float("nan"),
               "best_val": best_val, "metrics": metrics or {}, "history": history,
-              "framing": framing,
+              "framing": framing, "bad_samples": budget.count, "samples_read": budget.seen,
               "data_position": {"epoch": epoch, "step_in_epoch": step_in_epoch,
                                 "stream_seed": [config.seed, step]}}
         if for_resume:
@@ -496,6 +570,9 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
         while epoch < config.epochs:
             while step_in_epoch < steps_per_epoch:
                 batch = next(stream)
+                budget.add(batch["skipped"], len(batch["key"]))
+                if not batch["key"]:
+                    continue
                 x = normalize_images(batch["image"], mcfg.mean, mcfg.std, device,
                                      config.channels_last)
                 t = batch["target"].to(device, non_blocking=True)
@@ -534,7 +611,8 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
                 end_of_epoch = step_in_epoch == steps_per_epoch
                 if config.val_split and ((config.val_every and step % config.val_every == 0)
                                          or (not config.val_every and end_of_epoch)):
-                    vm = validate(eval_model(), config, lcfg, rank, world, device, amp_dtype)
+                    vm = validate(eval_model(), config, lcfg, rank, world, device, amp_dtype,
+                                  budget)
                     row = {"step": step, "epoch": epoch, "split": "val",
                            "time_s": time.perf_counter() - t0, **vm}
                     logs.log(row)
@@ -567,9 +645,11 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
         logs.close()
         del stream
     if not config.val_split and is_main:  # no validation: the last weights are the best we know
-        shutil.copyfile(last_path, best_path)
+        with open(last_path, "rb") as src, atomic_write(best_path) as dst:
+            shutil.copyfileobj(src, dst)
     return FitResult(out_dir=out_dir, last_checkpoint=last_path,
                      best_checkpoint=best_path if os.path.exists(best_path) else None,
                      step=step, epoch=epoch, steps_per_epoch=steps_per_epoch, world_size=world,
                      steps_per_rank=steps_per_rank, train_fg_mean=extra["train_fg_mean"],
-                     best_val=best_val, history=history, resumed_from_step=resumed_from)
+                     best_val=best_val, history=history, resumed_from_step=resumed_from,
+                     bad_samples=budget.count)

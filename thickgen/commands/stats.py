@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 HELP = "summarise a shard folder: samples, categories, thickness, failures"
+
+DESCRIPTION = """\
+A damaged shard (missing, empty, truncated, corrupt, foreign, fewer samples than the manifest
+lists, unreadable metadata) does not stop the summary: each is reported on one line (on stderr,
+"damaged shard: PATH: reason"), the statistics cover the samples that could be read, and the
+exit status is 1. `thickgen verify` checks every byte against the manifest's checksums."""
 
 EXAMPLES = """\
   thickgen stats data/solids
@@ -14,9 +21,10 @@ EXAMPLES = """\
 
 
 def add_arguments(p):
+    p.description = f"{HELP}\n\n{DESCRIPTION}"
     p.add_argument("dir", help="shard folder (with _info.json)")
     p.add_argument("--split", action="append", help="split(s) (default: all)")
-    p.add_argument("--max-shards", type=int, help="read at most N shards per split")
+    p.add_argument("--max-shards", type=int, help="read at most N shards per split (N >= 1)")
     p.add_argument("--json", action="store_true", help="print JSON")
 
 
@@ -42,16 +50,20 @@ def run(args) -> int:
 
     try:
         m = read_manifest(args.dir)
+        splits = args.split or sorted(m["splits"])
+        out = {"dir": os.path.abspath(args.dir),
+               "splits": [split_stats(args.dir, s, args.max_shards) for s in splits],
+               "failures": failure_summary(args.dir)}
     except ValueError as exc:
-        print(f"thickgen stats: error: {exc}")
+        print(f"thickgen stats: error: {exc}", file=sys.stderr)
         return 2
-    splits = args.split or sorted(m["splits"])
-    out = {"dir": os.path.abspath(args.dir),
-           "splits": [split_stats(args.dir, s, args.max_shards) for s in splits],
-           "failures": failure_summary(args.dir)}
+    damaged = [line for s in out["splits"] for line in s["damaged"]]
+    for line in damaged:
+        print(f"thickgen stats: damaged shard: {line}", file=sys.stderr)
+    rc = 1 if damaged else 0
     if args.json:
         print(json.dumps(out, indent=1))
-        return 0
+        return rc
     for s in out["splits"]:
         print(f"{s['split']}: {s['samples']} samples in {s['shards']} shards "
               f"({s['bytes'] / 1e6:.1f} MB), {s['models']} models"
@@ -66,8 +78,11 @@ def run(args) -> int:
                       f"p95 {q['p95']:.3f}  max {q['max']:.3f}")
         u = s["unresolved_rays"]
         print(f"  unresolved rays: {u['total']} in {u['samples_with_any']} samples")
+        if s["damaged"]:
+            print(f"  damaged: {len(s['damaged'])} shards; statistics from {s['samples_read']} "
+                  f"readable samples (see the lines above)")
     f = out["failures"]
     print(f"failed models: {f['models']} {f['by_stage'] or ''}")
     for e in f["examples"]:
         print(f"  - {e['id']} [{e['stage']}] {e['error']}")
-    return 0
+    return rc

@@ -20,6 +20,10 @@ EXAMPLES = """\
       --pretrained --batch-size 64 --ema 0.999 --compile
   # continue an interrupted run
   train-geometry fit --data /data/shards --out runs/x41 --resume
+  # train again from scratch into the same folder (removes its last.pt, best.pt, logs)
+  train-geometry fit --data /data/shards --out runs/x41 --overwrite
+  # stop at the first damaged sample instead of skipping up to 100 (or 1 %)
+  train-geometry fit --data /data/shards --out runs/x41 --max-bad-samples 0 --max-bad-fraction 0
 """
 
 
@@ -47,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("optimisation")
     g.add_argument("--epochs", type=int, default=d["epochs"])
     g.add_argument("--steps-per-epoch", type=int, default=None,
-                   help="default: train samples // (world size * batch size)")
+                   help="N >= 1 (default: train samples // (world size * batch size))")
     g.add_argument("--batch-size", type=int, default=d["batch_size"], help="per process")
     g.add_argument("--optimizer", choices=("adamw", "adadelta"), default=d["optimizer"])
     g.add_argument("--lr", type=float, default=d["lr"])
@@ -65,6 +69,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-resampled", action="store_true",
                    help="cycle rank-owned shards instead of drawing shards with replacement")
     g.add_argument("--workers", type=int, default=d["num_workers"], help="loader processes")
+    g.add_argument("--max-bad-samples", type=int, default=d["max_bad_samples"],
+                   help="damaged samples (unreadable shards or samples) skipped and logged "
+                        "before training stops, or --max-bad-fraction of the samples read if "
+                        "that is more (default %(default)s)")
+    g.add_argument("--max-bad-fraction", type=float, default=d["max_bad_fraction"],
+                   help="see --max-bad-samples (default %(default)s)")
     g = p.add_argument_group("runtime")
     g.add_argument("--device", default=d["device"])
     g.add_argument("--amp", choices=("auto", "bf16", "off"), default=d["amp"])
@@ -75,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--save-every", type=int, default=None, help="steps (default: every epoch)")
     g.add_argument("--log-every", type=int, default=d["log_every"])
     g.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the run in OUT (without it, and without --resume, fit refuses "
+                        "an OUT that holds last.pt, best.pt, metrics.csv or config.yaml)")
     g.add_argument("--stop-after", type=int, default=None,
                    help="end this invocation after N steps (resume later with --resume)")
     g.add_argument("--no-progress", action="store_true")
@@ -100,10 +113,12 @@ def config_from_args(args):
         amp=args.amp, channels_last=not args.no_channels_last, compile=args.compile,
         seed=args.seed, val_every=args.val_every, save_every=args.save_every,
         log_every=args.log_every, resume=args.resume, stop_after=args.stop_after, progress=not args.no_progress,
-        tensorboard=not args.no_tensorboard, threads=args.threads)
+        tensorboard=not args.no_tensorboard, threads=args.threads, overwrite=args.overwrite,
+        max_bad_samples=args.max_bad_samples, max_bad_fraction=args.max_bad_fraction)
 
 
 def run(args) -> int:
+    from shards.atomic import DiskFullError
     from train_geometry.train import fit
 
     try:
@@ -112,7 +127,12 @@ def run(args) -> int:
     except ValueError as exc:
         logging.getLogger("train_geometry").error("%s", exc)
         return 2
+    except DiskFullError as exc:   # temporary files are gone; last.pt is the last good one
+        logging.getLogger("train_geometry").error("%s", exc)
+        return 1
     if int(os.environ.get("RANK", "0")) == 0:
+        if result.bad_samples:
+            print(f"skipped {result.bad_samples} damaged samples (see the warnings above)")
         print(f"trained {result.step} steps ({result.epoch} epochs, world size "
               f"{result.world_size}); best validation {result.best_val}")
         print(f"steps per rank: {result.steps_per_rank}")
