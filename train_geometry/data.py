@@ -580,11 +580,16 @@ def measure_framing(data_dir: str, split: str = "train", max_samples: int = 256,
     "fill_p10": float, "fill_p90": float}``.
     """
     fills = []
-    for raw in _reader.iter_samples(data_dir, split, decode=False):
+    info = split_info(data_dir, split)
+    damaged = _reader.SkipLog()      # damaged data is the trainer's to count: skip it here
+    for raw in _reader.read_shards([{"url": u} for u in info.files], handler=damaged):
         rgb_key = next((k for k in RGB_FIELDS if k in raw), None)
         if rgb_key is None:
             continue
-        rgb = _decode_rgb(raw[rgb_key], f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}")
+        try:
+            rgb = _decode_rgb(raw[rgb_key], f"{raw['__url__']}:{raw['__key__']}")
+        except ValueError:
+            continue
         fg = rgb.mean(axis=2) < threshold
         rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
         if len(rows):

@@ -12,6 +12,12 @@ Metrics (all on the G x G grid, thickness in image-width units, foreground = cel
 ``sum_rel_bias``   the signed version (over- or under-estimation on average)
 ``max_err``        mean over samples of |max(pred) - max(target)|
 
+Damaged data: a split whose shards cannot all be read (a corrupt or truncated tar, fewer
+samples than the manifest lists, a sample that does not decode) is refused with a
+``ValueError`` naming the shard and the reason, unless ``skip_bad=True``: then the readable
+samples are scored and the result says how many the manifest lists (``manifest_samples``), how
+many were lost (``skipped_samples``) and where (``skipped``).
+
 Baselines: ``zeros`` (predict nothing) and ``silhouette``: the share of non-white pixels of each
 cell times the training set's mean foreground thickness (``extra["train_fg_mean"]`` stored in
 the checkpoint by ``train.fit``).
@@ -27,8 +33,11 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 import torch
 
-from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images
+from shards.atomic import atomic_write
+
+from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, split_info
 from .model import load_checkpoint
+from .skips import describe
 
 __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
 
@@ -111,7 +120,8 @@ def _resolve_device(device: str) -> torch.device:
 def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: int = 32,
              num_workers: int = 2, device: str = "auto", fg_mean: Optional[float] = None,
              out_json: Optional[str] = None, worst_png: Optional[str] = None,
-             worst_k: int = 8, max_samples: Optional[int] = None) -> Dict[str, Any]:
+             worst_k: int = 8, max_samples: Optional[int] = None,
+             skip_bad: bool = False) -> Dict[str, Any]:
     """Evaluate ``checkpoint`` on ``split`` of ``data_dir`` (see the module docstring).
 
     Parameters
@@ -121,6 +131,8 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
     out_json : write the result there (atomically). worst_png : write the ``worst_k`` samples
         with the largest model MAE (image, target, prediction) there.
     max_samples : stop after this many samples (quick looks).
+    skip_bad : score a damaged split's readable samples instead of refusing it (see the module
+        docstring); the result then has ``skipped_samples`` and ``skipped``.
 
     Returns
     -------
@@ -152,7 +164,9 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
     metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
     worst: List[tuple] = []
     n = 0
-    for batch, pred in predict_batches(model, loader, dev, amp, channels_last=dev.type == "cuda"):
+    skips = _SkipTally(data_dir, split, skip_bad)
+    for batch, pred in predict_batches(model, skips.watch(loader), dev, amp,
+                                       channels_last=dev.type == "cuda"):
         t = batch["target"]
         if max_samples is not None and n + len(t) > max_samples:
             keep = max_samples - n
@@ -171,7 +185,8 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
         if max_samples is not None and n >= max_samples:
             break
     if n == 0:
-        raise ValueError(f"{data_dir}: split {split!r} has no samples")
+        raise ValueError(f"{data_dir}: split {split!r} has no samples"
+                         + (f" that could be read ({skips.lost} damaged)" if skips.lost else ""))
     result = {
         "checkpoint": os.path.abspath(checkpoint), "data": os.path.abspath(data_dir),
         "split": split, "grid": config.grid, "backbone": config.backbone,
@@ -180,6 +195,7 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
         "model": metrics["model"].result(),
         "baselines": {"zeros": metrics["zeros"].result(),
                       "silhouette": metrics["silhouette"].result()},
+        **skips.summary(),
     }
     if worst_png:
         save_worst_cases(worst_png, worst)
@@ -187,12 +203,42 @@ def evaluate(checkpoint: str, data_dir: str, split: str = "val", *, batch_size: 
     if out_json:
         d = os.path.dirname(os.path.abspath(out_json))
         os.makedirs(d, exist_ok=True)
-        tmp = f"{out_json}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
+        with atomic_write(out_json, "w") as f:
             json.dump(result, f, indent=2, sort_keys=True)
             f.write("\n")
-        os.replace(tmp, out_json)
     return result
+
+
+class _SkipTally:
+    """The damaged samples an evaluation meets: refuses at the first unless ``skip_bad``."""
+
+    def __init__(self, data_dir: str, split: str, skip_bad: bool):
+        self.data_dir, self.split, self.skip_bad = data_dir, split, bool(skip_bad)
+        self.listed = int(split_info(data_dir, split).num_samples)
+        self.records: List[Dict[str, Any]] = []
+        self.lost = 0
+
+    def watch(self, batches):
+        """Pass the batches with samples through, taking their ``skipped`` records."""
+        for batch in batches:
+            for r in batch.get("skipped", ()):
+                self.lost += 1 if r.get("lost") is None else int(r["lost"])
+                self.records.append(r)
+                if not self.skip_bad:
+                    raise ValueError(
+                        f"{describe(r)}: split {self.split!r} of {self.data_dir} is damaged "
+                        f"(the manifest lists {self.listed} samples); refusing to score part "
+                        "of it: pass --skip-bad (skip_bad=True) to score the readable samples "
+                        "and report the count, or regenerate the shard")
+                _logger.warning("skipped damaged data: %s", describe(r))
+            if batch["key"]:
+                yield batch
+
+    def summary(self) -> Dict[str, Any]:
+        out: Dict[str, Any] = {"manifest_samples": self.listed}
+        if self.skip_bad:
+            out.update(skipped_samples=self.lost, skipped=list(self.records))
+        return out
 
 
 def save_worst_cases(path: str, worst) -> str:
@@ -222,8 +268,7 @@ def save_worst_cases(path: str, worst) -> str:
     fig.tight_layout()
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp, dpi=80)
+    with atomic_write(path) as f:
+        fig.savefig(f, dpi=80, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path

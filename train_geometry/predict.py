@@ -197,6 +197,10 @@ def load_image(image) -> tuple:
             with Image.open(source) as im:
                 im.load()
                 image = _pil_to_array(im)
+        except Image.DecompressionBombError as exc:
+            raise ValueError(f"{source}: not opened, too many pixels: {exc} (a trusted file "
+                             "this big opens with a higher limit: predict --max-pixels, or "
+                             "PIL.Image.MAX_IMAGE_PIXELS)") from exc
         except (UnidentifiedImageError, OSError) as exc:
             raise ValueError(f"{source}: cannot read image: {exc}") from exc
     if type(image).__module__.startswith("PIL"):
@@ -462,8 +466,17 @@ class Predictor:
 
     # -- preprocessing --------------------------------------------------------------------
     def prepare(self, image) -> dict:
-        """Load, find, frame and resize one image; returns a dict used by :meth:`predict`."""
+        """Load, find, frame and resize one image; returns a dict used by :meth:`predict`.
+
+        Raises ``ValueError`` for an unreadable image or a photo smaller than the grid (fewer
+        pixels a side than grid cells: nothing to predict); logs a warning when the object
+        found spans fewer pixels than the grid has cells.
+        """
         photo, source = load_image(image)
+        g = self.grid_size
+        if min(photo.shape[:2]) < g:
+            raise ValueError(f"{source or 'image'}: photo is {photo.shape[1]}x{photo.shape[0]} "
+                             f"px, too small for the {g}x{g} grid (at least {g} px a side)")
         rgb = (whiten_background(photo, self.framing.threshold) if self.framing.background
                else photo)
         if rgb is not photo:
@@ -475,8 +488,10 @@ class Predictor:
             side = max(h, w)
             box = ((w - side) // 2, (h - side) // 2, side)
             _logger.warning("%s: no foreground found; framing the whole image", source or "image")
+        elif box[2] < g:
+            _logger.warning("%s: the object's frame is only %d px for a %dx%d grid: the "
+                            "prediction is an upsampled guess", source or "image", box[2], g, g)
         crop = _resize(crop_square(rgb, box), self.input_size)
-        g = self.grid_size
         cmask = crop_square(mask[..., None].astype(np.float32), box, fill_value=0)[..., 0]
         coarse = cv2.resize(cmask, (g, g), interpolation=cv2.INTER_AREA) > 0.001
         return {"rgb": rgb, "source": source, "mask": mask, "box": box, "found": found,
@@ -499,7 +514,7 @@ class Predictor:
         return y.float().cpu().numpy()
 
     # -- public -----------------------------------------------------------------------------
-    def predict(self, images, dims=None) -> list:
+    def predict(self, images, dims=None, return_errors: bool = False) -> list:
         """Predict a list of images (paths, PIL images or arrays).
 
         Parameters
@@ -508,10 +523,15 @@ class Predictor:
         dims : (3,) or sequence of (3,) or None
             The objects' ``(L, W, H)`` (one for all images, or one per image); enables
             ``features`` and ``vector``.
+        return_errors : bool
+            An image that cannot be used (unreadable, too small, over PIL's pixel limit) raises
+            its ``ValueError`` (default); with True the error takes the image's place in the
+            result and the other images are predicted (as ``asyncio.gather``'s
+            ``return_exceptions``).
 
         Returns
         -------
-        list of Prediction
+        list of Prediction (or ValueError, with ``return_errors``), one per image, in order
         """
         if isinstance(images, (str, os.PathLike)) or isinstance(images, np.ndarray) \
                 or type(images).__module__.startswith("PIL"):
@@ -520,11 +540,22 @@ class Predictor:
         per_dims = self._per_image_dims(dims, len(images))
         out = []
         for i in range(0, len(images), self.batch_size):
-            chunk = [self.prepare(im) for im in images[i:i + self.batch_size]]
-            grids = self._forward(np.stack([c["crop"] for c in chunk]))
-            for j, (c, g) in enumerate(zip(chunk, grids)):
-                out.append(self._result(c, g, per_dims[i + j]))
+            chunk = [self._prepare_or_error(im, return_errors)
+                     for im in images[i:i + self.batch_size]]
+            good = [c for c in chunk if isinstance(c, dict)]
+            grids = iter(self._forward(np.stack([c["crop"] for c in good])) if good else ())
+            for j, c in enumerate(chunk):
+                out.append(self._result(c, next(grids), per_dims[i + j])
+                           if isinstance(c, dict) else c)
         return out
+
+    def _prepare_or_error(self, image, return_errors: bool):
+        try:
+            return self.prepare(image)
+        except ValueError as exc:
+            if not return_errors:
+                raise
+            return exc
 
     def __call__(self, image, dims=None) -> Prediction:
         """Predict one image; see :meth:`predict`."""

@@ -13,6 +13,8 @@ EXAMPLES = """\
   train-geometry eval --checkpoint demo/run/best.pt --data demo/shards --out demo/eval.json
   train-geometry eval --checkpoint runs/x41/best.pt --data /data/shards --split test \\
       --out runs/x41/test.json --worst runs/x41/test_worst.png --batch-size 128
+  # a split with a damaged shard is refused; score what can be read and count the rest
+  train-geometry eval --checkpoint best.pt --data /data/shards --skip-bad
 """
 
 
@@ -30,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fg-mean", type=float, default=None,
                    help="silhouette baseline thickness (default: the checkpoint's train_fg_mean)")
     p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--skip-bad", action="store_true",
+                   help="score the readable samples of a damaged split (and report how many of "
+                        "the manifest's samples were skipped) instead of refusing it")
 
 
 def run(args) -> int:
@@ -44,7 +49,7 @@ def run(args) -> int:
         res = evaluate(args.checkpoint, args.data, args.split, batch_size=args.batch_size,
                        num_workers=args.workers, device=args.device, fg_mean=args.fg_mean,
                        out_json=args.out, worst_png=worst, worst_k=args.worst_k,
-                       max_samples=args.max_samples)
+                       max_samples=args.max_samples, skip_bad=args.skip_bad)
     except ValueError as exc:
         logging.getLogger("train_geometry").error("%s", exc)
         return 2
@@ -52,6 +57,10 @@ def run(args) -> int:
             ("silhouette", res["baselines"]["silhouette"])]
     cols = ("mae", "fg_mae", "iou", "sum_rel_err", "max_err")
     print(f"{res['num_samples']} samples of {args.data} ({args.split})")
+    if res.get("skipped_samples"):
+        print(f"skipped {res['skipped_samples']} damaged samples of the "
+              f"{res['manifest_samples']} the manifest lists ({len(res['skipped'])} problems; "
+              "see the warnings above)")
     print(f"{'':12s}" + "".join(f"{c:>12s}" for c in cols))
     for name, m in rows:
         print(f"{name:12s}" + "".join(f"{m[c]:12.4f}" for c in cols))

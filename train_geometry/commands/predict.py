@@ -44,6 +44,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--keep-background", action="store_true",
                         help="do not turn a uniform non-white background white before finding "
                              "the object (photos on white are never changed)")
+    parser.add_argument("--max-pixels", type=int, default=None,
+                        help="largest image (pixels) to open; default PIL's decompression-bomb "
+                             "limit (about 179 M); bigger files are reported, not opened")
     parser.add_argument("--fill", type=float, default=None,
                         help="override the framing: share of the frame the object's bounding "
                              "square spans (default: from the checkpoint, else 0.775)")
@@ -70,9 +73,10 @@ def _write_png(path: str, rgb: np.ndarray) -> None:
     """Atomic PNG write."""
     from PIL import Image
 
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    Image.fromarray(rgb).save(tmp)
-    os.replace(tmp, path)
+    from shards.atomic import atomic_write
+
+    with atomic_write(path) as f:
+        Image.fromarray(rgb).save(f, format="PNG")
 
 
 def _text(pred) -> str:
@@ -90,8 +94,6 @@ def _text(pred) -> str:
 
 
 def run(args) -> int:
-    from train_geometry.predict import Predictor, render_overlay
-
     if args.dims is not None and not all(np.isfinite(v) and v > 0 for v in args.dims):
         print(f"error: --dims: the object's L W H must be finite and > 0, got "
               f"{' '.join(f'{v:g}' for v in args.dims)}", file=sys.stderr)
@@ -102,6 +104,23 @@ def run(args) -> int:
     if args.batch_size < 1:
         print(f"error: --batch-size must be >= 1, got {args.batch_size}", file=sys.stderr)
         return 1
+    if args.max_pixels is not None and args.max_pixels < 1:
+        print(f"error: --max-pixels must be >= 1, got {args.max_pixels}", file=sys.stderr)
+        return 1
+    from PIL import Image
+
+    limit = Image.MAX_IMAGE_PIXELS
+    try:
+        if args.max_pixels is not None:
+            Image.MAX_IMAGE_PIXELS = max(1, args.max_pixels // 2)  # PIL refuses at twice it
+        return _predict(args)
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
+
+
+def _predict(args) -> int:
+    from train_geometry.predict import Predictor, render_overlay
+
     try:
         predictor = Predictor(args.checkpoint, device=args.device, tta=not args.no_tta,
                               reduce=args.reduce, batch_size=args.batch_size)
@@ -109,17 +128,28 @@ def run(args) -> int:
             predictor.framing = dataclasses.replace(predictor.framing, fill=args.fill)
         if args.keep_background:
             predictor.framing = dataclasses.replace(predictor.framing, background=False)
-        preds = predictor.predict(args.images, dims=args.dims)
+        results = predictor.predict(args.images, dims=args.dims, return_errors=True)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    failed = [r for r in results if isinstance(r, ValueError)]
+    for exc in failed:          # each bad image on its own line; the others are predicted
+        print(f"error: {exc}", file=sys.stderr)
+    preds = [r for r in results if not isinstance(r, ValueError)]
     if args.overlay:
-        for path, image, pred in zip(_overlay_paths(args.overlay, args.images), args.images, preds):
+        for path, image, pred in zip(_overlay_paths(args.overlay, args.images), args.images,
+                                     results):
+            if isinstance(pred, ValueError):
+                continue
             _write_png(path, render_overlay(image, pred))
             _logger.info("wrote %s", path)
     if args.json:
         json.dump([p.to_dict() for p in preds], sys.stdout)
         sys.stdout.write("\n")
-    else:
+    elif preds:
         print("\n".join(_text(p) for p in preds))
+    if failed:
+        print(f"error: {len(failed)} of {len(results)} images could not be predicted",
+              file=sys.stderr)
+        return 1
     return 0
