@@ -293,6 +293,18 @@ def test_full_disk_in_fit_says_so_and_leaves_no_temporaries(generated, tmp_path,
         assert [int(r["step"]) for r in rows] == [1, 2] and all(r["loss"] for r in rows)
 
 
+
+def test_full_disk_in_eval_says_so(generated, checkpoint, tmp_path, caplog):
+    with small_disk(tmp_path, 8 * 1024) as disk:
+        args = ["eval", "--checkpoint", checkpoint, "--data", generated, "--workers", "0",
+                "--out", os.path.join(disk, "eval.json")]
+        with caplog.at_level(logging.ERROR, logger="train_geometry"):
+            assert cli.main(args) == 1
+        err = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+        assert err == [f"no space left on device: {disk}/eval_worst.png"]
+        assert _temporaries(disk) == []
+
+
 def test_append_is_all_or_nothing_on_a_full_disk(tmp_path):
     with small_disk(tmp_path, 64 * 1024) as disk:
         log = os.path.join(disk, "metrics.csv")

@@ -352,3 +352,56 @@ def test_cli_json_has_one_schema(checkpoint, tmp_path, capsys):
     assert obj["rect"] is not None and obj["features"] is None and obj["vector"] is None
     assert not empty["found"] and empty["rect"] is None
     assert np.asarray(empty["grid"]).shape == (19, 19) and not np.any(empty["grid"])
+
+
+def test_unusable_photos_are_named_and_the_others_predicted(checkpoint, tmp_path, capsys,
+                                                            caplog, monkeypatch):
+    img = drawn_object()
+    ok, bad, tiny = tmp_path / "ok.png", tmp_path / "bad.png", tmp_path / "tiny.png"
+    Image.fromarray(img).save(ok)
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"not really" * 10)     # a damaged download
+    Image.fromarray(np.full((1, 1, 3), 40, np.uint8)).save(tiny)    # a 1 x 1 photo
+    pred = Predictor(checkpoint, batch_size=4)
+    res = pred.predict([str(ok), str(bad), str(tiny), img], return_errors=True)
+    assert isinstance(res[1], ValueError) and str(res[1]).startswith(f"{bad}: cannot read")
+    assert isinstance(res[2], ValueError) and "1x1 px, too small for the 19x19 grid" in str(res[2])
+    alone = pred.predict([str(ok)])[0]
+    for r in (res[0], res[3]):
+        np.testing.assert_allclose(r.grid_framed, alone.grid_framed, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="too small"):
+        pred.predict([img, str(tiny)])
+    # an object far smaller than the grid in a large enough photo: predicted, with a warning
+    speck = np.full((120, 120, 3), 255, np.uint8)
+    speck[60:63, 60:63] = 30
+    with caplog.at_level("WARNING", logger="train_geometry.predict"):
+        assert pred(speck).found
+    assert "frame is only" in caplog.text and "upsampled guess" in caplog.text
+    # the CLI: one line per bad image, the good ones printed, exit status 1
+    rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(ok), str(bad), str(tiny),
+                         str(ok), "--json", "--no-tta", "--overlay", str(tmp_path / "ov")])
+    out, err = capsys.readouterr()
+    assert rc == 1
+    assert [d["source"] for d in json.loads(out)] == [str(ok), str(ok)]
+    lines = err.strip().splitlines()
+    assert lines[0].startswith(f"error: {bad}: ") and lines[1].startswith(f"error: {tiny}: ")
+    assert lines[-1] == "error: 2 of 4 images could not be predicted" and len(lines) == 3
+    assert sorted(os.listdir(tmp_path / "ov")) == ["ok_1_overlay.png", "ok_overlay.png"]
+
+
+def test_decompression_bomb_is_named_not_a_traceback(checkpoint, tmp_path, capsys):
+    bomb = tmp_path / "bomb.png"        # 182 M pixels in a 40 kB file: over PIL's default limit
+    Image.new("1", (13000, 14000), 1).save(bomb)
+    rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(bomb)])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith(f"error: {bomb}: not opened, too many pixels")
+    p = tmp_path / "huge.png"
+    Image.fromarray(drawn_object((120, 100))).save(p)          # 12,000 pixels
+    # --max-pixels sets PIL's own limit (PIL refuses files over it): a real bomb check
+    rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(p), "--max-pixels", "5000"])
+    err = capsys.readouterr().err
+    assert rc == 1 and f"error: {p}: not opened, too many pixels" in err
+    assert "Traceback" not in err and "--max-pixels" in err
+    assert Image.MAX_IMAGE_PIXELS > 10 ** 7                     # the limit is restored
+    rc = train_cli.main(["predict", "--checkpoint", checkpoint, str(p), "--max-pixels",
+                         "30000", "--no-tta"])
+    assert rc == 0 and str(p) in capsys.readouterr().out

@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from shards.atomic import DiskFullError
     from train_geometry.evaluate import evaluate
 
     worst = args.worst
@@ -53,6 +54,9 @@ def run(args) -> int:
     except ValueError as exc:
         logging.getLogger("train_geometry").error("%s", exc)
         return 2
+    except DiskFullError as exc:
+        logging.getLogger("train_geometry").error("%s", exc)
+        return 1
     rows = [("model", res["model"]), ("zeros", res["baselines"]["zeros"]),
             ("silhouette", res["baselines"]["silhouette"])]
     cols = ("mae", "fg_mae", "iou", "sum_rel_err", "max_err")

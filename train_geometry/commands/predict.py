@@ -137,11 +137,17 @@ def _predict(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
     preds = [r for r in results if not isinstance(r, ValueError)]
     if args.overlay:
+        from shards.atomic import DiskFullError
+
         for path, image, pred in zip(_overlay_paths(args.overlay, args.images), args.images,
                                      results):
             if isinstance(pred, ValueError):
                 continue
-            _write_png(path, render_overlay(image, pred))
+            try:
+                _write_png(path, render_overlay(image, pred))
+            except DiskFullError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 1
             _logger.info("wrote %s", path)
     if args.json:
         json.dump([p.to_dict() for p in preds], sys.stdout)
