@@ -452,8 +452,8 @@ class _ShardStream(IterableDataset):
 def _read_stage(info: SplitInfo, handler):
     """``dict(url=...)`` stream -> raw samples (``shards.reader.read_shards``: a damaged shard,
     or one shorter than the manifest says, goes to ``handler``)."""
-    return functools.partial(_reader.read_shards, lengths=dict(zip(info.files, info.lengths)),
-                             handler=handler)
+    lengths = {f: n for f, n in zip(info.files, info.lengths) if n > 0}  # 0: not recorded
+    return functools.partial(_reader.read_shards, lengths=lengths, handler=handler)
 
 
 def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int,
