@@ -268,7 +268,7 @@ def small_disk(tmp_path, size):
 
 
 def _temporaries(d):
-    return [f for f in os.listdir(d) if f.endswith(".tmp") or ".tmp" in f]
+    return [f for f in os.listdir(d) if ".tmp" in f]
 
 
 def test_full_disk_in_fit_says_so_and_leaves_no_temporaries(generated, tmp_path, caplog):
