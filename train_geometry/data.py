@@ -19,6 +19,18 @@ Loaders yield dicts of batched tensors::
     key      list[str]
     meta     list[dict]             the samples' JSON metadata ({} when absent; ``with_meta``)
     thick_max (B,) float32          full-resolution maximum thickness (``with_meta``)
+    skipped  list[dict]             damaged samples this loader worker skipped since its last
+                                    batch: ``shard``, ``key`` (or None), ``reason``, ``lost``
+                                    (samples lost); see below
+
+Damaged data never kills a loader worker: a shard that cannot be read to its end, a shard with
+fewer samples than the manifest lists, or a sample that does not decode is skipped and
+recorded (``shards.reader.SkipLog``, webdataset's ``handler=`` convention); the records travel
+to the main process inside the next batch (``skipped``), so counts from every worker arrive
+where the policy is applied (``train_geometry.train`` stops past ``max_bad_samples``;
+``train_geometry.evaluate`` refuses unless ``skip_bad``). At the end of an evaluation stream,
+records with no batch left to carry them come in a batch with no samples (``key == []``).
+Other exceptions (bugs, environment faults) are raised as before.
 
 Training streams are infinite (the trainer counts steps, so every DDP rank runs the same number
 of steps and nothing hangs at epoch ends): shards are drawn with replacement (``resampled``)
@@ -30,6 +42,7 @@ shards split by rank and worker.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import logging
@@ -467,10 +480,14 @@ class _ShardStream(IterableDataset):
                 return
 
 
-def _read_shards(src):
-    """``dict(url=...)`` stream -> raw samples (``shards.reader.iter_raw_samples``)."""
-    for item in src:
-        yield from _reader.iter_raw_samples(item["url"])
+def _read_stage(infos: Union[SplitInfo, Sequence[SplitInfo]], handler):
+    """``dict(url=...)`` stream -> raw samples (``shards.reader.read_shards``: a damaged shard,
+    or one shorter than the manifest says, goes to ``handler``). ``infos``: the split(s)
+    whose shards the stream names."""
+    infos = [infos] if isinstance(infos, SplitInfo) else infos
+    lengths = {f: n for info in infos for f, n in zip(info.files, info.lengths)
+               if n > 0}  # 0: not recorded
+    return functools.partial(_reader.read_shards, lengths=lengths, handler=handler)
 
 
 def _keep_categories(categories: Sequence[str]):
@@ -484,12 +501,49 @@ def _keep_categories(categories: Sequence[str]):
     return stage
 
 
-def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int):
+def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int,
+                          handler=None):
+    """Stage applying ``transform``; a sample that does not decode (``ValueError``) goes to
+    ``handler`` as a :class:`shards.reader.ShardError` naming shard and key (True: skip it,
+    False: end the stream; no handler: raise)."""
     def stage(src):
         wid, _ = _worker()
         rng = np.random.default_rng(_seed_of(seed, start, rank, wid, 11))
         for sample in src:
-            yield transform(sample, rng)
+            try:
+                out = transform(sample, rng)
+            except ValueError as exc:
+                if handler is None:
+                    raise
+                url, key = sample.get("__url__", "?"), sample.get("__key__")
+                reason = str(exc)
+                if reason.startswith(f"{url}:{key}: "):   # SampleTransform's own prefix
+                    reason = reason[len(f"{url}:{key}: "):]
+                err = _reader.ShardError(url, reason, key=key, lost=1)
+                if not handler(err):
+                    return
+                continue
+            yield out
+    return stage
+
+
+def _make_batch_stage(batch_size: int, partial: bool, log: "_reader.SkipLog"):
+    """Batches with ``skipped`` = the records ``log`` gathered since the previous batch."""
+    def stage(src):
+        buf = []
+        for sample in src:
+            buf.append(sample)
+            if len(buf) == batch_size:
+                batch = collate(buf)
+                batch["skipped"] = log.drain()
+                yield batch
+                buf = []
+        if buf and partial:
+            batch = collate(buf)
+            batch["skipped"] = log.drain()
+            yield batch
+        if log.records:
+            yield {"key": [], "skipped": log.drain()}
     return stage
 
 
@@ -526,15 +580,16 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
                          "would each own some: use resampled shards or fewer workers")
     tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
                          white_tol=cfg.white_tol)
+    log = _reader.SkipLog()
     stages = [
         _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
                      start=start_step, rank=rank, world=world, shuffle=True),
-        _read_shards,
+        _read_stage(info, log),
     ]
     if cfg.shuffle_buffer > 0:
         stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank),
-               wds.batched(cfg.batch_size, collation_fn=collate, partial=False)]
+    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=log),
+               _make_batch_stage(cfg.batch_size, False, log)]
     return _loader(wds.DataPipeline(*stages), cfg)
 
 
@@ -551,19 +606,22 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
     if not dirs:
         raise ValueError("make_eval_loader: no shard folder given")
-    all_files = tuple(f for d in dirs for f in split_info(d, split).files)
+    infos = [split_info(d, split) for d in dirs]
+    all_files = tuple(f for info in infos for f in info.files)
     tf = SampleTransform(cfg.input_size, cfg.grid, None, with_silhouette=with_silhouette,
                          white_tol=cfg.white_tol, with_meta=with_meta)
     files = all_files[rank::world]
     if not files:
         return []
     nw = min(cfg.num_workers, len(files))
+    log = _reader.SkipLog()
     stages = [_ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0,
                            rank=0, world=1, shuffle=False),
-              _read_shards]
+              _read_stage(infos, log)]
     if categories is not None:
         stages.append(_keep_categories(categories))
-    stages += [wds.map(tf), wds.batched(cfg.batch_size, collation_fn=collate, partial=True)]
+    stages += [_make_transform_stage(tf, cfg.seed, 0, 0, handler=log),
+               _make_batch_stage(cfg.batch_size, True, log)]
     return _loader(wds.DataPipeline(*stages), dataclasses.replace(cfg, num_workers=nw))
 
 
@@ -577,11 +635,16 @@ def measure_framing(data_dir: str, split: str = "train", max_samples: int = 256,
     "fill_p10": float, "fill_p90": float}``.
     """
     fills = []
-    for raw in _reader.iter_samples(data_dir, split, decode=False):
+    info = split_info(data_dir, split)
+    damaged = _reader.SkipLog()      # damaged data is the trainer's to count: skip it here
+    for raw in _reader.read_shards([{"url": u} for u in info.files], handler=damaged):
         rgb_key = next((k for k in RGB_FIELDS if k in raw), None)
         if rgb_key is None:
             continue
-        rgb = _decode_rgb(raw[rgb_key], f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}")
+        try:
+            rgb = _decode_rgb(raw[rgb_key], f"{raw['__url__']}:{raw['__key__']}")
+        except ValueError:
+            continue
         fg = rgb.mean(axis=2) < threshold
         rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
         if len(rows):

@@ -40,6 +40,8 @@ import numpy as np
 import webdataset as wds
 from torch.utils.data import IterableDataset
 
+from shards import reader as _reader
+
 from . import data as _data
 
 __all__ = ["DataSource", "Mix", "parse_source", "parse_sources", "source_paths",
@@ -196,15 +198,17 @@ class _MixStream(IterableDataset):
     """Raw samples, each from source ``i`` with probability ``p_i`` (one rank/worker's view)."""
 
     def __init__(self, streams: Sequence[IterableDataset], probabilities: Sequence[float], *,
-                 seed: int, start: int, rank: int):
+                 seed: int, start: int, rank: int, infos: Sequence[Any], log: Any):
         self.streams = list(streams)
+        self.infos, self.log = list(infos), log
         self.p = np.asarray(probabilities, dtype=np.float64)
         self.seed, self.start, self.rank = seed, start, rank
 
     def __iter__(self):
         wid, _ = _data._worker()
         rng = np.random.default_rng(_data._seed_of(self.seed, self.start, self.rank, wid, 13))
-        its = [iter(_data._read_shards(iter(s))) for s in self.streams]
+        read = _data._read_stage(self.infos, self.log)  # damaged shards go to the skip log
+        its = [iter(read(iter(s))) for s in self.streams]
         while True:
             for i in rng.choice(len(its), size=256, p=self.p):
                 yield next(its[i])
@@ -231,12 +235,13 @@ def make_train_loader(mix: Mix, split: str, cfg: _data.LoaderConfig, *, rank: in
                for i, info in enumerate(mix.infos)]
     tf = _data.SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
                                white_tol=cfg.white_tol)
+    log = _reader.SkipLog()
     stages: List[Any] = [_MixStream(streams, mix.probabilities, seed=cfg.seed,
-                                    start=start_step, rank=rank)]
+                                    start=start_step, rank=rank, infos=mix.infos, log=log)]
     if cfg.shuffle_buffer > 0:
         stages.append(_data._make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_data._make_transform_stage(tf, cfg.seed, start_step, rank),
-               wds.batched(cfg.batch_size, collation_fn=_data.collate, partial=False)]
+    stages += [_data._make_transform_stage(tf, cfg.seed, start_step, rank, handler=log),
+               _data._make_batch_stage(cfg.batch_size, False, log)]
     return _data._loader(wds.DataPipeline(*stages), cfg)
 
 

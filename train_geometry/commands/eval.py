@@ -17,6 +17,8 @@ EXAMPLES = """\
   # two folders, only their mugs and bowls (one worst-case sheet per category)
   train-geometry eval --checkpoint runs/mix/best.pt --data /data/scans --data /data/ycb \
       --split test --categories mug,bowl --out runs/mix/containers.json
+  # a split with a damaged shard is refused; score what can be read and count the rest
+  train-geometry eval --checkpoint best.pt --data /data/shards --skip-bad
 """
 
 
@@ -39,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fg-mean", type=float, default=None,
                    help="silhouette baseline thickness (default: the checkpoint's train_fg_mean)")
     p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--skip-bad", action="store_true",
+                   help="score the readable samples of a damaged split (and report how many of "
+                        "the manifest's samples were skipped) instead of refusing it")
 
 
 def _fmt(v, spec=".4f") -> str:
@@ -77,6 +82,7 @@ def _print_report(res) -> None:
 
 
 def run(args) -> int:
+    from shards.atomic import DiskFullError
     from train_geometry.evaluate import evaluate
     from train_geometry.mixing import parse_source
 
@@ -98,11 +104,19 @@ def run(args) -> int:
         res = evaluate(args.checkpoint, args.data, args.split, batch_size=args.batch_size,
                        num_workers=args.workers, device=args.device, fg_mean=args.fg_mean,
                        out_json=args.out, worst_png=worst, worst_k=args.worst_k,
-                       max_samples=args.max_samples, categories=categories)
+                       max_samples=args.max_samples, categories=categories,
+                       skip_bad=args.skip_bad)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
+    except DiskFullError as exc:
+        log.error("%s", exc)
+        return 1
     print(f"{res['num_samples']} samples of {', '.join(args.data)} ({args.split})")
+    if res.get("skipped_samples"):
+        print(f"skipped {res['skipped_samples']} damaged samples of the "
+              f"{res['manifest_samples']} the manifest lists ({len(res['skipped'])} problems; "
+              "see the warnings above)")
     _print_report(res)
     if args.out:
         print(f"metrics: {args.out}")
