@@ -32,7 +32,7 @@ import threading
 import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -82,6 +82,51 @@ def _pyrender():
     import pyrender
 
     return pyrender
+
+
+_scene_class: Dict[str, type] = {}
+
+
+def _ordered_scene_class():
+    """A ``pyrender.Scene`` that hands its lights and meshes to the renderer in the order
+    they were added.
+
+    pyrender keeps nodes in sets, so its renderer visits lights (and meshes) in the order of
+    their hashes, i.e. of their memory addresses, which change from process to process and
+    from render to render. The fragment shader adds the lights' contributions up in that
+    order, and float addition is not associative: a pixel whose colour lies within an ulp of
+    a rounding boundary of the 8-bit output then flips by 1 from run to run (measured: one
+    channel of one pixel in ~40 % of the runs of a 60-sample generation). Visiting the nodes
+    in insertion order makes the summation order a function of the
+    :class:`SceneOptions` alone.
+    """
+    cls = _scene_class.get("cls")
+    if cls is not None:
+        return cls
+    pyrender = _pyrender()
+
+    class OrderedScene(pyrender.Scene):
+        def __init__(self, *args, **kwargs):
+            self._rank: Dict[Any, int] = {}
+            super().__init__(*args, **kwargs)
+
+        def add_node(self, node, parent_node=None):
+            self._rank.setdefault(node, len(self._rank))
+            return super().add_node(node, parent_node)
+
+        def _ordered(self, nodes) -> list:
+            return sorted(nodes, key=self._rank.__getitem__)
+
+        @property
+        def mesh_nodes(self):
+            return self._ordered(super().mesh_nodes)
+
+        @property
+        def light_nodes(self):
+            return self._ordered(super().light_nodes)
+
+    _scene_class["cls"] = OrderedScene
+    return OrderedScene
 
 
 # ---------------------------------------------------------------------------- camera
@@ -379,6 +424,13 @@ class RGBRenderer:
         options = SceneOptions() if options is None else options
         if not isinstance(options, SceneOptions):
             raise TypeError(f"options must be SceneOptions, got {type(options).__name__}")
+        from pyrender.constants import MAX_N_LIGHTS
+
+        n_lights = sum(1 for x in options.light_intensities if x > 0)
+        if n_lights > MAX_N_LIGHTS:
+            # pyrender would silently drop all but MAX_N_LIGHTS of them, chosen by set order
+            raise ValueError(f"pyrender draws at most {MAX_N_LIGHTS} directional lights, "
+                             f"got {n_lights} (SceneOptions.light_intensities > 0)")
         W, H = camera.width, camera.height
         self._recycle_if_needed()
         entry = self._meshes(mesh, options)
@@ -388,8 +440,8 @@ class RGBRenderer:
         gains = np.asarray(options.color_gains) * options.exposure
         bg = options.background
         bg_rgba = (0.0, 0.0, 0.0, 0.0) if bg is None else (*bg, 0.0)
-        scene = pyrender.Scene(bg_color=bg_rgba,
-                               ambient_light=np.clip(options.ambient * gains, 0, None))
+        scene = _ordered_scene_class()(bg_color=bg_rgba,
+                                       ambient_light=np.clip(options.ambient * gains, 0, None))
         color_node = scene.add(entry.color_mesh)
         depth_node = scene.add(entry.depth_mesh)
         scene.add(pyrender_camera(camera, near, far), pose=np.asarray(camera.pose))
