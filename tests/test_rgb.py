@@ -413,6 +413,45 @@ def test_bad_inputs(renderer):
         renderer.render(trimesh.creation.box(), "camera")
 
 
+def _lights(rng, n):
+    dirs = rng.normal(size=(n, 3)) + (0.0, 0.0, 2.0)
+    return SceneOptions(light_directions=tuple(map(tuple, dirs)),
+                        light_intensities=tuple(rng.uniform(0.3, 2.5, n)),
+                        light_temperatures=tuple(rng.uniform(4500, 7500, n)), ambient=0.2)
+
+
+def test_light_summation_order_does_not_depend_on_the_process(renderer):
+    """The shader adds the lights up in the order pyrender visits them; float addition is not
+    associative, so a pixel near an 8-bit rounding boundary depends on that order. pyrender
+    keeps light nodes in a set (ordered by memory address): the same view rendered again in
+    the same process came out with a few pixels off by 1 (measured: 8 renders at 1024 px
+    gave 4 to 6 different images). The lights must be summed in SceneOptions order."""
+    mesh = trimesh.creation.icosphere(4)
+    cam = Camera.perspective(1024, 1024, np.radians(40), look_at([0.3, 0.4, 3.0]))
+    opts = _lights(np.random.default_rng(0), 4)
+    images, keep = [], []
+    for i in range(8):
+        keep.append([object() for _ in range(7 * i)])  # move later allocations around
+        images.append(renderer.render(mesh, cam, opts, depth=False).rgb)
+    differ = [int((im != images[0]).any(-1).sum()) for im in images]
+    assert differ == [0] * 8, f"pixels that differ from the first render: {differ}"
+    # the order is the options' order: permuting the lights may change a few pixels by 1
+    # (float rounding) but nothing more
+    p = [3, 1, 0, 2]
+    perm = SceneOptions(**{**opts.__dict__, **{k: tuple(getattr(opts, k)[i] for i in p) for k in
+                           ("light_directions", "light_intensities", "light_temperatures")}})
+    other = renderer.render(mesh, cam, perm, depth=False).rgb
+    assert np.abs(other.astype(int) - images[0]).max() <= 1
+
+
+def test_more_lights_than_pyrender_draws_is_an_error(renderer):
+    """pyrender silently draws only 4 directional lights, picked in set (address) order."""
+    cam = Camera.perspective(32, 32, 0.8, look_at([0, 0, 3.0]))
+    with pytest.raises(ValueError, match="at most 4 directional lights, got 5"):
+        renderer.render(trimesh.creation.box(), cam, _lights(np.random.default_rng(1), 5))
+    renderer.render(trimesh.creation.box(), cam, _lights(np.random.default_rng(1), 4))
+
+
 def test_renderer_reuse_across_resolutions_is_exact():
     mesh = _ycb("025_mug.stl")
     rng = np.random.default_rng(9)
