@@ -199,7 +199,9 @@ def decode_sample(raw: Mapping[str, Any]) -> Dict[str, Any]:
     out["thick"] = decode_npy(raw[THICK_FIELD]).astype(np.float32)
     grids = sorted(g for g in (grid_of_field(f) for f in raw) if g is not None)
     if not grids:
-        raise SchemaError(f"sample {key!r}: no thick{{grid}}.npy field")
+        fields = sorted(k for k in raw if not k.startswith("__"))
+        raise SchemaError(f"sample {key!r}: no grid target field (thick19.npy or another "
+                          f"thick<N>.npy; the sample has {fields})")
     for g in grids:
         out[f"thick{g}"] = decode_npy(raw[grid_field(g)]).astype(np.float32)
     out["grid"] = grids[0]

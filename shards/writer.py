@@ -173,12 +173,15 @@ class ShardWriter:
         return self.info
 
     def abort(self) -> None:
-        """Drop the partial shard."""
+        """Drop the partial shard (also when the disk is full: the temporary goes)."""
         try:
             self._tar.close()
         except Exception:  # the tar may be in any state; we are discarding it anyway
             pass
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError:  # flushing the rest failed (ENOSPC): the file is dropped anyway
+            pass
         try:
             os.remove(self.tmp)
         except FileNotFoundError:
@@ -189,7 +192,11 @@ class ShardWriter:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
-            self.commit()
+            try:
+                self.commit()
+            except Exception:  # e.g. ENOSPC at the final flush or fsync: leave no .tmp
+                self.abort()
+                raise
         else:
             self.abort()
         return False

@@ -26,6 +26,7 @@ appends one line to the failures log (``failures.jsonl``) and moves on.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -35,6 +36,8 @@ from typing import Dict, Iterable, List, Optional, Union
 
 __all__ = [
     "MeshLoadError",
+    "NodeFault",
+    "node_fault",
     "Failure",
     "read_denylist",
     "append_denylist",
@@ -68,6 +71,74 @@ class MeshLoadError(Exception):
 
     def __reduce__(self):  # picklable across joblib workers
         return (type(self), (self.path, self.reason, self.stage))
+
+
+class NodeFault(Exception):
+    """The machine, not the model, is at fault: the run must stop.
+
+    Raised for environment errors -- a renderer that cannot render a known-good solid (no
+    OpenGL context, a missing GL library), ``ImportError``, ``MemoryError``, a full disk or
+    quota (``ENOSPC``, ``EDQUOT``, ``EFBIG``), a read-only or vanished output folder. The
+    generator never commits a shard built under one, never writes one to
+    ``failures.jsonl`` or a denylist, and exits non-zero; rerunning on a healthy node
+    resumes.
+
+    Parameters
+    ----------
+    reason : str
+        One line for the user (``"no space left on device: /data/out"``).
+    """
+
+    def __init__(self, reason: str):
+        self.reason = str(reason)
+        super().__init__(self.reason)
+
+    def __reduce__(self):  # picklable across joblib workers
+        return (type(self), (self.reason,))
+
+
+# errno -> words; these say nothing about a model (classified by errno, never by message)
+_NODE_ERRNOS = {
+    errno.ENOSPC: "no space left on device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EFBIG: "file too large for this file system or the process's file size limit",
+    errno.EROFS: "read-only file system",
+    errno.ENOMEM: "out of memory",
+    errno.EMFILE: "too many open files in this process",
+    errno.ENFILE: "too many open files on this system",
+}
+
+
+def _exc_chain(exc: BaseException):
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+
+
+def node_fault(exc: BaseException, path: str = "") -> "NodeFault | None":
+    """The :class:`NodeFault` behind ``exc`` (or anything in its cause chain), else None.
+
+    Classified by exception type and ``errno`` only: :class:`NodeFault`, ``MemoryError``,
+    ``ImportError`` (a library missing on this node), ``OSError`` with ``ENOSPC``,
+    ``EDQUOT``, ``EFBIG``, ``EROFS``, ``ENOMEM``, ``EMFILE`` or ``ENFILE``. A model's load
+    timeout (:class:`MeshLoadError` with stage ``"timeout"``) is not one.
+    """
+    for e in _exc_chain(exc):
+        if isinstance(e, NodeFault):
+            return e
+        if isinstance(e, MeshLoadError) and e.stage == "timeout":
+            return None
+        if isinstance(e, MemoryError):
+            return NodeFault(f"out of memory ({type(e).__name__}{': ' + str(e) if str(e) else ''})")
+        if isinstance(e, ImportError):
+            return NodeFault(f"cannot import a library on this node ({type(e).__name__}: {e})")
+        if isinstance(e, OSError) and e.errno in _NODE_ERRNOS:
+            where = e.filename or path
+            return NodeFault(f"{_NODE_ERRNOS[e.errno]}: {where}" if where
+                             else _NODE_ERRNOS[e.errno])
+    return None
 
 
 @dataclass(frozen=True)

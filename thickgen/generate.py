@@ -34,13 +34,17 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from shards.manifest import build_manifest, parse_shard_name, write_manifest
 from shards.schema import SCHEMA_VERSION, sample_fields
 from shards.writer import sha256_file
-from thickgen.failures import FailureLog
+from thickgen.failures import FailureLog, NodeFault
+from thickgen.locks import ShardLocks, manifest_lock
 from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
                            plan_shards, resolve_source, select_records)
-from thickgen.worker import (FAILURES_NAME, ShardTask, build_shard, read_done, read_progress,
-                             state_dir, worker_init, write_json_atomic)
+from thickgen.progress import progress_bar
+from thickgen.worker import (FAILURES_NAME, RetryAlone, ShardTask, build_shard,
+                             build_shard_or_retry, read_done,
+                             read_progress, state_dir, worker_init, write_json_atomic)
 
-__all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "generate", "prepare_run",
+__all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
+           "prepare_run", "default_workers",
            "shard_status", "rebuild_manifest", "config_path", "save_config", "load_saved_config",
            "dry_run", "load_config_file"]
 
@@ -89,7 +93,11 @@ class GenerateSummary:
     written_samples: int = 0
     skipped_samples: int = 0
     failed_models: int = 0
+    redrawn_views: int = 0
+    short_samples: int = 0
+    retried_alone: int = 0
     crashes: int = 0
+    workers: int = 0
     interrupted: bool = False
     seconds: float = 0.0
     timings: Dict[str, float] = field(default_factory=dict)
@@ -99,10 +107,11 @@ class GenerateSummary:
         return self.written_samples / self.seconds if self.seconds > 0 else 0.0
 
     def line(self) -> str:
-        return (f"{self.written_samples} samples written in {self.written_shards} shards, "
+        short = f" ({self.short_samples} fewer than planned)" if self.short_samples else ""
+        return (f"{self.written_samples} samples written in {self.written_shards} shards{short}, "
                 f"{self.skipped_samples} skipped ({self.skipped_shards} shards already done), "
-                f"{self.failed_models} models failed, {self.seconds:.1f} s, "
-                f"{self.samples_per_s:.2f} samples/s")
+                f"{self.failed_models} models failed, {self.redrawn_views} views re-drawn "
+                f"from other models, {self.seconds:.1f} s, {self.samples_per_s:.2f} samples/s")
 
 
 class GenerateInterrupted(KeyboardInterrupt):
@@ -111,6 +120,25 @@ class GenerateInterrupted(KeyboardInterrupt):
     def __init__(self, summary: GenerateSummary):
         super().__init__("generation interrupted")
         self.summary = summary
+
+
+class GenerateFault(RuntimeError):
+    """The run stopped on a fault of the node (:class:`~thickgen.failures.NodeFault`);
+    ``summary`` says what was committed before it. Nothing built under the fault was
+    committed or recorded as a model failure; rerunning on a healthy node resumes."""
+
+    def __init__(self, fault: NodeFault, summary: GenerateSummary):
+        super().__init__(fault.reason)
+        self.fault = fault
+        self.summary = summary
+
+
+def default_workers() -> int:
+    """The CPUs this process may run on (its affinity mask, as SLURM and taskset set it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity API (macOS)
+        return max(1, os.cpu_count() or 1)
 
 
 # ---------------------------------------------------------------------------- state
@@ -155,6 +183,11 @@ def rebuild_manifest(out: str, plans: Optional[Sequence[ShardPlan]] = None,
     With ``plans`` (one split's full plan), that split lists only the planned shards whose
     record matches the plan; other splits are taken as recorded.
     """
+    with manifest_lock(out):
+        return _rebuild_manifest(out, plans, config)
+
+
+def _rebuild_manifest(out, plans, config) -> Dict[str, Any]:
     planned = {p.name: p for p in plans} if plans else {}
     split_of_plan = plans[0].split if plans else None
     entries = []
@@ -197,16 +230,15 @@ class _Run:
 
     def __init__(self, config: GenerateConfig, summary: GenerateSummary, progress: bool,
                  total: int):
-        from tqdm.auto import tqdm
-
         self.config = config
         self.summary = summary
         self.flog = FailureLog(os.path.join(config.out, FAILURES_NAME))
-        self.bar = tqdm(total=total, unit="sample", disable=not progress, dynamic_ncols=True,
-                        desc=f"generate {config.split}", smoothing=0.1)
+        self.bar = progress_bar(total=total, unit="sample", disable=not progress,
+                                desc=f"generate {config.split}")
         self.credited: Dict[str, int] = {}
         self.hard_timeout = _hard_timeout(config)
         self.failed_ids = set()
+        self.isolated = False  # the round runs one shard alone (timeouts count)
 
     def credit(self, name: str, n: int) -> None:
         d = n - self.credited.get(name, 0)
@@ -219,6 +251,8 @@ class _Run:
         s = self.summary
         s.written_shards += 1
         s.written_samples += int(rec["count"])
+        s.redrawn_views += int(rec.get("redrawn", 0))
+        s.short_samples += max(0, len(plan.items) - int(rec["count"]))
         for k, v in (rec.get("timings") or {}).items():
             s.timings[k] = s.timings.get(k, 0.0) + float(v)
         for f in rec.get("failures", []):  # already in failures.jsonl (the worker wrote them)
@@ -267,19 +301,24 @@ def _hard_timeout(config: GenerateConfig) -> float:
 
 
 def _run_loky(run: _Run, tasks: List[ShardTask], workers: int) -> List[Tuple[ShardTask, str]]:
-    """Run tasks on a loky pool; returns (task, reason) of tasks broken by a worker's death."""
+    """Run tasks on a loky pool; returns (task, reason) of tasks to rerun alone: broken by a
+    worker's death (reason: the error) or stopped by a model's timeout (``RETRY_ALONE``)."""
     from joblib.externals.loky import ProcessPoolExecutor
 
-    cfg = run.config
     # a private pool, not loky's process-wide reusable executor: joblib.Parallel reuses that
     # one and breaks on an executor it did not create (and a worker killed here must not
-    # break someone else's pool)
+    # break someone else's pool); its workers die with this process (even by kill -9)
     executor = ProcessPoolExecutor(max_workers=max(1, workers), timeout=60,
-                                   env=_worker_env(workers), initializer=worker_init)
+                                   env=_worker_env(workers), initializer=worker_init,
+                                   initargs=(os.getpid(),))
     try:
         return _drive_loky(run, executor, tasks)
     finally:
         executor.shutdown(wait=True, kill_workers=True)
+
+
+RETRY_ALONE = "retry alone"
+HARD_TIMEOUT = "hard timeout"
 
 
 def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[ShardTask, str]]:
@@ -297,8 +336,12 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
             exc = fut.exception()
             if exc is None:
                 run.finished(t.plan, fut.result())
+            elif isinstance(exc, RetryAlone):
+                log.warning("%s", exc)
+                run.summary.retried_alone += 1
+                broken.append((t, RETRY_ALONE))
             elif _is_worker_death(exc):
-                broken.append((t, str(exc)))
+                broken.append((t, HARD_TIMEOUT if t.plan.name in killed else str(exc)))
             else:
                 raise exc
         # only progress files of attempts begun in this round (not stale ones of a killed run)
@@ -311,11 +354,18 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                 cur = _current_model(cfg.out, p.name)
                 if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
                         and time.time() - cur[2] > hard):
-                    log.warning("model %s in %s exceeded the hard timeout (%.0f s): killing "
-                                "worker %s", cur[0], p.name, hard, cur[1])
                     killed[p.name] = cur[0]
-                    _save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
-                    run.fail(cur[0], "timeout", f"worker killed after {hard:.0f} s (hard timeout)")
+                    if run.isolated:  # alone on the node and still stuck: the model's fault
+                        log.warning("model %s in %s exceeded the hard timeout (%.0f s) running "
+                                    "alone: killing worker %s", cur[0], p.name, hard, cur[1])
+                        _save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
+                        run.fail(cur[0], "timeout",
+                                 f"worker killed after {hard:.0f} s (hard timeout)")
+                    else:
+                        log.warning("model %s in %s exceeded the hard timeout (%.0f s): killing "
+                                    "worker %s; the shard is retried alone", cur[0], p.name,
+                                    hard, cur[1])
+                        run.summary.retried_alone += 1
                     try:
                         os.kill(int(cur[1]), signal.SIGKILL)
                     except (ProcessLookupError, PermissionError):
@@ -330,7 +380,7 @@ def _worker_env(workers: int) -> Dict[str, str]:
     # workers, and results must not depend on a thread count
     env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     if "LP_NUM_THREADS" not in os.environ:
-        env["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+        env["LP_NUM_THREADS"] = str(max(1, default_workers() // max(1, workers)))
     return env
 
 
@@ -348,33 +398,44 @@ def _chain(exc):
         exc = exc.__cause__ or exc.__context__
 
 
-def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0) -> ShardTask:
-    return ShardTask(config, plan, frozenset(_load_exclusions(config.out, plan.name)), attempt)
+def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0,
+          isolated: bool = False) -> ShardTask:
+    return ShardTask(config, plan, frozenset(_load_exclusions(config.out, plan.name)), attempt,
+                     isolated)
 
 
 def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -> None:
-    """Rerun shards broken by a worker death one at a time; exclude models that kill again."""
+    """Rerun shards one at a time, alone (a model's timeout now counts as its failure);
+    exclude models that kill the worker again."""
     cfg = run.config
-    for t, _ in tasks:
-        attempt = 0
-        while True:
-            attempt += 1
-            task = _task(cfg, t.plan, attempt)
-            broken = _run_loky(run, [task], 1)
-            if not broken:
-                break
-            run.summary.crashes += 1
-            cur = _current_model(cfg.out, t.plan.name)
-            if cur is None or attempt >= max_attempts:
-                raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times outside "
-                                   f"any model (last error: {_death_reason(broken[0][1])})")
-            model_id = cur[0]
-            rec = next(it.record for it in t.plan.items if it.record.id == model_id)
-            reason = f"worker process died while processing this model ({_death_reason(broken[0][1])})"
-            log.warning("model %s (%s) crashed its worker; rebuilding %s without it", model_id,
-                        rec.path, t.plan.name)
-            _save_exclusion(cfg.out, t.plan.name, model_id, reason)
-            run.fail(model_id, "crash", reason, str(rec.path), rec.source)
+    run.isolated = True
+    try:
+        for t, _ in tasks:
+            attempt = 0
+            while True:
+                attempt += 1
+                broken = _run_loky(run, [_task(cfg, t.plan, attempt, isolated=True)], 1)
+                if not broken:
+                    break
+                run.summary.crashes += 1
+                if broken[0][1] == HARD_TIMEOUT:  # excluded and recorded when it was killed
+                    continue
+                cur = _current_model(cfg.out, t.plan.name)
+                if cur is None or attempt >= max_attempts:
+                    raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times "
+                                       f"outside any model (last error: "
+                                       f"{_death_reason(broken[0][1])})")
+                model_id = cur[0]
+                rec = next(r for r in (*(it.record for it in t.plan.items), *t.plan.reserve)
+                           if r.id == model_id)
+                reason = (f"worker process died while processing this model "
+                          f"({_death_reason(broken[0][1])})")
+                log.warning("model %s (%s) crashed its worker; rebuilding %s without it",
+                            model_id, rec.path, t.plan.name)
+                _save_exclusion(cfg.out, t.plan.name, model_id, reason)
+                run.fail(model_id, "crash", reason, str(rec.path), rec.source)
+    finally:
+        run.isolated = False
 
 
 def _death_reason(msg: str) -> str:
@@ -397,26 +458,32 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
                                    processes=True, dashboard_address=None)
             client = Client(cluster)
     left = {t.plan.name: t for t in tasks}
+    retry: List[Tuple[ShardTask, str]] = []
     try:
         with joblib.parallel_config(backend=backend, n_jobs=max(1, workers)):
             gen = joblib.Parallel(return_as="generator_unordered")(
-                joblib.delayed(build_shard)(t) for t in tasks)
+                joblib.delayed(build_shard_or_retry)(t) for t in tasks)
             try:
                 for rec in gen:
                     t = left.pop(rec["name"])
-                    run.finished(t.plan, rec)
+                    if "retry_alone" in rec:
+                        log.warning("%s", rec["retry_alone"])
+                        run.summary.retried_alone += 1
+                        retry.append((t, RETRY_ALONE))
+                    else:
+                        run.finished(t.plan, rec)
             except Exception as exc:  # a worker died (or the cluster went away)
                 if not _is_worker_death(exc):
                     raise
                 log.warning("backend %s lost a worker (%s); finishing %d shards in isolated "
                             "processes", backend, type(exc).__name__, len(left))
-                return [(t, f"{type(exc).__name__}: {exc}") for t in left.values()]
+                return retry + [(t, f"{type(exc).__name__}: {exc}") for t in left.values()]
     finally:
         if client is not None:
             client.close()
         if cluster is not None:
             cluster.close()
-    return []
+    return retry
 
 
 @dataclass
@@ -477,7 +544,8 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     ----------
     config : GenerateConfig
     workers : int, optional
-        Parallel workers (default: the CPU count).
+        Parallel workers (default: the CPUs in this process's affinity mask); never more
+        than the shards to build.
     backend : str
         ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...).
     shard_range : str, optional
@@ -497,66 +565,119 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     """
     t0 = time.perf_counter()
     if workers is not None and int(workers) < 0:
-        raise ValueError(f"workers must be a positive integer (0 or None: the CPU count), "
-                         f"got {workers}")
-    workers = int(workers or os.cpu_count() or 1)
+        raise ValueError(f"workers must be a positive integer (0 or None: the CPUs of this "
+                         f"process's affinity mask), got {workers}")
+    workers = int(workers or default_workers())
     # an absolute path: workers may run elsewhere
     config = config.with_(out=os.path.abspath(os.path.expanduser(config.out)))
     _make_out(config.out)
     prep = prepare_run(config, shard_range)
     save_config(config)
     summary = GenerateSummary(planned_shards=len(prep.plans), selected_shards=len(prep.selected))
-    todo: List[ShardPlan] = []
-    for p in prep.selected:
-        rec = shard_status(config, p, check)
-        if rec is not None:
-            summary.skipped_shards += 1
-            summary.skipped_samples += int(rec["count"])
-        else:
-            todo.append(p)
-            for tmp in glob.glob(os.path.join(config.out, f".{p.name}.*.tmp")):
-                os.remove(tmp)  # left by a killed writer of this shard
-    if not prep.selected:
-        log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)", shard_range,
-                    len(prep.plans), len(prep.plans))
-    log.info("%d shards planned, %d selected, %d to do", len(prep.plans), len(prep.selected),
-             len(todo))
-    run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
-    _record_discovery_failures(run, prep.discovery_failures)
-    if hard_timeout_s is not None:
-        run.hard_timeout = float(hard_timeout_s)
-    try:
-        queue = [_task(config, p) for p in todo]
-        while queue:
-            round_start = time.time()
-            if backend == "loky":
-                broken = _run_loky(run, queue, workers)
+    with ShardLocks(config.out, config.split) as locks:
+        todo: List[ShardPlan] = []
+        for p in prep.selected:
+            rec = shard_status(config, p, check)
+            if rec is not None:
+                summary.skipped_shards += 1
+                summary.skipped_samples += int(rec["count"])
             else:
-                broken = _run_joblib(run, queue, workers, backend, dask_scheduler)
-            if not broken:
-                break
-            summary.crashes += 1
-            # shards that were being worked on when the worker died are suspects: rerun them
-            # one at a time; the others were only cancelled and go back to the pool
-            suspects = [(t, why) for t, why in broken if _started_since(config.out, t.plan.name,
-                                                                       round_start)]
-            rest = [t for t, why in broken if (t, why) not in suspects]
-            _isolate(run, suspects or broken, max_crash_attempts)
-            queue = [_task(config, t.plan) for t in rest] if suspects else []
-    except KeyboardInterrupt:
-        # Ctrl-C: the workers are gone (their pool was shut down on the way out) and shards
-        # in flight never became visible; list the committed ones so the output is usable,
-        # then let the interrupt through (rerunning the command resumes)
-        summary.interrupted = True
-        run.close()
+                todo.append(p)
+        # one run per shard: a second run on these shards refuses (disjoint ranges run on)
+        locks.acquire([(p.index, p.name) for p in todo])
+        for p in todo:
+            _remove_temporaries(config.out, p.name)  # left by a killed writer of this shard
+        if not prep.selected:
+            log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)",
+                        shard_range, len(prep.plans), len(prep.plans))
+        # never more workers than shards: a shard is the unit of work
+        summary.workers = max(1, min(workers, len(todo)))
+        log.info("%d shards planned, %d selected, %d to do, %d workers", len(prep.plans),
+                 len(prep.selected), len(todo), summary.workers)
+        run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
+        try:
+            _record_discovery_failures(run, prep.discovery_failures)
+            if hard_timeout_s is not None:
+                run.hard_timeout = float(hard_timeout_s)
+            _run_rounds(run, todo, summary.workers, backend, dask_scheduler, max_crash_attempts)
+        except KeyboardInterrupt:
+            # Ctrl-C: the workers are gone (their pool was shut down on the way out) and
+            # shards in flight never became visible; list the committed ones so the output
+            # is usable, then let the interrupt through (rerunning the command resumes)
+            summary.interrupted = True
+            _stop(run, todo, prep.plans)
+            summary.seconds = time.perf_counter() - t0
+            raise GenerateInterrupted(summary) from None
+        except NodeFault as fault:
+            # the node, not the models: nothing built under it is committed or recorded as
+            # a model failure; the shards committed before it stay (a rerun resumes)
+            _stop(run, todo, prep.plans)
+            summary.seconds = time.perf_counter() - t0
+            raise GenerateFault(fault, summary) from fault
+        finally:
+            run.close()
         rebuild_manifest(config.out, prep.plans, config)
-        summary.seconds = time.perf_counter() - t0
-        raise GenerateInterrupted(summary) from None
-    finally:
-        run.close()
-    rebuild_manifest(config.out, prep.plans, config)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _run_rounds(run: _Run, todo: List[ShardPlan], workers: int, backend: str,
+                dask_scheduler: Optional[str], max_crash_attempts: int) -> None:
+    """Run the shards on the pool; shards broken by a worker's death, or stopped by a
+    model's timeout, are rebuilt one at a time, alone (:func:`_isolate`)."""
+    config, summary = run.config, run.summary
+    queue = [_task(config, p) for p in todo]
+    while queue:
+        round_start = time.time()
+        if backend == "loky":
+            broken = _run_loky(run, queue, workers)
+        else:
+            broken = _run_joblib(run, queue, workers, backend, dask_scheduler)
+        if not broken:
+            break
+        retry = [(t, why) for t, why in broken if why == RETRY_ALONE]
+        dead = [(t, why) for t, why in broken if why != RETRY_ALONE]
+        if dead:
+            summary.crashes += 1
+        # shards that were being worked on when the worker died are suspects: rerun them
+        # one at a time; the others were only cancelled and go back to the pool
+        suspects = [(t, why) for t, why in dead
+                    if why == HARD_TIMEOUT or _started_since(config.out, t.plan.name, round_start)]
+        rest = [t for t, why in dead if (t, why) not in suspects]
+        if dead and not suspects:
+            suspects, rest = dead, []
+        _isolate(run, retry + suspects, max_crash_attempts)
+        queue = [_task(config, t.plan) for t in rest]
+
+
+def _remove_temporaries(out: str, name: str) -> None:
+    """Remove the hidden temporaries of one shard (the tar and its state files); only
+    call it holding the shard's lock."""
+    for pattern in (os.path.join(out, f".{name}.*.tmp"),
+                    os.path.join(state_dir(out), f".{name}.*.tmp")):
+        for tmp in glob.glob(pattern):
+            try:
+                os.remove(tmp)
+            except FileNotFoundError:
+                pass
+
+
+def _stop(run: _Run, todo: Sequence[ShardPlan], plans: Sequence[ShardPlan]) -> None:
+    """After an interrupt or a node fault: count what was committed (a worker may have
+    committed a shard whose result never came back), clean temporaries, list the shards."""
+    run.close()
+    s = run.summary
+    s.written_shards = s.written_samples = 0
+    for p in todo:
+        _remove_temporaries(run.config.out, p.name)
+        rec = shard_status(run.config, p, "size")
+        if rec is not None:
+            s.written_shards += 1
+            s.written_samples += int(rec["count"])
+    try:
+        rebuild_manifest(run.config.out, plans, run.config)
+    except OSError as exc:  # a full disk may refuse the manifest too; the next run rebuilds it
+        log.warning("cannot rebuild the manifest: %s", exc)
 
 
 # ---------------------------------------------------------------------------- dry run
@@ -568,7 +689,7 @@ def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: 
 
     from thickgen.worker import _STATE
 
-    workers = int(workers or os.cpu_count() or 1)
+    workers = int(workers or default_workers())
     prep = prepare_run(config, shard_range)
     n = sum(len(p.items) for p in prep.selected)
     info: Dict[str, Any] = {

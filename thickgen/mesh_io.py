@@ -78,9 +78,15 @@ class PrepareOptions:
         ``fast_simplification`` is installed, else vertex clustering); the
         simplified mesh loses its UVs and is coloured with its main
         material's colour. Recorded in ``stats["simplified"]``.
-    missing_mtl : {"error", "color"}
-        An OBJ whose ``mtllib`` cannot be found: fail, or load it with the
-        default colour (recorded in ``stats["missing_files"]``).
+    missing_mtl : {"color", "error"}
+        An OBJ whose ``mtllib`` cannot be found: load it with the default
+        material (default; recorded in ``stats["missing_files"]``, which goes
+        into every sample's JSON, and logged once), or fail.
+    strict_materials : bool
+        Fail on any material problem: a missing MTL (whatever ``missing_mtl``
+        says) or an MTL/texture that cannot be read or decoded. By default
+        such a model keeps its geometry -- all that thickness needs -- and is
+        rendered with the default material (recorded like a missing MTL).
     nonfinite : {"error", "drop"}
         NaN/inf vertices: fail, or drop them with the faces that use them.
     max_texture_size : int or None
@@ -95,11 +101,12 @@ class PrepareOptions:
 
     max_faces: Optional[int] = 2_000_000
     face_limit: str = "skip"
-    missing_mtl: str = "error"
+    missing_mtl: str = "color"
     nonfinite: str = "error"
     max_texture_size: Optional[int] = 4096
     timeout_s: Optional[float] = 120.0
     remove_duplicate_faces: bool = False
+    strict_materials: bool = False
 
     def __post_init__(self):
         if self.max_faces is not None and int(self.max_faces) < 4:
@@ -118,7 +125,8 @@ class PrepareOptions:
         return {"max_faces": self.max_faces, "face_limit": self.face_limit,
                 "missing_mtl": self.missing_mtl, "nonfinite": self.nonfinite,
                 "max_texture_size": self.max_texture_size,
-                "remove_duplicate_faces": self.remove_duplicate_faces}
+                "remove_duplicate_faces": self.remove_duplicate_faces,
+                "strict_materials": self.strict_materials}
 
 
 # --------------------------------------------------------------------------- timeouts
@@ -133,8 +141,10 @@ def time_limit(seconds: Optional[float], path: str = ""):
     longer than ``seconds``.
 
     In the main thread of a process with ``SIGALRM`` the block is
-    interrupted (an outer timer is restored afterwards); elsewhere (threads,
-    Windows) it runs to the end and the error is raised afterwards.
+    interrupted; elsewhere (threads, Windows) it runs to the end and the error
+    is raised afterwards. An outer timer (the generator's per-model timeout)
+    is never extended: when it is due first it fires on time, through its own
+    handler, and otherwise it is re-armed afterwards with the time it had left.
     """
     if seconds is None:
         yield
@@ -143,14 +153,26 @@ def time_limit(seconds: Optional[float], path: str = ""):
                  threading.current_thread() is threading.main_thread())
     start = time.perf_counter()
     fired = [False]
+    outer_fired = [False]
     message = f"timed out after {seconds:g} s"
     if can_alarm:
+        outer = signal.getitimer(signal.ITIMER_REAL)[0]
+        old = signal.getsignal(signal.SIGALRM)
+        outer_first = 0 < outer <= seconds
+
         def _handler(signum, frame):
+            if outer_first:  # the outer deadline: its handler decides, now
+                outer_fired[0] = True
+                signal.signal(signal.SIGALRM, old)
+                if callable(old):
+                    old(signum, frame)
+                else:  # SIG_DFL / SIG_IGN: let the kernel apply it
+                    signal.setitimer(signal.ITIMER_REAL, 1e-6)
+                return
             fired[0] = True
             raise _Timeout()
-        outer = signal.getitimer(signal.ITIMER_REAL)[0]
-        old = signal.signal(signal.SIGALRM, _handler)
-        signal.setitimer(signal.ITIMER_REAL, float(seconds))
+        signal.signal(signal.SIGALRM, _handler)
+        signal.setitimer(signal.ITIMER_REAL, float(outer if outer_first else seconds))
     try:
         yield
     except Exception:
@@ -158,7 +180,7 @@ def time_limit(seconds: Optional[float], path: str = ""):
             raise MeshLoadError(path, message, stage="timeout") from None
         raise
     finally:
-        if can_alarm:
+        if can_alarm and not outer_fired[0]:
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, old)
             if outer > 0:
@@ -241,6 +263,39 @@ def _scene_parts(loaded) -> List[trimesh.Trimesh]:
     return []
 
 
+class _NoFiles(trimesh.resolvers.Resolver):
+    """A resolver that finds nothing: loads a file's geometry without its materials."""
+
+    def __init__(self, path: str):
+        self.file_name = path
+        self.missing: List[str] = []
+        self.found: Dict[str, str] = {}
+
+    def get(self, name):
+        raise FileNotFoundError(f"{name} (materials are not read)")
+
+    def write(self, name, data):
+        raise NotImplementedError("read-only")
+
+    def namespaced(self, namespace):
+        return self
+
+    def keys(self):
+        return iter(())
+
+
+def _load_scene(path: str, ext: str, resolver):
+    loaded = trimesh.load_scene(path, file_type=ext[1:], resolver=resolver, process=False)
+    return loaded, _scene_parts(loaded)  # images decode lazily: here, if at all
+
+
+def _corrupt(path: str, ext: str, exc: Exception) -> MeshLoadError:
+    hint = ("faces reference vertices that do not exist; "
+            if isinstance(exc, IndexError) and "out of bounds" in str(exc) else "")
+    return MeshLoadError(path, f"corrupt or unreadable {ext[1:].upper()} file: {hint}"
+                               f"{type(exc).__name__}: {exc}")
+
+
 def _mtl_libs(path: str) -> List[str]:
     """``mtllib`` names in an OBJ (read as bytes, no full parse)."""
     with open(path, "rb") as f:
@@ -293,19 +348,33 @@ def read_parts(path: str, options: PrepareOptions = PrepareOptions()
         for lib in _mtl_libs(path):
             if resolver.find(lib) is None and not (
                     len(lib.split()) > 1 and all(resolver.find(x) for x in lib.split())):
-                if options.missing_mtl == "error":
+                if options.missing_mtl == "error" or options.strict_materials:
                     raise MeshLoadError(path, f"missing MTL file {lib!r}")
                 info["missing_files"].append(lib)
+                log.warning("%s: MTL file %r not found; rendering with the default material",
+                            path, lib)
     try:
-        loaded = trimesh.load_scene(path, file_type=ext[1:], resolver=resolver, process=False)
+        loaded, parts = _load_scene(path, ext, resolver)
     except (MeshLoadError, _Timeout):
         raise
-    except Exception as exc:  # any parser error means a corrupt file
-        hint = ("faces reference vertices that do not exist; "
-                if isinstance(exc, IndexError) and "out of bounds" in str(exc) else "")
-        raise MeshLoadError(path, f"corrupt or unreadable {ext[1:].upper()} file: {hint}"
-                            f"{type(exc).__name__}: {exc}") from exc
-    parts = _scene_parts(loaded)
+    except Exception as exc:  # a parser error: the file, or one of its materials
+        if not (resolver.found or resolver.missing):
+            raise _corrupt(path, ext, exc) from exc
+        why = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
+        if options.strict_materials:
+            raise MeshLoadError(path, f"unreadable material or texture ({why}; "
+                                      f"strict_materials is set)") from exc
+        try:  # the geometry alone, no material files
+            loaded, parts = _load_scene(path, ext, _NoFiles(path))
+        except (MeshLoadError, _Timeout):
+            raise
+        except Exception:  # the geometry itself is unreadable: report the first error
+            raise _corrupt(path, ext, exc) from exc
+        info["missing_files"].append(f"unreadable material or texture ({why}); "
+                                     f"rendered with the default material")
+        log.warning("%s: cannot read its material or texture (%s); rendering with the default "
+                    "material", path, why)
+        resolver = _NoFiles(path)
     parts = [p for p in parts if len(p.faces) > 0 or len(p.vertices) > 0]
     if not parts and isinstance(loaded, trimesh.Scene) and any(
             len(getattr(g, "vertices", ())) for g in loaded.geometry.values()):

@@ -13,6 +13,13 @@ output bytes reproducible.
 * The flat list is cut into shards of ``samples_per_shard``; inside a shard the write
   order is a seeded permutation (a shard is a mix even before the trainer's shuffle).
 * Sample seeds come from ``np.random.SeedSequence((seed, model id, view))``.
+* Every shard carries an ordered **reserve**: a seeded list of candidate models (up to
+  :data:`RESERVE_MODELS` of the whole mix) whose extra views replace, in write order, the
+  views of models that fail in that shard. Reserve slot ``j`` of shard ``k`` is view
+  ``base + k * slots + j`` of candidate ``(j // views) % len(reserve)``: view indices that
+  no planned sample and no other shard's reserve uses, so keys stay unique. Which slots
+  are used depends only on which models fail (a property of the models), never on the
+  timing, so the same seed gives the same bytes.
 """
 
 from __future__ import annotations
@@ -35,6 +42,9 @@ __all__ = ["GenerateConfig", "PlanItem", "ShardPlan", "resolve_source", "select_
            "plan_shards", "parse_shard_range", "load_config_file"]
 
 _PLAN_TAG = 0x7468696B  # "thik": separates the plan's random stream from sample seeds
+
+#: candidate models in each shard's reserve
+RESERVE_MODELS = 16
 
 # fields that do not change the output bytes (left out of the fingerprint)
 RUNTIME_FIELDS = ("out",)
@@ -258,10 +268,22 @@ class ShardPlan:
     items: Tuple[PlanItem, ...]
     fingerprint: str
     models: Tuple[str, ...] = ()  # model ids in processing (model-major plan) order
+    reserve: Tuple[Any, ...] = ()  # candidate records (MeshRecord) for re-drawn views
+    reserve_views: int = 1  # consecutive reserve slots per candidate
+    reserve_slots: int = 0  # slots per shard (the most a shard may try)
+    reserve_base: int = 0  # first reserve view index of any shard
 
     @property
     def name(self) -> str:
         return shard_name(self.split, self.index)
+
+    def reserve_item(self, j: int, run_seed: int) -> PlanItem:
+        """Reserve slot ``j`` (``0 <= j < reserve_slots``) as a plan item."""
+        if not 0 <= j < self.reserve_slots or not self.reserve:
+            raise IndexError(f"{self.name}: reserve slot {j} out of range")
+        rec = self.reserve[(j // self.reserve_views) % len(self.reserve)]
+        view = self.reserve_base + self.index * self.reserve_slots + j
+        return PlanItem(rec, view, sample_seed(run_seed, rec.id, view))
 
 
 
@@ -301,6 +323,10 @@ def plan_shards(config: GenerateConfig, records: Sequence) -> List[ShardPlan]:
             for r, c in zip(models, counts) for v in range(c)]
     cfg_fp = config.fingerprint()
     per = int(config.samples_per_shard)
+    r_views = max(1, min(max(counts), 10))
+    n_reserve = min(m, RESERVE_MODELS)
+    r_slots = 2 * per + r_views * RESERVE_MODELS  # every sample twice, every candidate once
+    r_base = max(counts)
     out = []
     for index, start in enumerate(range(0, len(flat), per)):
         chunk = flat[start:start + per]
@@ -308,10 +334,13 @@ def plan_shards(config: GenerateConfig, records: Sequence) -> List[ShardPlan]:
             [int(config.seed) & (2**63 - 1), _PLAN_TAG, 1, index]))
         order = rng.permutation(len(chunk))
         items = tuple(chunk[i] for i in order)
+        reserve = tuple(models[i] for i in rng.permutation(m)[:n_reserve])
         fp = _sha({"config": cfg_fp, "index": index,
-                   "items": [[it.record.id, it.view, it.seed] for it in items]})
-        models = tuple(dict.fromkeys(it.record.id for it in chunk))
-        out.append(ShardPlan(config.split, index, items, fp, models))
+                   "items": [[it.record.id, it.view, it.seed] for it in items],
+                   "reserve": [[r.id for r in reserve], r_views, r_slots, r_base]})
+        ids = tuple(dict.fromkeys(it.record.id for it in chunk))
+        out.append(ShardPlan(config.split, index, items, fp, ids, reserve, r_views, r_slots,
+                             r_base))
     return out
 
 

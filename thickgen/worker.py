@@ -18,10 +18,12 @@ commit record.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -29,11 +31,13 @@ from dataclasses import dataclass
 from typing import Any, Dict, FrozenSet, List, Optional, Tuple
 
 from shards.writer import ShardWriter
-from thickgen.plan import GenerateConfig, ShardPlan, resolve_source
+from thickgen.failures import MeshLoadError, NodeFault, node_fault
+from thickgen.plan import GenerateConfig, PlanItem, ShardPlan, resolve_source
 from thickgen.sample import make_sample, object_points, sample_view, view_rng
 
 __all__ = ["ShardTask", "build_shard", "worker_init", "state_dir", "progress_path", "done_path",
-           "read_progress", "read_done", "ModelTimeout"]
+           "read_progress", "read_done", "ModelTimeout", "RetryAlone", "check_renderer",
+           "build_shard_or_retry"]
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +58,18 @@ def done_path(out: str, name: str) -> str:
 
 
 def write_json_atomic(path: str, obj) -> None:
+    """Write JSON to ``path`` atomically; a failed write (full disk) leaves no temporary."""
     tmp = f"{os.path.dirname(path)}/.{os.path.basename(path)}.{os.getpid()}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, sort_keys=True, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, sort_keys=True, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
 
 
 def read_done(out: str, name: str) -> Optional[Dict[str, Any]]:
@@ -85,20 +95,63 @@ def read_progress(out: str, name: str) -> List[Dict[str, Any]]:
     return events
 
 
-def worker_init() -> None:
-    """Initializer of the driver's worker processes: ignore SIGINT.
+def worker_init(parent_pid: Optional[int] = None) -> None:
+    """Initializer of the driver's worker processes: ignore SIGINT, die with the driver.
 
     A Ctrl-C in a terminal reaches the whole process group; the driver handles it (shuts the
     pool down, keeps the committed shards), so the workers must not die half-way with a
     traceback each. A worker killed mid-shard leaves only a hidden temporary file, which the
     next run removes.
+
+    With ``parent_pid`` (the driver) the worker also ends when the driver is gone, even
+    after ``kill -9`` (an OOM kill): on Linux the kernel sends it SIGKILL
+    (``prctl(PR_SET_PDEATHSIG)``), and a watchdog thread checks the parent pid every
+    0.5 s elsewhere or when the kernel's signal did not apply (it follows the thread that
+    started the worker, not the process).
     """
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is None:
+        return
+    _die_with_parent(int(parent_pid))
+
+
+def _die_with_parent(parent_pid: int, period: float = 0.5) -> None:
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError) as exc:  # no prctl: the watchdog still works
+            log.debug("prctl(PR_SET_PDEATHSIG) unavailable: %s", exc)
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="thickgen-parent-watchdog", daemon=True).start()
 
 
 class ModelTimeout(Exception):
     """A model took longer than ``model_timeout_s``."""
+
+
+class RetryAlone(Exception):
+    """A model timed out while other workers shared the node: the shard is not committed
+    and the driver rebuilds it alone (``ShardTask.isolated``), where a second timeout is
+    the model's failure. A timeout on a loaded node is no proof that the model is bad."""
+
+    def __init__(self, shard: str, model_id: str, reason: str):
+        self.shard, self.model_id, self.reason = str(shard), str(model_id), str(reason)
+        super().__init__(f"{self.shard}: model {self.model_id} {self.reason}; retrying alone")
+
+    def __reduce__(self):
+        return (type(self), (self.shard, self.model_id, self.reason))
 
 
 @dataclass(frozen=True)
@@ -109,6 +162,7 @@ class ShardTask:
     plan: ShardPlan
     exclude: FrozenSet[str] = frozenset()
     attempt: int = 0
+    isolated: bool = False  # the only worker of the run: a timeout is the model's failure
 
 
 # ---------------------------------------------------------------------------- worker state
@@ -116,6 +170,7 @@ class _State(threading.local):
     def __init__(self):
         self.sources: Dict[Tuple[str, str], Any] = {}
         self.renderer = None
+        self.renderer_checked = False
         self.models: "OrderedDict[str, Tuple[Any, Any, Any]]" = OrderedDict()
 
     def source(self, cfg: GenerateConfig):
@@ -135,6 +190,16 @@ class _State(threading.local):
         if self.renderer is not None:
             self.renderer.close()
             self.renderer = None
+
+    def checked_renderer(self, force: bool = False):
+        """The renderer, after one tiny real render of a built-in solid in this process
+        (again with ``force``); :class:`NodeFault` when that fails."""
+        if force:
+            self.reset_renderer()
+        if force or not self.renderer_checked:
+            check_renderer(self.get_renderer())
+            self.renderer_checked = True
+        return self.get_renderer()
 
     def model(self, source, record, keep: int = 2, timings=None):
         mk = f"{record.source}|{record.id}"
@@ -156,6 +221,35 @@ class _State(threading.local):
 
 
 _STATE = _State()
+
+
+def check_renderer(renderer) -> None:
+    """Render and trace a known-good solid (a box, 32 px) end to end; any error, or a
+    blank image, means the node cannot render (no OpenGL context, a missing library):
+    :class:`NodeFault`, whatever the exception type."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from render.raycast import Tracer
+    from thickgen.sample import SampleConfig
+    from thickgen.sources import SolidsSource
+
+    try:
+        src = SolidsSource(1, kinds=("box",))
+        loaded = src.load(src.records()[0])
+        scfg = SampleConfig(rgb_size=32, thickness_size=19, grid=19)
+        pts = object_points(loaded.mesh)
+        view = sample_view(pts, view_rng(1), scfg.view, width=32, height=32)
+        s = make_sample(loaded, view, Tracer(loaded.trace_mesh), renderer, scfg, 1)
+        rgb = np.asarray(Image.open(io.BytesIO(s["rgb.png"])))
+    except Exception as exc:  # whatever it is, a built-in box must render on a healthy node
+        raise NodeFault(f"the renderer does not work on this node (a built-in box failed: "
+                        f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]})") from exc
+    if rgb.std() == 0:
+        raise NodeFault("the renderer does not work on this node (a built-in box rendered as "
+                        "a blank image)")
 
 
 class _Alarm:
@@ -197,71 +291,104 @@ class _Progress:
 
 
 # ---------------------------------------------------------------------------- the task
+class _Shard:
+    """One attempt at a shard inside a worker: builds models' views, sorts failures."""
+
+    def __init__(self, task: ShardTask, prog: "_Progress", timings: Dict[str, float]):
+        self.task, self.prog, self.timings = task, prog, timings
+        self.cfg = task.config
+        self.scfg = self.cfg.sample_config()
+        self.source = _STATE.source(self.cfg)
+        self.renderer = _STATE.checked_renderer()
+        self.bad = set(task.exclude)  # models that crashed a worker or failed in this shard
+        self.failures: List[Dict[str, Any]] = []
+
+    def model_samples(self, items: List[PlanItem]) -> Dict[str, Dict[str, Any]]:
+        """Samples of one model's items (all or none: a failure is recorded, ``{}``)."""
+        rec = items[0].record
+        if rec.id in self.bad:
+            return {}
+        cfg, out = self.cfg, self.cfg.out
+        self.prog.event(event="start", model=rec.id)
+        got: Dict[str, Dict[str, Any]] = {}
+        try:
+            with _Alarm(cfg.model_timeout_s):
+                loaded, tracer, pts = _STATE.model(self.source, rec, timings=self.timings)
+                for it in items:
+                    view = sample_view(pts, view_rng(it.seed), self.scfg.view,
+                                       width=self.scfg.rgb_size, height=self.scfg.rgb_size)
+                    got[it.key] = make_sample(loaded, view, tracer, self.renderer, self.scfg,
+                                              it.seed, view_index=it.view, run_seed=cfg.seed,
+                                              timings=self.timings)
+        except Exception as exc:  # sorted below: node fault, timeout or the model's failure
+            got = {}
+            self._failed(rec, exc)
+        self.prog.event(event="done", model=rec.id, samples=len(got))
+        return got
+
+    def _failed(self, rec, exc: Exception) -> None:
+        fault = node_fault(exc)
+        if fault is not None:
+            raise fault from exc
+        timeout = isinstance(exc, ModelTimeout) or (isinstance(exc, MeshLoadError)
+                                                    and exc.stage == "timeout")
+        if timeout:
+            _STATE.models.pop(f"{rec.source}|{rec.id}", None)
+            # the alarm may have interrupted it mid-render
+            self.renderer = _STATE.checked_renderer(force=True)
+            if not self.task.isolated:
+                raise RetryAlone(self.task.plan.name, rec.id, str(exc)) from None
+            stage, reason, path = "timeout", (exc.reason if isinstance(exc, MeshLoadError)
+                                              else str(exc)), ""
+        else:
+            stage, reason, path = _describe(exc)
+            if stage == "render":  # the model, or the renderer? ask the renderer
+                self.renderer = _STATE.checked_renderer(force=True)
+        log.warning("model %s (%s) failed at %s: %s", rec.id, rec.path, stage, reason)
+        self.bad.add(rec.id)
+        self.failures.append(_failure(rec, stage, reason, path))
+        _record(self.cfg.out, self.failures[-1])
+
+
 def build_shard(task: ShardTask) -> Dict[str, Any]:
     """Build, write and commit one shard. Returns its done record (plus ``timings``).
 
-    Bad models (load errors, render errors, timeouts) are left out and listed under
-    ``failures``; models in ``task.exclude`` (crashed a worker before) are skipped.
+    Bad models (load or render errors; timeouts when ``task.isolated``) are left out, listed
+    under ``failures`` and their views replaced from the plan's reserve (``redrawn``);
+    models in ``task.exclude`` (crashed a worker before) are skipped the same way.
+    Environment errors raise :class:`~thickgen.failures.NodeFault` and a timeout in a
+    shared run raises :class:`RetryAlone`: the shard is then not committed.
     """
     cfg, plan = task.config, task.plan
     out = cfg.out
-    os.makedirs(state_dir(out), exist_ok=True)
     t_start = time.perf_counter()
     timings: Dict[str, float] = {}
-    prog = _Progress(progress_path(out, plan.name))
+    try:
+        os.makedirs(state_dir(out), exist_ok=True)
+        prog = _Progress(progress_path(out, plan.name))
+    except OSError as exc:
+        raise (node_fault(exc) or exc) from exc
     try:
         prog.event(event="begin", shard=plan.name, attempt=task.attempt)
         # a shard's bytes must depend on its plan only, never on what this process did before
         _STATE.models.clear()
-        source = _STATE.source(cfg)
-        renderer = _STATE.get_renderer()
-        scfg = cfg.sample_config()
+        sh = _Shard(task, prog, timings)
         groups: "OrderedDict[str, list]" = OrderedDict()
         for it in plan.items:
             groups.setdefault(it.record.id, []).append(it)
-        # model-major plan order: a model shared with the previous shard comes first
-        order = [m for m in plan.models if m in groups]
         samples: Dict[str, Dict[str, Any]] = {}
-        failures: List[Dict[str, Any]] = []
-        done_samples = 0
-        for mid in order:
-            items = sorted(groups[mid], key=lambda it: it.view)
-            rec = items[0].record
-            if mid in task.exclude:
-                continue
-            prog.event(event="start", model=mid)
-            got: Dict[str, Dict[str, Any]] = {}
-            try:
-                with _Alarm(cfg.model_timeout_s):
-                    loaded, tracer, pts = _STATE.model(source, rec, timings=timings)
-                    for it in items:
-                        view = sample_view(pts, view_rng(it.seed), scfg.view,
-                                           width=scfg.rgb_size, height=scfg.rgb_size)
-                        got[it.key] = make_sample(loaded, view, tracer, renderer, scfg, it.seed,
-                                                  view_index=it.view, run_seed=cfg.seed,
-                                                  timings=timings)
-            except ModelTimeout as exc:
-                failures.append(_failure(rec, "timeout", str(exc)))
-                _record(out, failures[-1])
-                _STATE.models.pop(f"{rec.source}|{rec.id}", None)
-                _STATE.reset_renderer()  # the alarm may have interrupted it mid-render
-                renderer = _STATE.get_renderer()
-                got = {}
-            except Exception as exc:  # one bad model never kills the shard: record it
-                stage, reason, path = _describe(exc)
-                log.warning("model %s (%s) failed at %s: %s", mid, rec.path, stage, reason)
-                failures.append(_failure(rec, stage, reason, path))
-                _record(out, failures[-1])
-                got = {}
-            samples.update(got)
-            done_samples += len(got)
-            prog.event(event="done", model=mid, samples=done_samples)
+        # model-major plan order: a model shared with the previous shard comes first
+        for mid in (m for m in plan.models if m in groups):
+            samples.update(sh.model_samples(sorted(groups[mid], key=lambda it: it.view)))
+        missing = sum(1 for it in plan.items if it.key not in samples)
+        fill = _redraw(sh, missing)
         prog.event(event="write")
         t_w = time.perf_counter()
         path = os.path.join(out, plan.name)
+        refill = iter(fill)
         with ShardWriter(path) as w:
-            for it in plan.items:
-                s = samples.get(it.key)
+            for it in plan.items:  # a failed model's views are replaced in write order
+                s = samples.get(it.key) or next(refill, None)
                 if s is not None:
                     w.write(s)
         timings["write"] = time.perf_counter() - t_w
@@ -270,15 +397,45 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
             "split": plan.split, "index": plan.index, "name": plan.name,
             "count": info.count, "size": info.size, "sha256": info.sha256,
             "fingerprint": plan.fingerprint, "planned": len(plan.items),
-            "excluded": sorted(task.exclude),
-            "failures": failures,
+            "excluded": sorted(task.exclude), "redrawn": len(fill),
+            "failures": sh.failures,
         }
         write_json_atomic(done_path(out, plan.name), record)
         prog.event(event="commit", samples=info.count)
         timings["total"] = time.perf_counter() - t_start
         return dict(record, timings=timings)
+    except OSError as exc:  # the output folder: a full disk, a vanished mount
+        fault = node_fault(exc, out)
+        if fault is None:
+            raise
+        raise fault from exc
     finally:
         prog.close()
+
+
+def build_shard_or_retry(task: ShardTask) -> Dict[str, Any]:
+    """:func:`build_shard` for joblib backends: a :class:`RetryAlone` comes back as
+    ``{"name": shard, "retry_alone": message}`` instead of stopping the whole batch."""
+    try:
+        return build_shard(task)
+    except RetryAlone as exc:
+        return {"name": task.plan.name, "retry_alone": str(exc)}
+
+
+def _redraw(sh: _Shard, n: int) -> List[Dict[str, Any]]:
+    """``n`` samples from the plan's reserve, slot by slot, skipping models that fail."""
+    plan, fill, j = sh.task.plan, [], 0
+    while len(fill) < n and j < plan.reserve_slots and plan.reserve:
+        group_end = min((j // plan.reserve_views + 1) * plan.reserve_views, plan.reserve_slots)
+        items = [plan.reserve_item(k, sh.cfg.seed)
+                 for k in range(j, min(group_end, j + n - len(fill)))]
+        got = sh.model_samples(items)
+        fill.extend(got[it.key] for it in items if it.key in got)
+        j = group_end
+    if len(fill) < n:
+        log.warning("%s: %d of %d failed views could not be re-drawn (every reserve model "
+                    "failed)", plan.name, n - len(fill), n)
+    return fill
 
 
 def _record(out: str, f: Dict[str, Any]) -> None:

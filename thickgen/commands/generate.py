@@ -25,6 +25,11 @@ EXAMPLES = """\
 
 log = logging.getLogger(__name__)
 
+#: exit statuses: 1 the run wrote no samples (every model failed), 2 bad options or input,
+#: 75 (EX_TEMPFAIL) a fault of the node (GL, import, memory, disk): rerun elsewhere
+EXIT_NOTHING_WRITTEN = 1
+EXIT_NODE_FAULT = 75
+
 
 def _pair(text):
     try:
@@ -60,6 +65,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--source-split", help="source split to draw from ('all' for every model)")
     g.add_argument("--source-option", type=_kv, action="append", default=[], metavar="KEY=VALUE",
                    help="source option (JSON value), e.g. n=500 or denylist=\"bad.txt\"")
+    g.add_argument("--strict-materials", action="store_true",
+                   help="fail a model whose MTL file is missing or whose material or texture "
+                   "cannot be read (default: render its geometry with the default material, "
+                   "log it and record it in the samples' JSON)")
     g.add_argument("--seed", type=int, help="run seed (default 0)")
     g.add_argument("--rgb-size", type=int, help="RGB side in pixels (default 256)")
     g.add_argument("--thickness-size", type=int,
@@ -79,7 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--orthographic-prob", type=float, help="share of orthographic cameras")
     v.add_argument("--fill", type=_pair, metavar="LO,HI", help="frame fill fraction (<= 1)")
     r = p.add_argument_group("running")
-    r.add_argument("--workers", type=int, default=None, help="parallel workers (default: CPUs)")
+    r.add_argument("--workers", type=int, default=None,
+                   help="parallel workers (default: the CPUs this process may use, as "
+                   "os.sched_getaffinity says; never more than the shards to build)")
     r.add_argument("--backend", default="loky",
                    help="joblib backend: loky (default), dask, multiprocessing, threading")
     r.add_argument("--dask-scheduler", help="address of a Dask scheduler (tcp://host:8786); "
@@ -118,6 +129,8 @@ def config_from_args(args):
         d["source_split"] = None
     opts = dict(d.get("source_options") or {})
     opts.update(dict(args.source_option))
+    if getattr(args, "strict_materials", False):
+        opts["prepare"] = dict(opts.get("prepare") or {}, strict_materials=True)
     d["source_options"] = opts
     for flag, key in _VIEW_FLAGS.items():
         val = getattr(args, flag, None)
@@ -150,7 +163,7 @@ def _duration(s: float) -> str:
 
 
 def run(args) -> int:
-    from thickgen.generate import GenerateInterrupted, dry_run, generate
+    from thickgen.generate import GenerateFault, GenerateInterrupted, dry_run, generate
 
     try:
         if args.workers is not None and args.workers < 1:
@@ -189,11 +202,20 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"thickgen generate: error: {exc}")
         return 2
+    except GenerateFault as exc:  # the node, not the models: rerun elsewhere to resume
+        s = exc.summary
+        print(f"thickgen generate: error: {exc.fault.reason}")
+        print(f"stopped on a fault of this node: {s.written_shards} shards committed before "
+              f"it are kept; nothing built under the fault was committed or recorded as a "
+              f"model failure. Rerun the same command on a healthy node to resume. "
+              f"{s.failed_models} models failed")
+        return EXIT_NODE_FAULT
     except GenerateInterrupted as exc:
         s = exc.summary
         print(f"interrupted: {s.written_samples} samples written in {s.written_shards} shards "
               f"this run ({s.skipped_shards} shards were already done); shards in progress "
-              f"were discarded. Rerun the same command to resume.")
+              f"were discarded. Rerun the same command to resume. "
+              f"{s.failed_models} models failed")
         return 128 + int(got[0])
     except KeyboardInterrupt:
         print("interrupted before any shard was started; nothing was written")
@@ -201,6 +223,11 @@ def run(args) -> int:
     finally:
         if main:
             signal.signal(signal.SIGTERM, old)
-    print(summary.line())
     print(f"output: {os.path.abspath(cfg.out)}")
+    if summary.selected_shards and summary.written_samples + summary.skipped_samples == 0:
+        print(f"thickgen generate: error: the run wrote no samples: all "
+              f"{summary.failed_models} models failed (see failures.jsonl)")
+        print(summary.line())
+        return EXIT_NOTHING_WRITTEN
+    print(summary.line())  # last line: the count of failed models, in every case
     return 0
