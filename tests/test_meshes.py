@@ -241,7 +241,6 @@ def _bad(tmp_path, name, content):
     ("garbage.obj", np.random.default_rng(1).bytes(4096), "zero vertices"),
     ("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
     ("nan.obj", "v nan 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 2 3 4\n", "NaN"),
-    ("nomtl.obj", "mtllib gone.mtl\nusemtl a\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "missing MTL"),
     ("flat.obj", "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", "coincide"),
 ])
 def test_bad_files_raise_mesh_load_error(tmp_path, name, content, reason):

@@ -136,12 +136,17 @@ def test_v2_loading_good_and_broken_models(v2_tree):
     assert notex.stats["textured_parts"] == 0
     assert notex.stats["missing_files"] == ["../images/texture9.jpg"]
     errors = {}
-    for name in ("garbage_d", "nomtl_e", "zero_g"):
+    for name in ("garbage_d", "zero_g"):
         with pytest.raises(MeshLoadError) as exc:
             src.load(mid(name))
         errors[name] = exc.value
     assert "zero vertices" in errors["zero_g"].reason
-    assert "missing MTL" in errors["nomtl_e"].reason
+    # a missing MTL keeps the geometry (default material), unless materials are strict
+    nomtl = src.load(mid("nomtl_e"))
+    assert nomtl.stats["faces"] > 0 and nomtl.stats["missing_files"]
+    strict = open_source(f"shapenet:{v2_tree}", prepare={"strict_materials": True})
+    with pytest.raises(MeshLoadError, match="missing MTL"):
+        strict.load(mid("nomtl_e"))
     assert errors["garbage_d"].path.endswith("model_normalized.obj")
     can = src.load(mid("can_a"))
     assert can.stats["watertight"]
@@ -263,7 +268,8 @@ def test_denylist_and_failures_log(v2_tree, tmp_path):
     deny.write_text("# id reason\n")
     append_denylist(deny, mid("can_a"), "hollow scan, wrong thickness")
     deny.write_text(deny.read_text() + f"meshes/{mid('bottle_a')} only for mesh folders\n")
-    src = open_source(f"shapenet:{v2_tree}", denylist=str(deny))
+    src = open_source(f"shapenet:{v2_tree}", denylist=str(deny),
+                      prepare={"strict_materials": True})
     assert len(src) == 7 and mid("bottle_a") in {r.id for r in src.records()}
     assert src.denied == {mid("can_a"): "hollow scan, wrong thickness"}
     with pytest.raises(KeyError, match="denylisted"):
@@ -297,7 +303,8 @@ def test_spec_parsing_and_sanitising():
 # --------------------------------------------------------------------------- CLI
 
 def test_cli_sources_json_and_inspect(v2_tree, capsys, tmp_path):
-    assert cli.main(["sources", f"shapenet:{v2_tree}", "--json", "--check"]) == 0
+    assert cli.main(["sources", f"shapenet:{v2_tree}", "--json", "--check",
+                     "--strict-materials"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["models"] == 5 and out["found"] == 9
     assert out["categories"] == {"bottle": 1, "can": 1, "mug": 3}
@@ -306,7 +313,7 @@ def test_cli_sources_json_and_inspect(v2_tree, capsys, tmp_path):
     assert set(reasons) == {mid(n) for n in ("empty_c", "garbage_d", "nomtl_e", "zero_g")}
     failures = tmp_path / "failures.jsonl"
     assert cli.main(["sources", f"shapenet:{v2_tree}", "--json", "--check", "-j", "2",
-                     "--failures", str(failures)]) == 0
+                     "--failures", str(failures), "--strict-materials"]) == 0
     assert json.loads(capsys.readouterr().out) == out  # same answer with 2 processes
     broken = {mid(n) for n in ("garbage_d", "nomtl_e", "zero_g")}
     assert {f.id for f in FailureLog(failures).read()} == broken
@@ -374,3 +381,82 @@ def test_mesh_folder_follows_folder_links_without_looping(tmp_path):
     src = open_source(f"meshes:{root}")
     assert [(r.id, r.category) for r in src.records()] == [("boxes_b1", "boxes"),
                                                          ("mugs_m1", "mugs")]
+
+
+def test_missing_mtl_or_broken_texture_keeps_the_geometry(tmp_path, caplog):
+    """Item 16: a missing MTL or a texture that fails to decode renders with the default
+    material (logged, recorded in the stats that go into every sample's JSON); strict
+    materials restore the failure."""
+    import logging
+
+    from PIL import Image
+
+    root = tmp_path / "m"
+    (root / "obj").mkdir(parents=True)
+    body = ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl a\n"
+            "f 1/1 3/3 2/2\nf 1/1 2/2 4/3\nf 1/1 4/3 3/2\nf 2/1 3/2 4/3\n")
+    (root / "obj" / "nomtl.obj").write_text("mtllib gone.mtl\n" + body)
+    (root / "obj" / "badtex.obj").write_text("mtllib t.mtl\n" + body)
+    (root / "obj" / "t.mtl").write_text("newmtl a\nKd 1 0 0\nmap_Kd t.png\n")
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)).save(
+        root / "obj" / "t.png")
+    data = (root / "obj" / "t.png").read_bytes()
+    (root / "obj" / "t.png").write_bytes(data[: len(data) // 2])  # truncated: fails to decode
+    src = open_source(f"meshes:{root}")
+    with caplog.at_level(logging.WARNING):
+        for r in src.records():
+            loaded = src.load(r)
+            assert loaded.stats["faces"] == 4 and loaded.stats["watertight"]
+            assert len(loaded.stats["missing_files"]) == 1, loaded.stats["missing_files"]
+    assert "unreadable material or texture" in src.load("obj_badtex").stats["missing_files"][0]
+    assert src.load("obj_nomtl").stats["missing_files"] == ["gone.mtl"]
+    assert "gone.mtl" in caplog.text and "image file is truncated" in caplog.text
+    strict = open_source(f"meshes:{root}", prepare={"strict_materials": True})
+    with pytest.raises(MeshLoadError, match="missing MTL"):
+        strict.load("obj_nomtl")
+    with pytest.raises(MeshLoadError, match="unreadable material or texture"):
+        strict.load("obj_badtex")
+
+
+def test_foreign_manifest_csv_is_ignored_and_ours_is_read(tmp_path, caplog):
+    """Item 15: a mesh folder's own manifest.csv (another header) does not hide its meshes;
+    a CSV whose header is exactly path,category is thickgen's manifest."""
+    import logging
+
+    root = tmp_path / "scans"
+    (root / "cups").mkdir(parents=True)
+    trimesh.creation.box().export(str(root / "cups" / "a.stl"))
+    trimesh.creation.icosphere().export(str(root / "cups" / "b.stl"))
+    (root / "manifest.csv").write_text("scan_id,date,operator\n17,2024-01-02,ann\n")
+    with caplog.at_level(logging.WARNING):
+        src = open_source(f"meshes:{root}")
+        assert [(r.id, r.category) for r in src.records()] == [("cups_a", "cups"),
+                                                             ("cups_b", "cups")]
+    assert not src.failures and "manifest.csv" in caplog.text and "ignored" in caplog.text
+    (root / "manifest.csv").write_text("path,category\ncups/b.stl,ball\n")
+    assert [(r.id, r.category) for r in open_source(f"meshes:{root}").records()] == [
+        ("cups_b", "ball")]
+    # asked for explicitly, a headerless CSV is read as path,category
+    other = tmp_path / "list.csv"
+    other.write_text("scans/cups/a.stl,box\n")
+    assert [r.category for r in open_source(f"meshes:{root}", manifest=str(other)).records()] == [
+        "box"]
+
+
+def test_links_never_lead_out_of_the_root(tmp_path):
+    """Item 17: a link pointing up (``sub -> ..``) would pull in the root's siblings; it is
+    not followed, while a linked dataset folder elsewhere still is."""
+    sibling = tmp_path / "sibling" / "chairs"
+    sibling.mkdir(parents=True)
+    trimesh.creation.box().export(str(sibling / "c.stl"))
+    data = tmp_path / "elsewhere" / "mugs"
+    data.mkdir(parents=True)
+    trimesh.creation.box().export(str(data / "m.stl"))
+    root = tmp_path / "root"
+    (root / "boxes").mkdir(parents=True)
+    trimesh.creation.box().export(str(root / "boxes" / "b.stl"))
+    os.symlink("..", str(root / "sub"))                  # up: out of the root
+    os.symlink(str(data), str(root / "mugs"))           # a dataset linked in
+    os.symlink("..", str(data / "up"))                  # up out of the linked dataset
+    src = open_source(f"meshes:{root}")
+    assert [r.id for r in src.records()] == ["boxes_b", "mugs_m"]

@@ -124,7 +124,9 @@ def _walk_files(root: str, errors: Optional[List[OSError]] = None) -> List[str]:
 
     Symbolic links to folders are followed (datasets are often linked into a folder); a
     folder reached a second time (a link loop, or two links to one folder) is walked once,
-    under the first path in sorted order.
+    under the first path in sorted order. A link that points up -- to the folder holding it
+    or one of that folder's ancestors (``sub -> ..``) -- is never followed: it would leave
+    the root (or the linked dataset) and pull in its siblings; it is logged and skipped.
     """
     out = []
     seen = {os.path.realpath(root)}
@@ -132,8 +134,14 @@ def _walk_files(root: str, errors: Optional[List[OSError]] = None) -> List[str]:
                                             onerror=(errors.append if errors is not None
                                                      else None)):
         keep = []
+        here = os.path.realpath(dirpath)
         for d in sorted(d for d in dirnames if not d.startswith(".")):
             real = os.path.realpath(os.path.join(dirpath, d))
+            if os.path.islink(os.path.join(dirpath, d)) and _contains(real, here):
+                log.warning("%s: not following the link %s -> %s (it points up, out of the "
+                            "folder that holds it)", root, os.path.join(dirpath, d),
+                            os.readlink(os.path.join(dirpath, d)))
+                continue
             if real not in seen:
                 seen.add(real)
                 keep.append(d)
@@ -142,6 +150,27 @@ def _walk_files(root: str, errors: Optional[List[OSError]] = None) -> List[str]:
             if not name.startswith(".") and os.path.splitext(name)[1].lower() in MESH_EXTENSIONS:
                 out.append(os.path.join(dirpath, name))
     return out
+
+
+def _contains(folder: str, path: str) -> bool:
+    """Whether real path ``path`` is ``folder`` or inside it."""
+    return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+#: the columns of thickgen's own manifest (``path,category``)
+MANIFEST_COLUMNS = ("path", "category")
+
+
+def _is_our_manifest(path: str) -> bool:
+    """Whether a CSV's first row is exactly thickgen's header ``path,category``."""
+    try:
+        with open(path, newline="", encoding="utf-8", errors="replace") as f:
+            for row in csv.reader(f):
+                if row and not row[0].startswith("#"):
+                    return tuple(c.strip().lower() for c in row) == MANIFEST_COLUMNS
+    except OSError:
+        return False
+    return False
 
 
 def _unique_ids(items: List[Tuple[str, str]]) -> List[str]:
@@ -170,8 +199,11 @@ class MeshFolderSource(Source):
     root : path
     manifest : path, optional
         CSV ``path,category`` (header optional; paths relative to the
-        manifest's folder). ``root/manifest.csv`` is used when present.
-        With a manifest only the listed files are models.
+        manifest's folder). With a manifest only the listed files are models.
+        Without one, ``root/manifest.csv`` is used only when its header row is
+        exactly ``path,category``; any other CSV of that name (scan and asset
+        folders often have their own) is ignored with a log line, and the
+        meshes are listed.
     category_from : {"top", "parent"}
         Category = first folder under ``root`` (default: ``root/chair/train/a.off``
         is a chair) or the file's parent folder. Files directly under ``root``
@@ -191,8 +223,13 @@ class MeshFolderSource(Source):
             raise ValueError(f"{self.root}: mesh folder not found")
         if category_from not in ("top", "parent"):
             raise ValueError(f"category_from must be 'top' or 'parent', got {category_from!r}")
-        if manifest is None and os.path.isfile(os.path.join(self.root, "manifest.csv")):
-            manifest = os.path.join(self.root, "manifest.csv")
+        found = os.path.join(self.root, "manifest.csv")
+        if manifest is None and os.path.isfile(found):
+            if _is_our_manifest(found):
+                manifest = found
+            else:
+                log.warning("%s: not a thickgen manifest (its header is not exactly 'path,category'"
+                         "); ignored, listing the mesh files (pass manifest= to use it)", found)
         self.manifest = os.path.abspath(os.path.expanduser(manifest)) if manifest else None
         if self.manifest and not os.path.isfile(self.manifest):
             raise ValueError(f"{self.manifest}: manifest not found")

@@ -46,6 +46,9 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--face-limit", choices=("skip", "simplify"), default=None,
                         help="over the face limit: skip the model or simplify it")
     parser.add_argument("--timeout", type=float, default=None, help="per-model load time limit, s")
+    parser.add_argument("--strict-materials", action="store_true",
+                        help="fail models whose MTL is missing or whose material or texture "
+                             "cannot be read (default: geometry with the default material)")
 
 
 def open_from_args(args):
@@ -60,6 +63,8 @@ def open_from_args(args):
         prep["face_limit"] = args.face_limit
     if args.timeout is not None:
         prep["timeout_s"] = args.timeout
+    if getattr(args, "strict_materials", False):
+        prep["strict_materials"] = True
     fractions = None
     if args.split_fractions:
         fractions = [float(x) for x in args.split_fractions.split(",")]
