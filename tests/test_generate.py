@@ -28,14 +28,27 @@ SMALL = dict(rgb_size=64, thickness_size=38, grid=19, seed=3)
 
 
 # ---------------------------------------------------------------------------- plugin sources
-def crashing_source(crash_id: str, mode: str = "segv", **opts):
+def crashing_source(crash_id: str, mode: str = "segv", marker: str = "", **opts):
     """Test plugin (``python:MODULE:crashing_source``): the built-in solids, except that
-    loading ``crash_id`` kills the worker (segfault / hard exit) or sleeps (``mode='hang'``)."""
+    loading ``crash_id`` (``"*"``: every model) kills the worker (segfault / hard exit),
+    sleeps (``mode='hang'``; ``'hang_once'``: only the first time, marked by ``marker``) or
+    fails (``mode='bad'``)."""
     from thickgen.sources import SolidsSource
+
+    opts_marker = marker
 
     class CrashingSolids(SolidsSource):
         def load(self, record):
-            if getattr(record, "id", record) == crash_id:
+            if getattr(record, "id", record) == crash_id or crash_id == "*":
+                if mode == "bad":  # a model that cannot be loaded (no worker harm)
+                    from thickgen.failures import MeshLoadError
+
+                    raise MeshLoadError(record.id, "unreadable on purpose")
+                if mode == "hang_once":  # slow the first time only (a loaded node)
+                    marker = opts_marker + f".{record.id}"
+                    if not os.path.exists(marker):
+                        open(marker, "w").close()
+                        time.sleep(60)
                 if mode == "segv":
                     os.kill(os.getpid(), signal.SIGSEGV)
                 elif mode == "exit":
@@ -68,6 +81,11 @@ def _tree_bytes(d):
         with open(p, "rb") as f:
             out[os.path.basename(p)] = f.read()
     return out
+
+
+def _tar_bytes(d):
+    """{file name: bytes} of the shards alone (the manifest names the config's hash)."""
+    return {k: v for k, v in _tree_bytes(d).items() if k.endswith(".tar")}
 
 
 def _assert_same(got, ref):
@@ -314,12 +332,58 @@ def test_kill9_then_resume(reference, tmp_path):
     assert not glob.glob(str(out / ".*.tmp"))
 
 
-@pytest.mark.parametrize("mode", ["segv"])
-def test_worker_crash_is_recorded_and_run_completes(reference, tmp_path, mode):
+def _victim(cfg):
+    """A model in the middle of shard 1 (the one the fault tests break)."""
+    p = prepare_run(cfg).plans[1]
+    return p.models[len(p.models) // 2]
+
+
+@pytest.fixture(scope="module")
+def bad_run(reference, tmp_path_factory):
+    """The reference config with one model that fails to load (an exception, no crash)."""
+    cfg, _, _ = reference
+    victim = _victim(cfg)
+    out = tmp_path_factory.mktemp("bad")
+    c = cfg.with_(out=str(out), source=PLUGIN,
+                  source_options={"n": 16, "crash_id": victim, "mode": "bad"})
+    return c, generate(c, workers=2, progress=False), str(out), victim
+
+
+def _views_of(cfg, model_id):
+    return sum(1 for p in prepare_run(cfg).plans for it in p.items if it.record.id == model_id)
+
+
+def test_failed_models_views_are_redrawn_to_the_planned_count(reference, bad_run, tmp_path):
+    """Item 3: asked for N samples, a run with a failing model still gives N: the failed
+    model's views are re-drawn from the shard's seeded reserve of other models, the same
+    bytes with any worker count; the summary says how many were re-drawn."""
     cfg, _, ref_out = reference
-    prep = prepare_run(cfg)
-    victim_plan = prep.plans[1]
-    victim = victim_plan.models[len(victim_plan.models) // 2]
+    c, s, out, victim = bad_run
+    n_planned = sum(len(p.items) for p in prepare_run(cfg).plans)
+    n_victim = _views_of(cfg, victim)
+    assert n_victim >= 1 and s.failed_models == 1
+    assert s.written_samples == n_planned and s.redrawn_views == n_victim
+    assert f"{n_victim} views re-drawn" in s.line()
+    keys = _keys(out)
+    assert len(keys) == n_planned == len(set(keys))
+    assert not [k for k in keys if f"_{victim}_" in k]
+    assert verify_split(out, "train").ok
+    ref = _tree_bytes(ref_out)
+    got = _tree_bytes(out)
+    for p in prepare_run(cfg).plans:  # shards without the bad model are untouched
+        if victim not in p.models:
+            assert got[p.name] == ref[p.name]
+    generate(c.with_(out=str(tmp_path / "w1")), workers=1, progress=False)
+    _assert_same(_tree_bytes(tmp_path / "w1"), got)
+
+
+@pytest.mark.parametrize("mode", ["segv"])
+def test_worker_crash_is_recorded_and_run_completes(reference, bad_run, tmp_path, mode):
+    """A model that kills its worker is excluded and its views re-drawn: the output is
+    byte-identical to a run where the same model simply failed to load (whenever it
+    failed, whichever worker it killed)."""
+    cfg, _, ref_out = reference
+    victim = _victim(cfg)
     c = cfg.with_(out=str(tmp_path), source=PLUGIN,
                   source_options={"n": 16, "crash_id": victim, "mode": mode})
     s = generate(c, workers=2, progress=False)
@@ -328,15 +392,7 @@ def test_worker_crash_is_recorded_and_run_completes(reference, tmp_path, mode):
     assert {f["id"] for f in fails} == {victim} and fails[0]["stage"] == "crash"
     rep = verify_split(str(tmp_path), "train")
     assert rep.ok, rep.problems
-    keys = _keys(str(tmp_path))
-    expected = [k for k in _keys(ref_out) if f"_{victim}_" not in k]
-    assert sorted(keys) == sorted(expected)
-    # shards without the bad model are byte-identical to the reference
-    ref = _tree_bytes(ref_out)
-    got = _tree_bytes(str(tmp_path))
-    for p in prep.plans:
-        if victim not in p.models:
-            assert got[p.name] == ref[p.name]
+    _assert_same(_tar_bytes(str(tmp_path)), _tar_bytes(bad_run[2]))
     # a rerun keeps the exclusion and does nothing
     s2 = generate(c, workers=2, progress=False)
     assert s2.written_shards == 0
@@ -344,36 +400,51 @@ def test_worker_crash_is_recorded_and_run_completes(reference, tmp_path, mode):
     assert r.returncode == 0 and victim in r.stdout and "crash" in r.stdout
 
 
-def test_model_timeout_is_recorded(reference, tmp_path):
+def test_model_timeout_is_recorded(reference, bad_run, tmp_path):
+    """A model that times out again when rebuilt alone is the model's failure."""
     cfg, _, _ = reference
-    prep = prepare_run(cfg)
-    victim = prep.plans[0].models[0]
-    c = cfg.with_(out=str(tmp_path), source=PLUGIN, model_timeout_s=15.0,
+    victim = _victim(cfg)
+    c = cfg.with_(out=str(tmp_path), source=PLUGIN, model_timeout_s=5.0,
                   source_options={"n": 16, "crash_id": victim, "mode": "hang"})
     t = time.time()
     s = generate(c, workers=2, progress=False)
-    assert time.time() - t < 55  # given up on after 15 s, not waited for (it sleeps 60 s)
-    assert s.failed_models == 1
+    assert time.time() - t < 45  # given up on after 2 x 5 s, not waited for (it sleeps 60 s)
+    assert s.failed_models == 1 and s.retried_alone >= 1
     fails = [json.loads(line) for line in open(tmp_path / "failures.jsonl")]
-    assert fails[0]["id"] == victim and fails[0]["stage"] == "timeout"
+    assert [(f["id"], f["stage"]) for f in fails] == [(victim, "timeout")]
     assert verify_split(str(tmp_path), "train").ok
+    _assert_same(_tar_bytes(str(tmp_path)), _tar_bytes(bad_run[2]))
 
 
-def test_hard_timeout_kills_a_stuck_worker(reference, tmp_path):
+def test_model_timeout_on_a_loaded_node_is_retried_alone(reference, tmp_path):
+    """Item 1, timeouts: a model that times out once (a loaded node) and loads fine when its
+    shard is rebuilt alone is no model failure: nothing in failures.jsonl, every planned
+    sample, the reference bytes."""
     cfg, _, ref_out = reference
-    prep = prepare_run(cfg)
-    victim = prep.plans[2].models[1]
+    victim = _victim(cfg)
+    c = cfg.with_(out=str(tmp_path / "o"), source=PLUGIN, model_timeout_s=5.0,
+                  source_options={"n": 16, "crash_id": victim, "mode": "hang_once",
+                                  "marker": str(tmp_path / "slow")})
+    s = generate(c, workers=2, progress=False)
+    assert s.failed_models == 0 and s.retried_alone == 1
+    assert os.path.exists(str(tmp_path / "slow") + f".{victim}")  # it did time out once
+    assert not os.path.exists(tmp_path / "o" / "failures.jsonl")
+    _assert_same(_tar_bytes(tmp_path / "o"), _tar_bytes(ref_out))
+
+
+def test_hard_timeout_kills_a_stuck_worker(reference, bad_run, tmp_path):
+    cfg, _, ref_out = reference
+    victim = _victim(cfg)
     c = cfg.with_(out=str(tmp_path), source=PLUGIN, model_timeout_s=30.0,
                   source_options={"n": 16, "crash_id": victim, "mode": "block"})
     t = time.time()
     s = generate(c, workers=2, progress=False, hard_timeout_s=6.0)
-    assert time.time() - t < 45
+    assert time.time() - t < 60  # killed after 6 s, again after 6 s alone
     assert s.failed_models == 1 and s.crashes >= 1
     fails = [json.loads(line) for line in open(tmp_path / "failures.jsonl")]
-    assert {f["id"] for f in fails} == {victim} and fails[0]["stage"] == "timeout"
+    assert [(f["id"], f["stage"]) for f in fails] == [(victim, "timeout")]
     assert verify_split(str(tmp_path), "train").ok
-    assert sorted(_keys(str(tmp_path))) == sorted(k for k in _keys(ref_out)
-                                                  if f"_{victim}_" not in k)
+    _assert_same(_tar_bytes(str(tmp_path)), _tar_bytes(bad_run[2]))
 
 
 def test_joblib_still_works_after_generate_killed_a_worker(reference, tmp_path):
