@@ -115,8 +115,10 @@ def _keys(d, split="train"):
     return [raw["__key__"] for url in split_urls(d, split) for raw in iter_raw_samples(url)]
 
 
-def _cli(*args, timeout=120, **popen):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def _cli(*args, timeout=120, env=None, **popen):
+    env = dict(env or os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([ROOT, os.path.join(ROOT, "tests"),
+                                         os.environ.get("PYTHONPATH", "")])
     return subprocess.run([sys.executable, "-m", "thickgen.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout, **popen)
 
@@ -525,6 +527,12 @@ def test_ctrl_c_keeps_committed_shards_and_resumes(reference, tmp_path, sig, gro
     assert proc.returncode == 128 + sig, stdout + stderr
     assert "interrupted" in stdout and "resume" in stdout
     assert "KeyboardInterrupt" not in stderr, stderr
+    # the summary counts every committed shard (also those whose result never came back)
+    import re
+
+    said = re.search(r"(\d+) samples written in (\d+) shards this run", stdout)
+    assert said and int(said.group(2)) == len(visible), stdout
+    assert int(said.group(1)) == sum(len(list(iter_raw_samples(str(out / n)))) for n in visible)
     assert sorted(read_manifest(str(out))["splits"]["train"]["filenames"]) == visible
     ref = _tree_bytes(ref_out)
     for name in visible:
@@ -576,3 +584,242 @@ def test_cli_errors_are_clean(tmp_path, capsys):
         out = capsys.readouterr().out
         assert rc == 2, (args, out)
         assert all(w in out for w in words), (args, out)
+
+
+# ---------------------------------------------------------------------------- faults of the node
+def _write_config(path, cfg):
+    path.write_text(json.dumps(cfg.to_dict()))
+    return str(path)
+
+
+@pytest.mark.skipif(any("libOSMesa" in line for line in subprocess.run(
+    ["ldconfig", "-p"], capture_output=True, text=True).stdout.splitlines()),
+    reason="libOSMesa is installed: PYOPENGL_PLATFORM=osmesa would work here")
+def test_broken_gl_node_stops_the_run_before_any_commit(reference, tmp_path):
+    """Item 1: a node whose OpenGL cannot render (PYOPENGL_PLATFORM=osmesa without
+    libOSMesa) stops the run with a non-zero exit before any shard is committed, writes no
+    model failure; the rerun on a healthy node does all the work, with the reference bytes."""
+    cfg, _, ref_out = reference
+    out = tmp_path / "o"
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
+    env = dict(os.environ, PYOPENGL_PLATFORM="osmesa")
+    r = _cli("generate", "--config", conf, "--workers", "2", "--no-progress", env=env)
+    assert r.returncode == 75, r.stdout + r.stderr
+    assert "renderer does not work on this node" in r.stdout and "OSMesa" in r.stdout
+    assert "Traceback" not in r.stdout + r.stderr
+    assert not glob.glob(str(out / "*.tar")) and not glob.glob(str(out / "_state" / "*.done.json"))
+    assert not os.path.exists(out / "failures.jsonl")
+    assert not glob.glob(str(out / "**" / ".*.tmp"), recursive=True)
+    r = _cli("generate", "--config", conf, "--workers", "2", "--no-progress")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 skipped" in r.stdout and "0 models failed" in r.stdout.splitlines()[-1]
+    _assert_same(_tree_bytes(out), _tree_bytes(ref_out))
+
+
+def test_run_where_every_model_fails_exits_nonzero(reference, tmp_path):
+    """Item 2: a run that writes nothing exits non-zero; the last line counts the failed
+    models (in every case)."""
+    cfg, _, _ = reference
+    n_models = len(prepare_run(cfg).records)
+    c = cfg.with_(out=str(tmp_path / "o"), source=PLUGIN,
+                  source_options={"n": 16, "crash_id": "*", "mode": "bad"})
+    r = _cli("generate", "--config", _write_config(tmp_path / "gen.json", c), "--workers", "1",
+             "--no-progress")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "wrote no samples" in r.stdout
+    assert f"{n_models} models failed" in r.stdout.strip().splitlines()[-1]
+
+
+def test_time_limit_never_extends_the_model_timeout():
+    """Item 4: the loader's own 120 s limit inside the worker's per-model alarm must not
+    replace it: the outer (shorter) deadline fires on time."""
+    from thickgen.meshes import time_limit
+    from thickgen.worker import ModelTimeout, _Alarm
+
+    t = time.perf_counter()
+    with pytest.raises(ModelTimeout):
+        with _Alarm(0.5):
+            with time_limit(120.0, "slow.obj"):
+                for _ in range(100):  # a slow load
+                    time.sleep(0.05)
+    assert time.perf_counter() - t < 2.0
+    assert signal.getitimer(signal.ITIMER_REAL)[0] == 0  # nothing left armed
+    # the inner limit still works when it is the shorter one
+    from thickgen.failures import MeshLoadError
+
+    with pytest.raises(MeshLoadError, match="timed out"):
+        with _Alarm(30.0):
+            with time_limit(0.2, "slow.obj"):
+                time.sleep(2)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MiB tmpfs (root only; skipped elsewhere)."""
+    d = tmp_path / "disk"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_full_disk_stops_with_no_space_and_cleans_up(reference, small_disk, tmp_path):
+    """Item 9: a disk that fills up mid-run: 'no space left on device: PATH', a non-zero
+    exit, no temporary file left, every visible shard complete, no model failure; with
+    space again the same command resumes to the reference bytes."""
+    cfg, _, ref_out = reference
+    ref = _tree_bytes(ref_out)
+    sizes = sorted(len(v) for k, v in ref.items() if k.endswith(".tar"))
+    out = small_disk / "o"
+    subprocess.run(["mount", "-o", f"remount,size={sizes[0] + sizes[1] + 16384}",
+                    str(small_disk)], check=True)
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
+    r = _cli("generate", "--config", conf, "--workers", "2", "--no-progress")
+    assert r.returncode == 75, r.stdout + r.stderr
+    assert f"no space left on device: {out}" in r.stdout, r.stdout
+    assert "Traceback" not in r.stdout + r.stderr
+    assert not glob.glob(str(out / "**" / ".*.tmp"), recursive=True)
+    visible = glob.glob(str(out / "*.tar"))
+    assert len(visible) < len(sizes)
+    for p in visible:
+        with open(p, "rb") as f:
+            assert f.read() == ref[os.path.basename(p)]
+    assert not os.path.exists(out / "failures.jsonl")
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
+    r = _cli("generate", "--config", conf, "--workers", "2", "--no-progress")
+    assert r.returncode == 0, r.stdout + r.stderr
+    _assert_same(_tree_bytes(out), ref)
+
+
+# ---------------------------------------------------------------------------- process control
+def _group_alive(pgid):
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+
+
+def test_kill9_of_the_driver_takes_its_workers(reference, tmp_path):
+    """Item 12: kill -9 of the driver alone (an OOM kill): its workers die with it and
+    commit nothing afterwards."""
+    cfg, _, _ = reference
+    out = tmp_path / "k"
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    proc = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config", conf,
+                             "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and len(glob.glob(str(out / "_state" / "*.progress"))) < 2:
+            time.sleep(0.05)
+        proc.kill()  # the driver only
+        proc.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline and _group_alive(proc.pid):
+            time.sleep(0.1)
+        assert not _group_alive(proc.pid), "workers outlived their killed driver"
+    finally:
+        if _group_alive(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+    done = sorted(glob.glob(str(out / "_state" / "*.done.json")))
+    time.sleep(2)
+    assert sorted(glob.glob(str(out / "_state" / "*.done.json"))) == done
+
+
+def test_second_run_on_the_same_shards_refuses_disjoint_ranges_run(reference, tmp_path):
+    """Item 13: while a run builds shards 0-1 of a folder, a second run asking for shard 1
+    refuses at once, naming the shard and the other run; a run on shards 2.. (the SLURM
+    array pattern) works beside it, with the reference bytes."""
+    from thickgen.locks import ShardsBusy
+
+    cfg, _, ref_out = reference
+    victim = prepare_run(cfg).plans[0].models[0]  # keeps the first run busy in shard 0
+    c = cfg.with_(out=str(tmp_path / "o"), source=PLUGIN, model_timeout_s=0.0,
+                  source_options={"n": 16, "crash_id": victim, "mode": "hang"})
+    conf = _write_config(tmp_path / "gen.json", c)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
+    first = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config", conf,
+                              "--workers", "1", "--shard-range", "0:2", "--no-progress"],
+                             cwd=ROOT, env=env, start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and not glob.glob(str(tmp_path / "o" / "_state" /
+                                                           "*.progress")):
+            time.sleep(0.05)
+        with pytest.raises(ShardsBusy, match=rf"train-000001.tar .*another run \(pid "
+                                             rf"{first.pid}\)"):
+            generate(c, workers=1, shard_range="1:3", progress=False)
+        r = _cli("generate", "--config", conf, "--shard-range", "0:1", "--no-progress")
+        assert r.returncode == 2 and "being generated by another run" in r.stdout, r.stdout
+        s = generate(c, workers=2, shard_range="2:", progress=False)
+        assert s.written_shards == s.selected_shards >= 1 and first.poll() is None
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+    got, ref = _tar_bytes(tmp_path / "o"), _tar_bytes(ref_out)
+    assert sorted(got) == sorted(ref)[2:]
+    _assert_same(got, {k: ref[k] for k in got})
+
+
+def test_workers_are_capped_at_shards_and_default_to_the_affinity_mask(reference, tmp_path):
+    """Item 14: --workers 1000 for 2 shards runs 2 workers; the default is the CPUs in the
+    process's affinity mask, not os.cpu_count()."""
+    cfg, _, ref_out = reference
+    t = time.time()
+    s = generate(cfg.with_(out=str(tmp_path / "o")), workers=1000, shard_range="0:2",
+                 progress=False)
+    assert s.workers == 2 and s.written_shards == 2 and time.time() - t < 60
+    pinned = subprocess.run(
+        [sys.executable, "-c", "import os; os.sched_setaffinity(0, {sorted("
+         "os.sched_getaffinity(0))[0]}); from thickgen.generate import default_workers; "
+         "print(default_workers())"], cwd=ROOT, capture_output=True, text=True,
+        env=dict(os.environ, PYTHONPATH=ROOT))
+    assert pinned.stdout.strip() == "1", pinned.stderr
+
+
+# ---------------------------------------------------------------------------- messages
+def test_messages_config_types_preview_num_and_verify(reference, tmp_path, capsys):
+    """Item 18: --config with a wrong type names the key (and the file); preview --num 0 is
+    an error about --num; a sample without its grid field names what it has."""
+    from shards.schema import SchemaError, decode_sample
+    from thickgen import cli
+
+    _, _, out = reference
+    for bad, key in [({"samples_per_shard": "ten"}, "samples_per_shard"),
+                     ({"seed": "x"}, "seed"), ({"model_timeout_s": "long"}, "model_timeout_s"),
+                     ({"view": {"fov_range": "wide"}}, "view.fov_range")]:
+        conf = tmp_path / "c.json"
+        conf.write_text(json.dumps(dict({"source": "solids:2", "out": str(tmp_path / "x")},
+                                        **bad)))
+        rc = cli.main(["generate", "--config", str(conf), "--dry-run"])
+        text = capsys.readouterr().out
+        assert rc == 2 and key in text and "c.json" in text and "Traceback" not in text, text
+    rc = cli.main(["preview", out, "--out", str(tmp_path / "p.png"), "--num", "0"])
+    text = capsys.readouterr().out
+    assert rc == 2 and "--num" in text and "no samples" not in text
+    raw = next(iter_raw_samples(split_urls(out, "train")[0]))
+    raw.pop("thick19.npy")
+    with pytest.raises(SchemaError) as exc:
+        decode_sample(raw)
+    assert "{grid}" not in str(exc.value) and "thick.npy" in str(exc.value)
+
+
+def test_progress_in_a_log_is_lines_not_frames(tmp_path):
+    """Item 18: with stderr not a terminal (SLURM output) progress is a few plain lines,
+    no carriage-return frames."""
+    r = _cli("generate", "solids:6", "--out", str(tmp_path / "o"), "--views-per-model", "2",
+             "--samples-per-shard", "2", "--rgb-size", "32", "--thickness-size", "19",
+             "--workers", "1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "\r" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("generate train:")]
+    assert 1 <= len(lines) <= 20 and "samples (100%)" in lines[-1], r.stderr

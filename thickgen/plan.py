@@ -105,8 +105,15 @@ class GenerateConfig:
     name: str = "thickgen"
 
     def __post_init__(self):
+        _check_types(self)
         if isinstance(self.view, Mapping):
-            object.__setattr__(self, "view", ViewConfig.from_dict(dict(self.view)))
+            try:
+                object.__setattr__(self, "view", ViewConfig.from_dict(dict(self.view)))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"view{_bad_view_key(dict(self.view))}: {exc}") from None
+        elif not isinstance(self.view, ViewConfig):
+            raise ValueError(f"view: expected a mapping of view settings, got {self.view!r} "
+                             f"({type(self.view).__name__})")
         object.__setattr__(self, "source_options", dict(self.source_options or {}))
         if not isinstance(self.source, str) or not self.source:
             raise ValueError(f"source must be a non-empty spec string, got {self.source!r}")
@@ -163,6 +170,46 @@ class GenerateConfig:
 
     def with_(self, **changes) -> "GenerateConfig":
         return replace(self, **changes)
+
+
+_INT_FIELDS = ("num_samples", "views_per_model", "max_models", "seed", "rgb_size",
+               "thickness_size", "grid", "jpeg_quality", "png_compression", "samples_per_shard")
+_OPTIONAL = ("num_samples", "views_per_model", "max_models", "source_split")
+_NUMBER_FIELDS = ("model_timeout_s",)
+_STR_FIELDS = ("source", "out", "split", "source_split", "image_format", "name")
+
+
+def _check_types(cfg: "GenerateConfig") -> None:
+    """A ``ValueError`` naming the key when a value has the wrong type (config files)."""
+    for name in _INT_FIELDS + _NUMBER_FIELDS + _STR_FIELDS + ("source_options",):
+        v = getattr(cfg, name)
+        if v is None and (name in _OPTIONAL or name == "source_options"):
+            continue
+        if name in _INT_FIELDS:
+            ok = (not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+                  and float(v).is_integer())
+            want = "an integer"
+        elif name in _NUMBER_FIELDS:
+            ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+            want = "a number"
+        elif name == "source_options":
+            ok, want = isinstance(v, Mapping), "a mapping (KEY: VALUE)"
+        else:
+            ok, want = isinstance(v, str), "a string"
+        if not ok:
+            raise ValueError(f"{name}: expected {want}, got {v!r} ({type(v).__name__})")
+        if name in _INT_FIELDS:
+            object.__setattr__(cfg, name, int(v))
+
+
+def _bad_view_key(d: Dict[str, Any]) -> str:
+    """``'.KEY'`` of the first view setting that is wrong on its own ('' if none is)."""
+    for k, v in d.items():
+        try:
+            ViewConfig.from_dict({k: v})
+        except (TypeError, ValueError):
+            return f".{k}"
+    return ""
 
 
 def _sha(obj) -> str:

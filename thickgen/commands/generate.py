@@ -137,14 +137,17 @@ def config_from_args(args):
         if val is not None:
             view[key] = val
     if view:
-        from thickgen.views import ViewConfig
-
-        d["view"] = ViewConfig.from_dict(view)
+        d["view"] = view  # checked (naming a wrong key) by GenerateConfig
     if "out" not in d:
         raise ValueError("--out is required (or 'out' in --config)")
     if "source" not in d:
         raise ValueError("a SOURCE is required (or 'source' in --config)")
-    return GenerateConfig.from_dict(d)
+    try:
+        return GenerateConfig.from_dict(d)
+    except ValueError as exc:
+        if args.config:  # name the file as well as the key
+            raise ValueError(f"{args.config}: {exc}") from None
+        raise
 
 
 def _size(n: float) -> str:

@@ -75,6 +75,11 @@ def contact_sheet(directory: str, out_png: str, split: str = "train", num: int =
 
 
 def run(args) -> int:
+    if args.num < 1 or args.skip < 0:
+        bad = f"--num must be a positive integer, got {args.num}" if args.num < 1 else \
+            f"--skip must be >= 0, got {args.skip}"
+        print(f"thickgen preview: error: {bad}")
+        return 2
     try:
         path = contact_sheet(args.dir, args.out, args.split, args.num, args.skip)
     except ValueError as exc:
