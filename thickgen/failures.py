@@ -38,6 +38,7 @@ __all__ = [
     "MeshLoadError",
     "NodeFault",
     "node_fault",
+    "exc_chain",
     "Failure",
     "read_denylist",
     "append_denylist",
@@ -109,7 +110,8 @@ _NODE_ERRNOS = {
 }
 
 
-def _exc_chain(exc: BaseException):
+def exc_chain(exc: BaseException):
+    """``exc`` and its causes / contexts, outermost first (each once)."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
@@ -125,7 +127,7 @@ def node_fault(exc: BaseException, path: str = "") -> "NodeFault | None":
     ``EDQUOT``, ``EFBIG``, ``EROFS``, ``ENOMEM``, ``EMFILE`` or ``ENFILE``. A model's load
     timeout (:class:`MeshLoadError` with stage ``"timeout"``) is not one.
     """
-    for e in _exc_chain(exc):
+    for e in exc_chain(exc):
         if isinstance(e, NodeFault):
             return e
         if isinstance(e, MeshLoadError) and e.stage == "timeout":

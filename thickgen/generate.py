@@ -34,7 +34,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from shards.manifest import build_manifest, parse_shard_name, write_manifest
 from shards.schema import SCHEMA_VERSION, sample_fields
 from shards.writer import sha256_file
-from thickgen.failures import FailureLog, NodeFault
+from thickgen.failures import FailureLog, NodeFault, exc_chain
 from thickgen.locks import ShardLocks, manifest_lock
 from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
                            plan_shards, resolve_source, select_records)
@@ -385,17 +385,9 @@ def _worker_env(workers: int) -> Dict[str, str]:
 
 
 def _is_worker_death(exc: BaseException) -> bool:
-    names = {type(e).__name__ for e in _chain(exc)}
+    names = {type(e).__name__ for e in exc_chain(exc)}
     return bool(names & {"TerminatedWorkerError", "BrokenProcessPool", "KilledWorker",
                          "ShutdownExecutorError", "CommClosedError"})
-
-
-def _chain(exc):
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        yield exc
-        exc = exc.__cause__ or exc.__context__
 
 
 def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0,

@@ -302,6 +302,7 @@ class _Shard:
         self.renderer = _STATE.checked_renderer()
         self.bad = set(task.exclude)  # models that crashed a worker or failed in this shard
         self.failures: List[Dict[str, Any]] = []
+        self.done = 0
 
     def model_samples(self, items: List[PlanItem]) -> Dict[str, Dict[str, Any]]:
         """Samples of one model's items (all or none: a failure is recorded, ``{}``)."""
@@ -323,7 +324,8 @@ class _Shard:
         except Exception as exc:  # sorted below: node fault, timeout or the model's failure
             got = {}
             self._failed(rec, exc)
-        self.prog.event(event="done", model=rec.id, samples=len(got))
+        self.done += len(got)
+        self.prog.event(event="done", model=rec.id, samples=self.done)  # samples so far
         return got
 
     def _failed(self, rec, exc: Exception) -> None:
