@@ -16,7 +16,17 @@ Backends
   single-threaded process per worker, or connects to ``dask_scheduler``. If a task fails
   by a worker's death, the unfinished shards fall back to the isolated loky path above.
 
-Output never depends on the backend, the number of workers or the shard range.
+Faults
+------
+* A model's fault (load or render error, a crash, a timeout repeated alone) leaves the model
+  out; its views are re-drawn from the shard's reserve (:mod:`thickgen.plan`).
+* A model's timeout in a shared pass is retried: the shard is rebuilt alone afterwards.
+* A fault of the node (:class:`thickgen.failures.NodeFault`) stops the run
+  (:class:`GenerateFault`) before anything built under it is committed or recorded.
+* Runs lock the shards they build (:mod:`thickgen.locks`); workers die with the driver.
+
+Output never depends on the backend, the number of workers, the shard range or when a
+model failed.
 """
 
 from __future__ import annotations
@@ -548,12 +558,24 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         How existing shards are validated before being skipped.
     hard_timeout_s : float, optional
         Seconds after which a worker stuck in one model (in native code, where the soft
-        ``model_timeout_s`` alarm cannot interrupt it) is killed and the model recorded as
-        timed out (loky backend). Default ``1.5 * model_timeout_s + 30``; 0 disables.
+        ``model_timeout_s`` alarm cannot interrupt it) is killed (loky backend); its shard is
+        rebuilt alone, where a second hard timeout records the model as timed out. Default
+        ``1.5 * model_timeout_s + 30``; 0 disables.
 
     Returns
     -------
     GenerateSummary
+
+    Raises
+    ------
+    GenerateFault
+        A fault of the node (:class:`~thickgen.failures.NodeFault`: no working renderer,
+        ``ImportError``, ``MemoryError``, a full disk...): the run stopped; ``.summary`` says
+        what was committed before it.
+    thickgen.locks.ShardsBusy
+        Another run holds some of the selected shards (a ``ValueError``).
+    GenerateInterrupted
+        Ctrl-C / SIGTERM.
     """
     t0 = time.perf_counter()
     if workers is not None and int(workers) < 0:

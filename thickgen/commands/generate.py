@@ -205,6 +205,12 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"thickgen generate: error: {exc}")
         return 2
+    except OSError as exc:  # the driver's own writes (config, manifest) before any worker ran
+        from thickgen.failures import node_fault
+
+        fault = node_fault(exc, cfg.out)
+        print(f"thickgen generate: error: {fault.reason if fault else exc}")
+        return EXIT_NODE_FAULT if fault else 2
     except GenerateFault as exc:  # the node, not the models: rerun elsewhere to resume
         s = exc.summary
         print(f"thickgen generate: error: {exc.fault.reason}")
