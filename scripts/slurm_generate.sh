@@ -14,6 +14,10 @@
 # so a failed or pre-empted task is simply resubmitted (`sbatch --array=17 ...`). The bytes
 # do not depend on how the shards were split across tasks.
 #
+# Exit status 75 means a fault of the node (no working OpenGL, a missing library, out of
+# memory, a full disk): nothing was blamed on a model; resubmit the task on another node
+# (e.g. `sbatch --exclude=NODE --array=17 ...`) and it resumes.
+#
 # When all tasks are done, rebuild the manifest once (it lists every complete shard) and
 # verify:
 #   sbatch --dependency=afterany:$JOBID --wrap \
