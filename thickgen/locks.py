@@ -18,7 +18,9 @@ other) and work on local file systems and on NFS with lockd.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
+import logging
 import os
 import struct
 from typing import Iterator, List, Optional, Sequence
@@ -26,6 +28,8 @@ from typing import Iterator, List, Optional, Sequence
 from thickgen.worker import state_dir
 
 __all__ = ["ShardLocks", "ShardsBusy", "manifest_lock"]
+
+log = logging.getLogger(__name__)
 
 
 class ShardsBusy(ValueError):
@@ -76,8 +80,14 @@ class ShardLocks:
         for index, name in shards:
             try:
                 fcntl.lockf(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, int(index))
-            except OSError:  # EACCES or EAGAIN: held by another process
-                busy.append((index, name))
+            except OSError as exc:
+                if exc.errno in (errno.EACCES, errno.EAGAIN):  # held by another process
+                    busy.append((index, name))
+                    continue
+                # no record locks here (NFS without lockd): run unguarded, say so once
+                log.warning("%s: cannot lock shards (%s); concurrent runs on this folder are "
+                            "not detected", self.path, exc.strerror or exc)
+                break
         if busy:
             pids = sorted({p for p in (_holder(self._fd, i) for i, _ in busy) if p})
             self.release()
@@ -104,7 +114,10 @@ def manifest_lock(out: str) -> Iterator[None]:
     """Hold an exclusive lock on ``out``'s manifest while the block runs (waits for it)."""
     fd = os.open(os.path.join(state_dir(out), "manifest.lock"), os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:  # no locks on this file system: rebuild unguarded
+            log.warning("%s: cannot lock the manifest (%s)", out, exc.strerror or exc)
         yield
     finally:
         os.close(fd)
