@@ -823,3 +823,39 @@ def test_progress_in_a_log_is_lines_not_frames(tmp_path):
     assert "\r" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("generate train:")]
     assert 1 <= len(lines) <= 20 and "samples (100%)" in lines[-1], r.stderr
+
+
+def test_sigterm_summary_counts_every_committed_shard(reference, tmp_path):
+    """Item 18: shards committed by workers while the driver could not collect their results
+    (here: the driver stopped, as a loaded node or a pre-emption may do) are counted in the
+    SIGTERM summary, as they are listed in the manifest."""
+    import re
+
+    cfg, _, _ = reference
+    out = tmp_path / "t"
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    proc = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config", conf,
+                             "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
+                            start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and not glob.glob(str(out / "_state" / "*.progress")):
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGSTOP)  # the workers go on and commit
+        while time.time() < deadline and not glob.glob(str(out / "_state" / "*.done.json")):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGTERM)
+        os.kill(proc.pid, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + signal.SIGTERM, stdout + stderr
+    listed = read_manifest(str(out))["splits"]["train"]["filenames"]
+    assert listed == sorted(os.path.basename(p) for p in glob.glob(str(out / "*.tar")))
+    said = re.search(r"(\d+) samples written in (\d+) shards this run", stdout)
+    assert said and int(said.group(2)) == len(listed) >= 1, stdout
