@@ -359,6 +359,17 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
         merged, _, _ = _merge_positions(np.concatenate([r.vertices for r in render]), allf, True)
         sv, sf, method = _simplify(np.asarray(merged.vertices), np.asarray(merged.faces),
                                    options.max_faces)
+        # quadric decimation moves vertices (outwards too): normalise the result again so
+        # that the mesh keeps its unit bounding sphere about the origin
+        slo, shi = sv.min(axis=0), sv.max(axis=0)
+        sc = (slo + shi) / 2.0
+        sr = float(np.sqrt(np.max(np.sum((sv - sc) ** 2, axis=1))))
+        if np.isfinite(sr) and sr > 0.0:
+            sv = (sv - sc) / sr
+            centre = centre + sc * radius
+            radius = radius * sr
+            transform[:3, :3] = rot / radius
+            transform[:3, 3] = -centre / radius
         main = int(np.argmax([len(r.faces) for r in render]))
         colour = np.asarray(render[main].metadata["fallback_color"], dtype=np.uint8)
         render = [build_part(sv, sf, None, "vertex",

@@ -309,7 +309,7 @@ class _Shard:
         rec = items[0].record
         if rec.id in self.bad:
             return {}
-        cfg, out = self.cfg, self.cfg.out
+        cfg = self.cfg
         self.prog.event(event="start", model=rec.id)
         got: Dict[str, Dict[str, Any]] = {}
         try:
