@@ -101,11 +101,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
 
-    from train_geometry.model import create_geometry_model, save_checkpoint
+    from train_geometry.model import create_geometry_model, resolve_device, save_checkpoint
     from train_geometry.predict import Predictor
 
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
-                          else ("cpu" if args.device == "auto" else args.device))
+    device = resolve_device(args.device)
     gpu = device.type == "cuda"
     batch = args.batch_size or (32 if gpu else 4)
     n_images = args.images or (512 if gpu else 16)

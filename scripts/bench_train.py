@@ -72,10 +72,9 @@ def main(argv=None) -> int:
 
     import torch
 
-    from train_geometry.model import create_geometry_model
+    from train_geometry.model import create_geometry_model, resolve_device
 
-    dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
-                       else ("cpu" if args.device == "auto" else args.device))
+    dev = resolve_device(args.device)
     gpu = dev.type == "cuda"
     bs = args.batch_size or (64 if gpu else 4)
     steps = args.steps or (30 if gpu else 3)

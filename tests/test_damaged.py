@@ -65,7 +65,7 @@ def _config(data, out, **kw):
                 num_workers=0, shuffle_buffer=0, threads=1, progress=False, log_every=1,
                 tensorboard=False)
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.from_dict(base)
 
 
 def _copy(src, dst):

@@ -134,7 +134,7 @@ def small(data, out, **kw):
                 epochs=2, batch_size=16, lr=3e-3, warmup_steps=2, num_workers=0,
                 shuffle_buffer=32, threads=1, progress=False, log_every=1, tensorboard=False)
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.from_dict(base)
 
 
 # ----------------------------------------------------------------------------- object info

@@ -31,7 +31,7 @@ def small_config(data, out, **kw):
                 num_workers=0, shuffle_buffer=64, threads=1, progress=False, log_every=8,
                 tensorboard=True)
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.from_dict(base)
 
 
 @pytest.fixture(scope="module")

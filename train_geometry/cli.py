@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from thickgen.cli import main as _main
+from shards.cli import main as _main
 
 COMMANDS = {
     "fit": "train_geometry.commands.fit",

@@ -50,7 +50,7 @@ import math
 import os
 import random
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import cv2
@@ -62,11 +62,13 @@ from torch.utils.data import IterableDataset, get_worker_info
 from shards import manifest as _manifest
 from shards import reader as _reader
 from shards import schema as _schema
+from shards.cli import opt
 
 
 __all__ = [
     "FOREGROUND",
     "AugmentConfig",
+    "LoaderOptions",
     "LoaderConfig",
     "SplitInfo",
     "split_info",
@@ -85,7 +87,7 @@ __all__ = [
     "measure_framing",
 ]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 cv2.setNumThreads(1)  # one core per loader worker
 
 #: thickness above which a grid cell is foreground (image-width units), as in image2mass
@@ -110,15 +112,15 @@ class AugmentConfig:
     color_prob : probability that colour shifts are applied at all.
     """
 
-    rotation: float = 360.0
-    translate: float = 0.12
-    scale: Tuple[float, float] = (0.8, 1.07)
-    mirror: float = 0.5
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.3
-    color_cast: float = 0.05
-    color_prob: float = 0.8
+    rotation: float = opt(360.0, "maximum rotation in degrees (uniform in [-r/2, r/2])")
+    translate: float = opt(0.12, "maximum shift per axis, in image widths")
+    scale: Tuple[float, float] = opt((0.8, 1.07), "zoom range LO HI (< 1 shrinks the object)")
+    mirror: float = opt(0.5, "probability of a horizontal flip")
+    brightness: float = opt(0.2, "maximum relative brightness change")
+    contrast: float = opt(0.2, "maximum relative contrast change")
+    saturation: float = opt(0.3, "maximum relative saturation change")
+    color_cast: float = opt(0.05, "maximum per-channel gain change (white balance)")
+    color_prob: float = opt(0.8, "probability that colour shifts are applied at all")
 
     def __post_init__(self):
         lo, hi = self.scale
@@ -129,28 +131,47 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
-class LoaderConfig:
-    """Loader options (explicit arguments; nothing read from a CLI namespace).
+class LoaderOptions:
+    """What a training run chooses about reading and augmenting samples (nested in
+    ``TrainConfig``); :class:`LoaderConfig` adds what the caller derives for each loader.
 
-    input_size : model input side S; grid : target side G.
     augment : apply :class:`AugmentConfig` (training) or not (validation).
     shuffle_buffer : samples held by the shuffle buffer (per worker; 0 = off).
     resampled : draw shards with replacement (True) or cycle rank/worker-owned shards (False).
-    white_tol : a pixel is background when all channels are >= 255 - white_tol.
+    num_workers : loader processes (0: read in the training process).
+    """
+
+    augment: bool = opt(True, "augment the training samples (--no-augment: off)")
+    aug: AugmentConfig = opt(default_factory=AugmentConfig)
+    shuffle_buffer: int = opt(1000, "samples in the shuffle buffer (per worker; 0 = off)")
+    resampled: bool = opt(True, "draw shards with replacement (--no-resampled: cycle the "
+                                "rank-owned shards)")
+    num_workers: int = opt(4, "loader processes", flag="--workers", runtime=True)
+
+
+@dataclass(frozen=True)
+class LoaderConfig(LoaderOptions):
+    """Loader options (explicit arguments; nothing read from a CLI namespace):
+    :class:`LoaderOptions` plus
+
+    input_size : model input side S; grid : target side G; batch_size : samples per batch.
+    seed : stream seed. white_tol : a pixel is background when all channels are
+    >= 255 - white_tol. pin_memory, prefetch_factor : torch DataLoader options.
     """
 
     input_size: int = 299
     grid: int = 19
     batch_size: int = 32
-    num_workers: int = 4
-    shuffle_buffer: int = 1000
-    resampled: bool = True
-    augment: bool = True
-    aug: AugmentConfig = field(default_factory=AugmentConfig)
     seed: int = 0
     white_tol: int = 8
     pin_memory: bool = False
     prefetch_factor: int = 4
+
+    @classmethod
+    def from_options(cls, options: LoaderOptions, **kw) -> "LoaderConfig":
+        """``options`` plus the fields in ``kw`` (``input_size``, ``grid``, ...)."""
+        base = {f.name: getattr(options, f.name) for f in dataclasses.fields(LoaderOptions)}
+        return cls(**{**base, **kw})
 
 
 # --------------------------------------------------------------------------- manifest
@@ -527,23 +548,23 @@ def _make_transform_stage(transform: SampleTransform, seed: int, start: int, ran
     return stage
 
 
-def _make_batch_stage(batch_size: int, partial: bool, log: "_reader.SkipLog"):
-    """Batches with ``skipped`` = the records ``log`` gathered since the previous batch."""
+def _make_batch_stage(batch_size: int, partial: bool, skips: "_reader.SkipLog"):
+    """Batches with ``skipped`` = the records ``skips`` gathered since the previous batch."""
     def stage(src):
         buf = []
         for sample in src:
             buf.append(sample)
             if len(buf) == batch_size:
                 batch = collate(buf)
-                batch["skipped"] = log.drain()
+                batch["skipped"] = skips.drain()
                 yield batch
                 buf = []
         if buf and partial:
             batch = collate(buf)
-            batch["skipped"] = log.drain()
+            batch["skipped"] = skips.drain()
             yield batch
-        if log.records:
-            yield {"key": [], "skipped": log.drain()}
+        if skips.records:
+            yield {"key": [], "skipped": skips.drain()}
     return stage
 
 
@@ -580,16 +601,16 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
                          "would each own some: use resampled shards or fewer workers")
     tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
                          white_tol=cfg.white_tol)
-    log = _reader.SkipLog()
+    skips = _reader.SkipLog()
     stages = [
         _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
                      start=start_step, rank=rank, world=world, shuffle=True),
-        _read_stage(info, log),
+        _read_stage(info, skips),
     ]
     if cfg.shuffle_buffer > 0:
         stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=log),
-               _make_batch_stage(cfg.batch_size, False, log)]
+    stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=skips),
+               _make_batch_stage(cfg.batch_size, False, skips)]
     return _loader(wds.DataPipeline(*stages), cfg)
 
 
@@ -614,14 +635,14 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
     if not files:
         return []
     nw = min(cfg.num_workers, len(files))
-    log = _reader.SkipLog()
+    skips = _reader.SkipLog()
     stages = [_ShardStream(files, infinite=False, resampled=False, seed=cfg.seed, start=0,
                            rank=0, world=1, shuffle=False),
-              _read_stage(infos, log)]
+              _read_stage(infos, skips)]
     if categories is not None:
         stages.append(_keep_categories(categories))
-    stages += [_make_transform_stage(tf, cfg.seed, 0, 0, handler=log),
-               _make_batch_stage(cfg.batch_size, True, log)]
+    stages += [_make_transform_stage(tf, cfg.seed, 0, 0, handler=skips),
+               _make_batch_stage(cfg.batch_size, True, skips)]
     return _loader(wds.DataPipeline(*stages), dataclasses.replace(cfg, num_workers=nw))
 
 

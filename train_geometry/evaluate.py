@@ -40,12 +40,12 @@ import torch
 from shards.atomic import atomic_write
 
 from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, split_info
-from .model import load_checkpoint
+from .model import load_checkpoint, resolve_device
 from .skips import describe
 
 __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 METRICS = ("mae", "fg_mae", "rmse", "iou", "iou_mean", "sum_rel_err", "sum_rel_bias", "max_err")
 
@@ -115,12 +115,6 @@ def predict_batches(model, batches, device, amp_dtype=None, channels_last=True):
         yield batch, pred.float().cpu()
 
 
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = "val", *,
              batch_size: int = 32, num_workers: int = 2, device: str = "auto",
              fg_mean: Optional[float] = None, out_json: Optional[str] = None,
@@ -160,7 +154,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if worst_k == 0:
         worst_png = None          # nothing to show
-    dev = _resolve_device(device)
+    dev = resolve_device(device)
     model, config, extra = load_checkpoint(checkpoint, map_location=dev)
     if fg_mean is None:
         fg_mean = extra.get("train_fg_mean")
@@ -269,7 +263,7 @@ class _SkipTally:
                         f"(the manifest lists {self.listed} samples); refusing to score part "
                         "of it: pass --skip-bad (skip_bad=True) to score the readable samples "
                         "and report the count, or regenerate the shard")
-                _logger.warning("skipped damaged data: %s", describe(r))
+                log.warning("skipped damaged data: %s", describe(r))
             if batch["key"]:
                 yield batch
 

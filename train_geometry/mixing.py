@@ -47,7 +47,7 @@ from . import data as _data
 __all__ = ["DataSource", "Mix", "parse_source", "parse_sources", "source_paths",
            "mix_probabilities", "resolve_mix", "make_train_loader", "measure_framing"]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 DataSpec = Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]]
 
@@ -198,16 +198,16 @@ class _MixStream(IterableDataset):
     """Raw samples, each from source ``i`` with probability ``p_i`` (one rank/worker's view)."""
 
     def __init__(self, streams: Sequence[IterableDataset], probabilities: Sequence[float], *,
-                 seed: int, start: int, rank: int, infos: Sequence[Any], log: Any):
+                 seed: int, start: int, rank: int, infos: Sequence[Any], skips: Any):
         self.streams = list(streams)
-        self.infos, self.log = list(infos), log
+        self.infos, self.skips = list(infos), skips
         self.p = np.asarray(probabilities, dtype=np.float64)
         self.seed, self.start, self.rank = seed, start, rank
 
     def __iter__(self):
         wid, _ = _data._worker()
         rng = np.random.default_rng(_data._seed_of(self.seed, self.start, self.rank, wid, 13))
-        read = _data._read_stage(self.infos, self.log)  # damaged shards go to the skip log
+        read = _data._read_stage(self.infos, self.skips)  # damaged shards go to the skip log
         its = [iter(read(iter(s))) for s in self.streams]
         while True:
             for i in rng.choice(len(its), size=256, p=self.p):
@@ -235,13 +235,13 @@ def make_train_loader(mix: Mix, split: str, cfg: _data.LoaderConfig, *, rank: in
                for i, info in enumerate(mix.infos)]
     tf = _data.SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
                                white_tol=cfg.white_tol)
-    log = _reader.SkipLog()
+    skips = _reader.SkipLog()
     stages: List[Any] = [_MixStream(streams, mix.probabilities, seed=cfg.seed,
-                                    start=start_step, rank=rank, infos=mix.infos, log=log)]
+                                    start=start_step, rank=rank, infos=mix.infos, skips=skips)]
     if cfg.shuffle_buffer > 0:
         stages.append(_data._make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_data._make_transform_stage(tf, cfg.seed, start_step, rank, handler=log),
-               _data._make_batch_stage(cfg.batch_size, False, log)]
+    stages += [_data._make_transform_stage(tf, cfg.seed, start_step, rank, handler=skips),
+               _data._make_batch_stage(cfg.batch_size, False, skips)]
     return _data._loader(wds.DataPipeline(*stages), cfg)
 
 

@@ -29,15 +29,18 @@ import logging
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple, Union
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from shards.atomic import write_bytes
+from shards.cli import opt
 
 __all__ = [
+    "ModelOptions",
+    "resolve_device",
     "GeometryConfig",
     "GeometryModel",
     "create_geometry_model",
@@ -47,10 +50,48 @@ __all__ = [
     "CHECKPOINT_FORMAT",
 ]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "thickgen.geometry/1"
 _ACTIVATIONS = ("softplus", "relu")
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """The model a training run asks for: the arguments of :func:`create_geometry_model` that a
+    user chooses (the resolved, rebuildable result is :class:`GeometryConfig`). ``None`` means
+    "let :func:`create_geometry_model` decide"; ``grid=None`` means the shards' grid."""
+
+    backbone: str = opt("xception41", "any timm model name")
+    grid: Optional[int] = opt(None, "output grid side (unset: the shards' grid from "
+                                    "_info.json, else 19)")
+    input_size: Optional[int] = opt(None, "input side in px (unset: the backbone's, 299 for "
+                                          "xception)")
+    feature_index: Optional[int] = opt(None, "backbone feature level (unset: nearest the grid)")
+    head_channels: int = opt(256, "width of the head's hidden layers")
+    pretrained: bool = opt(False, "timm pretrained weights (hub/cache)")
+    pretrained_file: Optional[str] = opt(None, "local timm-format classification checkpoint "
+                                               "for the backbone")
+
+
+def resolve_device(device: Union[str, torch.device] = "auto",
+                   local_rank: Optional[int] = None) -> torch.device:
+    """The torch device for ``"auto"`` (CUDA when available, else CPU), ``"cpu"``, ``"cuda"``
+    or ``"cuda:N"``. With ``local_rank`` (distributed runs) a bare CUDA device becomes
+    ``cuda:local_rank``. The one place the project turns a device name into a device."""
+    if isinstance(device, torch.device):
+        dev = device
+    elif device == "auto":
+        dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        try:
+            dev = torch.device(device)
+        except RuntimeError as exc:
+            raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got "
+                             f"{device!r}") from exc
+    if dev.type == "cuda" and dev.index is None and local_rank is not None:
+        dev = torch.device("cuda", int(local_rank))
+    return dev
 
 
 @dataclass(frozen=True)
@@ -202,13 +243,13 @@ def _nearest_level(reductions, channels, input_size: int, grid: int) -> int:
 
 
 def create_geometry_model(
-    backbone: str = "xception41",
+    backbone: str = ModelOptions.backbone,
     grid: int = 19,
-    pretrained: bool = False,
+    pretrained: bool = ModelOptions.pretrained,
     pretrained_file: Optional[str] = None,
     input_size: Optional[int] = None,
     feature_index: Optional[int] = None,
-    head_channels: int = 256,
+    head_channels: int = ModelOptions.head_channels,
     activation: str = "softplus",
     config: Optional[GeometryConfig] = None,
     **kw,
@@ -283,12 +324,6 @@ def _build(config: GeometryConfig, pretrained=False, pretrained_file=None, **kw)
             raise ValueError(f"pretrained file {pretrained_file!r} does not exist")
         kw["pretrained_cfg_overlay"] = dict(file=os.fspath(pretrained_file))
         pretrained = True
-    watch = _MissingKeys()
-    tlog = logging.getLogger("timm.models._builder")
-    old_level = tlog.level
-    if pretrained:
-        tlog.addHandler(watch)
-        tlog.setLevel(min(old_level or logging.WARNING, logging.INFO))
     try:
         backbone = timm.create_model(config.backbone, pretrained=pretrained, features_only=True,
                                      out_indices=(config.feature_index,), **kw)
@@ -303,33 +338,47 @@ def _build(config: GeometryConfig, pretrained=False, pretrained_file=None, **kw)
                              f"(offline and not cached?): {exc}. Fill timm's cache or pass "
                              "pretrained_file / --pretrained-file") from exc
         raise
-    finally:
-        if pretrained:
-            tlog.removeHandler(watch)
-            tlog.setLevel(old_level)
-    # timm loads features_only models non-strictly: refuse weights that leave the kept part
-    # of the backbone randomly initialised (keys beyond the truncation point do not matter)
-    used = set(backbone.state_dict())
-    missing = [k for k in watch.missing if k in used]
-    src = pretrained_file or "timm pretrained weights"
-    if missing:
-        raise ValueError(f"pretrained weights {src!r} do not fit {config.backbone}: "
-                         f"{len(missing)} backbone tensors missing (e.g. {missing[:3]})")
-    if pretrained_file is not None and watch.unexpected:
-        # a checkpoint of the same architecture has only tensors of the full classification
-        # model (the features model may lack its head); others mean another architecture whose
-        # first layers merely happen to have the same shapes (resnet34 weights in a resnet18)
-        full = _classification_keys(config.backbone, kw)
-        foreign = [k for k in watch.unexpected if full is not None and k not in full]
-        if foreign:
-            raise ValueError(f"pretrained file {src!r} does not fit {config.backbone}: it has "
-                             f"{len(foreign)} tensors that {config.backbone} does not (e.g. "
-                             f"{foreign[:3]}); is it a checkpoint of another architecture?")
+    if pretrained_file is not None:
+        _check_pretrained_keys(pretrained_file, config.backbone, backbone, kw)
     got = backbone.feature_info.channels()[-1]
     if got != config.feature_channels:
         raise ValueError(f"{config.backbone} level {config.feature_index} has {got} channels, "
                          f"config says {config.feature_channels}")
     return GeometryModel(config, backbone)
+
+
+def _flat_key(key: str) -> str:
+    """A state-dict key with its separators unified: timm's feature wrappers rename flattened
+    modules (``blocks.0.conv`` becomes ``blocks_0.conv`` in xception's features model)."""
+    return key.replace(".", "_")
+
+
+def _check_pretrained_keys(path: str, name: str, backbone: nn.Module, kw: Dict[str, Any]):
+    """Refuse a pretrained file that leaves part of the kept (truncated) backbone randomly
+    initialised, or that holds tensors ``name`` does not have (another architecture whose
+    first layers merely share shapes, e.g. resnet34 weights in a resnet18).
+
+    timm loads ``features_only`` models non-strictly and only logs what it skipped, so the
+    keys are compared here: the file as timm reads it, the full classification model's keys
+    (built on the meta device) and the truncated features model's keys.
+    """
+    timm = _timm()
+    full = _classification_keys(name, kw)
+    if full is None:   # cannot be built on meta: nothing to compare against
+        return
+    src = set(timm.models.load_state_dict(path))
+    kept = {_flat_key(k) for k in backbone.state_dict()}
+    missing = sorted(k for k in full - src if _flat_key(k) in kept)
+    if missing:
+        raise ValueError(f"pretrained weights {path!r} do not fit {name}: {len(missing)} "
+                         f"backbone tensors missing (e.g. {missing[:3]})")
+    # a checkpoint of the same architecture has only tensors of the full classification model
+    # (the features model may lack its head); others mean another architecture
+    foreign = sorted(src - full)
+    if foreign:
+        raise ValueError(f"pretrained file {path!r} does not fit {name}: it has "
+                         f"{len(foreign)} tensors that {name} does not (e.g. {foreign[:3]}); "
+                         "is it a checkpoint of another architecture?")
 
 
 def _classification_keys(name: str, kw: Dict[str, Any]):
@@ -341,21 +390,6 @@ def _classification_keys(name: str, kw: Dict[str, Any]):
             return set(timm.create_model(name, pretrained=False, **kw).state_dict())
     except Exception:  # noqa: BLE001 - a model that cannot be built on meta: skip the check
         return None
-
-
-class _MissingKeys(logging.Handler):
-    """Collects the tensor names timm reports as missing while loading pretrained weights."""
-
-    def __init__(self):
-        super().__init__(level=logging.INFO)
-        self.missing: list = []
-        self.unexpected: list = []
-
-    def emit(self, record):
-        msg = record.getMessage()
-        for prefix, out in (("Missing keys (", self.missing), ("Unexpected keys (", self.unexpected)):
-            if msg.startswith(prefix) and ")" in msg:
-                out += [k.strip() for k in msg[len(prefix):msg.index(")")].split(",")]
 
 
 def _plain(obj):

@@ -50,7 +50,7 @@ __all__ = [
     "find_object", "frame_box", "crop_square", "render_overlay", "whiten_background",
 ]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -421,15 +421,13 @@ class Predictor:
                  batch_size: int = 16, framing=None, mask_output: bool = True, amp: bool = False):
         import torch
 
-        from train_geometry.model import GeometryModel, load_checkpoint
+        from train_geometry.model import GeometryModel, load_checkpoint, resolve_device
 
         if reduce not in ("median", "mean"):
             raise ValueError(f"reduce must be 'median' or 'mean', got {reduce!r}")
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         extra = {}
         if isinstance(checkpoint, GeometryModel):
             model = checkpoint
@@ -480,16 +478,16 @@ class Predictor:
         rgb = (whiten_background(photo, self.framing.threshold) if self.framing.background
                else photo)
         if rgb is not photo:
-            _logger.info("%s: non-white background turned white", source or "image")
+            log.info("%s: non-white background turned white", source or "image")
         mask, box = find_object(rgb, self.framing)
         found = box is not None
         if not found:
             h, w = rgb.shape[:2]
             side = max(h, w)
             box = ((w - side) // 2, (h - side) // 2, side)
-            _logger.warning("%s: no foreground found; framing the whole image", source or "image")
+            log.warning("%s: no foreground found; framing the whole image", source or "image")
         elif box[2] < g:
-            _logger.warning("%s: the object's frame is only %d px for a %dx%d grid: the "
+            log.warning("%s: the object's frame is only %d px for a %dx%d grid: the "
                             "prediction is an upsampled guess", source or "image", box[2], g, g)
         crop = _resize(crop_square(rgb, box), self.input_size)
         cmask = crop_square(mask[..., None].astype(np.float32), box, fill_value=0)[..., 0]

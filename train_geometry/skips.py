@@ -18,7 +18,7 @@ from typing import Any, Dict, Iterable, List, Optional
 
 __all__ = ["BadSampleBudget", "TooManyBadSamples", "describe"]
 
-_logger = logging.getLogger("train_geometry.train")
+log = logging.getLogger(__name__)
 
 
 class TooManyBadSamples(ValueError):
@@ -72,12 +72,12 @@ class BadSampleBudget:
             last = line
             sig = (r["shard"], r.get("key"), r["reason"])
             if sig in self._logged:       # a resampled shard comes round again: log it once
-                _logger.debug("skipped %s data again: %s", what, line)
+                log.debug("skipped %s data again: %s", what, line)
                 continue
             self._logged.add(sig)
             if len(self.examples) < 20:
                 self.examples.append(line)
-            _logger.warning("skipped damaged %s data: %s [%d lost so far of %d read]", what,
+            log.warning("skipped damaged %s data: %s [%d lost so far of %d read]", what,
                             line, self.count, self.seen + self.count)
         if last is not None and self.count > self.allowed():
             raise TooManyBadSamples(

@@ -45,7 +45,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple, Union
 
 import torch
@@ -53,22 +53,19 @@ import torch.distributed as dist
 import torch.nn.functional as F
 
 from shards.atomic import DiskFullError, append_bytes, atomic_write, is_disk_full, write_bytes
+from shards.cli import fingerprint, flat_names, flatten, load_config_file, opt, unflatten
 
 from . import mixing
-from .data import FOREGROUND, AugmentConfig, LoaderConfig, make_eval_loader
+from .data import FOREGROUND, LoaderConfig, LoaderOptions, make_eval_loader
 from .data import normalize_images, split_info
 from .evaluate import GridMetrics
-from .model import GeometryModel, create_geometry_model, read_checkpoint, save_checkpoint
+from .model import GeometryModel, ModelOptions, create_geometry_model, read_checkpoint
+from .model import resolve_device, save_checkpoint
 from .skips import BadSampleBudget
 
-__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda"]
+__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda", "RUN_FILES"]
 
-_logger = logging.getLogger(__name__)
-
-# options that may change between a run and its --resume without a warning
-_RUNTIME_FIELDS = ("resume", "stop_after", "progress", "tensorboard", "threads", "log_every",
-                   "num_workers", "device", "out_dir", "data_dir", "overwrite",
-                   "max_bad_samples", "max_bad_fraction")
+log = logging.getLogger(__name__)
 
 # the files of a run in out_dir (a new run refuses to replace them without overwrite)
 RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.yaml")
@@ -76,81 +73,91 @@ RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.yaml")
 _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "fg_mae", "iou",
                "sum_rel_err", "max_err", "time_s")
 
+OPTIMIZERS = ("adamw", "adadelta")
+LOSSES = ("l1", "mse", "smooth_l1")
+AMP_MODES = ("auto", "bf16", "off")
+VAL_METRICS = ("mae", "fg_mae", "sum_rel_err", "max_err", "loss")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything :func:`fit` needs (saved as ``config.yaml`` beside the outputs)."""
+    """Everything :func:`fit` needs, one nested config per concern: :class:`ModelOptions`
+    (``model``) and :class:`LoaderOptions` (``loader``, with :class:`AugmentConfig` as
+    ``loader.aug``); the rest is the schedule and the runtime.
 
-    data_dir: Union[str, Tuple[str, ...]]     # a folder, or PATH[:WEIGHT] sources (mixing)
-    out_dir: str
-    train_split: str = "train"
-    val_split: Optional[str] = "val"
-    # model
-    backbone: str = "xception41"
-    grid: Optional[int] = None                # default: the shards' grid (manifest), else 19
-    input_size: Optional[int] = None          # default: the backbone's pretrained input size
-    feature_index: Optional[int] = None       # default: level nearest the grid
-    head_channels: int = 256
-    pretrained: bool = False
-    pretrained_file: Optional[str] = None
+    On disk (``config.yaml``'s ``train``, checkpoints' ``extra["train_config"]``) it is one
+    flat mapping, :meth:`to_dict` (``model`` and ``loader`` spliced in, ``aug`` a mapping):
+    the same keys in the same order as before the configs were nested, so old runs resume.
+    Fields marked ``runtime`` may change between a run and its ``--resume`` without a warning;
+    :meth:`fingerprint` is the rest. Build one from the flat form with :meth:`from_dict`, from
+    a file (a flat mapping, or the ``config.yaml`` beside a run) with :meth:`read`.
+    """
+
+    data_dir: Union[str, Tuple[str, ...]] = opt(
+        help="a folder, or PATH[:WEIGHT] sources (mixing)", runtime=True, cli=False)
+    out_dir: str = opt(help="output folder (checkpoints, logs, config.yaml)", flag="--out",
+                       runtime=True)
+    train_split: str = opt("train", "training split")
+    val_split: Optional[str] = opt("val", "validation split")
+    model: ModelOptions = opt(default_factory=ModelOptions, flat=True)
     # schedule
-    epochs: int = 10
-    steps_per_epoch: Optional[int] = None     # default: train samples // (world * batch)
-    batch_size: int = 32                      # per rank
-    optimizer: str = "adamw"                  # "adamw" | "adadelta"
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    warmup_steps: int = 500
-    min_lr_ratio: float = 0.01
-    grad_clip: float = 1.0                    # 0 = off
-    ema_decay: float = 0.0                    # 0 = off, e.g. 0.999
+    epochs: int = opt(10, "epochs")
+    steps_per_epoch: Optional[int] = opt(None, "N >= 1 (unset: train samples // (world size "
+                                               "* batch size))")
+    batch_size: int = opt(32, "samples per step and process")
+    optimizer: str = opt("adamw", "adamw, or adadelta (the paper's, with lr 1)",
+                         choices=OPTIMIZERS)
+    lr: float = opt(1e-3, "peak learning rate")
+    weight_decay: float = opt(0.01, "weight decay")
+    warmup_steps: int = opt(500, "linear warmup steps")
+    min_lr_ratio: float = opt(0.01, "cosine decay ends at lr * this")
+    grad_clip: float = opt(1.0, "gradient norm clip, 0 = off")
+    ema_decay: float = opt(0.0, "EMA decay of the weights, 0 = off, e.g. 0.999", flag="--ema")
     # loss
-    loss: str = "l1"                          # "l1" | "mse" | "smooth_l1"
-    fg_weight: float = 0.5
+    loss: str = opt("l1", "grid loss", choices=LOSSES)
+    fg_weight: float = opt(0.5, "weight of the extra foreground-cell loss term")
     # data
-    augment: bool = True
-    aug: AugmentConfig = field(default_factory=AugmentConfig)
-    shuffle_buffer: int = 1000
-    resampled: bool = True
-    num_workers: int = 4
-    val_batch_size: Optional[int] = None
+    loader: LoaderOptions = opt(default_factory=LoaderOptions, flat=True)
+    val_batch_size: Optional[int] = opt(None, "validation batch (unset: --batch-size)")
     # runtime
-    device: str = "auto"                      # "auto" | "cpu" | "cuda" | "cuda:N"
-    amp: str = "auto"                         # "auto" (bf16 on CUDA) | "bf16" | "off"
-    channels_last: bool = True
-    compile: bool = False
-    seed: int = 0
-    val_every: Optional[int] = None           # steps; default once per epoch
-    save_every: Optional[int] = None          # steps; default once per epoch (and at the end)
-    log_every: int = 50
-    val_metric: str = "mae"
-    resume: bool = False                      # continue from out_dir/last.pt when it exists
-    stop_after: Optional[int] = None          # end this invocation after N steps (time-limited
-                                              # jobs); last.pt is saved, --resume continues
-    progress: bool = True
-    tensorboard: bool = True
-    threads: Optional[int] = None             # torch CPU threads per process
-    overwrite: bool = False                   # replace a run already in out_dir (else refuse)
+    device: str = opt("auto", "auto, cpu, cuda or cuda:N", runtime=True)
+    amp: str = opt("auto", "auto: bf16 on CUDA", choices=AMP_MODES)
+    channels_last: bool = opt(True, "NHWC memory format")
+    compile: bool = opt(False, "torch.compile the model")
+    seed: int = opt(0, "seed of the weights and the sample stream")
+    val_every: Optional[int] = opt(None, "validate every N steps (unset: every epoch)")
+    save_every: Optional[int] = opt(None, "save last.pt every N steps (unset: every epoch)")
+    log_every: int = opt(50, "log the training loss every N steps", runtime=True)
+    val_metric: str = opt("mae", "validation metric that picks best.pt", choices=VAL_METRICS)
+    resume: bool = opt(False, "continue from OUT/last.pt when it exists", runtime=True)
+    stop_after: Optional[int] = opt(None, "end this invocation after N steps (time-limited "
+                                          "jobs); last.pt is saved, --resume continues",
+                                    runtime=True)
+    progress: bool = opt(True, "progress bar", runtime=True)
+    tensorboard: bool = opt(True, "TensorBoard logs in OUT/tb", runtime=True)
+    threads: Optional[int] = opt(None, "torch CPU threads per process", runtime=True)
+    overwrite: bool = opt(False, "replace the run in OUT (without it, and without --resume, "
+                                 "fit refuses an OUT that holds last.pt, best.pt, metrics.csv "
+                                 "or config.yaml)", runtime=True)
     # damaged data: skip, count, stop past max(max_bad_samples, max_bad_fraction * read)
-    max_bad_samples: int = 100
-    max_bad_fraction: float = 0.01
+    max_bad_samples: int = opt(100, "damaged samples (unreadable shards or samples) skipped "
+                                    "and logged before training stops, or --max-bad-fraction "
+                                    "of the samples read if that is more", runtime=True)
+    max_bad_fraction: float = opt(0.01, "see --max-bad-samples", runtime=True)
 
     def __post_init__(self):
         if isinstance(self.data_dir, (list, tuple)):
             object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
         mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
-        if self.optimizer not in ("adamw", "adadelta"):
-            raise ValueError(f"optimizer must be 'adamw' or 'adadelta', got {self.optimizer!r}")
-        if self.loss not in ("l1", "mse", "smooth_l1"):
-            raise ValueError(f"loss must be 'l1', 'mse' or 'smooth_l1', got {self.loss!r}")
-        if self.amp not in ("auto", "bf16", "off"):
-            raise ValueError(f"amp must be 'auto', 'bf16' or 'off', got {self.amp!r}")
+        for name, allowed in (("optimizer", OPTIMIZERS), ("loss", LOSSES), ("amp", AMP_MODES),
+                              ("val_metric", VAL_METRICS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got "
+                                 f"{getattr(self, name)!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.val_metric not in ("mae", "fg_mae", "sum_rel_err", "max_err", "loss"):
-            raise ValueError(f"val_metric {self.val_metric!r} not supported")
         for name in ("steps_per_epoch", "val_every", "save_every", "stop_after", "log_every",
                      "val_batch_size"):
             v = getattr(self, name)
@@ -165,21 +172,36 @@ class TrainConfig:
                              f"got {self.max_bad_samples} and {self.max_bad_fraction}")
 
     def to_dict(self) -> Dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["aug"]["scale"] = list(self.aug.scale)
-        if isinstance(self.data_dir, tuple):
-            d["data_dir"] = list(self.data_dir)
-        return d
+        """The flat on-disk form (see the class docstring)."""
+        return flatten(self)
+
+    def fingerprint(self) -> Dict[str, Any]:
+        """:meth:`to_dict` without the ``runtime`` fields: what ``--resume`` compares."""
+        return fingerprint(self)
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
-        d = dict(d)
-        if isinstance(d.get("aug"), dict):
-            a = dict(d["aug"])
-            if "scale" in a:
-                a["scale"] = tuple(a["scale"])
-            d["aug"] = AugmentConfig(**a)
-        return cls(**d)
+        """Inverse of :meth:`to_dict` (missing keys take the defaults; unknown keys are a
+        ``ValueError``)."""
+        return unflatten(cls, d)
+
+    @classmethod
+    def read(cls, path: str) -> "TrainConfig":
+        """A configuration file (JSON/YAML): a flat :meth:`to_dict` mapping, or the
+        ``config.yaml`` written beside a run (its ``train`` section)."""
+        return cls.from_dict(file_dict(path))
+
+
+def file_dict(path: str) -> Dict[str, Any]:
+    """The flat TrainConfig mapping in a JSON/YAML file (``config.yaml`` of a run: its
+    ``train`` section); ``ValueError`` naming the file."""
+    d = load_config_file(path)
+    if isinstance(d.get("train"), dict) and "resolved" in d:   # config.yaml beside a run
+        d = d["train"]
+    unknown = sorted(set(d) - set(flat_names(TrainConfig)))
+    if unknown:
+        raise ValueError(f"{path}: unknown TrainConfig fields: {', '.join(unknown)}")
+    return d
 
 
 @dataclass
@@ -248,24 +270,15 @@ class _EMA:
 def _dist_setup(config: TrainConfig) -> Tuple[int, int, torch.device, bool]:
     """(rank, world, device, we_initialised)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    if config.device == "auto":
-        use_cuda = torch.cuda.is_available()
-    else:
-        use_cuda = config.device.startswith("cuda")
+    dev = resolve_device(config.device, local_rank=int(os.environ.get("LOCAL_RANK", "0")))
     init = False
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
         init = True
     rank = dist.get_rank() if dist.is_initialized() else 0
     world = dist.get_world_size() if dist.is_initialized() else 1
-    if use_cuda:
-        if config.device.startswith("cuda:"):
-            dev = torch.device(config.device)
-        else:
-            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    if dev.type == "cuda":
         torch.cuda.set_device(dev)
-    else:
-        dev = torch.device("cpu")
     return rank, world, dev, init
 
 
@@ -293,7 +306,7 @@ class _Logs:
                 from torch.utils.tensorboard import SummaryWriter
                 self.tb = SummaryWriter(os.path.join(out_dir, "tb"))
             except ImportError as exc:  # tensorboard is optional
-                _logger.warning("TensorBoard logging off (%s)", exc)
+                log.warning("TensorBoard logging off (%s)", exc)
 
     @staticmethod
     def _csv(row: Optional[Dict[str, Any]]) -> bytes:
@@ -332,12 +345,12 @@ def _claim_out_dir(config: TrainConfig, out_dir: str, is_main: bool, world: int)
         raise ValueError(f"{out_dir} already holds a run ({', '.join(existing)}): resume it "
                          "(--resume), replace it (--overwrite) or choose another --out")
     if config.resume and existing and "last.pt" not in existing and is_main:
-        _logger.warning("%s: --resume but no last.pt: starting a new run (replacing %s)",
+        log.warning("%s: --resume but no last.pt: starting a new run (replacing %s)",
                         out_dir, ", ".join(existing))
     if world > 1:
         dist.barrier()                  # every rank has looked before rank 0 changes anything
     if config.overwrite and existing and is_main:
-        _logger.warning("%s: --overwrite: removing the previous run (%s)", out_dir,
+        log.warning("%s: --overwrite: removing the previous run (%s)", out_dir,
                         ", ".join(existing))
         for f in existing:
             os.remove(os.path.join(out_dir, f))
@@ -415,10 +428,23 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
     torch.manual_seed(config.seed)  # same initial weights on every rank
     out_dir = os.path.abspath(config.out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    is_main = rank == 0
-    last_path, best_path = os.path.join(out_dir, "last.pt"), os.path.join(out_dir, "best.pt")
-    _claim_out_dir(config, out_dir, is_main, world)
+    _claim_out_dir(config, out_dir, rank == 0, world)
+    trainer = _Trainer(config, _plan_run(config, world), out_dir, rank, world, device)
+    return trainer.run()
 
+
+@dataclass(frozen=True)
+class _Plan:
+    """The data a run reads and the schedule that follows from it."""
+
+    mix: Any                       # mixing.Mix of the training sources
+    steps_per_epoch: int
+    total_steps: int
+    sources: List[Dict[str, Any]]  # mixing's description of each source (config.yaml, ckpts)
+
+
+def _plan_run(config: TrainConfig, world: int) -> _Plan:
+    """Resolve the training mix, check the validation split, derive the schedule."""
     mix = mixing.resolve_mix(config.data_dir, config.train_split)
     if config.val_split:
         try:
@@ -429,25 +455,13 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
                              "trains without validation)") from exc
     steps_per_epoch = (config.steps_per_epoch
                        or max(1, mix.num_samples // (world * config.batch_size)))
-    total_steps = steps_per_epoch * config.epochs
-    sources = mix.describe(steps_per_epoch * world * config.batch_size)
+    return _Plan(mix, steps_per_epoch, steps_per_epoch * config.epochs,
+                 mix.describe(steps_per_epoch * world * config.batch_size))
 
-    resuming = config.resume and os.path.exists(last_path)
-    model = create_geometry_model(  # no pretrained download when the weights come from last.pt
-        config.backbone, grid=config.grid or mix.grid or 19,
-        pretrained=config.pretrained and not resuming,
-        pretrained_file=None if resuming else config.pretrained_file,
-        input_size=config.input_size, feature_index=config.feature_index,
-        head_channels=config.head_channels)
-    mcfg = model.config
-    model.to(device)
-    if config.channels_last:
-        model.to(memory_format=torch.channels_last)
-    amp_dtype = None
-    if config.amp == "bf16" or (config.amp == "auto" and device.type == "cuda"
-                                and torch.cuda.is_bf16_supported()):
-        amp_dtype = torch.bfloat16
 
+def _make_optimizer(config: TrainConfig, model: torch.nn.Module, total_steps: int):
+    """(optimizer, scheduler): AdamW without decay on biases/norms, or Adadelta; warmup +
+    cosine (:func:`lr_lambda`)."""
     if config.optimizer == "adamw":
         decay = [p for n, p in model.named_parameters() if p.ndim > 1]
         no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
@@ -458,217 +472,312 @@ def _fit(config: TrainConfig, rank: int, world: int, device: torch.device) -> Fi
                                    weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_lambda(s, config.warmup_steps, total_steps, config.min_lr_ratio))
-    ema = _EMA(model, config.ema_decay) if config.ema_decay > 0 else None
+    return opt, sched
 
-    step = epoch = step_in_epoch = 0
-    best_val: Optional[float] = None
-    fg = torch.zeros(2, dtype=torch.float64)  # this rank's foreground sum / count since start
-    history: List[Dict[str, Any]] = []
-    resumed_from = 0
-    budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction)
-    if resuming:
-        ck = _read_last(last_path)
+
+def _follow_options(config: TrainConfig, opt, sched, total_steps: int) -> None:
+    """After loading a saved optimizer/scheduler state (which carries the old run's lr and
+    weight decay): keep the moments and the step, follow this run's options."""
+    wds = ([config.weight_decay, 0.0] if config.optimizer == "adamw"
+           else [config.weight_decay])
+    sched.base_lrs = [float(config.lr)] * len(opt.param_groups)
+    factor = lr_lambda(sched.last_epoch, config.warmup_steps, total_steps, config.min_lr_ratio)
+    for g, wd in zip(opt.param_groups, wds):
+        g["initial_lr"] = float(config.lr)
+        g["lr"] = float(config.lr) * factor
+        g["weight_decay"] = wd
+    sched._last_lr = [g["lr"] for g in opt.param_groups]
+
+
+def _check_resumable(config: TrainConfig, ck: Dict[str, Any], path: str, model_config,
+                     plan: _Plan, warn: bool) -> None:
+    """Refuse a ``last.pt`` of another model, schedule or optimizer; warn (rank 0) about
+    changed options and another data mix."""
+    ex = ck["extra"]
+    if ck.get("model_config") != model_config.to_dict():
+        raise ValueError(f"{path}: saved model {ck.get('model_config')} differs from "
+                         f"this run's {model_config.to_dict()}")
+    if ex.get("steps_per_epoch") != plan.steps_per_epoch:
+        raise ValueError(f"{path}: saved with {ex.get('steps_per_epoch')} steps per "
+                         f"epoch, this run has {plan.steps_per_epoch} (same data, batch, world?)")
+    saved_tc = ex.get("train_config") or {}
+    if saved_tc.get("optimizer", config.optimizer) != config.optimizer:
+        raise ValueError(f"{path}: saved with optimizer {saved_tc.get('optimizer')!r}, "
+                         f"this run asks for {config.optimizer!r}: resume with the same "
+                         "optimizer or train into a new --out")
+    fp = config.fingerprint()
+    changed = sorted(k for k in saved_tc if k in fp and saved_tc[k] != fp[k])
+    saved_p = [round(s["probability"], 9) for s in ex.get("data_sources") or []]
+    if saved_p and saved_p != [round(s["probability"], 9) for s in plan.sources] and warn:
+        log.warning("%s: resuming with another data mix: probabilities %s -> %s",
+                    path, saved_p, [s["probability"] for s in plan.sources])
+    if changed and warn:
+        log.warning("%s: resuming with changed options %s (the schedule, lr and weight "
+                    "decay follow this run's values)", path,
+                    ", ".join(f"{k}: {saved_tc[k]!r} -> {fp[k]!r}" for k in changed))
+
+
+class _Trainer:
+    """One rank's training run: model, optimizer, state, logs; :meth:`run` is the step loop."""
+
+    def __init__(self, config: TrainConfig, plan: _Plan, out_dir: str, rank: int, world: int,
+                 device: torch.device):
+        self.config, self.plan, self.rank, self.world, self.device = (config, plan, rank,
+                                                                      world, device)
+        self.is_main = rank == 0
+        self.last_path = os.path.join(out_dir, "last.pt")
+        self.best_path = os.path.join(out_dir, "best.pt")
+        self.out_dir = out_dir
+        resuming = config.resume and os.path.exists(self.last_path)
+        self.model = self._build_model(resuming)
+        self.amp_dtype = None
+        if config.amp == "bf16" or (config.amp == "auto" and device.type == "cuda"
+                                    and torch.cuda.is_bf16_supported()):
+            self.amp_dtype = torch.bfloat16
+        self.opt, self.sched = _make_optimizer(config, self.model, plan.total_steps)
+        self.ema = _EMA(self.model, config.ema_decay) if config.ema_decay > 0 else None
+        self.step = self.epoch = self.step_in_epoch = 0
+        self.best_val: Optional[float] = None
+        self.fg = torch.zeros(2, dtype=torch.float64)  # this rank's foreground sum / count
+        self.history: List[Dict[str, Any]] = []
+        self.resumed_from = 0
+        self.budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction)
+        if resuming:
+            self._resume()
+        self.train_model = self._wrap(self.model)
+        mcfg = self.model.config
+        self.lcfg = LoaderConfig.from_options(
+            config.loader, input_size=mcfg.input_size, grid=mcfg.grid,
+            batch_size=config.batch_size, seed=config.seed, pin_memory=device.type == "cuda")
+        self.framing = mixing.measure_framing(plan.mix, config.train_split)  # same on all ranks
+        if self.is_main:
+            self._write_config()
+        self.logs = _Logs(out_dir, self.is_main, config.tensorboard,
+                          append=self.resumed_from > 0)
+
+    # ------------------------------------------------------------------------------ set-up
+    def _build_model(self, resuming: bool) -> GeometryModel:
+        """The model on the device (no pretrained download when last.pt has the weights)."""
+        c, m = self.config, self.config.model
+        model = create_geometry_model(
+            m.backbone, grid=m.grid or self.plan.mix.grid or 19,
+            pretrained=m.pretrained and not resuming,
+            pretrained_file=None if resuming else m.pretrained_file,
+            input_size=m.input_size, feature_index=m.feature_index,
+            head_channels=m.head_channels)
+        model.to(self.device)
+        if c.channels_last:
+            model.to(memory_format=torch.channels_last)
+        return model
+
+    def _wrap(self, model: torch.nn.Module) -> torch.nn.Module:
+        """The module the step loop calls: DDP across ranks, compiled when asked."""
+        if self.world > 1:
+            model = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        if self.config.compile:
+            model = torch.compile(model)
+        return model
+
+    def _resume(self) -> None:
+        """Load weights, optimizer, scheduler, position and counters from last.pt."""
+        config, path = self.config, self.last_path
+        ck = _read_last(path)
         ex = ck["extra"]
-        if ck.get("model_config") != mcfg.to_dict():
-            raise ValueError(f"{last_path}: saved model {ck.get('model_config')} differs from "
-                             f"this run's {mcfg.to_dict()}")
-        if ex.get("steps_per_epoch") != steps_per_epoch:
-            raise ValueError(f"{last_path}: saved with {ex.get('steps_per_epoch')} steps per "
-                             f"epoch, this run has {steps_per_epoch} (same data, batch, world?)")
-        saved_tc = ex.get("train_config") or {}
-        if saved_tc.get("optimizer", config.optimizer) != config.optimizer:
-            raise ValueError(f"{last_path}: saved with optimizer {saved_tc.get('optimizer')!r}, "
-                             f"this run asks for {config.optimizer!r}: resume with the same "
-                             "optimizer or train into a new --out")
-        changed = sorted(k for k in saved_tc if k not in _RUNTIME_FIELDS
-                         and saved_tc[k] != config.to_dict().get(k, saved_tc[k]))
-        saved_p = [round(s["probability"], 9) for s in ex.get("data_sources") or []]
-        if saved_p and saved_p != [round(s["probability"], 9) for s in sources] and is_main:
-            _logger.warning("%s: resuming with another data mix: probabilities %s -> %s",
-                            last_path, saved_p, [s["probability"] for s in sources])
-        if changed and is_main:
-            _logger.warning("%s: resuming with changed options %s (the schedule, lr and weight "
-                            "decay follow this run's values)", last_path,
-                            ", ".join(f"{k}: {saved_tc[k]!r} -> {config.to_dict().get(k)!r}"
-                                      for k in changed))
-        model.load_state_dict(ex.get("raw_state_dict") or ck["state_dict"])
-        opt.load_state_dict(ex["optimizer"])
-        sched.load_state_dict(ex["scheduler"])
-        # the saved optimizer/scheduler state carries the old run's lr and weight decay: keep
-        # the moments and the step, but follow this run's options (lr, warmup, epochs, ...)
-        wds = ([config.weight_decay, 0.0] if config.optimizer == "adamw"
-               else [config.weight_decay])
-        sched.base_lrs = [float(config.lr)] * len(opt.param_groups)
-        factor = lr_lambda(sched.last_epoch, config.warmup_steps, total_steps,
-                           config.min_lr_ratio)
-        for g, wd in zip(opt.param_groups, wds):
-            g["initial_lr"] = float(config.lr)
-            g["lr"] = float(config.lr) * factor
-            g["weight_decay"] = wd
-        sched._last_lr = [g["lr"] for g in opt.param_groups]
-        if ema is not None:
-            ema.shadow = {k: v.to(device) for k, v in ck["state_dict"].items()}
-        step, epoch, step_in_epoch = int(ex["step"]), int(ex["epoch"]), int(ex["step_in_epoch"])
-        best_val = ex.get("best_val")
-        if is_main:
-            fg = torch.tensor([ex["fg_sum"], ex["fg_count"]], dtype=torch.float64)
-        history = list(ex.get("history", []))
-        budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction,
-                                 int(ex.get("bad_samples", 0)), int(ex.get("samples_read", 0)))
-        resumed_from = step
-        _logger.info("resumed from %s at step %d (epoch %d, step %d in epoch)", last_path,
-                     step, epoch, step_in_epoch)
+        _check_resumable(config, ck, path, self.model.config, self.plan, self.is_main)
+        self.model.load_state_dict(ex.get("raw_state_dict") or ck["state_dict"])
+        self.opt.load_state_dict(ex["optimizer"])
+        self.sched.load_state_dict(ex["scheduler"])
+        _follow_options(config, self.opt, self.sched, self.plan.total_steps)
+        if self.ema is not None:
+            self.ema.shadow = {k: v.to(self.device) for k, v in ck["state_dict"].items()}
+        self.step, self.epoch = int(ex["step"]), int(ex["epoch"])
+        self.step_in_epoch = int(ex["step_in_epoch"])
+        self.best_val = ex.get("best_val")
+        if self.is_main:
+            self.fg = torch.tensor([ex["fg_sum"], ex["fg_count"]], dtype=torch.float64)
+        self.history = list(ex.get("history", []))
+        self.budget = BadSampleBudget(config.max_bad_samples, config.max_bad_fraction,
+                                      int(ex.get("bad_samples", 0)),
+                                      int(ex.get("samples_read", 0)))
+        self.resumed_from = self.step
+        log.info("resumed from %s at step %d (epoch %d, step %d in epoch)", path,
+                 self.step, self.epoch, self.step_in_epoch)
 
-    train_model = model
-    if world > 1:
-        train_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
-    if config.compile:
-        train_model = torch.compile(train_model)
+    def _write_config(self) -> None:
+        """config.yaml: the flat train config, the model, framing and what was resolved."""
+        c, plan = self.config, self.plan
+        amp = str(self.amp_dtype) if self.amp_dtype else "off"
+        resolved = {"train": c.to_dict(), "model": self.model.config.to_dict(),
+                    "framing": self.framing,
+                    "resolved": {"world_size": self.world, "device": str(self.device),
+                                 "amp": amp, "steps_per_epoch": plan.steps_per_epoch,
+                                 "total_steps": plan.total_steps,
+                                 "train_samples": plan.mix.num_samples,
+                                 "global_batch": c.batch_size * self.world,
+                                 "sources": plan.sources}}
+        _save_yaml(os.path.join(self.out_dir, "config.yaml"), resolved)
 
-    lcfg = LoaderConfig(input_size=mcfg.input_size, grid=mcfg.grid, batch_size=config.batch_size,
-                        num_workers=config.num_workers, shuffle_buffer=config.shuffle_buffer,
-                        resampled=config.resampled, augment=config.augment, aug=config.aug,
-                        seed=config.seed, pin_memory=device.type == "cuda")
-    framing = mixing.measure_framing(mix, config.train_split)  # cheap, same on all ranks
-    if is_main:
-        resolved = {"train": config.to_dict(), "model": mcfg.to_dict(), "framing": framing,
-                    "resolved": {"world_size": world, "device": str(device),
-                                 "amp": str(amp_dtype) if amp_dtype else "off",
-                                 "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,
-                                 "train_samples": mix.num_samples,
-                                 "global_batch": config.batch_size * world,
-                                 "sources": sources}}
-        _save_yaml(os.path.join(out_dir, "config.yaml"), resolved)
-    logs = _Logs(out_dir, is_main, config.tensorboard, append=resumed_from > 0)
-
-    def checkpoint_extra(for_resume: bool, metrics=None) -> Dict[str, Any]:
-        tot = _all_reduce(fg.clone(), world, device)
-        ex = {"train_config": config.to_dict(), "step": step, "epoch": epoch,
-              "step_in_epoch": step_in_epoch, "steps_per_epoch": steps_per_epoch,
-              "world_size": world, "fg_sum": float(tot[0]), "fg_count": float(tot[1]),
+    # ---------------------------------------------------------------------------- checkpoints
+    def checkpoint_extra(self, for_resume: bool, metrics=None) -> Dict[str, Any]:
+        """The checkpoint's ``extra`` (collective: every rank calls it)."""
+        c = self.config
+        tot = _all_reduce(self.fg.clone(), self.world, self.device)
+        ex = {"train_config": c.to_dict(), "step": self.step, "epoch": self.epoch,
+              "step_in_epoch": self.step_in_epoch, "steps_per_epoch": self.plan.steps_per_epoch,
+              "world_size": self.world, "fg_sum": float(tot[0]), "fg_count": float(tot[1]),
               "train_fg_mean": float(tot[0] / tot[1]) if tot[1] > 0 else float("nan"),
-              "best_val": best_val, "metrics": metrics or {}, "history": history,
-              "framing": framing, "data_sources": sources,
-              "bad_samples": budget.count, "samples_read": budget.seen,
-              "data_position": {"epoch": epoch, "step_in_epoch": step_in_epoch,
-                                "stream_seed": [config.seed, step]}}
+              "best_val": self.best_val, "metrics": metrics or {}, "history": self.history,
+              "framing": self.framing, "data_sources": self.plan.sources,
+              "bad_samples": self.budget.count, "samples_read": self.budget.seen,
+              "data_position": {"epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
+                                "stream_seed": [c.seed, self.step]}}
         if for_resume:
-            ex["optimizer"] = opt.state_dict()
-            ex["scheduler"] = sched.state_dict()
-            if ema is not None:
-                ex["raw_state_dict"] = model.state_dict()
+            ex["optimizer"] = self.opt.state_dict()
+            ex["scheduler"] = self.sched.state_dict()
+            if self.ema is not None:
+                ex["raw_state_dict"] = self.model.state_dict()
         return ex
 
-    def save(path, for_resume=True, metrics=None):
-        ex = checkpoint_extra(for_resume, metrics)  # collective: every rank calls it
-        if is_main:
-            save_checkpoint(path, model, ex, state_dict=ema.shadow if ema else None)
+    def save(self, path: str, for_resume: bool = True, metrics=None) -> None:
+        ex = self.checkpoint_extra(for_resume, metrics)  # collective: every rank calls it
+        if self.is_main:
+            save_checkpoint(path, self.model, ex,
+                            state_dict=self.ema.shadow if self.ema else None)
 
-    def eval_model():
-        if ema is None:
-            return model
-        m = create_geometry_model(config=mcfg).to(device)
-        if config.channels_last:
+    def eval_model(self) -> GeometryModel:
+        """The weights to validate: the EMA weights when EMA is on."""
+        if self.ema is None:
+            return self.model
+        m = create_geometry_model(config=self.model.config).to(self.device)
+        if self.config.channels_last:
             m.to(memory_format=torch.channels_last)
-        m.load_state_dict(ema.shadow)
+        m.load_state_dict(self.ema.shadow)
         return m
 
-    pbar = None
-    if is_main and config.progress:
-        from tqdm.auto import tqdm
-        pbar = tqdm(total=total_steps, initial=step, unit="step", dynamic_ncols=True)
-    stream = iter(mixing.make_train_loader(mix, config.train_split, lcfg, rank=rank,
-                                           world=world, start_step=step))
-    steps_done = 0
-    model.train()
-    t_log, n_log = time.perf_counter(), 0
-    loss_log = torch.zeros((), device=device)  # summed on the device: no sync every step
-    t0 = time.perf_counter()
-    try:
-        while epoch < config.epochs:
-            while step_in_epoch < steps_per_epoch:
-                batch = next(stream)
-                budget.add(batch["skipped"], len(batch["key"]))
-                if not batch["key"]:
-                    continue
-                x = normalize_images(batch["image"], mcfg.mean, mcfg.std, device,
-                                     config.channels_last)
-                t = batch["target"].to(device, non_blocking=True)
-                with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    pred = train_model(x)
-                loss = grid_loss(pred.float(), t, config.loss, config.fg_weight)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                opt.step()
-                sched.step()
-                if ema is not None:
-                    ema.update(model)
-                fg += torch.stack([batch["fg_sum"].double().sum(), batch["fg_count"].double().sum()])
-                step += 1
-                step_in_epoch += 1
-                steps_done += 1
-                n_log += len(t)
-                loss_log += loss.detach()
+    # ------------------------------------------------------------------------------ steps
+    def train_step(self, batch: Dict[str, Any]) -> torch.Tensor:
+        """One optimizer step on ``batch``; returns the (detached) loss."""
+        c, mcfg = self.config, self.model.config
+        x = normalize_images(batch["image"], mcfg.mean, mcfg.std, self.device, c.channels_last)
+        t = batch["target"].to(self.device, non_blocking=True)
+        with torch.autocast(self.device.type, dtype=self.amp_dtype,
+                            enabled=self.amp_dtype is not None):
+            pred = self.train_model(x)
+        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
+        self.fg += torch.stack([batch["fg_sum"].double().sum(),
+                                batch["fg_count"].double().sum()])
+        self.step += 1
+        self.step_in_epoch += 1
+        return loss.detach()
+
+    def _log_row(self, row: Dict[str, Any]) -> None:
+        self.logs.log(row)
+        self.history.append(row)
+
+    def validate_and_keep_best(self, t0: float) -> None:
+        """Validate, log, and save best.pt when ``val_metric`` improved."""
+        c = self.config
+        vm = validate(self.eval_model(), c, self.lcfg, self.rank, self.world, self.device,
+                      self.amp_dtype, self.budget)
+        self._log_row({"step": self.step, "epoch": self.epoch, "split": "val",
+                       "time_s": time.perf_counter() - t0, **vm})
+        v = vm[c.val_metric]
+        if self.best_val is None or v < self.best_val:
+            self.best_val = v
+            self.save(self.best_path, for_resume=False, metrics=vm)
+
+    def _end_of_step(self, steps_done: int, t0: float) -> bool:
+        """Validation, epoch bookkeeping and checkpoints after a step; True ends the run."""
+        c = self.config
+        end_of_epoch = self.step_in_epoch == self.plan.steps_per_epoch
+        if c.val_split and ((c.val_every and self.step % c.val_every == 0)
+                            or (not c.val_every and end_of_epoch)):
+            self.validate_and_keep_best(t0)
+        if end_of_epoch:
+            self.epoch, self.step_in_epoch = self.epoch + 1, 0
+        if (c.save_every and self.step % c.save_every == 0) or end_of_epoch:
+            self.save(self.last_path)
+        if c.stop_after and steps_done >= c.stop_after:
+            if not end_of_epoch:
+                self.save(self.last_path)
+            return True
+        return False
+
+    def _loop(self, stream, pbar) -> int:
+        """The step loop until the last epoch or ``stop_after``; returns the steps done."""
+        c, world = self.config, self.world
+        steps_done = 0
+        self.model.train()
+        t_log, n_log = time.perf_counter(), 0
+        loss_log = torch.zeros((), device=self.device)  # summed on the device: no sync a step
+        t0 = time.perf_counter()
+        while self.epoch < c.epochs:
+            batch = next(stream)
+            self.budget.add(batch["skipped"], len(batch["key"]))
+            if not batch["key"]:
+                continue
+            loss_log += self.train_step(batch)
+            steps_done += 1
+            n_log += len(batch["target"])
+            if pbar is not None:
+                pbar.update(1)
+            if (self.step % c.log_every == 0
+                    or self.step_in_epoch == self.plan.steps_per_epoch):
+                dt = time.perf_counter() - t_log
+                ips = n_log * world / max(dt, 1e-9)
+                k = max(1, n_log // len(batch["target"]))
+                row = {"step": self.step, "epoch": self.epoch, "split": "train",
+                       "loss": float(loss_log) / k, "lr": self.sched.get_last_lr()[0],
+                       "images_per_s": ips, "time_s": time.perf_counter() - t0}
+                self._log_row(row)
                 if pbar is not None:
-                    pbar.update(1)
-                if step % config.log_every == 0 or step_in_epoch == steps_per_epoch:
-                    dt = time.perf_counter() - t_log
-                    ips = n_log * world / max(dt, 1e-9)
-                    k = max(1, n_log // len(t))
-                    row = {"step": step, "epoch": epoch, "split": "train",
-                           "loss": float(loss_log) / k, "lr": sched.get_last_lr()[0],
-                           "images_per_s": ips, "time_s": time.perf_counter() - t0}
-                    logs.log(row)
-                    history.append(row)
-                    if pbar is not None:
-                        pbar.set_postfix(loss=f"{row['loss']:.4f}", img_s=f"{ips:.1f}")
-                    t_log, n_log = time.perf_counter(), 0
-                    loss_log.zero_()
-                end_of_epoch = step_in_epoch == steps_per_epoch
-                if config.val_split and ((config.val_every and step % config.val_every == 0)
-                                         or (not config.val_every and end_of_epoch)):
-                    vm = validate(eval_model(), config, lcfg, rank, world, device, amp_dtype,
-                                  budget)
-                    row = {"step": step, "epoch": epoch, "split": "val",
-                           "time_s": time.perf_counter() - t0, **vm}
-                    logs.log(row)
-                    history.append(row)
-                    v = vm[config.val_metric]
-                    if best_val is None or v < best_val:
-                        best_val = v
-                        save(best_path, for_resume=False, metrics=vm)
-                if end_of_epoch:
-                    epoch, step_in_epoch = epoch + 1, 0
-                if (config.save_every and step % config.save_every == 0) or end_of_epoch:
-                    save(last_path)
-                if config.stop_after and steps_done >= config.stop_after:
-                    if not end_of_epoch:
-                        save(last_path)
-                    break
-                if end_of_epoch:
-                    break
-            if config.stop_after and steps_done >= config.stop_after:
+                    pbar.set_postfix(loss=f"{row['loss']:.4f}", img_s=f"{ips:.1f}")
+                t_log, n_log = time.perf_counter(), 0
+                loss_log.zero_()
+            if self._end_of_step(steps_done, t0):
                 break
-        steps_per_rank = [steps_done]
-        if world > 1:
-            gathered: List[Any] = [None] * world
-            dist.all_gather_object(gathered, steps_done)
-            steps_per_rank = [int(g) for g in gathered]
-        extra = checkpoint_extra(False)
-    finally:
-        if pbar is not None:
-            pbar.close()
-        logs.close()
-        del stream
-    if not config.val_split and is_main:  # no validation: the last weights are the best we know
-        with open(last_path, "rb") as src, atomic_write(best_path) as dst:
-            shutil.copyfileobj(src, dst)
-    return FitResult(out_dir=out_dir, last_checkpoint=last_path,
-                     best_checkpoint=best_path if os.path.exists(best_path) else None,
-                     step=step, epoch=epoch, steps_per_epoch=steps_per_epoch, world_size=world,
-                     steps_per_rank=steps_per_rank, train_fg_mean=extra["train_fg_mean"],
-                     best_val=best_val, history=history, resumed_from_step=resumed_from,
-                     bad_samples=budget.count)
+        return steps_done
+
+    def run(self) -> FitResult:
+        """Train to the end (or ``stop_after``) and describe the result."""
+        c = self.config
+        pbar = None
+        if self.is_main and c.progress:
+            from tqdm.auto import tqdm
+            pbar = tqdm(total=self.plan.total_steps, initial=self.step, unit="step",
+                        dynamic_ncols=True)
+        stream = iter(mixing.make_train_loader(self.plan.mix, c.train_split, self.lcfg,
+                                               rank=self.rank, world=self.world,
+                                               start_step=self.step))
+        try:
+            steps_done = self._loop(stream, pbar)
+            steps_per_rank = [steps_done]
+            if self.world > 1:
+                gathered: List[Any] = [None] * self.world
+                dist.all_gather_object(gathered, steps_done)
+                steps_per_rank = [int(g) for g in gathered]
+            extra = self.checkpoint_extra(False)
+        finally:
+            if pbar is not None:
+                pbar.close()
+            self.logs.close()
+            del stream
+        if not c.val_split and self.is_main:  # no validation: the last weights are the best
+            with open(self.last_path, "rb") as src, atomic_write(self.best_path) as dst:
+                shutil.copyfileobj(src, dst)
+        best = self.best_path if os.path.exists(self.best_path) else None
+        return FitResult(out_dir=self.out_dir, last_checkpoint=self.last_path,
+                         best_checkpoint=best, step=self.step, epoch=self.epoch,
+                         steps_per_epoch=self.plan.steps_per_epoch, world_size=self.world,
+                         steps_per_rank=steps_per_rank, train_fg_mean=extra["train_fg_mean"],
+                         best_val=self.best_val, history=self.history,
+                         resumed_from_step=self.resumed_from, bad_samples=self.budget.count)

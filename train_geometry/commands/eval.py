@@ -7,15 +7,17 @@ import json
 import logging
 import os
 
+log = logging.getLogger(__name__)
+
 HELP = ("evaluate a geometry checkpoint on shard splits (MAE, IoU, per category, volume "
         "metric, baselines)")
 
-EXAMPLES = """\
+EXAMPLES = """\\
   train-geometry eval --checkpoint demo/run/best.pt --data demo/shards --out demo/eval.json
   train-geometry eval --checkpoint runs/x41/best.pt --data /data/shards --split test \\
       --out runs/x41/test.json --worst runs/x41/test_worst.png --batch-size 128
   # two folders, only their mugs and bowls (one worst-case sheet per category)
-  train-geometry eval --checkpoint runs/mix/best.pt --data /data/scans --data /data/ycb \
+  train-geometry eval --checkpoint runs/mix/best.pt --data /data/scans --data /data/ycb \\
       --split test --categories mug,bowl --out runs/mix/containers.json
   # a split with a damaged shard is refused; score what can be read and count the rest
   train-geometry eval --checkpoint best.pt --data /data/shards --skip-bad
@@ -86,7 +88,6 @@ def run(args) -> int:
     from train_geometry.evaluate import evaluate
     from train_geometry.mixing import parse_source
 
-    log = logging.getLogger("train_geometry")
     for spec in args.data:
         if parse_source(spec).weight is not None:
             log.error("--data %s: eval reads every sample of every folder once; weights "

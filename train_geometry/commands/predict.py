@@ -20,7 +20,7 @@ EXAMPLES = """\
   train-geometry predict --checkpoint best.pt a.png --no-tta --device cuda --fill 0.8
 """
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser) -> None:
@@ -148,7 +148,7 @@ def _predict(args) -> int:
             except DiskFullError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 1
-            _logger.info("wrote %s", path)
+            log.info("wrote %s", path)
     if args.json:
         json.dump([p.to_dict() for p in preds], sys.stdout)
         sys.stdout.write("\n")
