@@ -3,6 +3,8 @@ local pretrained weights."""
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 import timm
 import torch
@@ -129,3 +131,27 @@ def test_backbone_without_features_only_support_is_a_clear_error():
     # inception_v3 with its auxiliary classifier refuses features_only (an assert in timm)
     with pytest.raises(ValueError, match="inception_v3.*features_only"):
         create_geometry_model("inception_v3", aux_logits=True)
+
+
+def test_pretrained_file_missing_a_kept_tensor_is_refused_whatever_timm_logs(tmp_path, caplog):
+    # the check compares state-dict keys itself (timm only logs what it skipped, and its
+    # features wrappers rename flattened modules: convnext's "stages.0" is "stages_0" there)
+    name = "test_convnext"
+    ref = timm.create_model(name)
+    sd = ref.state_dict()
+    kept = create_geometry_model(name, grid=4, input_size=32, feature_index=1, head_channels=4)
+    assert any(k.startswith("stages_0.") for k in kept.backbone.state_dict())
+    gap = {k: v for k, v in sd.items() if k != "stages.0.blocks.0.gamma"}
+    torch.save(gap, tmp_path / "gap.pth")
+    with caplog.at_level(logging.CRITICAL, logger="timm"):   # nothing for a log parser to see
+        with pytest.raises(ValueError, match=r"gap.pth.*1 backbone tensors missing.*"
+                                             r"stages.0.blocks.0.gamma"):
+            create_geometry_model(name, grid=4, input_size=32, feature_index=1,
+                                  head_channels=4, pretrained_file=str(tmp_path / "gap.pth"))
+    # tensors beyond the truncation point (stage 3) may be absent: they are not used
+    deep = {k: v for k, v in sd.items() if not k.startswith("stages.3.")}
+    torch.save(deep, tmp_path / "deep.pth")
+    m = create_geometry_model(name, grid=4, input_size=32, feature_index=1, head_channels=4,
+                              pretrained_file=str(tmp_path / "deep.pth"))
+    torch.testing.assert_close(m.backbone.state_dict()["stages_0.blocks.0.gamma"],
+                               sd["stages.0.blocks.0.gamma"])

@@ -154,17 +154,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if worst_k == 0:
         worst_png = None          # nothing to show
-    dev = resolve_device(device)
-    model, config, extra = load_checkpoint(checkpoint, map_location=dev)
-    if fg_mean is None:
-        fg_mean = extra.get("train_fg_mean")
-        if fg_mean is None:
-            raise ValueError(f"{checkpoint}: no train_fg_mean stored; pass fg_mean=")
-    fg_mean = float(fg_mean)
-    model.to(dev).eval()
-    if dev.type == "cuda":
-        model.to(memory_format=torch.channels_last)
-    amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
+    model, config, fg_mean, dev, amp = _load_for_eval(checkpoint, device, fg_mean)
     lcfg = LoaderConfig(input_size=config.input_size, grid=config.grid, batch_size=batch_size,
                         num_workers=num_workers, augment=False, shuffle_buffer=0)
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
@@ -215,8 +205,32 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         **report.result(),
         **skips.summary(),
     }
+    _write_outputs(result, worst_png, worst.items, report, out_json)
+    return result
+
+
+def _load_for_eval(checkpoint: str, device: str, fg_mean: Optional[float]):
+    """(model in eval mode on the device, its config, the silhouette thickness, device,
+    autocast dtype or None)."""
+    dev = resolve_device(device)
+    model, config, extra = load_checkpoint(checkpoint, map_location=dev)
+    if fg_mean is None:
+        fg_mean = extra.get("train_fg_mean")
+        if fg_mean is None:
+            raise ValueError(f"{checkpoint}: no train_fg_mean stored; pass fg_mean=")
+    model.to(dev).eval()
+    if dev.type == "cuda":
+        model.to(memory_format=torch.channels_last)
+    amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
+    return model, config, float(fg_mean), dev, amp
+
+
+def _write_outputs(result: Dict[str, Any], worst_png: Optional[str], worst_items, report,
+                   out_json: Optional[str]) -> None:
+    """The worst-case sheets (overall and per category, paths added to ``result``) and the
+    JSON (atomically)."""
     if worst_png:
-        save_worst_cases(worst_png, worst.items)
+        save_worst_cases(worst_png, worst_items)
         result["worst_png"] = os.path.abspath(worst_png)
         stem = os.path.splitext(worst_png)[0]
         for cat, items in report.worst_cases().items():
@@ -229,7 +243,6 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         with atomic_write(out_json, "w") as f:
             json.dump(result, f, indent=2, sort_keys=True)
             f.write("\n")
-    return result
 
 
 def _sanitize(name: str) -> str:

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Tuple
 
 import cv2
 import numpy as np
@@ -319,6 +320,16 @@ def legacy_rect(fit_mask):
     return (float(cx), float(cy), float(w), float(h), float(theta))
 
 
+def _authors_masks(m: np.ndarray, fit_mask) -> Tuple[np.ndarray, np.ndarray]:
+    """(the 19x19 mask, the 32x32 mask the rectangle is fitted on), see
+    :func:`image2mass_vector`."""
+    m19 = m if m.shape[0] == 19 else cv2.resize(m, (19, 19), interpolation=cv2.INTER_AREA)
+    if fit_mask is not None:
+        return m19, _check_mask(fit_mask)
+    interp = cv2.INTER_AREA if m.shape[0] > 32 else cv2.INTER_LINEAR
+    return m19, (m if m.shape[0] == 32 else cv2.resize(m, (32, 32), interpolation=interp))
+
+
 def image2mass_vector(mask, dims, fit_mask=None) -> np.ndarray:
     """The 35-value auxiliary input of the authors' shape-aware model, in their order.
 
@@ -358,12 +369,7 @@ def image2mass_vector(mask, dims, fit_mask=None) -> np.ndarray:
     d = _check_dims(dims)
     if d is None:
         raise ValueError("dims: image2mass_vector needs the object's dimensions (L, W, H)")
-    m19 = m if m.shape[0] == 19 else cv2.resize(m, (19, 19), interpolation=cv2.INTER_AREA)
-    if fit_mask is None:
-        interp = cv2.INTER_AREA if m.shape[0] > 32 else cv2.INTER_LINEAR
-        f32 = m if m.shape[0] == 32 else cv2.resize(m, (32, 32), interpolation=interp)
-    else:
-        f32 = _check_mask(fit_mask)
+    m19, f32 = _authors_masks(m, fit_mask)
     rx, ry, rw, rh, rtheta = legacy_rect(f32)
 
     s = np.sort(d)[::-1]
