@@ -167,25 +167,10 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
     report = EvalReport(worst_k if worst_png else 0)
     worst = WorstCases(worst_k if worst_png else 0)
-    n = 0
     skips = _SkipTally(dirs, split, skip_bad)
-    for batch, pred in predict_batches(model, skips.watch(loader), dev, amp,
-                                       channels_last=dev.type == "cuda"):
-        t = batch["target"]
-        if max_samples is not None and n + len(t) > max_samples:
-            keep = max_samples - n
-            batch = {k: v[:keep] for k, v in batch.items()}
-            pred, t = pred[:keep], t[:keep]
-        per = metrics["model"].update(pred, t)
-        metrics["zeros"].update(torch.zeros_like(t), t)
-        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
-        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
-        for i, e in enumerate(per.tolist()):
-            worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
-                                   pred[i].numpy()))
-        n += len(t)
-        if max_samples is not None and n >= max_samples:
-            break
+    batches = predict_batches(model, skips.watch(loader), dev, amp,
+                              channels_last=dev.type == "cuda")
+    n = _score(batches, fg_mean, max_samples, metrics, report, worst)
     where = ", ".join(os.fspath(d) for d in dirs)
     if n == 0:
         which = f" of categories {categories}" if categories is not None else ""
@@ -207,6 +192,30 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     }
     _write_outputs(result, worst_png, worst.items, report, out_json)
     return result
+
+
+def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,
+           worst) -> int:
+    """Feed (batch, prediction) pairs to the metrics, the report and the worst cases (the
+    model, the zeros baseline and the silhouette baseline); returns the samples scored."""
+    n = 0
+    for batch, pred in batches:
+        t = batch["target"]
+        if max_samples is not None and n + len(t) > max_samples:
+            keep = max_samples - n
+            batch = {k: v[:keep] for k, v in batch.items()}
+            pred, t = pred[:keep], t[:keep]
+        per = metrics["model"].update(pred, t)
+        metrics["zeros"].update(torch.zeros_like(t), t)
+        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
+        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
+        for i, e in enumerate(per.tolist()):
+            worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
+                                   pred[i].numpy()))
+        n += len(t)
+        if max_samples is not None and n >= max_samples:
+            break
+    return n
 
 
 def _load_for_eval(checkpoint: str, device: str, fg_mean: Optional[float]):
