@@ -40,12 +40,12 @@ import torch
 from shards.atomic import atomic_write
 
 from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, split_info
-from .model import load_checkpoint
+from .model import load_checkpoint, resolve_device
 from .skips import describe
 
 __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
 
-_logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 METRICS = ("mae", "fg_mae", "rmse", "iou", "iou_mean", "sum_rel_err", "sum_rel_bias", "max_err")
 
@@ -115,12 +115,6 @@ def predict_batches(model, batches, device, amp_dtype=None, channels_last=True):
         yield batch, pred.float().cpu()
 
 
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = "val", *,
              batch_size: int = 32, num_workers: int = 2, device: str = "auto",
              fg_mean: Optional[float] = None, out_json: Optional[str] = None,
@@ -160,17 +154,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if worst_k == 0:
         worst_png = None          # nothing to show
-    dev = _resolve_device(device)
-    model, config, extra = load_checkpoint(checkpoint, map_location=dev)
-    if fg_mean is None:
-        fg_mean = extra.get("train_fg_mean")
-        if fg_mean is None:
-            raise ValueError(f"{checkpoint}: no train_fg_mean stored; pass fg_mean=")
-    fg_mean = float(fg_mean)
-    model.to(dev).eval()
-    if dev.type == "cuda":
-        model.to(memory_format=torch.channels_last)
-    amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
+    model, config, fg_mean, dev, amp = _load_for_eval(checkpoint, device, fg_mean)
     lcfg = LoaderConfig(input_size=config.input_size, grid=config.grid, batch_size=batch_size,
                         num_workers=num_workers, augment=False, shuffle_buffer=0)
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
@@ -183,25 +167,10 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
     report = EvalReport(worst_k if worst_png else 0)
     worst = WorstCases(worst_k if worst_png else 0)
-    n = 0
     skips = _SkipTally(dirs, split, skip_bad)
-    for batch, pred in predict_batches(model, skips.watch(loader), dev, amp,
-                                       channels_last=dev.type == "cuda"):
-        t = batch["target"]
-        if max_samples is not None and n + len(t) > max_samples:
-            keep = max_samples - n
-            batch = {k: v[:keep] for k, v in batch.items()}
-            pred, t = pred[:keep], t[:keep]
-        per = metrics["model"].update(pred, t)
-        metrics["zeros"].update(torch.zeros_like(t), t)
-        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
-        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
-        for i, e in enumerate(per.tolist()):
-            worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
-                                   pred[i].numpy()))
-        n += len(t)
-        if max_samples is not None and n >= max_samples:
-            break
+    batches = predict_batches(model, skips.watch(loader), dev, amp,
+                              channels_last=dev.type == "cuda")
+    n = _score(batches, fg_mean, max_samples, metrics, report, worst)
     where = ", ".join(os.fspath(d) for d in dirs)
     if n == 0:
         which = f" of categories {categories}" if categories is not None else ""
@@ -221,8 +190,56 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         **report.result(),
         **skips.summary(),
     }
+    _write_outputs(result, worst_png, worst.items, report, out_json)
+    return result
+
+
+def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,
+           worst) -> int:
+    """Feed (batch, prediction) pairs to the metrics, the report and the worst cases (the
+    model, the zeros baseline and the silhouette baseline); returns the samples scored."""
+    n = 0
+    for batch, pred in batches:
+        t = batch["target"]
+        if max_samples is not None and n + len(t) > max_samples:
+            keep = max_samples - n
+            batch = {k: v[:keep] for k, v in batch.items()}
+            pred, t = pred[:keep], t[:keep]
+        per = metrics["model"].update(pred, t)
+        metrics["zeros"].update(torch.zeros_like(t), t)
+        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
+        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
+        for i, e in enumerate(per.tolist()):
+            worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
+                                   pred[i].numpy()))
+        n += len(t)
+        if max_samples is not None and n >= max_samples:
+            break
+    return n
+
+
+def _load_for_eval(checkpoint: str, device: str, fg_mean: Optional[float]):
+    """(model in eval mode on the device, its config, the silhouette thickness, device,
+    autocast dtype or None)."""
+    dev = resolve_device(device)
+    model, config, extra = load_checkpoint(checkpoint, map_location=dev)
+    if fg_mean is None:
+        fg_mean = extra.get("train_fg_mean")
+        if fg_mean is None:
+            raise ValueError(f"{checkpoint}: no train_fg_mean stored; pass fg_mean=")
+    model.to(dev).eval()
+    if dev.type == "cuda":
+        model.to(memory_format=torch.channels_last)
+    amp = torch.bfloat16 if dev.type == "cuda" and torch.cuda.is_bf16_supported() else None
+    return model, config, float(fg_mean), dev, amp
+
+
+def _write_outputs(result: Dict[str, Any], worst_png: Optional[str], worst_items, report,
+                   out_json: Optional[str]) -> None:
+    """The worst-case sheets (overall and per category, paths added to ``result``) and the
+    JSON (atomically)."""
     if worst_png:
-        save_worst_cases(worst_png, worst.items)
+        save_worst_cases(worst_png, worst_items)
         result["worst_png"] = os.path.abspath(worst_png)
         stem = os.path.splitext(worst_png)[0]
         for cat, items in report.worst_cases().items():
@@ -235,7 +252,6 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         with atomic_write(out_json, "w") as f:
             json.dump(result, f, indent=2, sort_keys=True)
             f.write("\n")
-    return result
 
 
 def _sanitize(name: str) -> str:
@@ -269,7 +285,7 @@ class _SkipTally:
                         f"(the manifest lists {self.listed} samples); refusing to score part "
                         "of it: pass --skip-bad (skip_bad=True) to score the readable samples "
                         "and report the count, or regenerate the shard")
-                _logger.warning("skipped damaged data: %s", describe(r))
+                log.warning("skipped damaged data: %s", describe(r))
             if batch["key"]:
                 yield batch
 
