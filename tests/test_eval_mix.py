@@ -31,7 +31,7 @@ from train_geometry.evaluate import evaluate
 from train_geometry.features import geometric_features
 from train_geometry.metrics import EvalReport
 from train_geometry.train import TrainConfig, fit
-from thickgen.object_info import is_hollow, object_volume, read_object
+from shards.objects import is_hollow, object_volume, read_object
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 T = 76            # thickness side: 4 pixels per grid cell

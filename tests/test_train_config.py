@@ -234,7 +234,7 @@ def _functions(path):
 
 # train_geometry reads shards through shards/ only; the one import of thickgen left is the
 # sample-metadata reader that the lead moves to shards/ with the thickgen/ changes
-_THICKGEN_IMPORTS_LEFT = {("metrics.py", "thickgen.object_info")}
+_THICKGEN_IMPORTS_LEFT: set = set()
 
 
 def test_no_long_functions_and_no_thickgen_import_in_train_geometry():

@@ -3,7 +3,7 @@
 Groups
 ------
 Every view belongs to its **category** (``json["category"]``; ``"unknown"`` without one) and
-possibly to **hollow** (the object is hollow, :func:`thickgen.object_info.read_object`) and
+possibly to **hollow** (the object is hollow, :func:`shards.objects.read_object`) and
 **thin** (the view's true maximum thickness, at full resolution, is below 1/32 image widths:
 its true grid mask is empty). Each group gets the grid metrics of
 :class:`train_geometry.evaluate.GridMetrics` for the model and both baselines, the mask
@@ -46,7 +46,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from thickgen.object_info import read_object
+from shards.objects import read_object
 
 from .data import FOREGROUND
 from .features import geometric_features
