@@ -19,7 +19,7 @@ Volume (:func:`object_volume`), most exact first:
              gives for such a mesh);
 ``"traced"`` (at generation only) a mesh the tracer treats as solid throughout (after its
              repairs: small holes filled, faces re-oriented; no shell faces): the volume of
-             the material it traces, :func:`traced_volume` (overlapping bodies counted once);
+             the material it traces, :func:`thickgen.object_info.traced_volume` (overlapping bodies counted once);
 ``None``     anything else (open sheets, shells, several bodies without a tracer): no
              volume is recorded.
 
