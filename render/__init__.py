@@ -15,15 +15,15 @@ _LAZY = {
     "TraceOptions": "render.raycast",
     "Layers": "render.raycast",
     "to_image_width_units": "render.raycast",
-    "area_downsample": "render.raycast",
     # RGB (pyrender)
-    "render_rgb": "render.rgb",
+    "render_rgb": "render.renderers",
+    "make_renderer": "render.renderers",
+    "default_renderer": "render.renderers",
     "RGBRenderer": "render.rgb",
-    "RGBResult": "render.rgb",
-    "make_renderer": "render.rgb",
+    "RGBResult": "render.rgb_base",
     "RaycastRGBRenderer": "render.raycast_shading",
-    "SceneOptions": "render.rgb",
-    "sample_scene_options": "render.rgb",
+    "SceneOptions": "render.scene_options",
+    "sample_scene_options": "render.scene_options",
     "setup_headless_gl": "render.gl",
 }
 

@@ -3,7 +3,8 @@
 A fallback for machines where no headless OpenGL platform works (see :mod:`render.gl`).
 :class:`RaycastRGBRenderer` has the methods of :class:`render.rgb.RGBRenderer`
 (``render(mesh, camera, options) -> RGBResult``, ``close()``, context manager) and takes the
-same inputs, materials (:mod:`render.materials`) and :class:`~render.rgb.SceneOptions`.
+same inputs, materials (:mod:`render.materials`) and :class:`~render.scene_options.SceneOptions`
+(the contract of :mod:`render.rgb_base`).
 
 * ``depth`` comes from the rays through pixel centres, exactly as the thickness tracer.
 * ``rgb`` and ``mask`` are supersampled (``samples`` x ``samples`` rays per pixel, default
@@ -22,8 +23,8 @@ import logging
 import numpy as np
 
 from .camera import Camera
-from .materials import _corner_normals, as_parts, part_look, srgb_to_shader_linear
-from .scene_options import SceneOptions, kelvin_to_rgb
+from .materials import _corner_normals, part_look, srgb_to_shader_linear
+from .rgb_base import MeshCache, RGBResult, check_view_args, scene_lights
 
 log = logging.getLogger(__name__)
 
@@ -159,14 +160,15 @@ class RaycastRGBRenderer:
         Meshes whose Embree scenes are kept between renders.
     """
 
+    backend = "raycast"
     platform = "raycast"
 
     def __init__(self, samples: int = 2, cache_size: int = 2):
         if int(samples) < 1:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
-        self.cache_size = max(1, int(cache_size))
-        self._cache = {}
+        self._cache = MeshCache(cache_size)
+        self.cache_size = self._cache.size
         self.renders = 0
 
     def close(self) -> None:
@@ -179,17 +181,10 @@ class RaycastRGBRenderer:
         self.close()
 
     def _scene(self, mesh, options) -> _Scene:
-        parts, source_color = as_parts(mesh)
-        key = (tuple((id(p), hash(p), hash(p.visual)) for p in parts),
-               None if source_color is None else tuple(np.round(source_color, 6)),
-               options.palette_color, options.shading)
-        hit = self._cache.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit.parts, parts)):
-            return hit
-        scene = _Scene(parts, source_color, options.palette_color, options.shading)
-        self._cache[key] = scene
-        while len(self._cache) > self.cache_size:
-            self._cache.pop(next(iter(self._cache)))
+        scene, _ = self._cache.get(
+            mesh, (options.palette_color, options.shading),
+            lambda parts, source_color: _Scene(parts, source_color, options.palette_color,
+                                               options.shading))
         return scene
 
     def _rays(self, camera: Camera, s: int):
@@ -200,13 +195,7 @@ class RaycastRGBRenderer:
     def render(self, mesh, camera: Camera, options=None, depth: bool = True):
         """Render one view; see :meth:`render.rgb.RGBRenderer.render`."""
         want_depth = bool(depth)
-        from .rgb import RGBResult
-
-        if not isinstance(camera, Camera):
-            raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
-        options = SceneOptions() if options is None else options
-        if not isinstance(options, SceneOptions):
-            raise TypeError(f"options must be SceneOptions, got {type(options).__name__}")
+        options = check_view_args(camera, options)
         scene = self._scene(mesh, options)
         W, H, s = camera.width, camera.height, self.samples
 
@@ -232,11 +221,8 @@ class RaycastRGBRenderer:
             base, mult = scene.base_color(fh, uh, vh)
             gains = np.asarray(options.color_gains) * options.exposure
             acc = base * options.ambient * gains
-            rot = np.asarray(camera.pose)[:3, :3]
-            for ld, inten, temp in zip(options.light_directions, options.light_intensities,
-                                       options.light_temperatures):
-                towards = rot @ np.asarray(ld) if options.light_frame == "camera" else np.asarray(ld)
-                radiance = kelvin_to_rgb(temp) * gains * inten
+            for towards, color, inten in scene_lights(options, camera):
+                radiance = color * inten
                 acc += _brdf(n, -view, towards / np.linalg.norm(towards), base,
                              options.roughness, options.metallic) * radiance
             lin[hit] = np.clip(acc * mult, 0.0, 1.0) ** (1.0 / 2.2)
@@ -252,4 +238,5 @@ class RaycastRGBRenderer:
         mask = np.clip(np.round(cov * 255.0), 0, 255).astype(np.uint8)
         self.renders += 1
         return RGBResult(rgb=rgb, mask=mask, depth=depth if want_depth else None,
-                         camera=camera, options=options, platform=self.platform)
+                         camera=camera, options=options, platform=self.platform,
+                         backend=self.backend)

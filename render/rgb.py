@@ -22,58 +22,25 @@ orthographic cameras the value is re-linearised here (``d = n + w (f - n)``).
 
 from __future__ import annotations
 
-import atexit
 import hashlib
 import logging
 import os
 import shutil
 import tempfile
-import threading
-import weakref
-from collections import OrderedDict
-from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
 from .camera import Camera, look_at
 from .gl import setup_headless_gl
-from .materials import as_parts, build_pyrender_meshes, srgb_to_shader_linear
+from .materials import build_pyrender_meshes, srgb_to_shader_linear
+from .rgb_base import MeshCache, RGBResult, check_view_args, scene_lights
 from .scene_options import DEFAULT_RANGES, SceneOptions, kelvin_to_rgb, sample_scene_options
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SceneOptions", "sample_scene_options", "RGBRenderer", "RGBResult", "render_rgb",
-           "default_renderer", "make_renderer", "BACKENDS", "kelvin_to_rgb", "pyrender_camera",
-           "DEFAULT_RANGES"]
-
-
-# ---------------------------------------------------------------------------- results
-@dataclass(frozen=True, eq=False)
-class RGBResult:
-    """One rendered view.
-
-    Attributes
-    ----------
-    rgb : (H, W, 3) uint8
-        Anti-aliased colour image over the background.
-    mask : (H, W) uint8
-        Coverage 0..255 from the multisampled alpha channel (255 = pixel fully covered).
-    depth : (H, W) float32 or None
-        Camera-space depth at pixel centres (``-z_cam``), 0 where the centre ray misses;
-        None when rendered with ``depth=False``.
-    camera : Camera
-    options : SceneOptions
-    platform : str
-        OpenGL platform that rendered it (e.g. ``'egl'``).
-    """
-
-    rgb: np.ndarray
-    mask: np.ndarray
-    depth: Optional[np.ndarray]
-    camera: Camera
-    options: SceneOptions
-    platform: str = ""
+__all__ = ["SceneOptions", "sample_scene_options", "RGBRenderer", "RGBResult", "kelvin_to_rgb",
+           "pyrender_camera", "DEFAULT_RANGES"]
 
 
 def _pyrender():
@@ -259,10 +226,10 @@ def _delete_offscreen(offscreen) -> None:
 
 
 class _CacheEntry:
-    __slots__ = ("refs", "color_mesh", "depth_mesh", "bounds", "looks")
+    __slots__ = ("color_mesh", "depth_mesh", "bounds", "looks")
 
-    def __init__(self, refs, color_mesh, depth_mesh, bounds, looks):
-        self.refs, self.color_mesh, self.depth_mesh = refs, color_mesh, depth_mesh
+    def __init__(self, color_mesh, depth_mesh, bounds, looks):
+        self.color_mesh, self.depth_mesh = color_mesh, depth_mesh
         self.bounds, self.looks = bounds, looks
 
 
@@ -300,14 +267,14 @@ class RGBRenderer:
     #: many renders (costs one context + shader compilation, ~20 ms per view amortised).
     OSMESA_RECYCLE = 50
 
+    backend = "pyrender"
+
     def __init__(self, cache_size: int = 2):
-        if int(cache_size) < 1:
-            raise ValueError(f"cache_size must be >= 1, got {cache_size}")
-        self.cache_size = int(cache_size)
+        self._cache = MeshCache(cache_size)
+        self.cache_size = self._cache.size
         self._since_create = 0
         self._offscreen = None
         self._platform = None
-        self._cache: "OrderedDict[tuple, _CacheEntry]" = OrderedDict()
         self._pid = os.getpid()
         self.renders = 0
 
@@ -375,26 +342,16 @@ class RGBRenderer:
 
     # -------------------------------------------------------------- meshes
     def _meshes(self, mesh, options: SceneOptions) -> _CacheEntry:
-        parts, source_color = as_parts(mesh)
-        src_key = None if source_color is None else tuple(np.round(source_color, 6))
-        key = (tuple((id(p), hash(p), hash(p.visual)) for p in parts), src_key,
-               options.geometry_key())
-        entry = self._cache.get(key)
-        if entry is not None and all(r() is p for r, p in zip(entry.refs, parts)):
-            self._cache.move_to_end(key)
-            _set_material_factors(entry, options)
-            return entry
-        color_mesh, depth_mesh, looks = build_pyrender_meshes(
-            parts, source_color, options.palette_color, two_sided=options.two_sided,
-            shading=options.shading, roughness=options.roughness, metallic=options.metallic)
-        lo = np.min([p.bounds[0] for p in parts], axis=0)
-        hi = np.max([p.bounds[1] for p in parts], axis=0)
-        entry = _CacheEntry([weakref.ref(p) for p in parts], color_mesh, depth_mesh,
-                            np.stack([lo, hi]), looks)
+        def build(parts, source_color):
+            color_mesh, depth_mesh, looks = build_pyrender_meshes(
+                parts, source_color, options.palette_color, two_sided=options.two_sided,
+                shading=options.shading, roughness=options.roughness, metallic=options.metallic)
+            lo = np.min([p.bounds[0] for p in parts], axis=0)
+            hi = np.max([p.bounds[1] for p in parts], axis=0)
+            return _CacheEntry(color_mesh, depth_mesh, np.stack([lo, hi]), looks)
+
+        entry, _ = self._cache.get(mesh, options.geometry_key(), build)
         _set_material_factors(entry, options)
-        self._cache[key] = entry
-        while len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
         return entry
 
     # -------------------------------------------------------------- render
@@ -419,11 +376,7 @@ class RGBRenderer:
         """
         want_depth = bool(depth)
         pyrender = _pyrender()
-        if not isinstance(camera, Camera):
-            raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
-        options = SceneOptions() if options is None else options
-        if not isinstance(options, SceneOptions):
-            raise TypeError(f"options must be SceneOptions, got {type(options).__name__}")
+        options = check_view_args(camera, options)
         from pyrender.constants import MAX_N_LIGHTS
 
         n_lights = sum(1 for x in options.light_intensities if x > 0)
@@ -445,14 +398,8 @@ class RGBRenderer:
         color_node = scene.add(entry.color_mesh)
         depth_node = scene.add(entry.depth_mesh)
         scene.add(pyrender_camera(camera, near, far), pose=np.asarray(camera.pose))
-        rot = np.asarray(camera.pose)[:3, :3]
-        for d, inten, temp in zip(options.light_directions, options.light_intensities,
-                                  options.light_temperatures):
-            towards = rot @ np.asarray(d) if options.light_frame == "camera" else np.asarray(d)
-            color = kelvin_to_rgb(temp) * gains
+        for towards, color, inten in scene_lights(options, camera):
             scale = float(color.max())
-            if scale <= 0 or inten <= 0:
-                continue
             light = pyrender.DirectionalLight(color=color / scale, intensity=inten * scale)
             scene.add(light, pose=look_at(towards, (0.0, 0.0, 0.0)))
 
@@ -483,7 +430,7 @@ class RGBRenderer:
                 straight = np.where(a[..., None] > 0, rgb * (255.0 / a[..., None]), 0.0)
             rgb = np.clip(np.round(straight), 0, 255).astype(np.uint8)
         return RGBResult(rgb=rgb, mask=mask, depth=depth, camera=camera, options=options,
-                         platform=self._platform or "")
+                         platform=self._platform or "", backend=self.backend)
 
 
 def _relinearise_ortho(depth: np.ndarray, near: float, far: float) -> np.ndarray:
@@ -500,82 +447,3 @@ def _relinearise_ortho(depth: np.ndarray, near: float, far: float) -> np.ndarray
     w = 0.5 * (z + 1.0)
     out[hit] = (n + w * (f - n)).astype(np.float32)
     return out
-
-
-# ---------------------------------------------------------------------------- verbs
-_default_lock = threading.Lock()
-_default: Dict[int, RGBRenderer] = {}
-
-
-BACKENDS = ("auto", "pyrender", "raycast")
-
-
-def make_renderer(backend: str = "auto", **kwargs):
-    """A renderer: ``'pyrender'`` (:class:`RGBRenderer`), ``'raycast'``
-    (:class:`render.raycast_shading.RaycastRGBRenderer`, no OpenGL needed) or ``'auto'``
-    (pyrender when a headless OpenGL platform works, else ray casting, with a warning).
-    """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        try:
-            setup_headless_gl()
-            backend = "pyrender"
-        except RuntimeError as exc:
-            log.warning("RGB views fall back to ray-cast shading: %s", exc)
-            backend = "raycast"
-    if backend == "pyrender":
-        return RGBRenderer(**kwargs)
-    from .raycast_shading import RaycastRGBRenderer
-
-    return RaycastRGBRenderer(**kwargs)
-
-
-def default_renderer():
-    """This process's shared renderer (created lazily, closed at exit; fork-aware).
-
-    The backend is ``$THICKGEN_RGB_BACKEND`` (``auto`` when unset, see :func:`make_renderer`).
-    """
-    pid = os.getpid()
-    with _default_lock:
-        r = _default.get(pid)
-        if r is None:
-            _default.clear()  # entries of a parent process after fork
-            r = _default[pid] = make_renderer(os.environ.get("THICKGEN_RGB_BACKEND", "auto"))
-        return r
-
-
-def _close_default() -> None:
-    r = _default.pop(os.getpid(), None)
-    if r is not None:
-        r.close()
-
-
-atexit.register(_close_default)
-
-
-def render_rgb(mesh_or_meshes, camera: Camera, options: Optional[SceneOptions] = None,
-               renderer: Optional[RGBRenderer] = None, depth: bool = True) -> RGBResult:
-    """Render the RGB view of a mesh that matches :func:`render.trace` pixel for pixel.
-
-    Parameters
-    ----------
-    mesh_or_meshes : trimesh.Trimesh, list of trimesh.Trimesh, trimesh.Scene, or an
-        object with ``.mesh`` (``Solid``, ``LoadedMesh``; ``.color`` is used for parts
-        without colours of their own).
-    camera : Camera
-    options : SceneOptions, optional
-    renderer : RGBRenderer or RaycastRGBRenderer, optional
-        Defaults to this process's shared renderer (:func:`default_renderer`).
-    depth : bool
-        Compute ``depth`` (a second, single-sample pass); ``False`` skips it (depth is None).
-
-    Returns
-    -------
-    RGBResult
-        ``rgb`` (H, W, 3) uint8, ``mask`` (H, W) uint8 coverage, ``depth`` (H, W) float32
-        or None.
-    """
-    if renderer is None:
-        renderer = default_renderer()
-    return renderer.render(mesh_or_meshes, camera, options, depth=depth)

@@ -73,7 +73,8 @@ def run_pipeline(source, records, views, cfg, out_dir, label):
     # warm the OpenGL context outside the timing (once per process in a real run)
     t = time.perf_counter()
     loaded0 = source.load(records[0])
-    from render.rgb import render_rgb, sample_scene_options
+    from render.renderers import render_rgb
+    from render.scene_options import sample_scene_options
 
     render_rgb(loaded0, sample_view(object_points(loaded0.mesh), np.random.default_rng(0),
                                     scfg.view, width=scfg.rgb_size, height=scfg.rgb_size).camera,

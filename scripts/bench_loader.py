@@ -43,6 +43,7 @@ def write_synthetic(root: str, n: int, rgb_size: int = 299, thick_size: int = 15
     import webdataset as wds
 
     from shards import manifest, schema
+    from shards.grid import area_average
 
     rng = np.random.default_rng(seed)
     c = (np.arange(rgb_size) + 0.5) / rgb_size - 0.5
@@ -72,7 +73,7 @@ def write_synthetic(root: str, n: int, rgb_size: int = 299, thick_size: int = 15
                 w.write({"__key__": key, "rgb.png": schema.encode_png(rgb),
                          "thick.npy": schema.encode_npy(thick),
                          schema.grid_field(grid): schema.encode_npy(
-                             schema.area_average(thick.astype(np.float32), grid).astype(np.float32)),
+                             area_average(thick.astype(np.float32), grid).astype(np.float32)),
                          "mask.png": schema.encode_png(((q > 0) * 255).astype(np.uint8)),
                          "json": schema.encode_json({"key": key})})
         entries.append({"split": "train", "name": name, "count": count, "sha256": "-",

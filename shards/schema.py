@@ -12,12 +12,15 @@ field               content
                     image width at the object's centre depth)
 ``thick{G}.npy``    (G, G) float32 exact area average of the float32 thickness
                     onto the G x G target grid (T is a multiple of G), e.g.
-                    ``thick19.npy``
+                    ``thick19.npy``: a stored summary, checked against
+                    ``thick.npy`` by :func:`validate_sample`; the training
+                    target is recomputed from ``thick.npy`` (docs/train.md)
 ``mask.png``        (H, W) uint8 coverage of the RGB view (0..255)
 ``json``            metadata (UTF-8 JSON, sorted keys; see ``thickgen.sample``)
 ==================  ===========================================================
 
-This module has no dependency on the renderers or on torch.
+This module has no dependency on the renderers or on torch (the area average is
+:func:`shards.grid.area_average`).
 """
 
 from __future__ import annotations
@@ -29,9 +32,11 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional
 
 import numpy as np
 
+from .grid import area_average
+
 __all__ = [
     "SCHEMA_VERSION", "RGB_FIELDS", "THICK_FIELD", "MASK_FIELD", "JSON_FIELD",
-    "SchemaError", "sanitize", "make_key", "grid_field", "grid_of_field", "area_average",
+    "SchemaError", "sanitize", "make_key", "grid_field", "grid_of_field",
     "encode_png", "encode_jpeg", "encode_npy", "encode_json", "decode_npy", "decode_image",
     "decode_sample", "validate_sample", "sample_fields", "check_unique_keys",
 ]
@@ -92,25 +97,6 @@ def sample_fields(grid: int, image_format: str = "png") -> List[str]:
     if image_format not in ("png", "jpg"):
         raise ValueError(f"image_format must be 'png' or 'jpg', got {image_format!r}")
     return sorted([JSON_FIELD, MASK_FIELD, f"rgb.{image_format}", THICK_FIELD, grid_field(grid)])
-
-
-# ---------------------------------------------------------------------------- maths
-def area_average(a: np.ndarray, grid: int) -> np.ndarray:
-    """Exact area average of an (S, S) array onto (grid, grid) when S is a multiple of grid.
-
-    Returns
-    -------
-    (grid, grid) float64
-    """
-    from render.raycast import area_downsample
-
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 2 or a.shape[0] != a.shape[1]:
-        raise ValueError(f"expected a square 2-D array, got shape {a.shape}")
-    s = a.shape[0]
-    if s % grid:
-        raise ValueError(f"size {s} is not a multiple of grid {grid}")
-    return area_downsample(a, grid)  # block mean, bit-reproducible
 
 
 # ---------------------------------------------------------------------------- encoding
@@ -274,7 +260,7 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
         if t.shape[0] % gg:
             raise SchemaError(f"sample {key!r}: thickness size {t.shape[0]} is not a multiple "
                               f"of grid {gg}")
-        expect = area_average(t, gg)
+        expect = area_average(np.asarray(t, dtype=np.float64), gg)
         err = np.abs(expect - tgt_raw)
         if np.any(err > atol + 1e-3 * np.abs(expect)):
             raise SchemaError(f"sample {key!r}: {grid_field(gg)} differs from the area average of "

@@ -18,6 +18,7 @@ import torch
 import webdataset as wds
 
 from shards import manifest, schema, writer
+from shards.grid import area_average
 from train_geometry import data as D
 
 KINDS = ("ellipsoid", "box", "cylinder")
@@ -99,7 +100,7 @@ def write_fixture_shards(root, splits=None, rgb_size=64, thick_size=76, grid=19,
                     w.write({"__key__": key, "rgb.png": schema.encode_png(rgb),
                              "thick.npy": schema.encode_npy(t16),
                              schema.grid_field(grid): schema.encode_npy(
-                                 schema.area_average(t16.astype(np.float32), grid)
+                                 area_average(t16.astype(np.float32), grid)
                                  .astype(np.float32)),
                              "mask.png": schema.encode_png(mask),
                              "json": schema.encode_json(meta)})
@@ -124,7 +125,7 @@ def analytic_target(p: dict, A: np.ndarray, zoom: float, grid: int, ss: int = 16
     pts = np.stack([u.ravel() - t[0], v.ravel() - t[1]])
     src = Li @ pts
     f = solid_fields(p, src[0].reshape(u.shape), src[1].reshape(u.shape))[0]
-    return D.area_average(zoom * f, grid)
+    return area_average(zoom * f, grid)
 
 
 # ----------------------------------------------------------------------------- tests
@@ -138,7 +139,7 @@ def test_joint_augmentation_matches_analytic_transform(kind):
     for trial in range(4):
         A, zoom = D.sample_affine(rng, cfg)
         img, t = D.warp_pair(rgb, thick, A, zoom, 80)
-        got = D.area_average(t, 19)
+        got = area_average(t, 19)
         want = analytic_target(p, A, zoom, 19)
         peak = want.max()
         assert peak > 0.05
@@ -150,7 +151,7 @@ def test_joint_augmentation_matches_analytic_transform(kind):
         u, v = pixel_points(19 * 8)
         src = np.linalg.inv(A[:, :2]) @ np.stack([u.ravel() - A[0, 2], v.ravel() - A[1, 2]])
         inside = solid_fields(p, src[0].reshape(u.shape), src[1].reshape(u.shape))[2]
-        cover = D.area_average(inside.astype(np.float32), 19)
+        cover = area_average(inside.astype(np.float32), 19)
         assert np.abs(sil - cover).mean() < 0.03, (kind, trial)
 
 
@@ -170,7 +171,7 @@ def test_sample_transform_uses_one_affine_for_image_and_target():
     assert out["target"].shape == (19, 19) and out["target"].dtype == np.float32
     assert np.abs(out["target"] - want).mean() < 0.03 * want.max()
     # unaugmented statistics come from the original view
-    base = D.area_average(thick, 19)
+    base = area_average(thick, 19)
     assert out["fg_count"] == (base > D.FOREGROUND).sum()
     # colour shifts change the image only
     tf0 = D.SampleTransform(64, 19, D.AugmentConfig(color_prob=0.0))
@@ -208,14 +209,6 @@ def test_white_fill_outside():
     img, t = D.warp_pair(rgb, thick, A, 0.8, 32)
     assert (img[0, 0] == 255).all() and (img[16, 16] == 0).all()
     assert t[0, 0] == 0 and abs(t[19, 19] - 0.8) < 1e-6
-
-
-def test_area_average_exact_and_general():
-    a = np.arange(76 * 76, dtype=np.float32).reshape(76, 76)
-    g = D.area_average(a, 19)
-    assert g[0, 0] == pytest.approx(a[:4, :4].mean())
-    g2 = D.area_average(a[:75, :75], 19)  # not a multiple: area resampling keeps the mean
-    assert g2.mean() == pytest.approx(a[:75, :75].mean(), rel=1e-4)
 
 
 def test_train_loader_batches_and_determinism(shards_dir):

@@ -24,6 +24,7 @@ import torch
 import yaml
 
 from shards import manifest, schema, writer
+from shards.grid import area_average
 from train_geometry import cli
 from train_geometry import mixing
 from train_geometry.data import FOREGROUND, LoaderConfig, make_eval_loader
@@ -94,7 +95,7 @@ def write_folder(root, per_split, prefix=""):
                     w.write({"__key__": key, "rgb.png": schema.encode_png(rgb),
                              "thick.npy": schema.encode_npy(t.astype(np.float16)),
                              schema.grid_field(G): schema.encode_npy(
-                                 schema.area_average(t.astype(np.float16).astype(np.float32),
+                                 area_average(t.astype(np.float16).astype(np.float32),
                                                      G).astype(np.float32)),
                              "mask.png": schema.encode_png(((t > 0) * 255).astype(np.uint8)),
                              "json": schema.encode_json(meta)})
@@ -119,7 +120,7 @@ def folders(tmp_path_factory):
 
 
 def sphere_o1() -> float:
-    t = schema.area_average(thickness("sphere").astype(np.float16).astype(np.float32), G)
+    t = area_average(thickness("sphere").astype(np.float16).astype(np.float32), G)
     return geometric_features(t)["o1"]
 
 

@@ -18,7 +18,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from shards.manifest import read_manifest  # noqa: E402
 from shards.reader import iter_raw_samples, iter_samples, split_urls  # noqa: E402
-from shards.schema import area_average, decode_npy  # noqa: E402
+from shards.grid import area_average  # noqa: E402
+from shards.schema import decode_npy  # noqa: E402
 from shards.verify import verify_split  # noqa: E402
 from thickgen.generate import generate, prepare_run  # noqa: E402
 from thickgen.plan import GenerateConfig  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from render import Camera, look_at
-from render.raycast import (Layers, TraceOptions, Tracer, area_downsample, to_image_width_units,
+from render.raycast import (Layers, TraceOptions, Tracer, to_image_width_units,
                             trace)
 from thickgen.solids import KINDS, make_solid, random_pose
 
@@ -197,24 +197,12 @@ def test_trace_rays_for_arbitrary_rays_and_origins_inside():
     np.testing.assert_array_equal(r.unresolved, [False, True, False, False])
 
 
-def test_image_width_units_and_area_downsample():
+def test_image_width_units():
     cam = Camera.perspective(32, 32, 0.5, np.eye(4))
     t = np.full((32, 32), 0.2)
     np.testing.assert_allclose(to_image_width_units(t, cam, 2.0), 0.2 / cam.image_width_at(2.0))
     ortho = Camera.orthographic(32, 32, 0.5, 0.5, np.eye(4))
     np.testing.assert_allclose(to_image_width_units(t, ortho, 7.0), 0.2)
-    rng = np.random.default_rng(0)
-    for h, w, g in ((64, 64, 32), (101, 99, 19), (50, 37, 19), (10, 10, (3, 4))):
-        a = rng.random((h, w))
-        out = area_downsample(a, g)
-        gh, gw = (g, g) if np.isscalar(g) else g
-        assert out.shape == (gh, gw)
-        # exact area average: brute force by supersampling by the grid size
-        sup = np.repeat(np.repeat(a, gh, axis=0), gw, axis=1)
-        brute = sup.reshape(gh, h, gw, w).mean(axis=(1, 3))
-        np.testing.assert_allclose(out, brute, rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError):
-        area_downsample(np.zeros((0, 4)), 2)
 
 
 def test_bad_input_raises_clear_errors():

@@ -18,6 +18,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from shards import schema
+from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
@@ -163,7 +164,9 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         Camera at ``config.rgb_size`` (see :func:`thickgen.views.sample_view`).
     tracer : render.raycast.Tracer
         Built on ``loaded.trace_mesh``.
-    renderer : render.rgb.RGBRenderer
+    renderer : render.rgb.RGBRenderer or render.raycast_shading.RaycastRGBRenderer
+        (see :func:`render.renderers.make_renderer`); its name and platform go into the
+        JSON (``renderer``).
     config : SampleConfig
     seed : int
         The sample seed (:func:`sample_seed`); the scene is drawn from :func:`scene_rng`.
@@ -177,7 +180,8 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         ``mask.png`` and ``json``, all bytes.
     """
     from render.raycast import to_image_width_units
-    from render.rgb import render_rgb, sample_scene_options
+    from render.renderers import render_rgb
+    from render.scene_options import sample_scene_options
 
     timings = timings if timings is not None else {}
     rec = loaded.record
@@ -193,7 +197,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
     thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
     # exact block mean (the size is a multiple of the grid), the same bits on every machine
-    target = schema.area_average(thick, config.grid).astype(np.float32)
+    target = area_average(thick, config.grid).astype(np.float32)
     t1 = time.perf_counter()
     timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
 
@@ -258,6 +262,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             "unresolved": int(unresolved.sum()),
         },
         "scene": opt_dict,
+        "renderer": {"backend": res.backend, "platform": res.platform},
         "mesh": dict(getattr(loaded, "stats", {}) or {}),
         "versions": package_versions(),
     }

@@ -3,7 +3,8 @@
 Per process (per thread under threaded backends) the worker keeps
 
 * the opened source (one per spec),
-* one :class:`render.rgb.RGBRenderer`,
+* one RGB renderer (:func:`render.renderers.make_renderer`; ``$THICKGEN_RGB_BACKEND``,
+  default ``pyrender``),
 * the loaded models of the current shard with their :class:`render.raycast.Tracer` (one
   Embree scene per mesh) and silhouette points -- the views of a model are consecutive in
   the plan, so each mesh is loaded once per shard. The cache is cleared at the start of each
@@ -181,9 +182,9 @@ class _State(threading.local):
 
     def get_renderer(self):
         if self.renderer is None:
-            from render.rgb import RGBRenderer
+            from render.renderers import env_backend, make_renderer
 
-            self.renderer = RGBRenderer()
+            self.renderer = make_renderer(env_backend(default="pyrender"))
         return self.renderer
 
     def reset_renderer(self):

@@ -62,6 +62,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from shards import manifest as _manifest
 from shards import reader as _reader
 from shards import schema as _schema
+from shards.grid import area_average
 from shards.cli import opt
 
 
@@ -75,7 +76,6 @@ __all__ = [
     "sample_affine",
     "affine_to_pixels",
     "warp_pair",
-    "area_average",
     "color_jitter",
     "silhouette_grid",
     "sample_meta",
@@ -244,14 +244,6 @@ def affine_to_pixels(A: np.ndarray, src_wh: Tuple[int, int], dst_wh: Tuple[int, 
     D = np.array([[wd, 0, wd / 2 - 0.5], [0, wd, hd / 2 - 0.5], [0, 0, 1]])
     A3 = np.vstack([A, [0, 0, 1]])
     return (D @ A3 @ S)[:2]
-
-
-def area_average(a: np.ndarray, grid: int) -> np.ndarray:
-    """Exact area average of (H, W) ``a`` onto (grid, grid) (``render.area_downsample``:
-    a block mean when H and W are multiples of ``grid``). Returns float32."""
-    from render.raycast import area_downsample
-
-    return area_downsample(np.asarray(a, dtype=np.float32), grid)
 
 
 def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom: float,
