@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from shards import manifest as mf
-from shards.reader import iter_raw_samples, iter_samples, open_split
 from shards.grid import area_average
+from shards.reader import iter_raw_samples, iter_samples, open_split
 from shards.schema import (SchemaError, decode_sample, encode_json, encode_npy,
                            encode_png, grid_field, grid_of_field, make_key, sanitize,
                            validate_sample)
@@ -83,58 +83,6 @@ def test_area_average_is_exact():
     for bad, grid in ((np.zeros((0, 4)), 2), (np.zeros(4), 2), (np.zeros((4, 4)), 0)):
         with pytest.raises(ValueError):
             area_average(bad, grid)
-
-
-def _imports(package: str) -> dict:
-    """{module: set of absolute module names it imports} for the files of a package."""
-    import ast
-    import pathlib
-
-    root = pathlib.Path(__file__).resolve().parent.parent
-    out = {}
-    for path in sorted((root / package).rglob("*.py")):
-        mod = ".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")
-        names = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                names.update(a.name for a in node.names)
-            elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
-                    pkg = mod.split(".")[: len(mod.split(".")) - node.level + (path.name == "__init__.py")]
-                    base = ".".join(pkg + ([base] if base else []))
-                names.add(base)
-                names.update(f"{base}.{a.name}" for a in node.names)
-        out[mod] = names
-    return out
-
-
-@pytest.mark.parametrize("package,above", [("render", ("shards", "thickgen", "train_geometry")),
-                                           ("shards", ("render", "thickgen", "train_geometry"))])
-def test_layers_import_only_downwards(package, above):
-    """render < shards < thickgen < train_geometry; shards needs no renderer either (the
-    area average lives in shards.grid)."""
-    bad = sorted(f"{m} imports {n}" for m, names in _imports(package).items() for n in names
-                 if n.split(".")[0] in above)
-    assert not bad, bad
-
-
-def test_render_has_no_import_circle():
-    graph = {m: {n for n in names if n in _imports("render")} - {m}
-             for m, names in _imports("render").items()}
-    state = {}
-
-    def visit(m, path):
-        if state.get(m) == "open":
-            raise AssertionError("import circle: " + " -> ".join(path + [m]))
-        if state.get(m) != "done":
-            state[m] = "open"
-            for n in sorted(graph[m]):
-                visit(n, path + [m])
-            state[m] = "done"
-
-    for m in sorted(graph):
-        visit(m, [])
 
 
 def test_validate_sample_accepts_good_and_names_the_problem():

@@ -1,0 +1,114 @@
+"""Package layout rules of docs/design.md, checked on the source (no imports run):
+layers import only downwards, no import circle in render/, one exception type for a wrong
+argument type, one logger name."""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import re
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _imports(package: str) -> dict:
+    """{module: set of absolute module names it imports} for the files of a package."""
+    root = ROOT
+    out = {}
+    for path in sorted((root / package).rglob("*.py")):
+        mod = ".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    pkg = mod.split(".")[: len(mod.split(".")) - node.level + (path.name == "__init__.py")]
+                    base = ".".join(pkg + ([base] if base else []))
+                names.add(base)
+                names.update(f"{base}.{a.name}" for a in node.names)
+        out[mod] = names
+    return out
+
+
+@pytest.mark.parametrize("package,above", [("render", ("shards", "thickgen", "train_geometry")),
+                                           ("shards", ("render", "thickgen", "train_geometry"))])
+def test_layers_import_only_downwards(package, above):
+    """render < shards < thickgen < train_geometry; shards needs no renderer either (the
+    area average lives in shards.grid)."""
+    bad = sorted(f"{m} imports {n}" for m, names in _imports(package).items() for n in names
+                 if n.split(".")[0] in above)
+    assert not bad, bad
+
+
+def test_render_has_no_import_circle():
+    graph = {m: {n for n in names if n in _imports("render")} - {m}
+             for m, names in _imports("render").items()}
+    state = {}
+
+    def visit(m, path):
+        if state.get(m) == "open":
+            raise AssertionError("import circle: " + " -> ".join(path + [m]))
+        if state.get(m) != "done":
+            state[m] = "open"
+            for n in sorted(graph[m]):
+                visit(n, path + [m])
+            state[m] = "done"
+
+    for m in sorted(graph):
+        visit(m, [])
+
+
+@pytest.mark.parametrize("package", ["render", "shards", "thickgen", "train_geometry"])
+def test_one_logger_name(package):
+    """Every module that logs has ``log = logging.getLogger(__name__)`` (no ``_logger``,
+    no root-logger calls)."""
+    bad = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        text = path.read_text()
+        for m in re.finditer(r"^.*getLogger\(.*$", text, re.M):
+            if m.group(0).strip() != "log = logging.getLogger(__name__)":
+                bad.append(f"{path.name}: {m.group(0).strip()}")
+        if re.search(r"\blogging\.(debug|info|warning|error|exception)\(", text):
+            bad.append(f"{path.name}: logs on the root logger")
+        if re.search(r"\blog\.\w+\(", text) and "log = logging.getLogger(__name__)" not in text:
+            bad.append(f"{path.name}: uses log without defining it")
+    assert not bad, bad
+
+
+def test_render_wrong_type_is_type_error():
+    """render/: an argument of the wrong type raises TypeError (ValueError is for a right
+    type with a bad value), in both RGB backends and the camera conversion."""
+    import trimesh
+
+    from render.camera import Camera, look_at
+    from render.raycast_shading import RaycastRGBRenderer
+    from render.rgb import RGBRenderer, pyrender_camera
+
+    cam = Camera.perspective(8, 8, 1.0, look_at([0, 0, 3.0], [0, 0, 0]))
+    box = trimesh.creation.box()
+    for r in (RGBRenderer(), RaycastRGBRenderer()):
+        with r:
+            with pytest.raises(TypeError, match="Camera"):
+                r.render(box, "camera")
+            with pytest.raises(TypeError, match="SceneOptions"):
+                r.render(box, cam, options={"ambient": 0.1})
+            with pytest.raises(TypeError, match="trimesh"):
+                r.render(42, cam)
+    with pytest.raises(TypeError, match="Camera"):
+        pyrender_camera(None)
+
+
+@pytest.mark.xfail(strict=True, reason="render/raycast.py (Tracer.trace) still raises ValueError "
+                   "for a non-Camera; it changes with the tracer work in raycast.py: then drop "
+                   "this marker")
+def test_tracer_wrong_type_is_type_error():
+    import trimesh
+
+    from render.raycast import Tracer
+
+    with pytest.raises(TypeError, match="Camera"):
+        Tracer(trimesh.creation.box()).trace("camera")
