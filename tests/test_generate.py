@@ -16,9 +16,9 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from shards.grid import area_average  # noqa: E402
 from shards.manifest import read_manifest  # noqa: E402
 from shards.reader import iter_raw_samples, iter_samples, split_urls  # noqa: E402
-from shards.grid import area_average  # noqa: E402
 from shards.schema import decode_npy  # noqa: E402
 from shards.verify import verify_split  # noqa: E402
 from thickgen.generate import generate, prepare_run  # noqa: E402
@@ -193,7 +193,40 @@ def test_solids_end_to_end(reference):
             meta["thickness"]["image"]["max"] * w, rel=1e-5)
         for k in ("camera", "view", "scene", "mesh", "versions", "hits", "object"):
             assert k in meta
+        # what rendered the RGB view: pyrender (the default of generate) on this GL platform
+        assert meta["renderer"] == {"backend": "pyrender",
+                                    "platform": os.environ["PYOPENGL_PLATFORM"]}
     assert verify_split(out, "train").ok
+
+
+def test_rgb_backend_env_applies_to_generate(reference, tmp_path):
+    """``THICKGEN_RGB_BACKEND=raycast`` reaches the workers of ``generate``: the RGB views come
+    from the real ray-cast shading backend (recorded in each sample's JSON), the thickness is
+    the same bytes as the reference run's and the coverage masks agree with pyrender's."""
+    from shards.schema import decode_image
+
+    cfg, _, ref_out = reference
+    out = tmp_path / "o"
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
+    env = dict(os.environ, THICKGEN_RGB_BACKEND="raycast")
+    r = _cli("generate", "--config", conf, "--workers", "1", "--no-progress", env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert verify_split(str(out), "train").ok
+    ref = {raw["__key__"]: raw for url in split_urls(ref_out, "train")
+           for raw in iter_raw_samples(url)}
+    got = {raw["__key__"]: raw for url in split_urls(str(out), "train")
+           for raw in iter_raw_samples(url)}
+    assert sorted(got) == sorted(ref)
+    rgb_differs = 0
+    for key, raw in got.items():
+        assert json.loads(raw["json"])["renderer"] == {"backend": "raycast", "platform": "raycast"}
+        assert json.loads(ref[key]["json"])["renderer"]["backend"] == "pyrender"
+        for field in ("thick.npy", "thick19.npy"):
+            assert raw[field] == ref[key][field], (key, field)
+        rgb_differs += raw["rgb.png"] != ref[key]["rgb.png"]
+        m, m_ref = decode_image(raw["mask.png"]), decode_image(ref[key]["mask.png"])
+        assert abs(m.sum(dtype=np.int64) / m_ref.sum(dtype=np.int64) - 1) < 0.03, key
+    assert rgb_differs == len(got)
 
 
 def test_sphere_thickness_matches_diameter(reference):

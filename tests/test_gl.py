@@ -132,7 +132,7 @@ def test_rendering_then_importing_timm_does_not_crash(tmp_path):
     script.write_text(
         "import trimesh\n"
         "from render import Camera, look_at\n"
-        "from render.rgb import render_rgb\n"
+        "from render.renderers import render_rgb\n"
         "cam = Camera.perspective(24, 24, 1.0, look_at((0, 0, 3)))\n"
         "res = render_rgb(trimesh.creation.box(), cam)\n"
         "assert res.mask.max() > 0\n"

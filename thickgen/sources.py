@@ -28,7 +28,7 @@ import json
 import logging
 import os
 import re
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -459,9 +459,34 @@ class ShapeNetSource(Source):
 
 _COMMON_OPTIONS = frozenset({"split_seed", "split_fractions", "split_file", "denylist", "prepare",
                              "cache"})
-_KIND_OPTIONS = {"solids": frozenset({"n", "seed", "kinds"}),
-                 "meshes": frozenset({"manifest", "category_from", "axes"}),
-                 "shapenet": frozenset({"synsets", "version"})}
+def _open_solids(spec: str, arg: Optional[str], opts: dict) -> Source:
+    if arg is not None:
+        try:
+            opts["n"] = int(arg)
+        except ValueError:
+            raise ValueError(f"source {spec!r}: solids:N needs an integer N") from None
+    return SolidsSource(**opts)
+
+
+def _folder_opener(cls):
+    def open_folder(spec: str, arg: Optional[str], opts: dict) -> Source:
+        return cls(os.path.expanduser(arg), **opts)
+    return open_folder
+
+
+class _Kind(NamedTuple):
+    options: frozenset  # the kind's own keyword options (beside _COMMON_OPTIONS)
+    needs_path: bool    # "kind:PATH"
+    open: Callable[[str, Optional[str], dict], Source]
+
+
+#: Source kind -> its options and opener (trimesh's loader-dict pattern: no if-chain).
+_KINDS: Dict[str, _Kind] = {
+    "solids": _Kind(frozenset({"n", "seed", "kinds"}), False, _open_solids),
+    "meshes": _Kind(frozenset({"manifest", "category_from", "axes"}), True,
+                    _folder_opener(MeshFolderSource)),
+    "shapenet": _Kind(frozenset({"synsets", "version"}), True, _folder_opener(ShapeNetSource)),
+}
 
 
 def parse_spec(spec: str) -> Tuple[str, Optional[str]]:
@@ -470,9 +495,9 @@ def parse_spec(spec: str) -> Tuple[str, Optional[str]]:
         raise ValueError(f"source must be {_SPECS}, got {spec!r}")
     kind, sep, arg = spec.strip().partition(":")
     kind = kind.lower()
-    if kind not in ("solids", "meshes", "shapenet"):
+    if kind not in _KINDS:
         raise ValueError(f"unknown source {spec!r}: expected {_SPECS}")
-    if kind != "solids" and not arg:
+    if _KINDS[kind].needs_path and not arg:
         raise ValueError(f"source {spec!r} needs a path: {kind}:PATH")
     return kind, (arg if sep else None)
 
@@ -489,17 +514,9 @@ def open_source(spec: Union[str, Source], **opts) -> Source:
         return spec
     opts = {k: v for k, v in opts.items() if v is not None}
     kind, arg = parse_spec(spec)
-    unknown = sorted(set(opts) - _COMMON_OPTIONS - _KIND_OPTIONS[kind])
+    own = _KINDS[kind].options
+    unknown = sorted(set(opts) - _COMMON_OPTIONS - own)
     if unknown:
         raise ValueError(f"source {spec!r}: unknown option(s) {unknown}; "
-                         f"{kind} takes {sorted(_COMMON_OPTIONS | _KIND_OPTIONS[kind])}")
-    if kind == "solids":
-        if arg is not None:
-            try:
-                opts["n"] = int(arg)
-            except ValueError:
-                raise ValueError(f"source {spec!r}: solids:N needs an integer N") from None
-        return SolidsSource(**opts)
-    if kind == "meshes":
-        return MeshFolderSource(os.path.expanduser(arg), **opts)
-    return ShapeNetSource(os.path.expanduser(arg), **opts)
+                         f"{kind} takes {sorted(_COMMON_OPTIONS | own)}")
+    return _KINDS[kind].open(spec, arg, opts)
