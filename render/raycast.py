@@ -30,7 +30,7 @@ import logging
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
-from typing import Optional, Tuple, Union
+from typing import Optional
 
 import numpy as np
 
