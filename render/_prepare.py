@@ -10,12 +10,16 @@ for every face which inside rule applies:
 * a body that is closed once its "fins" (a face together with its reverse: zero volume,
   typical of decimated scans) are removed loses them,
 * a body whose every undirected edge is used as often in one direction as in the other
-  (a closed, consistently oriented surface, possibly non-manifold) is **solid**; a body
-  that is closed and manifold but inconsistently wound is re-wound first, a body with
-  small holes (boundary loops shorter than ``fill_holes`` x the body's size) has them
-  filled with a fan first; closed bodies with negative volume are flipped unless they
-  lie inside another solid (then they are cavities, e.g. the inner wall of a shell),
-* every other body is an **open shell**: each crossing counts a nominal thickness.
+  (a closed, consistently oriented surface, possibly non-manifold) is **solid**; every
+  unbalanced body is re-wound first (patches across manifold edges made consistent, then
+  patches meeting at non-manifold edges flipped to balance them), a body with small holes
+  (boundary loops shorter than ``fill_holes`` x the body's size) has them filled with a
+  fan; closed bodies with negative volume are flipped unless they lie inside another
+  solid (then they are cavities, e.g. the inner wall of a shell),
+* the bodies still open are judged by the generalised winding number of all open bodies
+  together (:mod:`render._inside`): closed in intent (``WSOLID``: they count as solids,
+  inside out ones are flipped), or a **shell** (clearly, or uncertain): each crossing
+  counts a nominal thickness.
 """
 
 from __future__ import annotations
@@ -26,10 +30,14 @@ from typing import Dict
 
 import numpy as np
 
+from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
+                      WindingField, judge_open_bodies)
+
 log = logging.getLogger(__name__)
 
 SOLID = 0
 SHELL = 1
+WSOLID = 2  # solid by winding number: open, but closed in intent
 
 # at most this many bodies get the per-body (python-loop) repairs; the rest stay as found
 _MAX_REPAIR_BODIES = 2000
@@ -44,7 +52,8 @@ class Prepared:
     vertices : (nv, 3) float32
     faces : (nf, 3) int32
     kind : (nf,) int8
-        ``SOLID`` (0) or ``SHELL`` (1).
+        ``SOLID`` (0: closed body), ``SHELL`` (1) or ``WSOLID`` (2: open body judged solid
+        by its winding number, see :mod:`render._inside`).
     body : (nf,) int32
         Connected body of each face.
     scale : float
@@ -193,13 +202,75 @@ def _edge_balance(faces, nv):
             boundary_edge.reshape(-1, 3))
 
 
-def _fix_winding(vertices, faces):
-    """Consistent winding of a manifold body by breadth-first propagation (trimesh)."""
-    import trimesh
+def _orient_patches(faces, nv):
+    """Consistent winding of a body, manifold or not.
 
-    sub = trimesh.Trimesh(vertices, faces, process=False)
-    trimesh.repair.fix_winding(sub)
-    return np.asarray(sub.faces, dtype=np.int64)
+    Faces are joined into *patches* across edges used by exactly two faces; inside a patch
+    the winding is made consistent (a two-colouring of the face graph on its double
+    cover, vectorised), keeping the orientation of the majority of its faces. Patches that
+    meet at non-manifold edges (three or more faces) are then flipped, largest first kept,
+    when that balances more of the edges they share. Non-orientable patches (a Moebius
+    strip) are left as found.
+
+    Returns
+    -------
+    faces : (m, 3) int64
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(faces)
+    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo = np.minimum(d[:, 0], d[:, 1])
+    key = lo * nv + np.maximum(d[:, 0], d[:, 1])
+    uniq, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    first = np.searchsorted(inv[order], np.arange(len(uniq)))
+    two = np.flatnonzero(cnt == 2)
+    h1, h2 = order[first[two]], order[first[two] + 1]
+    f1, f2 = h1 // 3, h2 // 3
+    same = (d[h1, 0] < d[h1, 1]) == (d[h2, 0] < d[h2, 1])  # same direction: one must flip
+    a = np.concatenate([f1, f1 + m])
+    b = np.concatenate([np.where(same, f2 + m, f2), np.where(same, f2, f2 + m)])
+    g = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(2 * m, 2 * m))
+    _, lab = connected_components(g, directed=False)
+    lp, lm = lab[:m], lab[m:]
+    orientable = lp != lm
+    patch = np.minimum(lp, lm)
+    flip = orientable & (lp > lm)
+    # keep the majority orientation of each patch
+    nflip = np.bincount(patch, weights=flip, minlength=2 * m)
+    nall = np.bincount(patch, weights=orientable, minlength=2 * m)
+    flip ^= orientable & (nflip > nall / 2)[patch]
+    out = faces.copy()
+    out[flip] = out[flip][:, ::-1]
+    multi = np.flatnonzero(cnt > 2)
+    if len(multi) == 0:
+        return out
+    # balance non-manifold edges patch by patch (greedy, largest patch first kept)
+    d = out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    sign = np.where(d[:, 0] < d[:, 1], 1, -1)
+    on = np.isin(inv, multi) & orientable[np.arange(3 * m) // 3]
+    hp = patch[np.arange(3 * m) // 3][on]
+    pid, hp = np.unique(hp, return_inverse=True)
+    if len(pid) < 2 or len(pid) > 5000:
+        return out
+    eid = np.searchsorted(multi, inv[on])
+    c = coo_matrix((sign[on], (hp, eid)), shape=(len(pid), len(multi))).tocsr()
+    net = np.asarray(c.sum(axis=0)).reshape(-1)
+    size = np.bincount(patch, minlength=2 * m)[pid]
+    flipped = np.zeros(len(pid), bool)
+    for j in np.argsort(-size, kind="stable")[1:]:
+        row = c.getrow(j)
+        e, v = row.indices, row.data
+        if np.abs(net[e] - 2 * v).sum() < np.abs(net[e]).sum():
+            net[e] -= 2 * v
+            flipped[j] = True
+    if flipped.any():
+        sel = np.isin(patch, pid[flipped]) & orientable
+        out[sel] = out[sel][:, ::-1]
+    return out
 
 
 def _fill_small_holes(vertices, faces, boundary, max_perimeter):
@@ -254,22 +325,6 @@ def _signed_volumes(vertices, faces, body, nbodies):
     return np.bincount(body, weights=vol6, minlength=nbodies) / 6.0
 
 
-def winding_number(points, triangles, chunk=2_000_000):
-    """Generalised winding number of ``points`` (k, 3) w.r.t. ``triangles`` (m, 3, 3)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros(len(points))
-    step = max(1, chunk // max(1, len(points)))
-    for s in range(0, len(triangles), step):
-        t = triangles[s:s + step][None] - points[:, None, None, :]  # (k, m, 3, 3)
-        a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        det = np.einsum("kmi,kmi->km", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("kmi,kmi->km", a, b) * lc
-               + np.einsum("kmi,kmi->km", b, c) * la + np.einsum("kmi,kmi->km", c, a) * lb)
-        out += 2.0 * np.arctan2(det, den).sum(axis=1)
-    return out / (4.0 * np.pi)
-
-
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     """Check, merge, clean and classify ``mesh``; see the module docstring."""
     name = _name(mesh)
@@ -316,12 +371,11 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
                 info["fins_dropped"] += int(c.sum())
                 body_balanced[b] = True
                 continue
-            if body_manifold[b]:
-                f2 = _fix_winding(vertices, f)
-                if not np.array_equal(f2, f):
-                    info["rewound"] += 1
-                f = f2
-                faces[fidx] = f
+            f2 = _orient_patches(f, len(vertices))
+            if not np.array_equal(f2, f):
+                info["rewound"] += 1
+            f = f2
+            faces[fidx] = f
             bal, _, bnd = _edge_balance(f, len(vertices))
             if bal.all() or fill_holes <= 0 or not bnd.any():
                 body_balanced[b] = bal.all()
@@ -333,7 +387,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
                 continue
             nv_new, nf_new, n_filled, n_left = filled
             if n_left:
-                continue  # a big opening stays open: the whole body is a shell
+                continue  # a big opening stays open: the winding number judges the body
             nf_new = nf_new.copy()
             nf_new[nf_new >= len(vertices)] += nv_total - len(vertices)
             # accept the fill only if it makes the body a balanced closed surface
@@ -350,36 +404,97 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
             faces = np.concatenate([faces] + new_faces)
             body = np.concatenate([body] + new_body)
             vertices = np.concatenate([vertices] + extra_v)
-
-    # --- orientation of solid bodies: negative volume = inverted, unless it is a cavity
-    vol = _signed_volumes(vertices, faces, body, nb)
-    solid_body = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
-    neg = np.flatnonzero(solid_body & (vol < 0))
-    if len(neg):
-        pos_faces = np.flatnonzero(solid_body[body] & (vol[body] > 0))
-        first_vertex = np.full(nb, -1)
-        first_vertex[body[::-1]] = faces[::-1, 0]
-        if len(pos_faces):
-            w = winding_number(vertices[first_vertex[neg]], vertices[faces[pos_faces]])
-        else:
-            w = np.zeros(len(neg))
-        flip = neg[w < 0.5]
-        info["cavities"] = int((w >= 0.5).sum())
-        info["flipped"] = int(len(flip))
-        if len(flip):
-            faces = faces.copy()
-            m = np.isin(body, flip)
-            faces[m] = faces[m][:, ::-1]
-    # zero-area slivers took part in the topology; the scene does without them
     if len(faces) > len(flat):
         flat = np.concatenate([flat, np.zeros(len(faces) - len(flat), bool)])
+
+    # --- closed bodies with zero volume (a double-sided sheet) are not solids
+    vol = _signed_volumes(vertices, faces, body, nb)
+    closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
+    # --- open bodies: judged by the winding number of all open bodies together
+    verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
+    faces, verdict = _judge_open(vertices, faces, body, flat, closed, verdict, info)
+    wsolid = verdict == SOLID_W
+    vol = _signed_volumes(vertices, faces, body, nb)
+
+    # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
+    faces = _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info)
+    # zero-area slivers took part in the topology; the scene does without them
     if flat.any():
         faces, body = faces[~flat], body[~flat]
-    kind = np.where(solid_body[body], SOLID, SHELL).astype(np.int8)
+    solid_body = closed | wsolid
+    kind = np.where(closed[body], SOLID, np.where(wsolid[body], WSOLID, SHELL)).astype(np.int8)
     info["solid_bodies"] = int(solid_body.sum())
     info["shell_bodies"] = int(nb - solid_body.sum())
+    info["closed_bodies"] = int(closed.sum())
+    info["winding_solid_bodies"] = int(wsolid.sum())
+    info["uncertain_bodies"] = int((verdict == UNCERTAIN).sum())
+    info["winding_shell_bodies"] = int((verdict == SHELL_W).sum())
+    info["untested_bodies"] = int(nb - closed.sum() - (verdict > 0).sum())
     info["shell_faces"] = int((kind == SHELL).sum())
     info["faces"] = int(len(faces))
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
                     info=info)
+
+
+def _judge_open(vertices, faces, body, flat, closed, verdict, info):
+    """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
+    bodies found inside out. Returns ``(faces, verdict (nb,) int8)``."""
+    nb = len(verdict)
+    open_ = ~closed
+    nfaces = np.bincount(body, weights=~flat, minlength=nb)
+    cand = np.flatnonzero(open_ & (nfaces >= MIN_FACES))
+    info["winding_flipped"] = 0
+    if not len(cand):
+        return faces, verdict
+    if len(cand) > MAX_JUDGED:
+        tri = vertices[faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                    axis=1)
+        barea = np.bincount(body, weights=area, minlength=nb)[cand]
+        cand = np.sort(cand[np.argsort(-barea, kind="stable")[:MAX_JUDGED]])
+    keep = ~flat
+    j = judge_open_bodies(vertices, faces[keep], body[keep], cand)
+    verdict[j.bodies] = j.verdict
+    flip = j.bodies[j.flip & (j.verdict == SOLID_W)]
+    if len(flip):
+        faces = faces.copy()
+        m = np.isin(body, flip)
+        faces[m] = faces[m][:, ::-1]
+        info["winding_flipped"] = int(len(flip))
+    return faces, verdict
+
+
+def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
+    """Flip closed bodies of negative volume, unless they are cavities: a closed body is a
+    cavity when the winding number of the other solids exceeds 3/4 at nearly all (90 %) of
+    up to 16 of its vertices (the inner wall of a hollow ball). An inverted hull of a convex
+    decomposition has vertices on the outer surface (w <= 1/2 there) and is flipped."""
+    nb = len(closed)
+    neg = np.flatnonzero(closed & (vol < -1e-12 * scale ** 3))
+    if not len(neg):
+        return faces
+    pos_faces = np.flatnonzero((closed & (vol > 0) | wsolid)[body])
+    cavity = np.zeros(len(neg), bool)
+    if len(pos_faces):
+        order = np.argsort(body, kind="stable")
+        starts = np.searchsorted(body[order], np.arange(nb + 1))
+        pts, owner = [], []
+        for i, b in enumerate(neg):
+            vb = np.unique(faces[order[starts[b]:starts[b + 1]]])
+            pick = vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]
+            pts.append(vertices[pick])
+            owner.append(np.full(len(pick), i))
+        w = WindingField(vertices, faces[pos_faces])(np.concatenate(pts))
+        owner = np.concatenate(owner)
+        share = np.bincount(owner, weights=w > W_IN, minlength=len(neg)) / np.bincount(
+            owner, minlength=len(neg))
+        cavity = share >= 0.9
+    flip = neg[~cavity]
+    info["cavities"] = int(cavity.sum())
+    info["flipped"] = int(len(flip))
+    if len(flip):
+        faces = faces.copy()
+        m = np.isin(body, flip)
+        faces[m] = faces[m][:, ::-1]
+    return faces

@@ -36,7 +36,8 @@ import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._prepare import SOLID, Prepared, prepare
+from ._inside import WindingField, resolve_rays
+from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,9 @@ __all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "to_image_w
            "area_downsample"]
 
 _BIG = np.float32(3.0e38)
+# rays per call whose thickness is decided by the winding number (the rest keep the
+# counter's value, flagged)
+_MAX_RESOLVE = 65536
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,7 @@ class Tracer:
         self._hull_sign = None
         self._solid_face = None
         self._sphere = None
+        self._wfield = None
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -212,7 +217,7 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
-            solid = self._kind == SOLID
+            solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
@@ -323,7 +328,7 @@ class Tracer:
             return res
 
         if o.threads == 1 or k < 4096:
-            return work(slice(0, k))
+            return self._resolve(list(work(slice(0, k))), start, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
                np.zeros(k, bool), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
@@ -335,7 +340,34 @@ class Tracer:
 
         with ThreadPoolExecutor(o.threads) as ex:
             list(ex.map(work_into, pieces))
-        return out
+        return self._resolve(out, start, dirs)
+
+    def _winding_field(self) -> WindingField:
+        with self._lock:
+            if self._wfield is None:
+                p = self._prepare()
+                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
+            return self._wfield
+
+    def _resolve(self, res, start, dirs):
+        """Rays with unmatched crossings on a mesh with bodies solid by winding number (open,
+        closed in intent): their thickness is decided by the winding number
+        (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
+        p = self._prepare()
+        bad = res[4]
+        if not bad.any() or not (p.kind == WSOLID).any():
+            return res
+        sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
+        o = self.options
+        org = np.take(start, sel, axis=0)
+        d = dirs if len(dirs) == 1 else np.take(dirs, sel, axis=0)
+        pad = 1e-4 * p.scale
+        t_end = _ray_box(org.astype(np.float64), d.astype(np.float64), p.bounds[0] - pad,
+                         p.bounds[1] + pad)[1]
+        res[0][sel] = resolve_rays(self._get_scene(), p.kind, self._winding_field(), org, d,
+                                   t_end, o.step * p.scale, o.shell_thickness * p.scale,
+                                   int(o.max_hits))
+        return res
 
     def trace(self, camera: Camera) -> Layers:
         """Thickness image of ``camera``.
@@ -357,7 +389,10 @@ class Tracer:
         thick, first, last, hits, unresolved, inside = self._run(h * w, ids, start, dirs, t0)
         n_hit = int(np.count_nonzero(hits))
         n_in = int(np.count_nonzero(inside))
-        if n_in > max(1, self.options.inside_tolerance * n_hit):
+        if n_in > max(1, self.options.inside_tolerance * n_hit) and \
+                not _outside_box(camera, p.bounds, 1e-4 * p.scale):
+            # a camera outside the bounding box cannot be inside: those rays met an
+            # inconsistently oriented part (they are flagged unresolved)
             raise ValueError(
                 f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
                 f"{n_in} of {n_hit} rays that hit start inside a closed part "
@@ -375,6 +410,19 @@ class Tracer:
         return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
                       depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
                       unresolved=img_bad.reshape(h, w), camera=camera)
+
+
+def _outside_box(camera: Camera, bounds, pad) -> bool:
+    """Whether no ray of ``camera`` can start inside the (padded) bounding box: the
+    perspective centre lies outside it, or the whole box is in front of an orthographic
+    camera's image plane."""
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+    if camera.is_orthographic:
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        return bool(camera.project(corners)[1].min() > 0)
+    pos = np.asarray(camera.position, dtype=np.float64)
+    return bool((pos < lo).any() or (pos > hi).any())
 
 
 def _ray_layers(thick, first, last, hits, unresolved, inside) -> RayLayers:

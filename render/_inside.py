@@ -1,0 +1,277 @@
+"""Winding-number inside rule for bodies that are not closed (private to :mod:`render`).
+
+A body that stays open after the repairs of :mod:`render._prepare` (a scan with holes in
+its base, walls modelled with thickness but open along a rim, a nearly closed fuselage) is
+judged once per model by the generalised winding number ``w`` (Jacobson et al. 2013;
+libigl's fast approximation, Barill et al. 2018) of all open bodies together:
+
+* **surface test**: at points just behind and just in front of area-sampled faces
+  (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
+  ``w`` close to 1 behind and close to 0 in front (or -1 / 0: the body is inside out and
+  is flipped); a sheet or a single-surface lamp shade has about +-1/2 on either side;
+* **volume test**: at points spread over the body's bounding box, a solid has ``w`` close
+  to 0 or 1 almost everywhere; a big opening (a zero-thickness mug, a bowl) leaves a region
+  of ``1/4 < |w| < 3/4`` near it.
+
+A body passing both is **solid by winding number** (``WSOLID``): its faces drive the
+winding counter like a closed solid's, and the few rays whose crossings do not match
+(through a hole) get their intervals decided by ``w`` of the solid faces
+(:func:`resolve_rays`). A body failing either is a thin shell; one in between is
+**uncertain** and also kept as a shell (never a flood).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# decision thresholds (measured on the cases of tests/test_inside_rule.py)
+W_IN = 0.75          # |w| above: inside
+W_OUT = 0.25         # |w| below: outside
+SOLID_SURFACE = 0.9  # share of surface samples that must look like a closed surface
+SHELL_SURFACE = 0.6  # below: a shell for sure
+SOLID_AMBIGUOUS = 0.08  # share of ambiguous volume samples (of the non-outside ones)
+SHELL_AMBIGUOUS = 0.25
+N_SURFACE = 64       # surface samples per body (each gives two queries)
+N_VOLUME = 160       # volume samples per body
+MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
+MIN_FACES = 4        # smaller bodies are shells without a test
+
+
+class WindingField:
+    """Generalised winding number of a fixed triangle set (libigl's BVH, built once).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+    """
+
+    def __init__(self, vertices, faces):
+        import igl
+
+        self.n_faces = len(faces)
+        self._bvh = igl.FastWindingNumberBVH()
+        self._bvh.init(np.ascontiguousarray(vertices, dtype=np.float64),
+                       np.ascontiguousarray(faces, dtype=np.int64))
+
+    def __call__(self, points) -> np.ndarray:
+        """(k,) float64 winding numbers at (k, 3) ``points``."""
+        q = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        if not len(q):
+            return np.zeros(0)
+        return np.asarray(self._bvh.winding_number(q), dtype=np.float64).reshape(-1)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """Outcome of :func:`judge_open_bodies` for the bodies judged.
+
+    Attributes
+    ----------
+    bodies : (k,) int64
+        Body ids judged.
+    verdict : (k,) int8
+        ``SOLID_W`` (1), ``UNCERTAIN`` (2) or ``SHELL_W`` (3).
+    flip : (k,) bool
+        The body is inside out (w close to -1 behind its faces): flip it.
+    surface : (k,) float64
+        Share of surface samples that look like a closed surface.
+    ambiguous : (k,) float64
+        Share of ambiguous volume samples among the non-outside ones.
+    """
+
+    bodies: np.ndarray
+    verdict: np.ndarray
+    flip: np.ndarray
+    surface: np.ndarray
+    ambiguous: np.ndarray
+
+
+SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
+
+
+def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judgement:
+    """Judge open bodies by the winding number of all of them together.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (nf, 3) int64
+    body : (nf,) int64
+        Body of each face.
+    candidates : (k,) int64
+        Open bodies to judge (already capped and filtered by size).
+    seed : int
+        Seed of the sample points (fixed: same mesh, same decision).
+
+    Returns
+    -------
+    Judgement
+    """
+    candidates = np.asarray(candidates, dtype=np.int64)
+    k = len(candidates)
+    empty = Judgement(candidates, np.full(k, SHELL_W, np.int8), np.zeros(k, bool),
+                      np.zeros(k), np.ones(k))
+    if not k:
+        return empty
+    member = np.isin(body, candidates)
+    fidx = np.flatnonzero(member)
+    field = WindingField(vertices, faces[fidx])
+    rng = np.random.default_rng(seed)
+    tri = vertices[faces[fidx]]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = cross / np.maximum(2 * area, 1e-300)[:, None]
+    centre = tri.mean(axis=1)
+    fb = body[fidx]
+    order = np.argsort(fb, kind="stable")
+    starts = np.searchsorted(fb[order], candidates)
+    ends = np.searchsorted(fb[order], candidates, side="right")
+    queries, sizes = [], []
+    for j in range(k):
+        loc = order[starts[j]:ends[j]]
+        pts = tri[loc].reshape(-1, 3)
+        lo, hi = pts.min(0), pts.max(0)
+        size = float(np.linalg.norm(hi - lo))
+        a = area[loc]
+        if a.sum() <= 0:
+            sel = rng.integers(0, len(loc), N_SURFACE)
+        else:
+            sel = rng.choice(len(loc), N_SURFACE, p=a / a.sum())
+        off = normal[loc[sel]] * (1e-3 * size)
+        c = centre[loc[sel]]
+        vol = lo + rng.random((N_VOLUME, 3)) * (hi - lo)
+        queries.append(np.concatenate([c - off, c + off, vol]))
+        sizes.append(size)
+    w = field(np.concatenate(queries)).reshape(k, 2 * N_SURFACE + N_VOLUME)
+    behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
+                          w[:, 2 * N_SURFACE:])
+    good_out = ((behind > W_IN) & (np.abs(front) < W_OUT)).mean(axis=1)
+    good_in = ((front < -W_IN) & (np.abs(behind) < W_OUT)).mean(axis=1)
+    flip = good_in > good_out
+    surface = np.maximum(good_out, good_in)
+    av = np.abs(vol)
+    amb = ((av > W_OUT) & (av < W_IN)).sum(axis=1)
+    inn = (av >= W_IN).sum(axis=1)
+    ambiguous = amb / np.maximum(amb + inn, 1)
+    verdict = np.full(k, UNCERTAIN, np.int8)
+    verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
+    verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
+    return Judgement(candidates, verdict, flip, surface, ambiguous)
+
+
+def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
+                 rounds: int = 10):
+    """Thickness of rays whose crossings do not match, decided by the winding number.
+
+    Along each ray the crossings split ``[0, t_end]`` into segments. A segment is material
+    where the winding counter of the closed solids (``kind == 0``, clamped at 0) is
+    positive, or where ``field`` (the winding number of the bodies solid by winding
+    number) exceeds 1/2: tested just after its start, at its middle and just before its
+    end; where two of these disagree the transition (a ray entering through a hole) is
+    found by bisection (``rounds`` halvings). Shell crossings outside the material add
+    ``shell``.
+
+    Parameters
+    ----------
+    scene : embreex EmbreeScene
+    kind : (nf,) int8
+        Face kinds of the scene (``render._prepare.SOLID`` / ``SHELL`` / ``WSOLID``).
+    field : WindingField
+    org : (n, 3) float32
+        Ray starts (outside the mesh's bounding box, or the camera).
+    dirs : (n, 3) or (1, 3) float32
+        Unit directions.
+    t_end : (n,) float64
+        Ray parameter where the ray leaves the bounding box.
+    step, shell : float
+        World units.
+    max_hits : int
+
+    Returns
+    -------
+    (n,) float64 thickness
+    """
+    from ._intervals import collect_crossings
+
+    n = len(org)
+    ray, t, prim, enter = collect_crossings(scene, org, dirs, step, max_hits)
+    counts = np.bincount(ray, minlength=n)
+    nseg = counts + 1
+    off = np.concatenate([[0], np.cumsum(nseg)])
+    pos = np.arange(len(ray)) - np.repeat(np.cumsum(counts) - counts, counts)
+    a = np.zeros(off[-1])
+    b = np.empty(off[-1])
+    b[off[1:] - 1] = np.maximum(t_end, 0.0)
+    b[off[ray] + pos] = t
+    a[off[ray] + pos + 1] = t
+    seg_ray = np.repeat(np.arange(n), nseg)
+    # clamped winding counter of the closed solids: S_i - min(0, min_{j<=i} S_j) per ray
+    fk = kind[prim]
+    delta = np.where(fk == 0, np.where(enter, 1, -1), 0)
+    state = np.zeros(off[-1], np.int64)
+    if len(ray):
+        mm = int(counts.max())
+        run = np.zeros(n, np.int64)
+        low = np.zeros(n, np.int64)
+        dm = np.zeros((n, mm), np.int64)
+        dm[ray, pos] = delta
+        for i in range(mm):
+            run += dm[:, i]
+            np.minimum(low, run, out=low)
+            has = counts > i
+            state[off[:-1][has] + i + 1] = (run - low)[has]
+    d = np.asarray(dirs, dtype=np.float64)
+    o = np.asarray(org, dtype=np.float64)
+
+    def point(r, s):
+        dd = d if len(d) == 1 else d[r]
+        return o[r] + dd * s[:, None]
+
+    length = np.maximum(b - a, 0.0)
+    inside_len = np.where(state > 0, length, 0.0)
+    test = np.flatnonzero((state == 0) & (length > 0))
+    ia = np.zeros(len(a), bool)
+    ib = np.zeros(len(a), bool)
+    if len(test):
+        ta, tb_ = a[test], b[test]
+        e = np.minimum(50 * step, 0.25 * (tb_ - ta))
+        pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
+        r = seg_ray[test]
+        w = field(np.concatenate([point(r, pa), point(r, pm), point(r, pb)])) > 0.5
+        sa, sm, sb = w[:len(test)], w[len(test):2 * len(test)], w[2 * len(test):]
+        ia[test], ib[test] = sa, sb
+        # the bits [a, pa] and [pb, b] follow their end's state
+        total = e * sa + e * sb
+        x0 = np.concatenate([pa, pm])
+        x1 = np.concatenate([pm, pb])
+        s0 = np.concatenate([sa, sm])
+        s1 = np.concatenate([sm, sb])
+        rr = np.concatenate([r, r])
+        half = np.where(s0, x1 - x0, 0.0)
+        mix = np.flatnonzero(s0 != s1)
+        if len(mix):
+            lo, hi, sl = x0[mix], x1[mix], s0[mix]
+            for _ in range(rounds):
+                mid = 0.5 * (lo + hi)
+                sm_ = field(point(rr[mix], mid)) > 0.5
+                same = sm_ == sl
+                lo = np.where(same, mid, lo)
+                hi = np.where(same, hi, mid)
+            xs = 0.5 * (lo + hi)
+            half[mix] = np.where(sl, xs - x0[mix], x1[mix] - xs)
+        total += half[:len(test)] + half[len(test):]
+        inside_len[test] = total
+    thick = np.bincount(seg_ray, weights=inside_len, minlength=n)
+    if len(ray):
+        before = off[ray] + pos  # the segment ending at each crossing
+        outside = (state[before] == 0) & ~ib[before] & (state[before + 1] == 0) & \
+            ~ia[before + 1]
+        sh = (fk == 1) & outside
+        thick += shell * np.bincount(ray, weights=sh, minlength=n)
+    return thick
