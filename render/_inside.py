@@ -37,7 +37,7 @@ SHELL_SURFACE = 0.6  # below: a shell for sure
 SOLID_AMBIGUOUS = 0.08  # share of ambiguous volume samples (of the non-outside ones)
 SHELL_AMBIGUOUS = 0.25
 N_SURFACE = 64       # surface samples per body (each gives two queries)
-N_VOLUME = 160       # volume samples per body
+N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
 
@@ -82,7 +82,8 @@ class Judgement:
     surface : (k,) float64
         Share of surface samples that look like a closed surface.
     ambiguous : (k,) float64
-        Share of ambiguous volume samples among the non-outside ones.
+        Share of ambiguous volume samples among the non-outside ones (or among a quarter
+        of all, when fewer are not outside).
     """
 
     bodies: np.ndarray
@@ -158,7 +159,9 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     av = np.abs(vol)
     amb = ((av > W_OUT) & (av < W_IN)).sum(axis=1)
     inn = (av >= W_IN).sum(axis=1)
-    ambiguous = amb / np.maximum(amb + inn, 1)
+    # share of the ambiguous among the non-outside samples (at least a quarter of all:
+    # the bounding box of a cavity's wall holds almost no material)
+    ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
     verdict = np.full(k, UNCERTAIN, np.int8)
     verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W

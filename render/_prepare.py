@@ -202,15 +202,16 @@ def _edge_balance(faces, nv):
             boundary_edge.reshape(-1, 3))
 
 
-def _orient_patches(faces, nv):
+def _orient_patches(vertices, faces):
     """Consistent winding of a body, manifold or not.
 
     Faces are joined into *patches* across edges used by exactly two faces; inside a patch
     the winding is made consistent (a two-colouring of the face graph on its double
-    cover, vectorised), keeping the orientation of the majority of its faces. Patches that
-    meet at non-manifold edges (three or more faces) are then flipped, largest first kept,
-    when that balances more of the edges they share. Non-orientable patches (a Moebius
-    strip) are left as found.
+    cover, vectorised), keeping the orientation of the majority of its faces. When the
+    body has several patches, a patch that is closed by itself (two boxes sharing an edge)
+    gets positive volume; the other patches that meet at non-manifold edges (three or
+    more faces) are flipped, the largest kept, when that balances more of the edges they
+    share. Non-orientable patches (a Moebius strip) are left as found.
 
     Returns
     -------
@@ -219,7 +220,7 @@ def _orient_patches(faces, nv):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    m = len(faces)
+    m, nv = len(faces), len(vertices)
     d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     lo = np.minimum(d[:, 0], d[:, 1])
     key = lo * nv + np.maximum(d[:, 0], d[:, 1])
@@ -248,8 +249,24 @@ def _orient_patches(faces, nv):
     multi = np.flatnonzero(cnt > 2)
     if len(multi) == 0:
         return out
+    # patches closed by themselves: positive volume
+    d = out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    inv = np.searchsorted(uniq, np.minimum(d[:, 0], d[:, 1]) * nv + np.maximum(d[:, 0], d[:, 1]))
+    hpatch = patch[np.arange(3 * m) // 3]
+    pe, pe_inv = np.unique(hpatch * len(uniq) + inv, return_inverse=True)
+    pnet = np.bincount(pe_inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
+                       minlength=len(pe))
+    open_patch = np.unique(pe[pnet != 0] // len(uniq))
+    _, pidx = np.unique(patch, return_inverse=True)
+    vol = _signed_volumes(vertices, out, pidx.reshape(-1), int(pidx.max()) + 1)
+    closed_neg = np.flatnonzero(vol < 0)
+    closed_neg = closed_neg[~np.isin(np.unique(patch)[closed_neg], open_patch)]
+    if len(closed_neg) and int(pidx.max()) > 0:
+        sel = np.isin(pidx.reshape(-1), closed_neg) & orientable
+        out[sel] = out[sel][:, ::-1]
     # balance non-manifold edges patch by patch (greedy, largest patch first kept)
     d = out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    inv = np.searchsorted(uniq, np.minimum(d[:, 0], d[:, 1]) * nv + np.maximum(d[:, 0], d[:, 1]))
     sign = np.where(d[:, 0] < d[:, 1], 1, -1)
     on = np.isin(inv, multi) & orientable[np.arange(3 * m) // 3]
     hp = patch[np.arange(3 * m) // 3][on]
@@ -348,7 +365,9 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
                 bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
 
     # --- per-body repairs for the bodies that are not balanced
-    todo = np.flatnonzero(~body_balanced)
+    # balanced but non-manifold bodies (closed parts touching at an edge) may hold a
+    # closed part that is inside out: orient those too
+    todo = np.flatnonzero(~body_balanced | ~body_manifold)
     if len(todo) > _MAX_REPAIR_BODIES:
         log.warning("%s: %d unbalanced bodies; repairing the %d largest only", name, len(todo),
                     _MAX_REPAIR_BODIES)
@@ -371,11 +390,13 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
                 info["fins_dropped"] += int(c.sum())
                 body_balanced[b] = True
                 continue
-            f2 = _orient_patches(f, len(vertices))
+            f2 = _orient_patches(vertices, f)
             if not np.array_equal(f2, f):
                 info["rewound"] += 1
             f = f2
             faces[fidx] = f
+            if body_balanced[b]:
+                continue
             bal, _, bnd = _edge_balance(f, len(vertices))
             if bal.all() or fill_holes <= 0 or not bnd.any():
                 body_balanced[b] = bal.all()

@@ -202,6 +202,7 @@ class Tracer:
         self._solid_face = None
         self._sphere = None
         self._wfield = None
+        self._wbox = None  # bounding box of the faces solid by winding number
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -217,6 +218,10 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
+            ws = self._prepared.faces[self._kind == WSOLID]
+            if len(ws):
+                v = self._prepared.vertices[ws.reshape(-1)].astype(np.float64)
+                self._wbox = (v.min(axis=0), v.max(axis=0))
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
@@ -354,8 +359,23 @@ class Tracer:
         closed in intent): their thickness is decided by the winding number
         (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
         p = self._prepare()
+        if self._wbox is None:
+            return res
         bad = res[4]
-        if not bad.any() or not (p.kind == WSOLID).any():
+        # rays that hit nothing but may pass through two holes of such a body: tested
+        # by the winding number at the middle of their chord through those bodies' box
+        miss = np.flatnonzero(res[3] == 0)
+        if len(miss):
+            org = np.take(start, miss, axis=0).astype(np.float64)
+            d = (dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)).astype(np.float64)
+            t_in, t_out = _ray_box(org, d, self._wbox[0], self._wbox[1])
+            near = np.flatnonzero(t_in < t_out)
+            if len(near):
+                dd = d if len(d) == 1 else d[near]
+                mid = org[near] + dd * (0.5 * (t_in[near] + t_out[near]))[:, None]
+                bad = bad.copy()
+                bad[miss[near[self._winding_field()(mid) > 0.5]]] = True
+        if not bad.any():
             return res
         sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
         o = self.options
@@ -368,6 +388,21 @@ class Tracer:
                                    t_end, o.step * p.scale, o.shell_thickness * p.scale,
                                    int(o.max_hits))
         return res
+
+    def _really_inside(self, camera, start, inside) -> bool:
+        """Whether rays that met more exits than entries really start inside the material:
+        never for a camera outside the bounding box (perspective) or with the whole box in
+        front of its image plane (orthographic); otherwise when the winding number of the
+        solid faces exceeds 1/2 at most of (up to 64 of) their origins. Rays through a hole
+        or an inside-out part from an outside camera are only flagged unresolved."""
+        p = self._prepare()
+        if _outside_box(camera, p.bounds, 1e-4 * p.scale):
+            return False
+        idx = np.flatnonzero(inside)
+        idx = idx[np.linspace(0, len(idx) - 1, min(64, len(idx))).astype(np.int64)]
+        pts = start if len(start) == 1 else np.take(start, idx, axis=0)
+        w = WindingField(p.vertices, p.faces[p.kind != SHELL])(pts)
+        return bool(np.mean(w > 0.5) > 0.5)
 
     def trace(self, camera: Camera) -> Layers:
         """Thickness image of ``camera``.
@@ -390,9 +425,7 @@ class Tracer:
         n_hit = int(np.count_nonzero(hits))
         n_in = int(np.count_nonzero(inside))
         if n_in > max(1, self.options.inside_tolerance * n_hit) and \
-                not _outside_box(camera, p.bounds, 1e-4 * p.scale):
-            # a camera outside the bounding box cannot be inside: those rays met an
-            # inconsistently oriented part (they are flagged unresolved)
+                self._really_inside(camera, start, inside):
             raise ValueError(
                 f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
                 f"{n_in} of {n_hit} rays that hit start inside a closed part "
