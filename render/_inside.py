@@ -106,7 +106,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     body : (nf,) int64
         Body of each face.
     candidates : (k,) int64
-        Open bodies to judge (already capped and filtered by size).
+        Open bodies to judge, sorted (already capped and filtered by size).
     seed : int
         Seed of the sample points (fixed: same mesh, same decision).
 
@@ -122,34 +122,41 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
         return empty
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
-    field = WindingField(vertices, faces[fidx])
+    f = faces[fidx]
+    field = WindingField(vertices, f)
     rng = np.random.default_rng(seed)
-    tri = vertices[faces[fidx]]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
-    normal = cross / np.maximum(2 * area, 1e-300)[:, None]
-    centre = tri.mean(axis=1)
+    v0 = vertices[f[:, 0]]
+    cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
+    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
     fb = body[fidx]
     order = np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)
     ends = np.searchsorted(fb[order], candidates, side="right")
-    queries, sizes = [], []
+    # bounding box of each body from its vertices
+    vb = np.full(len(vertices), -1, np.int64)
+    vb[f.reshape(-1)] = np.repeat(np.searchsorted(candidates, fb), 3)
+    vo = np.argsort(vb, kind="stable")
+    vo = vo[vb[vo] >= 0]
+    cut = np.searchsorted(vb[vo], np.arange(k))
+    lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
+    hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
+    size = np.linalg.norm(hi - lo, axis=1)
+    sel = np.empty((k, N_SURFACE), np.int64)
     for j in range(k):
         loc = order[starts[j]:ends[j]]
-        pts = tri[loc].reshape(-1, 3)
-        lo, hi = pts.min(0), pts.max(0)
-        size = float(np.linalg.norm(hi - lo))
         a = area[loc]
-        if a.sum() <= 0:
-            sel = rng.integers(0, len(loc), N_SURFACE)
-        else:
-            sel = rng.choice(len(loc), N_SURFACE, p=a / a.sum())
-        off = normal[loc[sel]] * (1e-3 * size)
-        c = centre[loc[sel]]
-        vol = lo + rng.random((N_VOLUME, 3)) * (hi - lo)
-        queries.append(np.concatenate([c - off, c + off, vol]))
-        sizes.append(size)
-    w = field(np.concatenate(queries)).reshape(k, 2 * N_SURFACE + N_VOLUME)
+        pick = rng.integers(0, len(loc), N_SURFACE) if a.sum() <= 0 else \
+            rng.choice(len(loc), N_SURFACE, p=a / a.sum())
+        sel[j] = loc[pick]
+    sel = sel.reshape(-1)
+    tri = vertices[f[sel]]
+    normal = cross[sel] / np.maximum(area[sel], 1e-300)[:, None]
+    off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
+    c = tri.mean(axis=1)
+    vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
+    queries = np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
+                              (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+    w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
     behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
                           w[:, 2 * N_SURFACE:])
     good_out = ((behind > W_IN) & (np.abs(front) < W_OUT)).mean(axis=1)
@@ -169,7 +176,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
-                 rounds: int = 10):
+                 rounds: int = 6):
     """Thickness of rays whose crossings do not match, decided by the winding number.
 
     Along each ray the crossings split ``[0, t_end]`` into segments. A segment is material
@@ -177,8 +184,8 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     positive, or where ``field`` (the winding number of the bodies solid by winding
     number) exceeds 1/2: tested just after its start, at its middle and just before its
     end; where two of these disagree the transition (a ray entering through a hole) is
-    found by bisection (``rounds`` halvings). Shell crossings outside the material add
-    ``shell``.
+    found by bisection (``rounds`` halvings, then linear interpolation of ``w``). Shell
+    crossings outside the material add ``shell``.
 
     Parameters
     ----------
@@ -246,27 +253,31 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
         e = np.minimum(50 * step, 0.25 * (tb_ - ta))
         pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
         r = seg_ray[test]
-        w = field(np.concatenate([point(r, pa), point(r, pm), point(r, pb)])) > 0.5
+        wv = field(np.concatenate([point(r, pa), point(r, pm), point(r, pb)]))
+        w = wv > 0.5
         sa, sm, sb = w[:len(test)], w[len(test):2 * len(test)], w[2 * len(test):]
         ia[test], ib[test] = sa, sb
         # the bits [a, pa] and [pb, b] follow their end's state
         total = e * sa + e * sb
         x0 = np.concatenate([pa, pm])
         x1 = np.concatenate([pm, pb])
-        s0 = np.concatenate([sa, sm])
-        s1 = np.concatenate([sm, sb])
+        w0 = np.concatenate([wv[:len(test)], wv[len(test):2 * len(test)]])
+        w1 = np.concatenate([wv[len(test):2 * len(test)], wv[2 * len(test):]])
+        s0 = w0 > 0.5
         rr = np.concatenate([r, r])
         half = np.where(s0, x1 - x0, 0.0)
-        mix = np.flatnonzero(s0 != s1)
+        mix = np.flatnonzero(s0 != (w1 > 0.5))
         if len(mix):
-            lo, hi, sl = x0[mix], x1[mix], s0[mix]
+            # bisection, then linear interpolation of w - 1/2 inside the last bracket
+            lo, hi, wl, wh, sl = x0[mix], x1[mix], w0[mix], w1[mix], s0[mix]
             for _ in range(rounds):
                 mid = 0.5 * (lo + hi)
-                sm_ = field(point(rr[mix], mid)) > 0.5
-                same = sm_ == sl
-                lo = np.where(same, mid, lo)
-                hi = np.where(same, hi, mid)
-            xs = 0.5 * (lo + hi)
+                wm = field(point(rr[mix], mid))
+                same = (wm > 0.5) == sl
+                lo, wl = np.where(same, mid, lo), np.where(same, wm, wl)
+                hi, wh = np.where(same, hi, mid), np.where(same, wh, wm)
+            frac = np.clip((0.5 - wl) / np.where(wh != wl, wh - wl, 1.0), 0.0, 1.0)
+            xs = lo + frac * (hi - lo)
             half[mix] = np.where(sl, xs - x0[mix], x1[mix] - xs)
         total += half[:len(test)] + half[len(test):]
         inside_len[test] = total
@@ -278,3 +289,33 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
         sh = (fk == 1) & outside
         thick += shell * np.bincount(ray, weights=sh, minlength=n)
     return thick
+
+
+def hole_caps(vertices, edges):
+    """Fans closing the openings bounded by ``edges`` (b, 2): one triangle per boundary edge,
+    to the centroid of the connected chain of boundary edges it belongs to (non-simple
+    boundaries included). A body together with the caps of its openings is a closed
+    surface, so a ray that passes through its inside without crossing a face crosses a cap.
+
+    Returns
+    -------
+    vertices : (nv + c, 3) float32
+    faces : (b, 3) int32
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    nv = len(vertices)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if not len(e):
+        return np.asarray(vertices, np.float32), np.zeros((0, 3), np.int32)
+    g = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    chain, ci = np.unique(lab[e[:, 0]], return_inverse=True)
+    ci = ci.reshape(-1)
+    pts = np.asarray(vertices, np.float64)
+    cnt = np.bincount(ci, minlength=len(chain))
+    centre = np.stack([np.bincount(ci, weights=pts[e[:, 0], k], minlength=len(chain))
+                       for k in range(3)], axis=1) / cnt[:, None]
+    cap = np.stack([nv + ci, e[:, 1], e[:, 0]], axis=1)
+    return (np.concatenate([pts, centre]).astype(np.float32), cap.astype(np.int32))

@@ -61,6 +61,8 @@ class Prepared:
     bounds : (2, 3) float64
     info : dict
         Counts describing what was found and repaired.
+    openings : (b, 2) int64
+        Boundary edges of the bodies solid by winding number (their holes).
     """
 
     vertices: np.ndarray
@@ -70,6 +72,7 @@ class Prepared:
     scale: float
     bounds: np.ndarray
     info: Dict[str, int] = field(default_factory=dict)
+    openings: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
 def _name(mesh) -> str:
@@ -200,6 +203,15 @@ def _edge_balance(faces, nv):
     boundary_edge = use[inv] == 1
     return (balanced_edge.reshape(-1, 3).all(1), manifold_edge.reshape(-1, 3).all(1),
             boundary_edge.reshape(-1, 3))
+
+
+def _fix_winding(vertices, faces):
+    """Consistent winding of a manifold body by breadth-first propagation (trimesh)."""
+    import trimesh
+
+    sub = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.repair.fix_winding(sub)
+    return np.asarray(sub.faces, dtype=np.int64)
 
 
 def _orient_patches(vertices, faces):
@@ -374,6 +386,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
         sizes = np.bincount(body, minlength=nb)[todo]
         todo = todo[np.argsort(-sizes, kind="stable")[:_MAX_REPAIR_BODIES]]
     extra_v = []
+    open_edges = {}  # boundary edges of the bodies left open
     nv_total = len(vertices)
     if len(todo):
         order = np.argsort(body, kind="stable")
@@ -390,7 +403,8 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
                 info["fins_dropped"] += int(c.sum())
                 body_balanced[b] = True
                 continue
-            f2 = _orient_patches(vertices, f)
+            # manifold: trimesh's breadth-first re-winding (faster); otherwise by patches
+            f2 = _fix_winding(vertices, f) if body_manifold[b] else _orient_patches(vertices, f)
             if not np.array_equal(f2, f):
                 info["rewound"] += 1
             f = f2
@@ -398,6 +412,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
             if body_balanced[b]:
                 continue
             bal, _, bnd = _edge_balance(f, len(vertices))
+            open_edges[b] = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[bnd.reshape(-1)]
             if bal.all() or fill_holes <= 0 or not bnd.any():
                 body_balanced[b] = bal.all()
                 continue
@@ -435,7 +450,6 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
     faces, verdict = _judge_open(vertices, faces, body, flat, closed, verdict, info)
     wsolid = verdict == SOLID_W
-    vol = _signed_volumes(vertices, faces, body, nb)
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
     faces = _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info)
@@ -453,9 +467,11 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["untested_bodies"] = int(nb - closed.sum() - (verdict > 0).sum())
     info["shell_faces"] = int((kind == SHELL).sum())
     info["faces"] = int(len(faces))
+    ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
+    openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info)
+                    info=info, openings=openings)
 
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):

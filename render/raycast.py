@@ -36,7 +36,7 @@ import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._inside import WindingField, resolve_rays
+from ._inside import WindingField, hole_caps, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
@@ -202,7 +202,8 @@ class Tracer:
         self._solid_face = None
         self._sphere = None
         self._wfield = None
-        self._wbox = None  # bounding box of the faces solid by winding number
+        self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
+        self._caps = None  # Embree scene of the fans closing their openings
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -218,10 +219,15 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
-            ws = self._prepared.faces[self._kind == WSOLID]
-            if len(ws):
-                v = self._prepared.vertices[ws.reshape(-1)].astype(np.float64)
-                self._wbox = (v.min(axis=0), v.max(axis=0))
+            if (self._kind == WSOLID).any():
+                self._has_wsolid = True
+                cv, cf = hole_caps(self._prepared.vertices, self._prepared.openings)
+                if len(cf):
+                    from embreex import rtcore_scene
+                    from embreex.mesh_construction import TriangleMesh
+
+                    self._caps = rtcore_scene.EmbreeScene(robust=self.options.robust)
+                    TriangleMesh(self._caps, cv, cf)
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
@@ -359,22 +365,18 @@ class Tracer:
         closed in intent): their thickness is decided by the winding number
         (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
         p = self._prepare()
-        if self._wbox is None:
+        if not self._has_wsolid:
             return res
         bad = res[4]
-        # rays that hit nothing but may pass through two holes of such a body: tested
-        # by the winding number at the middle of their chord through those bodies' box
+        # rays that hit nothing may still pass through two holes of such a body: those
+        # cross the fans that close its openings
         miss = np.flatnonzero(res[3] == 0)
-        if len(miss):
-            org = np.take(start, miss, axis=0).astype(np.float64)
-            d = (dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)).astype(np.float64)
-            t_in, t_out = _ray_box(org, d, self._wbox[0], self._wbox[1])
-            near = np.flatnonzero(t_in < t_out)
-            if len(near):
-                dd = d if len(d) == 1 else d[near]
-                mid = org[near] + dd * (0.5 * (t_in[near] + t_out[near]))[:, None]
+        if len(miss) and self._caps is not None:
+            d = dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)
+            through = self._caps.run(np.take(start, miss, axis=0), d) >= 0
+            if through.any():
                 bad = bad.copy()
-                bad[miss[near[self._winding_field()(mid) > 0.5]]] = True
+                bad[miss[through]] = True
         if not bad.any():
             return res
         sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
