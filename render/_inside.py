@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -84,6 +85,8 @@ class Judgement:
     ambiguous : (k,) float64
         Share of ambiguous volume samples among the non-outside ones (or among a quarter
         of all, when fewer are not outside).
+    field : WindingField or None
+        The winding number of the judged bodies (as found, before any flip).
     """
 
     bodies: np.ndarray
@@ -91,6 +94,7 @@ class Judgement:
     flip: np.ndarray
     surface: np.ndarray
     ambiguous: np.ndarray
+    field: Optional[WindingField] = None
 
 
 SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
@@ -172,7 +176,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     verdict = np.full(k, UNCERTAIN, np.int8)
     verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
-    return Judgement(candidates, verdict, flip, surface, ambiguous)
+    return Judgement(candidates, verdict, flip, surface, ambiguous, field)
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,

@@ -357,7 +357,8 @@ class Tracer:
         with self._lock:
             if self._wfield is None:
                 p = self._prepare()
-                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
+                self._wfield = p.winding if p.winding is not None else \
+                    WindingField(p.vertices, p.faces[p.kind == WSOLID])
             return self._wfield
 
     def _resolve(self, res, start, dirs):
