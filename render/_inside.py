@@ -85,7 +85,7 @@ class Judgement:
     ambiguous : (k,) float64
         Share of ambiguous volume samples among the non-outside ones (or among a quarter
         of all, when fewer are not outside).
-    field : WindingField or None
+    field : CappedWinding or None
         The winding number of the judged bodies (as found, before any flip).
     """
 
@@ -94,7 +94,7 @@ class Judgement:
     flip: np.ndarray
     surface: np.ndarray
     ambiguous: np.ndarray
-    field: Optional[WindingField] = None
+    field: Optional["CappedWinding"] = None
 
 
 SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
@@ -127,7 +127,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
     f = faces[fidx]
-    field = WindingField(vertices, f)
+    field = CappedWinding(vertices, f)
     rng = np.random.default_rng(seed)
     v0 = vertices[f[:, 0]]
     cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
@@ -197,6 +197,7 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     kind : (nf,) int8
         Face kinds of the scene (``render._prepare.SOLID`` / ``SHELL`` / ``WSOLID``).
     field : WindingField
+        Winding number of the ``WSOLID`` faces.
     org : (n, 3) float32
         Ray starts (outside the mesh's bounding box, or the camera).
     dirs : (n, 3) or (1, 3) float32
@@ -243,9 +244,9 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     d = np.asarray(dirs, dtype=np.float64)
     o = np.asarray(org, dtype=np.float64)
 
-    def point(r, s):
+    def wat(r, x):
         dd = d if len(d) == 1 else d[r]
-        return o[r] + dd * s[:, None]
+        return field(o[r] + dd * x[:, None])
 
     length = np.maximum(b - a, 0.0)
     inside_len = np.where(state > 0, length, 0.0)
@@ -257,7 +258,7 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
         e = np.minimum(50 * step, 0.25 * (tb_ - ta))
         pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
         r = seg_ray[test]
-        wv = field(np.concatenate([point(r, pa), point(r, pm), point(r, pb)]))
+        wv = wat(np.concatenate([r, r, r]), np.concatenate([pa, pm, pb]))
         w = wv > 0.5
         sa, sm, sb = w[:len(test)], w[len(test):2 * len(test)], w[2 * len(test):]
         ia[test], ib[test] = sa, sb
@@ -276,7 +277,7 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
             lo, hi, wl, wh, sl = x0[mix], x1[mix], w0[mix], w1[mix], s0[mix]
             for _ in range(rounds):
                 mid = 0.5 * (lo + hi)
-                wm = field(point(rr[mix], mid))
+                wm = wat(rr[mix], mid)
                 same = (wm > 0.5) == sl
                 lo, wl = np.where(same, mid, lo), np.where(same, wm, wl)
                 hi, wh = np.where(same, hi, mid), np.where(same, wh, wm)
@@ -295,31 +296,163 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     return thick
 
 
-def hole_caps(vertices, edges):
-    """Fans closing the openings bounded by ``edges`` (b, 2): one triangle per boundary edge,
-    to the centroid of the connected chain of boundary edges it belongs to (non-simple
-    boundaries included). A body together with the caps of its openings is a closed
-    surface, so a ray that passes through its inside without crossing a face crosses a cap.
+def closing_caps(vertices, faces, dome: float = 0.01) -> np.ndarray:
+    """Triangles that close ``faces``: one fan triangle per unit of edge imbalance (an edge
+    used more often in one direction than in the other: a boundary edge, an inconsistently
+    wound non-manifold edge), to the centroid of the connected chain of such edges. The
+    faces together with their caps are balanced (a closed, consistently oriented surface),
+    so their winding number is an integer: the signed crossing count of any ray. Each apex
+    is raised by ``dome`` x its chain's mean radius along the fan's normal.
 
     Returns
     -------
-    vertices : (nv + c, 3) float32
-    faces : (b, 3) int32
+    (c, 3, 3) float64
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     nv = len(vertices)
+    d = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
+    uniq, first, inv = np.unique(lo * nv + hi, return_index=True, return_inverse=True)
+    net = np.bincount(inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
+                      minlength=len(uniq)).astype(np.int64)
+    bad = np.flatnonzero(net != 0)
+    if not len(bad):
+        return np.zeros((0, 3, 3))
+    a, b = lo[first[bad]], hi[first[bad]]
+    u = np.where(net[bad] > 0, a, b)  # the surplus direction u -> v
+    v = np.where(net[bad] > 0, b, a)
+    rep = np.abs(net[bad])
+    return fans(vertices, np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1), dome)
+
+
+def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
+    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
+    being the centroid of the connected chain of edges it belongs to (non-simple
+    boundaries, such as two holes touching at a vertex, make one chain), raised by
+    ``dome`` x the chain's mean radius along the fan's normal (so that the fans of two
+    coplanar openings, the outer and inner rim of a cup, never coincide).
+
+    Returns
+    -------
+    (b, 3, 3) float64
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if not len(e):
-        return np.asarray(vertices, np.float32), np.zeros((0, 3), np.int32)
-    g = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(nv, nv))
+        return np.zeros((0, 3, 3))
+    u, v = e[:, 0], e[:, 1]
+    nv = len(vertices)
+    g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
     _, lab = connected_components(g, directed=False)
-    chain, ci = np.unique(lab[e[:, 0]], return_inverse=True)
+    _, ci = np.unique(lab[u], return_inverse=True)
     ci = ci.reshape(-1)
     pts = np.asarray(vertices, np.float64)
-    cnt = np.bincount(ci, minlength=len(chain))
-    centre = np.stack([np.bincount(ci, weights=pts[e[:, 0], k], minlength=len(chain))
-                       for k in range(3)], axis=1) / cnt[:, None]
-    cap = np.stack([nv + ci, e[:, 1], e[:, 0]], axis=1)
-    return (np.concatenate([pts, centre]).astype(np.float32), cap.astype(np.int32))
+    cnt = np.bincount(ci)
+    centre = np.stack([np.bincount(ci, weights=pts[u, k]) for k in range(3)], axis=1)
+    centre /= cnt[:, None]
+    pu, pv = pts[u] - centre[ci], pts[v] - centre[ci]
+    vec = np.stack([np.bincount(ci, weights=x) for x in np.cross(pv, pu).T], axis=1)
+    nrm = np.linalg.norm(vec, axis=1, keepdims=True)
+    radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
+    centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
+    return np.stack([centre[ci], pts[v], pts[u]], axis=1)
+
+
+class CappedWinding:
+    """Generalised winding number of a face set F from Embree rays.
+
+    With C = :func:`closing_caps` (F), F and C together are a closed, consistently oriented
+    surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the signed count of the crossings of
+    F and C by one ray from ``p`` (an integer, from Embree casts), ``w_C`` the winding
+    number of the few caps (libigl, on the caps only). No hierarchy is built over F: the
+    cost is an Embree scene (shared with the tracer when given) and a few casts per point.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+        F.
+    scene : embreex EmbreeScene, optional
+        A scene whose primitive ids index ``counted`` (default: a new scene of F).
+    counted : (n_scene,) bool, optional
+        Which scene primitives belong to F (default: all).
+    step : float
+        Re-cast offset (world units).
+    max_hits : int
+    """
+
+    def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        self.caps = closing_caps(vertices, faces)
+        self.scene = scene if scene is not None else embree_scene(vertices, faces)
+        self.counted = counted
+        self.step = float(step)
+        self.max_hits = int(max_hits)
+        self._cap_scene = self._cap_field = None
+        if len(self.caps):
+            cv = self.caps.reshape(-1, 3)
+            cf = np.arange(len(cv)).reshape(-1, 3)
+            self._cap_scene = embree_scene(cv, cf)
+            self._cap_field = WindingField(cv, cf)
+
+    def crossings(self, org, dirs):
+        """Signed crossings (``ray, t, sign``; +1 = leaving) of F and its caps by rays from
+        ``org`` along unit ``dirs`` ((n, 3) or (1, 3)), sorted along each ray."""
+        from ._intervals import collect_crossings
+
+        org32 = np.ascontiguousarray(org, dtype=np.float32)
+        d32 = np.ascontiguousarray(dirs, dtype=np.float32)
+        ray, t, prim, enter = collect_crossings(self.scene, org32, d32, self.step,
+                                                self.max_hits)
+        if self.counted is not None:
+            keep = self.counted[prim]
+            ray, t, enter = ray[keep], t[keep], enter[keep]
+        if self._cap_scene is not None:
+            cr, ct, _, ce = collect_crossings(self._cap_scene, org32, d32, self.step,
+                                              self.max_hits)
+            ray, t, enter = (np.concatenate([ray, cr]), np.concatenate([t, ct]),
+                             np.concatenate([enter, ce]))
+        o = np.lexsort((t, ray))
+        return ray[o], t[o], np.where(enter[o], -1, 1)
+
+    def at_rays(self, org, dirs, ray, s, events=None) -> np.ndarray:
+        """w_F at the points ``org[ray] + s * dirs[ray]``; ``events`` are the crossings of
+        the rays (:meth:`crossings`), computed when not given."""
+        org = np.asarray(org, dtype=np.float64)
+        d = np.asarray(dirs, dtype=np.float64)
+        s = np.asarray(s, dtype=np.float64)
+        er, et, es = self.crossings(org, d) if events is None else events
+        # W at s = the sum of the signs of the crossings beyond s on the same ray
+        span = float(max(et.max(initial=0.0), s.max(initial=0.0))) + 1.0
+        suffix = np.concatenate([np.cumsum(es[::-1])[::-1], [0]])
+        ray_end = np.searchsorted(er, np.arange(len(org)), side="right")
+        pos = np.searchsorted(er * span + et, ray * span + s, side="right")
+        W = suffix[pos] - suffix[ray_end[ray]]
+        if self._cap_field is None:
+            return W.astype(np.float64)
+        dd = d if len(d) == 1 else d[ray]
+        return W - self._cap_field(org[ray] + dd * s[:, None])
+
+    def __call__(self, points, seed: int = 0) -> np.ndarray:
+        """w_F at (k, 3) ``points`` (one ray each, in random directions)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        d = np.random.default_rng(seed).normal(size=points.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        k = len(points)
+        return self.at_rays(points, d, np.arange(k), np.zeros(k))
+
+
+def embree_scene(vertices, faces, robust: bool = True):
+    """An embreex scene of one triangle mesh (float32 vertices, int32 faces)."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcore_scene.EmbreeScene(robust=robust)
+    TriangleMesh(scene, np.ascontiguousarray(vertices, dtype=np.float32),
+                 np.ascontiguousarray(faces, dtype=np.int32))
+    return scene

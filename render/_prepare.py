@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Dict
 
 import numpy as np
 
@@ -63,9 +63,6 @@ class Prepared:
         Counts describing what was found and repaired.
     openings : (b, 2) int64
         Boundary edges of the bodies solid by winding number (their holes).
-    winding : WindingField or None
-        Winding number of exactly the ``WSOLID`` faces, when the judgement built one
-        (every open body judged solid, none flipped); else built when first needed.
     """
 
     vertices: np.ndarray
@@ -75,7 +72,6 @@ class Prepared:
     scale: float
     bounds: np.ndarray
     info: Dict[str, int] = field(default_factory=dict)
-    winding: Optional[WindingField] = field(default=None, repr=False)
     openings: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
@@ -452,7 +448,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
-    faces, verdict, winding = _judge_open(vertices, faces, body, flat, closed, verdict, info)
+    faces, verdict = _judge_open(vertices, faces, body, flat, closed, verdict, info)
     wsolid = verdict == SOLID_W
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
@@ -475,21 +471,19 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings, winding=winding)
+                    info=info, openings=openings)
 
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
-    bodies found inside out. Returns ``(faces, verdict (nb,) int8, winding)``: ``winding``
-    is the judgement's winding-number field when it covers exactly the bodies found solid
-    (as they end up oriented), else None."""
+    bodies found inside out. Returns ``(faces, verdict (nb,) int8)``."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
     cand = np.flatnonzero(open_ & (nfaces >= MIN_FACES))
     info["winding_flipped"] = 0
     if not len(cand):
-        return faces, verdict, None
+        return faces, verdict
     if len(cand) > MAX_JUDGED:
         tri = vertices[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
@@ -505,9 +499,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
         info["winding_flipped"] = int(len(flip))
-    every = (j.verdict == SOLID_W).all() and not len(flip) and \
-        int((open_ & (nfaces > 0)).sum()) == len(cand)
-    return faces, verdict, (j.field if every else None)
+    return faces, verdict
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):

@@ -36,7 +36,7 @@ import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._inside import WindingField, hole_caps, resolve_rays
+from ._inside import WindingField, embree_scene, fans, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
@@ -221,13 +221,11 @@ class Tracer:
             self._prepared.info["convex"] = int(self._convex)
             if (self._kind == WSOLID).any():
                 self._has_wsolid = True
-                cv, cf = hole_caps(self._prepared.vertices, self._prepared.openings)
-                if len(cf):
-                    from embreex import rtcore_scene
-                    from embreex.mesh_construction import TriangleMesh
-
-                    self._caps = rtcore_scene.EmbreeScene(robust=self.options.robust)
-                    TriangleMesh(self._caps, cv, cf)
+                caps = fans(self._prepared.vertices, self._prepared.openings)
+                if len(caps):
+                    self._caps = embree_scene(caps.reshape(-1, 3),
+                                              np.arange(3 * len(caps)).reshape(-1, 3),
+                                              self.options.robust)
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
@@ -354,11 +352,12 @@ class Tracer:
         return self._resolve(out, start, dirs)
 
     def _winding_field(self) -> WindingField:
+        """libigl's winding number of the faces solid by winding number, built on first
+        need (a ray through one of their holes): about 1 us per face, once per model."""
         with self._lock:
             if self._wfield is None:
                 p = self._prepare()
-                self._wfield = p.winding if p.winding is not None else \
-                    WindingField(p.vertices, p.faces[p.kind == WSOLID])
+                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
             return self._wfield
 
     def _resolve(self, res, start, dirs):
