@@ -2,22 +2,25 @@
 
 A body that stays open after the repairs of :mod:`render._prepare` (a scan with holes in
 its base, walls modelled with thickness but open along a rim, a nearly closed fuselage) is
-judged once per model by the generalised winding number ``w`` (Jacobson et al. 2013;
-libigl's fast approximation, Barill et al. 2018) of all open bodies together:
+judged once per model by the generalised winding number ``w`` (Jacobson et al. 2013) of
+all open bodies together (:func:`judge_open_bodies`):
 
 * **surface test**: at points just behind and just in front of area-sampled faces
   (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
-  ``w`` close to 1 behind and close to 0 in front (or -1 / 0: the body is inside out and
+  ``w`` close to 1 behind and close to 0 in front (or 0 / -1: the body is inside out and
   is flipped); a sheet or a single-surface lamp shade has about +-1/2 on either side;
 * **volume test**: at points spread over the body's bounding box, a solid has ``w`` close
   to 0 or 1 almost everywhere; a big opening (a zero-thickness mug, a bowl) leaves a region
   of ``1/4 < |w| < 3/4`` near it.
 
-A body passing both is **solid by winding number** (``WSOLID``): its faces drive the
-winding counter like a closed solid's, and the few rays whose crossings do not match
-(through a hole) get their intervals decided by ``w`` of the solid faces
-(:func:`resolve_rays`). A body failing either is a thin shell; one in between is
-**uncertain** and also kept as a shell (never a flood).
+``w`` is computed exactly from Embree rays (:class:`CappedWinding`: the faces plus fans
+closing their unbalanced edges are a closed surface, whose winding number is an integer
+ray count, minus the fans' own winding number). A body passing both tests is **solid by
+winding number** (``WSOLID``): its faces drive the winding counter like a closed solid's,
+and the rays whose crossings do not match (through a hole) get their intervals decided by
+``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A
+body failing either test is a thin shell; one in between is **uncertain** and also kept as
+a shell (never a flood).
 """
 
 from __future__ import annotations

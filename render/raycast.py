@@ -7,15 +7,19 @@ so all crossings are found by re-casting the live rays from just past each hit
 
 Inside rule (see docs/thickness.md):
 
-* faces of **solid** bodies (closed, consistently oriented; repaired when possible, see
-  :mod:`render._prepare`) drive a winding counter: +1 when the ray enters (the face
-  normal points against the ray), -1 when it leaves, clamped at 0. The ray is inside the
-  material while the counter is positive, so overlapping solids count their union once
-  and spurious exits of grazing rays cannot produce negative or bogus intervals.
-* every crossing of an **open shell** (a body with boundaries that are not small holes:
-  a sheet, a zero-thickness-wall mug, a lamp shade) adds ``shell_thickness`` x scale,
-  unless the ray is already inside a solid. A shell never makes the ray "inside", so a
-  container's cavity stays air and no ray can flood through the object.
+* faces of **solid** bodies (closed, consistently oriented, repaired when possible; or
+  open but judged closed in intent by their generalised winding number, see
+  :mod:`render._prepare` and :mod:`render._inside`) drive a winding counter: +1 when the
+  ray enters (the face normal points against the ray), -1 when it leaves, clamped at 0.
+  The ray is inside the material while the counter is positive, so overlapping solids
+  count their union once and spurious exits of grazing rays cannot produce negative or
+  bogus intervals. Rays through a hole of a body solid by winding number (unmatched
+  crossings, or none at all but through the fans closing its openings) get their
+  intervals decided by the winding number.
+* every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
+  adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
+  never makes the ray "inside", so a container's cavity stays air and no ray can flood
+  through the object.
 * a ray is **unresolved** when its crossings cannot be made consistent: the counter
   ends above 0, an exit was clamped, it crossed open shells an odd number of times, it
   started inside a solid, or it reached ``max_hits``.
@@ -413,7 +417,8 @@ class Tracer:
         ------
         ValueError
             If the image is empty or the camera (its rays' origins) is inside a solid
-            part of the mesh.
+            part of the mesh; never for a camera outside the bounding box (see
+            :meth:`_really_inside`).
         """
         if not isinstance(camera, Camera):
             raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
