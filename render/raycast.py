@@ -320,6 +320,9 @@ class Tracer:
         scene = self._get_scene()
         solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
+        # the casts advance their origins in place: keep the starts for the rays that the
+        # winding number decides afterwards
+        start0 = start.copy() if self._has_wsolid else start
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -341,7 +344,7 @@ class Tracer:
             return res
 
         if o.threads == 1 or k < 4096:
-            return self._resolve(list(work(slice(0, k))), start, dirs)
+            return self._resolve(list(work(slice(0, k))), start0, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
                np.zeros(k, bool), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
@@ -353,7 +356,7 @@ class Tracer:
 
         with ThreadPoolExecutor(o.threads) as ex:
             list(ex.map(work_into, pieces))
-        return self._resolve(out, start, dirs)
+        return self._resolve(out, start0, dirs)
 
     def _winding_field(self) -> WindingField:
         """libigl's winding number of the faces solid by winding number, built on first

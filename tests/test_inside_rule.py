@@ -15,7 +15,7 @@ import pytest
 import trimesh
 
 from render import Camera, look_at
-from render.raycast import Tracer
+from render.raycast import TraceOptions, Tracer
 
 PX = 160
 TOL = 0.02
@@ -322,3 +322,17 @@ def test_info_records_how_bodies_were_judged():
     assert info["solid_bodies"] == 2 and info["shell_bodies"] == 2
     assert info["uncertain_bodies"] == 1  # the bowl: a big opening
     assert info["untested_bodies"] == 1  # the one-triangle sheet
+
+
+def test_rays_decided_by_winding_number_do_not_depend_on_threads():
+    sphere = _sphere()
+    rng = np.random.default_rng(2)
+    centres = sphere.vertices[rng.choice(len(sphere.vertices), 6, replace=False)]
+    holed = trimesh.Trimesh(sphere.vertices, sphere.faces[~_hole_mask(sphere, centres, 0.1)],
+                            process=False)
+    one, two = Tracer(holed), Tracer(holed, TraceOptions(threads=2))
+    for rot in _rotations(2, 0):
+        a, la = _ortho_volume(one, holed, rot)
+        b, lb = _ortho_volume(two, holed, rot)
+        assert la.num_unresolved > 100
+        np.testing.assert_array_equal(la.thickness, lb.thickness)
