@@ -95,14 +95,20 @@ def _hole_mask(mesh, centres, radius):
     return d < radius
 
 
+def _holed_sphere(radius, seed=2):
+    """An icosphere (r = 0.5) with 6 round holes of ``radius`` at random vertices."""
+    sphere = _sphere()
+    rng = np.random.default_rng(seed)
+    centres = sphere.vertices[rng.choice(len(sphere.vertices), 6, replace=False)]
+    return trimesh.Trimesh(sphere.vertices, sphere.faces[~_hole_mask(sphere, centres, radius)],
+                           process=False)
+
+
 # ---------------------------------------------------------------- nearly closed -> solid
 @pytest.mark.parametrize("radius", [0.06, 0.1])
 def test_sphere_with_holes_of_several_sizes_keeps_its_volume(radius):
     sphere = _sphere()
-    rng = np.random.default_rng(2)
-    centres = sphere.vertices[rng.choice(len(sphere.vertices), 6, replace=False)]
-    holed = trimesh.Trimesh(sphere.vertices, sphere.faces[~_hole_mask(sphere, centres, radius)],
-                            process=False)
+    holed = _holed_sphere(radius)
     assert not holed.is_watertight
     tracer = _assert_volume(holed, sphere.volume)
     assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["shell_bodies"] == 0
@@ -306,10 +312,7 @@ def test_open_containers_and_sheets_stay_shells(what):
 
 def test_info_records_how_bodies_were_judged():
     sphere = _sphere()
-    rng = np.random.default_rng(2)
-    centres = sphere.vertices[rng.choice(len(sphere.vertices), 6, replace=False)]
-    holed = trimesh.Trimesh(sphere.vertices, sphere.faces[~_hole_mask(sphere, centres, 0.08)],
-                            process=False)
+    holed = _holed_sphere(0.08)
     bowl = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 1] < 0.3],
                            process=False)
     sheet = trimesh.Trimesh([[3, 0, 0], [4, 0, 0], [4, 1, 0]], [[0, 1, 2]], process=False)
@@ -325,11 +328,7 @@ def test_info_records_how_bodies_were_judged():
 
 
 def test_rays_decided_by_winding_number_do_not_depend_on_threads():
-    sphere = _sphere()
-    rng = np.random.default_rng(2)
-    centres = sphere.vertices[rng.choice(len(sphere.vertices), 6, replace=False)]
-    holed = trimesh.Trimesh(sphere.vertices, sphere.faces[~_hole_mask(sphere, centres, 0.1)],
-                            process=False)
+    holed = _holed_sphere(0.1)
     one, two = Tracer(holed), Tracer(holed, TraceOptions(threads=2))
     for rot in _rotations(2, 0):
         a, la = _ortho_volume(one, holed, rot)
