@@ -130,7 +130,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
     f = faces[fidx]
-    field = CappedWinding(vertices, f)
+    field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))))
     rng = np.random.default_rng(seed)
     v0 = vertices[f[:, 0]]
     cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)

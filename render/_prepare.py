@@ -31,7 +31,7 @@ from typing import Dict
 import numpy as np
 
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      WindingField, judge_open_bodies)
+                      CappedWinding, judge_open_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -522,7 +522,7 @@ def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
             pick = vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]
             pts.append(vertices[pick])
             owner.append(np.full(len(pick), i))
-        w = WindingField(vertices, faces[pos_faces])(np.concatenate(pts))
+        w = CappedWinding(vertices, faces[pos_faces], step=1e-6 * scale)(np.concatenate(pts))
         owner = np.concatenate(owner)
         share = np.bincount(owner, weights=w > W_IN, minlength=len(neg)) / np.bincount(
             owner, minlength=len(neg))
