@@ -7,15 +7,19 @@ so all crossings are found by re-casting the live rays from just past each hit
 
 Inside rule (see docs/thickness.md):
 
-* faces of **solid** bodies (closed, consistently oriented; repaired when possible, see
-  :mod:`render._prepare`) drive a winding counter: +1 when the ray enters (the face
-  normal points against the ray), -1 when it leaves, clamped at 0. The ray is inside the
-  material while the counter is positive, so overlapping solids count their union once
-  and spurious exits of grazing rays cannot produce negative or bogus intervals.
-* every crossing of an **open shell** (a body with boundaries that are not small holes:
-  a sheet, a zero-thickness-wall mug, a lamp shade) adds ``shell_thickness`` x scale,
-  unless the ray is already inside a solid. A shell never makes the ray "inside", so a
-  container's cavity stays air and no ray can flood through the object.
+* faces of **solid** bodies (closed, consistently oriented, repaired when possible; or
+  open but judged closed in intent by their generalised winding number, see
+  :mod:`render._prepare` and :mod:`render._inside`) drive a winding counter: +1 when the
+  ray enters (the face normal points against the ray), -1 when it leaves, clamped at 0.
+  The ray is inside the material while the counter is positive, so overlapping solids
+  count their union once and spurious exits of grazing rays cannot produce negative or
+  bogus intervals. Rays through a hole of a body solid by winding number (unmatched
+  crossings, or none at all but through the fans closing its openings) get their
+  intervals decided by the winding number.
+* every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
+  adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
+  never makes the ray "inside", so a container's cavity stays air and no ray can flood
+  through the object.
 * a ray is **unresolved** when its crossings cannot be made consistent: the counter
   ends above 0, an exit was clamped, it crossed open shells an odd number of times, it
   started inside a solid, or it reached ``max_hits``.
@@ -36,7 +40,8 @@ import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._prepare import SOLID, Prepared, prepare
+from ._inside import WindingField, embree_scene, fans, resolve_rays
+from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -44,6 +49,9 @@ log = logging.getLogger(__name__)
 __all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "to_image_width_units"]
 
 _BIG = np.float32(3.0e38)
+# rays per call whose thickness is decided by the winding number (the rest keep the
+# counter's value, flagged)
+_MAX_RESOLVE = 65536
 
 
 @dataclass(frozen=True)
@@ -196,6 +204,9 @@ class Tracer:
         self._hull_sign = None
         self._solid_face = None
         self._sphere = None
+        self._wfield = None
+        self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
+        self._caps = None  # Embree scene of the fans closing their openings
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -211,7 +222,14 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
-            solid = self._kind == SOLID
+            if (self._kind == WSOLID).any():
+                self._has_wsolid = True
+                caps = fans(self._prepared.vertices, self._prepared.openings)
+                if len(caps):
+                    self._caps = embree_scene(caps.reshape(-1, 3),
+                                              np.arange(3 * len(caps)).reshape(-1, 3),
+                                              self.options.robust)
+            solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
@@ -301,6 +319,9 @@ class Tracer:
         scene = self._get_scene()
         solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
+        # the casts advance their origins in place: keep the starts for the rays that the
+        # winding number decides afterwards
+        start0 = start.copy() if self._has_wsolid else start
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -322,7 +343,7 @@ class Tracer:
             return res
 
         if o.threads == 1 or k < 4096:
-            return work(slice(0, k))
+            return self._resolve(list(work(slice(0, k))), start0, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
                np.zeros(k, bool), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
@@ -334,7 +355,62 @@ class Tracer:
 
         with ThreadPoolExecutor(o.threads) as ex:
             list(ex.map(work_into, pieces))
-        return out
+        return self._resolve(out, start0, dirs)
+
+    def _winding_field(self) -> WindingField:
+        """libigl's winding number of the faces solid by winding number, built on first
+        need (a ray through one of their holes): about 1 us per face, once per model."""
+        with self._lock:
+            if self._wfield is None:
+                p = self._prepare()
+                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
+            return self._wfield
+
+    def _resolve(self, res, start, dirs):
+        """Rays with unmatched crossings on a mesh with bodies solid by winding number (open,
+        closed in intent): their thickness is decided by the winding number
+        (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
+        p = self._prepare()
+        if not self._has_wsolid:
+            return res
+        bad = res[4]
+        # rays that hit nothing may still pass through two holes of such a body: those
+        # cross the fans that close its openings
+        miss = np.flatnonzero(res[3] == 0)
+        if len(miss) and self._caps is not None:
+            d = dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)
+            through = self._caps.run(np.take(start, miss, axis=0), d) >= 0
+            if through.any():
+                bad = bad.copy()
+                bad[miss[through]] = True
+        if not bad.any():
+            return res
+        sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
+        o = self.options
+        org = np.take(start, sel, axis=0)
+        d = dirs if len(dirs) == 1 else np.take(dirs, sel, axis=0)
+        pad = 1e-4 * p.scale
+        t_end = _ray_box(org.astype(np.float64), d.astype(np.float64), p.bounds[0] - pad,
+                         p.bounds[1] + pad)[1]
+        res[0][sel] = resolve_rays(self._get_scene(), p.kind, self._winding_field(), org, d,
+                                   t_end, o.step * p.scale, o.shell_thickness * p.scale,
+                                   int(o.max_hits))
+        return res
+
+    def _really_inside(self, camera, start, inside) -> bool:
+        """Whether rays that met more exits than entries really start inside the material:
+        never for a camera outside the bounding box (perspective) or with the whole box in
+        front of its image plane (orthographic); otherwise when the winding number of the
+        solid faces exceeds 1/2 at most of (up to 64 of) their origins. Rays through a hole
+        or an inside-out part from an outside camera are only flagged unresolved."""
+        p = self._prepare()
+        if _outside_box(camera, p.bounds, 1e-4 * p.scale):
+            return False
+        idx = np.flatnonzero(inside)
+        idx = idx[np.linspace(0, len(idx) - 1, min(64, len(idx))).astype(np.int64)]
+        pts = start if len(start) == 1 else np.take(start, idx, axis=0)
+        w = WindingField(p.vertices, p.faces[p.kind != SHELL])(pts)
+        return bool(np.mean(w > 0.5) > 0.5)
 
     def trace(self, camera: Camera) -> Layers:
         """Thickness image of ``camera``.
@@ -343,7 +419,8 @@ class Tracer:
         ------
         ValueError
             If the image is empty or the camera (its rays' origins) is inside a solid
-            part of the mesh.
+            part of the mesh; never for a camera outside the bounding box (see
+            :meth:`_really_inside`).
         """
         if not isinstance(camera, Camera):
             raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
@@ -356,7 +433,8 @@ class Tracer:
         thick, first, last, hits, unresolved, inside = self._run(h * w, ids, start, dirs, t0)
         n_hit = int(np.count_nonzero(hits))
         n_in = int(np.count_nonzero(inside))
-        if n_in > max(1, self.options.inside_tolerance * n_hit):
+        if n_in > max(1, self.options.inside_tolerance * n_hit) and \
+                self._really_inside(camera, start, inside):
             raise ValueError(
                 f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
                 f"{n_in} of {n_hit} rays that hit start inside a closed part "
@@ -374,6 +452,19 @@ class Tracer:
         return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
                       depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
                       unresolved=img_bad.reshape(h, w), camera=camera)
+
+
+def _outside_box(camera: Camera, bounds, pad) -> bool:
+    """Whether no ray of ``camera`` can start inside the (padded) bounding box: the
+    perspective centre lies outside it, or the whole box is in front of an orthographic
+    camera's image plane."""
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+    if camera.is_orthographic:
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        return bool(camera.project(corners)[1].min() > 0)
+    pos = np.asarray(camera.position, dtype=np.float64)
+    return bool((pos < lo).any() or (pos > hi).any())
 
 
 def _ray_layers(thick, first, last, hits, unresolved, inside) -> RayLayers:
