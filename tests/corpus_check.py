@@ -1,0 +1,220 @@
+"""Checks of the stress corpus (tests/corpus.py) against ``render.Tracer``.
+
+For every mesh: ``n_ortho`` orthographic and ``n_persp`` perspective views in random
+directions from outside the bounding sphere. Every view must trace without an exception and
+give finite, non-negative thickness no larger than the bounding diameter and no larger than
+``extent + hits x shell``. Orthographic views also give the volume identity
+V = sum(thickness) x pixel area:
+
+* ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %);
+* ``expect="shell"``: no flood, V <= 1.05 x surface area x shell thickness (every crossing
+  counts one shell; the sum of the crossings over the image is at most the area).
+
+:func:`summarize` folds the results into the per-class table of docs/thickness.md.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from render import Camera, look_at
+from render.raycast import TraceOptions, Tracer
+
+from tests.corpus import ANY, REL_TOL, SHELL, SOLID, Case
+
+INFO_KEYS = ("solid_bodies", "shell_bodies", "uncertain_bodies")
+
+
+@dataclass
+class ViewResult:
+    """One traced view: ``volume`` (orthographic only), its relative error (solid cases),
+    the share of hit pixels flagged unresolved, and the hit pixels."""
+
+    kind: str
+    volume: Optional[float]
+    error: Optional[float]
+    unresolved: float
+    hit: int
+
+
+@dataclass
+class CaseResult:
+    name: str
+    cls: str
+    expect: str
+    faces: int
+    views: List[ViewResult] = field(default_factory=list)
+    info: Dict[str, int] = field(default_factory=dict)
+    failures: List[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    @property
+    def max_error(self) -> Optional[float]:
+        errs = [abs(v.error) for v in self.views if v.error is not None]
+        return max(errs) if errs else None
+
+
+def _unit(rng) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def random_views(centre, radius, rng, px=256, n_ortho=4, n_persp=1):
+    """``[(kind, Camera)]``: orthographic cameras 3 radii away framing the bounding sphere
+    (half-extent 1.01 radius) and perspective ones 1.1-3 radii away (all outside the
+    sphere), in uniformly random directions with random up vectors."""
+    out = []
+    for i in range(n_ortho + n_persp):
+        d = _unit(rng)
+        up = _unit(rng)
+        while abs(up @ d) > 0.9:
+            up = _unit(rng)
+        if i < n_ortho:
+            pose = look_at(centre + 3.0 * radius * d, centre, up)
+            out.append(("ortho", Camera.orthographic(px, px, 1.01 * radius, 1.01 * radius,
+                                                     pose)))
+        else:
+            dist = float(rng.uniform(1.1, 3.0)) * radius
+            yfov = min(2.0 * np.arcsin(radius / dist) * 1.05, 2.6)
+            out.append(("persp", Camera.perspective(px, px, yfov,
+                                                    look_at(centre + dist * d, centre, up))))
+    return out
+
+
+def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int = 4,
+               n_persp: int = 1, options: Optional[TraceOptions] = None) -> CaseResult:
+    """Trace ``case`` from random views and check it (see the module docstring)."""
+    t0 = time.perf_counter()
+    res = CaseResult(case.name, case.cls, case.expect, int(len(case.mesh.faces)))
+    mesh = case.mesh
+    v = np.asarray(mesh.vertices, np.float64)
+    centre = 0.5 * (v.min(0) + v.max(0))
+    radius = float(np.sqrt(((v - centre) ** 2).sum(1).max()))
+    diameter = 2.0 * radius
+    try:
+        tracer = Tracer(mesh, options)
+        res.info = {k: int(x) for k, x in tracer.info.items() if isinstance(x, (int, np.integer))}
+        shell = tracer.options.shell_thickness * tracer.scale
+        area = float(mesh.area)
+    except Exception as exc:  # noqa: BLE001 - every failure is recorded, none is fatal
+        res.failures.append(f"Tracer: {type(exc).__name__}: {exc}")
+        res.seconds = time.perf_counter() - t0
+        return res
+    for kind, cam in random_views(centre, radius, rng, px, n_ortho, n_persp):
+        try:
+            layers = tracer.trace(cam)
+        except Exception as exc:  # noqa: BLE001
+            msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            res.failures.append(f"{kind} view from {np.round(cam.position, 4).tolist()}: {msg}")
+            continue
+        t = layers.thickness
+        hit = int(layers.mask.sum())
+        bad = []
+        if not np.isfinite(t).all():
+            bad.append(f"{int((~np.isfinite(t)).sum())} non-finite")
+        elif (t < 0).any():
+            bad.append(f"{int((t < 0).sum())} negative")
+        elif t.max() > diameter * (1 + 1e-5):
+            bad.append(f"max {t.max():.4g} > bounding diameter {diameter:.4g}")
+        excess = t - (layers.extent + layers.hits * shell * (1 + 1e-5) + 1e-5 * tracer.scale)
+        if np.isfinite(t).all() and (excess > 0).any():
+            bad.append(f"{int((excess > 0).sum())} pixels thicker than extent + hits x shell")
+        vol = err = None
+        if kind == "ortho":
+            vol = float(t.astype(np.float64).sum()) * cam.pixel_area_at()
+            if case.expect == SOLID:
+                err = vol / case.volume - 1.0
+                if abs(err) > REL_TOL:
+                    bad.append(f"volume {vol:.5g} vs {case.volume:.5g} ({err:+.1%})")
+            elif case.expect == SHELL:
+                cap = (1.05 * area + 4 * cam.pixel_area_at()) * shell
+                if vol > cap:
+                    bad.append(f"flood: volume {vol:.4g} > area x shell {cap:.4g}")
+        res.views.append(ViewResult(kind, vol, err,
+                                    float(layers.unresolved.sum()) / max(hit, 1), hit))
+        if bad:
+            res.failures.append(f"{kind} view: " + "; ".join(bad))
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+@dataclass
+class ClassRow:
+    """One row of the per-class table."""
+
+    cls: str
+    expect: str
+    meshes: int = 0
+    failed: int = 0
+    views: int = 0
+    errors: List[float] = field(default_factory=list)
+    unresolved: List[float] = field(default_factory=list)
+    bodies: Dict[str, int] = field(default_factory=lambda: {k: 0 for k in INFO_KEYS})
+    has_uncertain: bool = False
+    faces: int = 0
+    seconds: float = 0.0
+    hole: float = 0.0
+
+    @property
+    def mean_error(self) -> Optional[float]:
+        return float(np.mean(self.errors)) if self.errors else None
+
+    @property
+    def max_error(self) -> Optional[float]:
+        return float(np.max(self.errors)) if self.errors else None
+
+
+def summarize(results: Sequence[CaseResult], cases: Optional[Dict[str, Case]] = None
+              ) -> Dict[str, ClassRow]:
+    """Per-class rows (in order of first appearance)."""
+    rows: Dict[str, ClassRow] = {}
+    for r in results:
+        row = rows.setdefault(r.cls, ClassRow(r.cls, r.expect))
+        row.meshes += 1
+        row.failed += not r.ok
+        row.views += len(r.views)
+        row.faces = max(row.faces, r.faces)
+        row.seconds += r.seconds
+        row.errors += [abs(v.error) for v in r.views if v.error is not None]
+        row.unresolved += [v.unresolved for v in r.views]
+        for k in INFO_KEYS:
+            row.bodies[k] += r.info.get(k, 0)
+        row.has_uncertain |= "uncertain_bodies" in r.info
+        if cases is not None and cases.get(r.name) is not None and cases[r.name].hole:
+            row.hole = max(row.hole, cases[r.name].hole)
+    return rows
+
+
+def _pct(x: Optional[float]) -> str:
+    return "—" if x is None else f"{100 * x:.2f} %"
+
+
+def table(rows: Dict[str, ClassRow]) -> str:
+    """The per-class table as Markdown."""
+    lines = ["| class | expect | meshes | failed | views | mean \\|vol err\\| | max \\|vol err\\| "
+             "| unresolved rays | bodies solid / shell / uncertain | max faces | largest hole "
+             "| s |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|"]
+    for r in rows.values():
+        b = r.bodies
+        unc = str(b["uncertain_bodies"]) if r.has_uncertain else "n/a"
+        lines.append(
+            f"| {r.cls} | {r.expect} | {r.meshes} | {r.failed} | {r.views} | "
+            f"{_pct(r.mean_error)} | {_pct(r.max_error)} | "
+            f"{_pct(float(np.mean(r.unresolved)) if r.unresolved else None)} | "
+            f"{b['solid_bodies']} / {b['shell_bodies']} / {unc} | {r.faces} | "
+            f"{(f'{r.hole:.3f}' if r.hole else '—')} | {r.seconds:.1f} |")
+    return "\n".join(lines)
+
+
+__all__ = ["ViewResult", "CaseResult", "ClassRow", "random_views", "check_case", "summarize",
+           "table", "SOLID", "SHELL", "ANY"]
