@@ -280,7 +280,8 @@ def _base(rng, kinds=_SOLID_KINDS, real=True, min_faces=0):
         kind = str(kinds[int(rng.integers(len(kinds)))])
         res = int(rng.choice([24, 48, 96]))
         mesh = make_solid(kind, rng, resolution=res).mesh
-        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        merged = trimesh.Trimesh(mesh.vertices, mesh.faces)  # one surface (no UV seams)
+        mesh = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
         while len(mesh.faces) < min_faces:
             mesh = mesh.subdivide()
         return f"{kind}{res}", mesh, float(mesh.volume)
@@ -500,7 +501,8 @@ def fins(mesh, rng):
 def _nested(rng, n):
     """Hollow bodies (outer surface + inverted inner surface) and hollow bodies with a ball
     in the cavity; volume by manifold3d (outer - inner + ball)."""
-    for i in range(n):
+    i = 0
+    while i < n:
         name, mesh, vol = _base(rng, kinds=("box", "sphere", "capsule", "cylinder"))
         c = mesh.bounds.mean(axis=0)
         outer = _manifold(mesh.vertices, mesh.faces)
@@ -521,6 +523,7 @@ def _nested(rng, n):
         yield Case(f"nested/{i:03d}_{name}", "nested", _mk(m.vertices, m.faces),
                    float(truth.volume()), SOLID,
                    note=f"cavity scale {s}" + (" + ball in the cavity" if i % 2 else ""))
+        i += 1
 
 
 def _overlap(rng, n):
