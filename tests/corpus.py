@@ -541,6 +541,41 @@ def _overlap(rng, n):
                    union_volume(parts), SOLID, note=f"{k} interpenetrating copies")
 
 
+def _split_parts(rng, n):
+    """A closed mesh cut by 1-3 random planes through its box into closed pieces that
+    touch face to face along the cuts (as decompositions and CAD assemblies do); volume =
+    the original's (manifold3d)."""
+    i = 0
+    while i < n:
+        name, mesh, _ = _base(rng)
+        pieces = [_manifold(mesh.vertices, mesh.faces)]
+        k = int(rng.integers(1, 4))
+        for _ in range(k):
+            normal = _unit_vector(rng)
+            point = mesh.bounds[0] + rng.uniform(0.3, 0.7, 3) * mesh.extents
+            cut = []
+            for p in pieces:
+                cut += [q for q in p.split_by_plane(normal, float(normal @ point))
+                        if q.volume() > 0]
+            pieces = cut
+        parts = []
+        for p in pieces:
+            m = p.to_mesh64()
+            parts.append(_mk(m.vert_properties[:, :3], m.tri_verts))
+        if len(parts) < 2:
+            continue
+        whole = trimesh.util.concatenate(parts)
+        yield Case(f"split_parts/{i:03d}_{name}", "split_parts",
+                   _mk(whole.vertices, whole.faces), float(sum(p.volume() for p in pieces)),
+                   SOLID, note=f"{len(parts)} closed pieces touching along {k} cut planes")
+        i += 1
+
+
+def _unit_vector(rng) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
 def _hulls_case(label, i, name, hulls, method):
     """A case of overlapping convex hulls (outward, closed); hulls too flat for a volume
     (which manifold3d rejects) are left out. None when no hull is left."""
@@ -769,6 +804,8 @@ CLASSES: Dict[str, CorpusClass] = {c.name: c for c in [
           ("fins", fins, 12, 0, "decimation fins (face + reverse face) through the body"))],
     CorpusClass("nested", _nested, 12, SOLID, "hollow bodies, ball in a cavity"),
     CorpusClass("overlap", _overlap, 12, SOLID, "interpenetrating copies (union)"),
+    CorpusClass("split_parts", _split_parts, 12, SOLID,
+                "closed pieces touching face to face along plane cuts"),
     CorpusClass("decomp_coacd", _decomp_coacd, 8, SOLID, "CoACD convex decompositions"),
     CorpusClass("decomp_vhacd", _decomp_vhacd, 12, SOLID, "V-HACD convex decompositions"),
     CorpusClass("decimated", _decimated, 12, SOLID, "fast-simplification, 80-95 % removed"),

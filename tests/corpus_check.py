@@ -2,13 +2,13 @@
 
 For every mesh: ``n_ortho`` orthographic and ``n_persp`` perspective views in random
 directions from outside the bounding sphere. Every view must trace without an exception and
-give finite, non-negative thickness no larger than the bounding diameter and no larger than
-``extent + hits x shell``. Orthographic views also give the volume identity
-V = sum(thickness) x pixel area:
+give finite, non-negative thickness no larger than the bounding diameter. Orthographic
+views also give the volume identity V = sum(thickness) x pixel area:
 
 * ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %);
 * ``expect="shell"``: no flood, V <= 1.05 x surface area x shell thickness (every crossing
-  counts one shell; the sum of the crossings over the image is at most the area).
+  counts one shell; the sum of the crossings over the image is at most the area), and on
+  every view and pixel thickness <= extent + hits x shell.
 
 :func:`summarize` folds the results into the per-class table of docs/thickness.md.
 """
@@ -125,9 +125,14 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
             bad.append(f"{int((t < 0).sum())} negative")
         elif t.max() > diameter * (1 + 1e-5):
             bad.append(f"max {t.max():.4g} > bounding diameter {diameter:.4g}")
-        excess = t - (layers.extent + layers.hits * shell * (1 + 1e-5) + 1e-5 * tracer.scale)
-        if np.isfinite(t).all() and (excess > 0).any():
-            bad.append(f"{int((excess > 0).sum())} pixels thicker than extent + hits x shell")
+        if case.expect == SHELL and np.isfinite(t).all():
+            # no flood: material only between crossings, plus one shell per crossing (a
+            # solid with holes may count material where a hole's missing face would be)
+            excess = t - (layers.extent + layers.hits * shell * (1 + 1e-5)
+                          + 1e-5 * tracer.scale)
+            if (excess > 0).any():
+                bad.append(f"{int((excess > 0).sum())} pixels thicker than extent + hits x "
+                           "shell")
         vol = err = None
         if kind == "ortho":
             vol = float(t.astype(np.float64).sum()) * cam.pixel_area_at()
