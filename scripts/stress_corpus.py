@@ -25,12 +25,10 @@ import os
 import sys
 import time
 
-import numpy as np
-
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.corpus import CLASSES, REL_TOL, corpus  # noqa: E402
-from tests.corpus_check import check_case, summarize, table  # noqa: E402
+from tests.corpus_check import check_case, summarize, table, view_rng  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -59,12 +57,12 @@ def main(argv=None) -> int:
     if args.ortho < 4 and args.limit is None:
         ap.error("the full corpus check needs --ortho >= 4")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    rng = np.random.default_rng(args.view_seed)
     results, cases = [], {}
     t0 = time.perf_counter()
     for case in corpus(args.seed, args.classes, args.limit):
         cases[case.name] = case
-        r = check_case(case, rng, px=args.px, n_ortho=args.ortho, n_persp=args.persp)
+        r = check_case(case, view_rng(args.view_seed, case.name), px=args.px,
+                       n_ortho=args.ortho, n_persp=args.persp)
         results.append(r)
         if args.verbose or not r.ok:
             err = "—" if r.max_error is None else f"{100 * r.max_error:.2f} %"

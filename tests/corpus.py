@@ -17,8 +17,9 @@ The corpus is built in memory from packages (nothing is stored or cached on disk
 tests/data/LICENSES.md), ``thickgen.solids`` (closed analytic solids), ``coacd`` and
 ``vhacdx`` (convex decompositions), ``fast-simplification`` (decimation) and ``manifold3d``
 (exact union / difference volumes). Every random choice comes from an explicit
-``np.random.Generator``; each class has its own stream (``default_rng([seed, index])``),
-so a subset (``classes=``, ``limit=``) holds the same meshes as the full corpus.
+``np.random.Generator``; each class has its own stream (:func:`class_rng`, keyed by the
+class name), so a subset (``classes=``, ``limit=``) holds the same meshes as the full
+corpus.
 
 The checks (:func:`check_case`) trace random views from outside the bounding sphere with
 ``render.Tracer``; ``scripts/stress_corpus.py`` runs them all and prints the per-class
@@ -30,7 +31,7 @@ from __future__ import annotations
 import functools
 import glob
 import os
-import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Iterator, List, Optional, Sequence
 
@@ -823,7 +824,7 @@ def corpus(seed: int = 0, classes: Optional[Sequence[str]] = None,
     Parameters
     ----------
     seed : int
-        Root seed; class ``k`` draws from ``np.random.default_rng([seed, k])``.
+        Root seed; each class draws from its own stream (:func:`class_rng`).
     classes : sequence of str, optional
         Names from :data:`CLASSES` (default: all).
     limit : int, optional
@@ -834,7 +835,12 @@ def corpus(seed: int = 0, classes: Optional[Sequence[str]] = None,
     if bad:
         raise ValueError(f"unknown corpus classes {bad}; expected some of {list(CLASSES)}")
     for name in names:
-        k = list(CLASSES).index(name)
         c = CLASSES[name]
         n = c.count if limit is None else min(limit, c.count)
-        yield from c.build(np.random.default_rng([seed, k]), n)
+        yield from c.build(class_rng(seed, name), n)
+
+
+def class_rng(seed: int, name: str) -> np.random.Generator:
+    """The random stream of one class: ``default_rng([seed, crc32(name)])`` (adding or
+    reordering classes leaves the others' meshes unchanged)."""
+    return np.random.default_rng([seed, zlib.crc32(name.encode())])

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 import traceback
+import zlib
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence
 
@@ -61,6 +62,12 @@ class CaseResult:
     def max_error(self) -> Optional[float]:
         errs = [abs(v.error) for v in self.views if v.error is not None]
         return max(errs) if errs else None
+
+
+def view_rng(seed: int, name: str) -> np.random.Generator:
+    """The random views of one mesh: ``default_rng([seed, crc32(name)])`` (the same views
+    in a subset as in the full corpus)."""
+    return np.random.default_rng([seed, zlib.crc32(name.encode())])
 
 
 def _unit(rng) -> np.ndarray:
@@ -221,5 +228,6 @@ def table(rows: Dict[str, ClassRow]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["ViewResult", "CaseResult", "ClassRow", "random_views", "check_case", "summarize",
+__all__ = ["ViewResult", "CaseResult", "ClassRow", "view_rng", "random_views", "check_case",
+           "summarize",
            "table", "SOLID", "SHELL", "ANY"]
