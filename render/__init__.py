@@ -12,6 +12,7 @@ _LAZY = {
     # thickness (Embree)
     "trace": "render.raycast",
     "Tracer": "render.raycast",
+    "cached_tracer": "render.raycast",
     "TraceOptions": "render.raycast",
     "Layers": "render.raycast",
     "to_image_width_units": "render.raycast",

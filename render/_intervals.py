@@ -146,12 +146,17 @@ def _camera_rays(camera: Camera, bounds, pad, sphere=None):
     return ids, start, dirs, t0, inv
 
 
-def hull_signs(p: Prepared, robust: bool = True) -> np.ndarray:
+def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.ndarray:
     """Which faces lie on the convex hull of the mesh, and which side faces out.
 
-    A face lies on the hull when a ray from just off its centroid, along its normal (or
-    against it), never meets the hull: then that side is outside. Exact up to
-    1e-5 x scale; faces that fail the test are simply re-cast past as usual.
+    A face lies on the hull when its three corners lie on the plane of a hull facet
+    (within ``tol`` x scale; the facet planes are supporting planes of the mesh) and its
+    normal is that plane's normal (``1 - |cos| <= parallel``); the sign says which side of
+    the face is outside. The facets tried for a face are those of one corner: the hull
+    facets at it when it is a hull vertex, else the facet qhull reports it coplanar with.
+    One qhull call and O(faces) array work, no ray casting. Faces that fail the test (a
+    corner not on the hull, float32 noise above the tolerances) are left at 0 and are
+    simply re-cast past as usual.
 
     Returns
     -------
@@ -159,39 +164,138 @@ def hull_signs(p: Prepared, robust: bool = True) -> np.ndarray:
         +1 (normal points out of the hull), -1 (reversed normal does), 0 (not on the hull).
     """
     out = np.zeros(len(p.faces), np.int8)
+    v = np.asarray(p.vertices, dtype=np.float64)
     try:
-        import trimesh
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
+        from scipy.spatial import ConvexHull
 
-        hull = trimesh.convex.convex_hull(np.asarray(p.vertices, dtype=np.float64))
-        if len(hull.faces) < 4:
-            return out
-        scene = rtcore_scene.EmbreeScene(robust=robust)
-        TriangleMesh(scene, np.asarray(hull.vertices, np.float32),
-                     np.asarray(hull.faces, np.int32))
-    except Exception:  # a flat or degenerate point set has no hull: no shortcut
+        hull = ConvexHull(v, qhull_options="Qc")  # Qc: also list the coplanar points
+    except (RuntimeError, ValueError):  # a flat or degenerate point set has no hull
         log.debug("no convex hull", exc_info=True)
         return out
-    tri = p.vertices[p.faces].astype(np.float64)
-    c = tri.mean(axis=1)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    simp = np.asarray(hull.simplices, dtype=np.int64)
+    if len(simp) < 4:
+        return out
+    eq = np.asarray(hull.equations, dtype=np.float64)  # outward unit normal, offset
+    cop = np.asarray(hull.coplanar, dtype=np.int64).reshape(-1, 3)
+    # (point, facet) pairs: the facets of every hull vertex, and for points qhull kept
+    # as coplanar the facet they are coplanar with
+    pt = np.concatenate([simp.reshape(-1), cop[:, 0]])
+    fc = np.concatenate([np.repeat(np.arange(len(simp)), 3), cop[:, 1]])
+    order = np.argsort(pt, kind="stable")
+    facet_of = fc[order]
+    indptr = np.zeros(len(v) + 1, np.int64)
+    np.cumsum(np.bincount(pt, minlength=len(v)), out=indptr[1:])
+    rank = np.zeros(len(v), np.int8)  # 2: hull vertex, 1: coplanar point
+    rank[cop[:, 0]] = 1
+    rank[hull.vertices] = 2
+    f = np.asarray(p.faces, dtype=np.int64)
+    r = rank[f]
+    fi = np.flatnonzero(r.max(axis=1) > 0)
+    if not len(fi):
+        return out
+    corner = f[fi, np.argmax(r[fi], axis=1)]
+    deg = indptr[corner + 1] - indptr[corner]
+    first = np.cumsum(deg) - deg
+    rep = np.repeat(np.arange(len(fi)), deg)
+    facet = facet_of[np.repeat(indptr[corner] - first, deg) + np.arange(int(deg.sum()))]
+    fv = v[f[fi]]  # (k, 3, 3)
+    n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    eps = 1e-5 * p.scale
-    for sign in (1, -1):
-        d = (sign * n).astype(np.float32)
-        miss = scene.run((c + d * eps).astype(np.float32), d) < 0
-        out[miss & (out == 0)] = sign
+    e = eq[facet]
+    cos = np.einsum("ij,ij->i", n[rep], e[:, :3])
+    dist = np.abs(np.einsum("ikj,ij->ik", fv[rep], e[:, :3]) + e[:, 3:]).max(axis=1)
+    inplane = dist <= tol * p.scale
+    sign = np.where(inplane & (cos >= 1 - parallel), 1,
+                    np.where(inplane & (cos <= parallel - 1), -1, 0)).astype(np.int8)
+    # a face is on the hull if any of its candidate facets says so (+1 preferred)
+    best = np.zeros(len(fi), np.int8)
+    np.minimum.at(best, rep[sign < 0], -1)
+    np.maximum.at(best, rep[sign > 0], 1)
+    out[fi] = best
     return out
 
 
+def _convexity(v, f):
+    """trimesh's ``is_watertight and is_winding_consistent and is_convex`` of the mesh
+    (v float64 (n, 3), f int64 (m, 3)), computed with sorts of integer edge keys; None
+    when the answer is within rounding of trimesh's threshold (then ask trimesh).
+
+    trimesh: closed (every edge in exactly two faces), consistently wound, one connected
+    vertex set (unused vertices count as bodies), and for every pair of faces sharing an
+    edge (both with area > 1e-12) the unshared vertex of the second lies less than
+    1e-5 x scale above the first's plane. Both orders of every pair are evaluated, so a
+    clear answer here is trimesh's answer whichever order it takes.
+    """
+    from ._prepare import _components, _corners, _cross, _directed_edges, _norm
+
+    nv = len(v)
+    if np.bincount(f.reshape(-1), minlength=nv).min() == 0:
+        return False  # an unused vertex is a body of its own for trimesh
+    scale = float(np.linalg.norm(v.max(0) - v.min(0)))  # trimesh's mesh.scale
+    thr = 1e-5 * scale
+    margin = 1e-9 * scale
+    c = _corners(v, f)
+    nrm = _cross([c[1][k] - c[0][k] for k in range(3)], [c[2][k] - c[0][k] for k in range(3)])
+    area = _norm(nrm) / 2.0
+    unit = [x / np.maximum(2.0 * area, 1e-300) for x in nrm]
+
+    def above(face, base, other):  # height of vertex `other` over the plane of `face`
+        return sum((v[other, k] - v[base, k]) * unit[k][face] for k in range(3))
+
+    # a quick certificate first: faces stored one after the other usually share an edge
+    # (strips, fans); one such pair clearly concave both ways settles it (trimesh also
+    # answers False when the mesh is not closed, so its closedness need not be known)
+    fa, fb = f[:-1], f[1:]
+    in_a = [(fb[:, j:j + 1] == fa).any(axis=1) for j in range(3)]
+    in_b = [(fa[:, j:j + 1] == fb).any(axis=1) for j in range(3)]
+    pair = np.flatnonzero((in_a[0].astype(np.int8) + in_a[1] + in_a[2] == 2)
+                          & (area[:-1] > 1e-12) & (area[1:] > 1e-12))
+    if len(pair):
+        ob = fb[pair, np.argmin(np.stack(in_a, axis=1)[pair], axis=1)]
+        oa = fa[pair, np.argmin(np.stack(in_b, axis=1)[pair], axis=1)]
+        shared = fa[pair, np.argmax(np.stack(in_b, axis=1)[pair], axis=1)]
+        if (np.minimum(above(pair, shared, ob), above(pair + 1, shared, oa))
+                > thr + margin).any():
+            return False
+    src, dst = _directed_edges(f)
+    fwd, rev = src * nv + dst, dst * nv + src
+    order = np.argsort(fwd)
+    sf = fwd[order]
+    if not ((sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev))):
+        return False  # not watertight or not consistently wound
+    if _components(f, nv).max() != 0:
+        return False
+    e = np.flatnonzero(src < dst)  # one directed edge per undirected edge ...
+    r = order[np.searchsorted(sf, rev[e])]  # ... and its reverse
+    fa, fb = e // 3, r // 3
+    # the vertex of a face opposite its edge j (j -> j+1) is corner j+2
+    oa = f[fa, (e % 3 + 2) % 3]
+    ob = f[fb, (r % 3 + 2) % 3]
+    ok = (area[fa] > 1e-12) & (area[fb] > 1e-12)
+    if not ok.any():
+        return False
+    e, fa, fb, oa, ob = e[ok], fa[ok], fb[ok], oa[ok], ob[ok]
+    p_ab, p_ba = above(fa, src[e], ob), above(fb, src[e], oa)
+    if np.maximum(p_ab, p_ba).max() < thr - margin:
+        return True
+    if np.minimum(p_ab, p_ba).max() > thr + margin:
+        return False
+    return None
+
+
 def _is_convex_solid(p: Prepared) -> bool:
-    """Whether the prepared mesh is a single closed solid whose every edge is convex."""
+    """Whether the prepared mesh is a single closed solid whose every edge is convex
+    (trimesh's test, answered by :func:`_convexity` unless it is a close call)."""
     if p.info.get("bodies") != 1 or p.info.get("solid_bodies") != 1 or len(p.faces) < 4:
         return False
+    v = p.vertices.astype(np.float64)
+    f = p.faces.astype(np.int64)
+    verdict = _convexity(v, f)
+    if verdict is not None:
+        return verdict
     import trimesh
 
-    m = trimesh.Trimesh(p.vertices.astype(np.float64), p.faces, process=False)
+    m = trimesh.Trimesh(v, p.faces, process=False)
     try:
         return bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
     except Exception:  # trimesh's adjacency code on an odd mesh: just take the general path

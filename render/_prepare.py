@@ -97,28 +97,116 @@ def check_mesh(mesh):
     return vertices, faces
 
 
+_MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+
+
+def _all_distinct(key) -> bool:
+    """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
+    s = np.sort(key)
+    return bool((s[1:] != s[:-1]).all())
+
+
+def _groups(key, stable=True):
+    """Group equal values of a 1-d integer ``key``: ``(order, new)`` with ``order`` a
+    sort permutation (stable by default) and ``new`` (n,) bool marking the first element
+    of each run of equal keys in sorted order (with a stable sort ``order[new]`` is the
+    first index of each group)."""
+    order = np.argsort(key, kind="stable" if stable else None)
+    srt = key[order]
+    new = np.empty(len(key), dtype=bool)
+    new[:1] = True
+    np.not_equal(srt[1:], srt[:-1], out=new[1:])
+    return order, new
+
+
+def _inverse(order, new):
+    """Group number (in sorted key order) of every element, from :func:`_groups`."""
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return inverse
+
+
+def _row_key(a):
+    """One int64 key per row of a non-negative integer (n, k <= 3) array that orders the
+    rows lexicographically, or None when the values do not fit in 63 bits."""
+    n, k = a.shape
+    if not n or k > 3 or a.min() < 0:
+        return None
+    base = int(a.max()) + 1
+    if base ** k >= 2 ** 63:
+        return None
+    key = a[:, 0].astype(np.int64)
+    for j in range(1, k):
+        key = key * base + a[:, j]
+    return key
+
+
 def _unique_rows(a):
-    """Unique rows of an integer array: ``(first index of each group, inverse)``."""
+    """Unique rows of an integer array: ``(first index of each group, inverse)``.
+
+    Groups are numbered in lexicographic order of the rows. Rows that fit one int64 key
+    (:func:`_row_key`) are grouped with a single sort of that key, the same result as a
+    lexsort of the columns, several times faster.
+    """
+    a = np.asarray(a)
+    key = _row_key(a)
+    if key is not None:
+        order, new = _groups(key)
+        return order[new], _inverse(order, new)
     order = np.lexsort(a.T[::-1])
     srt = a[order]
     new = np.ones(len(a), dtype=bool)
     new[1:] = (srt[1:] != srt[:-1]).any(axis=1)
-    group = np.cumsum(new) - 1
-    inverse = np.empty(len(a), dtype=np.int64)
-    inverse[order] = group
-    return order[new], inverse
+    return order[new], _inverse(order, new)
 
 
 def _merge_by_position(vertices, faces):
-    """Merge vertices with identical positions (to ~1e-9 of the scale)."""
+    """Merge vertices with identical positions (to ~1e-9 of the scale).
+
+    Quantised positions are compared through a 64-bit hash: one sort of the hashes shows
+    whether any two vertices may coincide (usually not: the input comes back unchanged).
+    Otherwise they are grouped by hash, and if two different positions share a hash
+    (checked) by a lexsort of the three columns, so the result is exact either way.
+    Vertices keep the order of their first occurrence.
+    """
     scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
-    q = np.round(vertices / (scale * 1e-9)).astype(np.int64)
-    first, inverse = _unique_rows(q)
+    q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
+    u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
+    h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
+    if _all_distinct(h):
+        return vertices, faces  # distinct hashes: no two vertices share a position
+    order, new = _groups(h)
+    srt = np.take(q, order, axis=0)
+    same = ~new[1:]
+    if (srt[1:][same] != srt[:-1][same]).any():  # a hash collision: group exactly
+        first, inverse = _unique_rows(q)
+    else:
+        first, inverse = order[new], _inverse(order, new)
     # keep the vertex order of first occurrence (stable, reproducible)
     rank = np.argsort(first, kind="stable")
     remap = np.empty(len(first), dtype=np.int64)
     remap[rank] = np.arange(len(first))
     return vertices[first[rank]], remap[inverse][faces]
+
+
+def _corners(vertices, faces):
+    """Coordinates of the faces' corners, column by column: ``c[i][k]`` (m,) is
+    coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
+    columns of (m, 3) arrays)."""
+    vt = np.ascontiguousarray(vertices.T)
+    return [[vt[k][faces[:, i]] for k in range(3)] for i in range(3)]
+
+
+def _cross(a, b):
+    """Cross product of vectors given as three (m,) coordinate arrays, as a list of three
+    (m,) arrays: the same operations, hence the same bits, as ``np.cross``."""
+    return [a[j] * b[k] - a[k] * b[j] for j, k in ((1, 2), (2, 0), (0, 1))]
+
+
+def _norm(x):
+    """Length of vectors given as three (m,) coordinate arrays (the same bits as
+    ``np.linalg.norm(..., axis=1)``: squares summed in order)."""
+    return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
 
 def _drop_bad_faces(vertices, faces, scale):
@@ -138,24 +226,34 @@ def _drop_bad_faces(vertices, faces, scale):
     n_repeated, n_duplicate : int
     """
     f = faces
-    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-    f = f[~repeated]
-    key = np.sort(f, axis=1)
-    first, inverse = _unique_rows(key)
-    # orientation of each face relative to its sorted vertices (+1 even, -1 odd)
-    inversions = ((f[:, 0] > f[:, 1]).astype(np.int8) + (f[:, 0] > f[:, 2]) + (f[:, 1] > f[:, 2]))
-    sign = 1 - 2 * (inversions % 2).astype(np.int64)
-    net = np.bincount(inverse, weights=sign, minlength=len(first))
-    count = np.bincount(inverse, minlength=len(first))
-    order = np.argsort(first, kind="stable")
-    first = first[order]
-    # a face and its reverse cancel (a zero-volume fin, e.g. from decimation, or a
-    # double-sided sheet): flagged, so that a body can drop them if that closes it
-    cancel = ((net == 0) & (count > 1))[order]
-    n_dup = int(len(key) - len(first))
-    f = f[first]
-    tri = vertices[f]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    f0, f1, f2 = np.ascontiguousarray(f.T)
+    repeated = (f0 == f1) | (f1 == f2) | (f0 == f2)
+    if repeated.any():
+        f = f[~repeated]
+        f0, f1, f2 = np.ascontiguousarray(f.T)
+    lo = np.minimum(np.minimum(f0, f1), f2)
+    hi = np.maximum(np.maximum(f0, f1), f2)
+    srt = np.stack([lo, f0 + f1 + f2 - lo - hi, hi], axis=1)  # the rows, sorted
+    key = _row_key(srt)
+    n_dup = 0
+    cancel = np.zeros(len(f), dtype=bool)
+    if key is None or not _all_distinct(key):
+        first, inverse = _unique_rows(srt)
+        n_dup = int(len(f) - len(first))
+        # orientation of each face relative to its sorted vertices (+1 even, -1 odd)
+        inversions = ((f[:, 0] > f[:, 1]).astype(np.int8) + (f[:, 0] > f[:, 2])
+                      + (f[:, 1] > f[:, 2]))
+        sign = 1 - 2 * (inversions % 2).astype(np.int64)
+        net = np.bincount(inverse, weights=sign, minlength=len(first))
+        count = np.bincount(inverse, minlength=len(first))
+        order = np.argsort(first, kind="stable")
+        first = first[order]
+        # a face and its reverse cancel (a zero-volume fin, e.g. from decimation, or a
+        # double-sided sheet): flagged, so that a body can drop them if that closes it
+        cancel = ((net == 0) & (count > 1))[order]
+        f = f[first]
+    a, b, c = _corners(vertices, f)
+    area2 = _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
     flat = area2 <= (1e-12 * scale * scale)
     return f, flat, cancel, int(repeated.sum()), n_dup
 
@@ -164,28 +262,48 @@ def _components(faces, nv):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    # vertex-vertex adjacency through face edges
-    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    g = coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])), shape=(nv, nv))
-    _, labels = connected_components(g, directed=False)
+    # vertex-vertex adjacency through face edges (two edges per face connect all three)
+    g = coo_matrix((np.ones(2 * len(faces), dtype=np.int8),
+                    (faces[:, :2].ravel(), faces[:, 1:].ravel())), shape=(nv, nv))
+    n, labels = connected_components(g, directed=False)
     body = labels[faces[:, 0]]
-    _, body = np.unique(body, return_inverse=True)
-    return body.astype(np.int64).reshape(-1)
+    # number the bodies 0.. in label order (labels of unused vertices are skipped)
+    used = np.zeros(n, dtype=np.int64)
+    used[body] = 1
+    return (np.cumsum(used) - 1)[body]
+
+
+def _directed_edges(faces):
+    """Directed edges of the faces, 3 per face in order (0->1, 1->2, 2->0): (3m,) each."""
+    src = np.ascontiguousarray(faces).reshape(-1)
+    dst = np.empty((len(faces), 3), dtype=faces.dtype)
+    dst[:, :2] = faces[:, 1:]
+    dst[:, 2] = faces[:, 0]
+    return src, dst.reshape(-1)
 
 
 def _edge_balance(faces, nv):
     """Per face: whether all its edges are balanced (as many uses u->v as v->u) and
     whether all are manifold (used by at most two faces), and which edges are boundary
-    edges (used once)."""
-    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # directed edges, 3 per face
-    lo = np.minimum(d[:, 0], d[:, 1])
-    hi = np.maximum(d[:, 0], d[:, 1])
-    key = lo * nv + hi
-    sign = np.where(d[:, 0] < d[:, 1], 1, -1)
-    uniq, inv = np.unique(key, return_inverse=True)
-    inv = inv.reshape(-1)
-    net = np.bincount(inv, weights=sign, minlength=len(uniq))
-    use = np.bincount(inv, minlength=len(uniq))
+    edges (used once).
+
+    A closed, consistently wound manifold surface (the usual case) is recognised with two
+    plain sorts: its directed edges are all distinct and equal, as a multiset, to their
+    reverses.
+    """
+    src, dst = _directed_edges(np.asarray(faces, dtype=np.int64))
+    fwd, rev = src * nv + dst, dst * nv + src
+    sf = np.sort(fwd)
+    if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
+        m = len(faces)
+        return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
+    key = np.minimum(fwd, rev)
+    sign = np.where(src < dst, 1, -1)
+    order, new = _groups(key, stable=False)
+    inv = _inverse(order, new)
+    nu = int(np.count_nonzero(new))
+    net = np.bincount(inv, weights=sign, minlength=nu)
+    use = np.bincount(inv, minlength=nu)
     balanced_edge = net[inv] == 0
     manifold_edge = use[inv] <= 2
     boundary_edge = use[inv] == 1
@@ -249,8 +367,9 @@ def _fill_small_holes(vertices, faces, boundary, max_perimeter):
 
 
 def _signed_volumes(vertices, faces, body, nbodies):
-    tri = vertices[faces]
-    vol6 = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    a, b, c = _corners(vertices, faces)
+    # einsum sums the three products in its own order: kept for the same bits as before
+    vol6 = np.einsum("ij,ij->i", np.stack(a, axis=1), np.stack(_cross(b, c), axis=1))
     return np.bincount(body, weights=vol6, minlength=nbodies) / 6.0
 
 

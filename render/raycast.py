@@ -41,8 +41,8 @@ from .camera import Camera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "to_image_width_units",
-           "area_downsample"]
+__all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "cached_tracer",
+           "to_image_width_units", "area_downsample"]
 
 _BIG = np.float32(3.0e38)
 
@@ -80,6 +80,12 @@ class TraceOptions:
     hull_exit : bool
         A ray that leaves through a face on the mesh's convex hull cannot hit anything
         more: finish it there instead of casting once more to see it miss.
+    hull_exit_after : float
+        The hull faces cost one qhull call (up to ~10 us per hull vertex) and save about
+        a tenth of a view's casts on meshes with large hull faces, so they are found only
+        once the tracer has cast this many rays per mesh vertex (0: before the first
+        cast). The default keeps them out of a 10-view model's setup; a long-lived tracer
+        gets them. Not used for a convex solid (its shortcut needs no hull).
     """
 
     step: float = 1e-6
@@ -91,6 +97,7 @@ class TraceOptions:
     inside_tolerance: float = 0.01
     convex_shortcut: bool = True
     hull_exit: bool = True
+    hull_exit_after: float = 128.0
 
     def __post_init__(self):
         if not (0 < self.step < 1e-2):
@@ -106,6 +113,9 @@ class TraceOptions:
         if int(self.threads) != self.threads or self.threads < 1:
             raise ValueError(f"TraceOptions.threads must be a positive integer, got "
                              f"{self.threads}")
+        if not (self.hull_exit_after >= 0):
+            raise ValueError(f"TraceOptions.hull_exit_after must be >= 0, got "
+                             f"{self.hull_exit_after}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,6 +205,8 @@ class Tracer:
         self._kind = None
         self._convex = False
         self._hull_sign = None
+        self._hull_done = False
+        self._rays_cast = 0
         self._solid_face = None
         self._sphere = None
         # check the mesh at entry (clear ValueErrors before any casting)
@@ -240,10 +252,23 @@ class Tracer:
                 scene = rtcore_scene.EmbreeScene(robust=self.options.robust)
                 TriangleMesh(scene, np.ascontiguousarray(p.vertices),
                              np.ascontiguousarray(p.faces))
-                if self.options.hull_exit:
-                    self._hull_sign = hull_signs(p, self.options.robust)
                 self._scene = scene
             return self._scene
+
+    def _hull(self, n_rays: int):
+        """The hull-face signs to use for a cast of ``n_rays`` rays (None: no hull exit).
+
+        Found once, when the rays cast so far (this cast included) reach
+        ``hull_exit_after`` per vertex; fixed for the whole of one cast, so threads and
+        chunks see the same state."""
+        o = self.options
+        with self._lock:
+            self._rays_cast += n_rays
+            if not self._hull_done and o.hull_exit and not self._convex and \
+                    self._rays_cast >= o.hull_exit_after * len(self._prepare().vertices):
+                self._hull_sign = hull_signs(self._prepare())
+                self._hull_done = True
+            return self._hull_sign
 
     # ------------------------------------------------------------------ casting
     def trace_rays(self, origins, directions) -> RayLayers:
@@ -300,6 +325,7 @@ class Tracer:
             return (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, np.int32),
                     np.zeros(0, bool), np.zeros(0, bool))
         scene = self._get_scene()
+        hull_sign = self._hull(k)
         solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
@@ -312,12 +338,12 @@ class Tracer:
             dsel = dirs if shared else dirs[sel]
             if not self._convex:
                 return _cast(scene, solid_face, org, dsel, tsel, step, shell,
-                             int(o.max_hits), self._hull_sign)
+                             int(o.max_hits), hull_sign)
             res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
             if len(redo):
                 sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
                             dsel if shared else np.take(dsel, redo, axis=0),
-                            tsel[redo], step, shell, int(o.max_hits), self._hull_sign)
+                            tsel[redo], step, shell, int(o.max_hits), hull_sign)
                 for arr, val in zip(res, sub):
                     arr[redo] = val
             return res
@@ -390,8 +416,53 @@ def _describe(mesh) -> str:
     return str(meta.get("file_path") or meta.get("file_name") or f"{len(mesh.faces)} faces")
 
 
+_CACHE_KEY = "render_tracers"
+
+
+class _TracerCache:
+    """The tracers of one mesh by :class:`TraceOptions`, kept in the mesh's trimesh cache.
+
+    Pickles (and so deep-copies) empty: a tracer is rebuilt from its mesh anyway, and
+    restoring one while its mesh is still being unpickled cannot work."""
+
+    def __init__(self):
+        self.by_options = {}
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        self.by_options = {}
+
+
+def cached_tracer(mesh, options: Optional[TraceOptions] = None) -> "Tracer":
+    """The :class:`Tracer` of ``mesh`` for ``options``, built once and cached on the mesh.
+
+    Like trimesh's ``mesh.ray``, the tracer lives in ``mesh._cache``, which trimesh clears
+    whenever the geometry changes (it checks a hash of the vertex and face arrays on
+    every access), so a changed mesh gets a new tracer. Objects without a trimesh cache
+    get a new tracer each time.
+    """
+    options = options if options is not None else TraceOptions()
+    cache = getattr(mesh, "_cache", None)
+    if cache is None or not callable(getattr(cache, "verify", None)):
+        return Tracer(mesh, options)
+    holder = cache[_CACHE_KEY]  # verifies the geometry hash first
+    if not isinstance(holder, _TracerCache):
+        holder = _TracerCache()
+        cache[_CACHE_KEY] = holder
+    tracer = holder.by_options.get(options)
+    if tracer is None:
+        tracer = holder.by_options[options] = Tracer(mesh, options)
+    return tracer
+
+
 def trace(mesh, camera: Camera, **options) -> Layers:
     """One-shot thickness image: ``Tracer(mesh, TraceOptions(**options)).trace(camera)``.
+
+    The tracer is cached on the mesh (see :func:`cached_tracer`): a loop of one-shot
+    calls on one mesh prepares it and builds its Embree scene once, like a reused
+    :class:`Tracer`, and a change of the mesh's vertices or faces starts afresh.
 
     Parameters
     ----------
@@ -404,7 +475,7 @@ def trace(mesh, camera: Camera, **options) -> Layers:
     unknown = set(options) - names
     if unknown:
         raise ValueError(f"unknown trace options {sorted(unknown)}; expected {sorted(names)}")
-    return Tracer(mesh, TraceOptions(**options)).trace(camera)
+    return cached_tracer(mesh, TraceOptions(**options)).trace(camera)
 
 
 def to_image_width_units(thickness, camera: Camera, depth: float):

@@ -283,9 +283,12 @@ def test_shortcuts_do_not_change_the_result(kind):
     solid = make_solid(kind, np.random.default_rng(4))
     cam = Camera.perspective(48, 48, 0.7, look_at([0.4, 0.9, 1.3], [0, 0, 0]))
     plain = Tracer(solid.mesh, TraceOptions(hull_exit=False, convex_shortcut=False)).trace(cam)
-    tracer = Tracer(solid.mesh)
+    tracer = Tracer(solid.mesh, TraceOptions(hull_exit_after=0))  # hull faces at once
     fast = tracer.trace(cam)
     assert 0 < np.count_nonzero(tracer._hull_sign) < len(tracer._hull_sign)  # in use
+    lazy = Tracer(solid.mesh)  # by default they wait until they pay for themselves
+    np.testing.assert_array_equal(lazy.trace(cam).thickness, fast.thickness)
+    assert lazy._hull_sign is None
     np.testing.assert_allclose(fast.thickness, plain.thickness, atol=1e-6)
     np.testing.assert_array_equal(fast.hits, plain.hits)
     np.testing.assert_array_equal(fast.unresolved, plain.unresolved)
