@@ -152,11 +152,11 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     A face lies on the hull when its three corners lie on the plane of a hull facet
     (within ``tol`` x scale; the facet planes are supporting planes of the mesh) and its
     normal is that plane's normal (``1 - |cos| <= parallel``); the sign says which side of
-    the face is outside. The facets tried for a face are those of one corner: the hull
-    facets at it when it is a hull vertex, else the facet qhull reports it coplanar with.
-    One qhull call and O(faces) array work, no ray casting. Faces that fail the test (a
-    corner not on the hull, float32 noise above the tolerances) are left at 0 and are
-    simply re-cast past as usual.
+    the face is outside. The facets tried for a face are those of its corners: the hull
+    facets at a hull vertex, the facet qhull reports a coplanar point with. One qhull
+    call and O(faces) array work, no ray casting. Faces that fail the test (a corner off
+    the hull, float32 noise above the tolerances) are left at 0 and are simply re-cast
+    past as usual.
 
     Returns
     -------
@@ -185,19 +185,20 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     facet_of = fc[order]
     indptr = np.zeros(len(v) + 1, np.int64)
     np.cumsum(np.bincount(pt, minlength=len(v)), out=indptr[1:])
-    rank = np.zeros(len(v), np.int8)  # 2: hull vertex, 1: coplanar point
-    rank[cop[:, 0]] = 1
-    rank[hull.vertices] = 2
+    deg = np.diff(indptr)
     f = np.asarray(p.faces, dtype=np.int64)
-    r = rank[f]
-    fi = np.flatnonzero(r.max(axis=1) > 0)
+    fi = np.flatnonzero((deg[f] > 0).all(axis=1))  # all three corners on the hull
     if not len(fi):
         return out
-    corner = f[fi, np.argmax(r[fi], axis=1)]
-    deg = indptr[corner + 1] - indptr[corner]
-    first = np.cumsum(deg) - deg
-    rep = np.repeat(np.arange(len(fi)), deg)
-    facet = facet_of[np.repeat(indptr[corner] - first, deg) + np.arange(int(deg.sum()))]
+    # candidate (face, facet) pairs: the facets of each of the three corners
+    reps, facets = [], []
+    for j in range(3):
+        corner = f[fi, j]
+        dj = deg[corner]
+        first = np.cumsum(dj) - dj
+        reps.append(np.repeat(np.arange(len(fi)), dj))
+        facets.append(facet_of[np.repeat(indptr[corner] - first, dj) + np.arange(int(dj.sum()))])
+    rep, facet = np.concatenate(reps), np.concatenate(facets)
     fv = v[f[fi]]  # (k, 3, 3)
     n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
@@ -229,9 +230,22 @@ def _convexity(v, f):
     from ._prepare import _components, _corners, _cross, _directed_edges, _norm
 
     nv = len(v)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0)))  # trimesh's mesh.scale (all used)
+    # quick certificates of non-convexity first. (1) a vertex clearly above the plane of
+    # one of 16 faces spread over the mesh: not convex (neither for trimesh, except a
+    # finely tessellated dented mesh, which its local edge test can call convex although
+    # it is not: the general loop is right for it too)
+    tri = v[f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 2e-12
+    if keep.any():
+        n = n[keep] / length[keep, None]
+        height = v @ n.T - np.einsum("ij,ij->i", tri[keep, 0], n)
+        if height.max() > 1e-3 * scale:
+            return False
     if np.bincount(f.reshape(-1), minlength=nv).min() == 0:
         return False  # an unused vertex is a body of its own for trimesh
-    scale = float(np.linalg.norm(v.max(0) - v.min(0)))  # trimesh's mesh.scale
     thr = 1e-5 * scale
     margin = 1e-9 * scale
     c = _corners(v, f)
@@ -242,18 +256,22 @@ def _convexity(v, f):
     def above(face, base, other):  # height of vertex `other` over the plane of `face`
         return sum((v[other, k] - v[base, k]) * unit[k][face] for k in range(3))
 
-    # a quick certificate first: faces stored one after the other usually share an edge
-    # (strips, fans); one such pair clearly concave both ways settles it (trimesh also
-    # answers False when the mesh is not closed, so its closedness need not be known)
-    fa, fb = f[:-1], f[1:]
-    in_a = [(fb[:, j:j + 1] == fa).any(axis=1) for j in range(3)]
-    in_b = [(fa[:, j:j + 1] == fb).any(axis=1) for j in range(3)]
+    # (2) faces stored one after the other usually share an edge (strips, fans); one such
+    # pair clearly concave both ways settles it (trimesh also answers False when the mesh
+    # is not closed, so closedness need not be known for this)
+    a = np.ascontiguousarray(f[:-1].T)
+    b = np.ascontiguousarray(f[1:].T)
+    in_a = [(b[j] == a[0]) | (b[j] == a[1]) | (b[j] == a[2]) for j in range(3)]
+    in_b = [(a[j] == b[0]) | (a[j] == b[1]) | (a[j] == b[2]) for j in range(3)]
     pair = np.flatnonzero((in_a[0].astype(np.int8) + in_a[1] + in_a[2] == 2)
                           & (area[:-1] > 1e-12) & (area[1:] > 1e-12))
     if len(pair):
-        ob = fb[pair, np.argmin(np.stack(in_a, axis=1)[pair], axis=1)]
-        oa = fa[pair, np.argmin(np.stack(in_b, axis=1)[pair], axis=1)]
-        shared = fa[pair, np.argmax(np.stack(in_b, axis=1)[pair], axis=1)]
+        # the vertex of one face that the other lacks, and a shared one
+        ob = np.where(~in_a[0][pair], b[0][pair], np.where(~in_a[1][pair], b[1][pair],
+                                                           b[2][pair]))
+        oa = np.where(~in_b[0][pair], a[0][pair], np.where(~in_b[1][pair], a[1][pair],
+                                                           a[2][pair]))
+        shared = np.where(in_b[0][pair], a[0][pair], a[1][pair])
         if (np.minimum(above(pair, shared, ob), above(pair + 1, shared, oa))
                 > thr + margin).any():
             return False

@@ -9,9 +9,23 @@ the image's rays once with the same embreex scene), and the agreement with rende
 (max abs thickness difference / mesh scale, and the share of pixels differing by more
 than 1e-4 x scale).
 
+Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
+
+* **setup**: ``Tracer(mesh)`` and its first image, minus what a later image of the same
+  camera costs (prepare, convexity test, Embree BVH build: what a new mesh costs on top of
+  its views), against trimesh's build: ``RayMeshIntersector(mesh)`` plus a one-ray
+  multi-hit query, which builds its embreex BVH;
+* **per model**: setup + 10 perspective views at 256^2 (``--model-views``,
+  ``--model-px``) with default options, against trimesh's build + the same 10 views with
+  the same interval pairing;
+
+on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``) and the benchmark's
+meshes. Both are timed interleaved in one process, best of ``--repeats``.
+
 Examples
 --------
     python scripts/bench_thickness.py --quick
+    python scripts/bench_thickness.py --models-only --repeats 3
     python scripts/bench_thickness.py --sizes 256 512 --meshes sphere torus --repeats 5
     python scripts/bench_thickness.py --json bench.json
 """
@@ -33,7 +47,7 @@ import trimesh  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from render import Camera, look_at  # noqa: E402
-from render.raycast import Tracer  # noqa: E402
+from render.raycast import TraceOptions, Tracer  # noqa: E402
 
 MESHES = ("sphere", "torus", "cup", "bumpy")
 
@@ -54,12 +68,19 @@ def make_mesh(name: str) -> trimesh.Trimesh:
         m.apply_translation(-m.bounding_box.centroid)
         return m
     if name == "bumpy":  # ~520k faces
-        m = trimesh.creation.uv_sphere(radius=1.0, count=[362, 362])
-        v = np.array(m.vertices)
-        u = v / np.linalg.norm(v, axis=1, keepdims=True)
-        r = 1.0 + 0.06 * np.sin(9 * u[:, 0]) * np.sin(7 * u[:, 1]) * np.sin(8 * u[:, 2] + 1)
-        return trimesh.Trimesh(u * r[:, None], m.faces, process=True)
+        return bumpy_sphere(521280)
     raise ValueError(f"unknown mesh {name!r}; expected one of {MESHES}")
+
+
+def bumpy_sphere(faces: int) -> trimesh.Trimesh:
+    """A closed, non-convex sphere with bumps of 6 % of the radius and about ``faces``
+    faces (trimesh's UV sphere of c x c segments has 4 c (c - 2))."""
+    c = max(4, int(round(1 + np.sqrt(1 + faces / 4))))
+    m = trimesh.creation.uv_sphere(radius=1.0, count=[c, c])
+    u = np.array(m.vertices)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = 1.0 + 0.06 * np.sin(9 * u[:, 0]) * np.sin(7 * u[:, 1]) * np.sin(8 * u[:, 2] + 1)
+    return trimesh.Trimesh(u * r[:, None], m.faces, process=True)
 
 
 def make_camera(mesh, projection: str, px: int) -> Camera:
@@ -188,6 +209,87 @@ def bench_case(name, mesh, tracer, intersector, o3d_scene, o3d, projection, px, 
     return row
 
 
+def model_cameras(mesh, n: int, px: int):
+    """``n`` perspective views at distance 3 x the bounding radius from directions spread
+    over the sphere (a Fibonacci spiral), as a generator takes per model."""
+    c = mesh.bounds.mean(axis=0)
+    r = float(np.linalg.norm(mesh.vertices - c, axis=1).max())
+    out = []
+    for i in range(n):
+        z = 1 - 2 * (i + 0.5) / n
+        a = i * np.pi * (3 - np.sqrt(5))
+        v = np.array([np.sqrt(1 - z * z) * np.cos(a), z, np.sqrt(1 - z * z) * np.sin(a)])
+        out.append(Camera.perspective(px, px, 2 * np.arcsin(1.1 / 3), look_at(c + 3 * r * v, c)))
+    return out
+
+
+def bench_model(name, mesh, views, px, repeats):
+    """Setup and per-model cost from a fresh mesh, ours vs trimesh (interleaved)."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    V, F = np.array(mesh.vertices), np.array(mesh.faces)
+    cams = model_cameras(mesh, views, px)
+    rays = [c.rays() for c in cams]
+    one_o, one_d = np.float64([[0, 0, 10]]), np.float64([[0, 0, -1]])
+    t = {k: np.inf for k in ("first", "view", "build", "ours", "trimesh")}
+    for _ in range(repeats):
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        tracer = Tracer(fresh)
+        tracer.trace(cams[0])
+        t1 = _clock()
+        tracer.trace(cams[0])
+        t2 = _clock()
+        t["first"], t["view"] = min(t["first"], t1 - t0), min(t["view"], t2 - t1)
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        RayMeshIntersector(fresh).intersects_location(one_o, one_d, multiple_hits=True)
+        t["build"] = min(t["build"], _clock() - t0)
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        tracer = Tracer(fresh)
+        for c in cams:
+            tracer.trace(c)
+        t["ours"] = min(t["ours"], _clock() - t0)
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        inter = RayMeshIntersector(fresh)
+        for o, d in rays:
+            run_trimesh(inter, fresh, o, d)
+        t["trimesh"] = min(t["trimesh"], _clock() - t0)
+    setup = t["first"] - t["view"]
+    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, first_image_ms=t["first"] * 1e3,
+                view_ms=t["view"] * 1e3, trimesh_build_ms=t["build"] * 1e3,
+                setup_x_build=setup / t["build"], model_ms=t["ours"] * 1e3,
+                trimesh_model_ms=t["trimesh"] * 1e3, model_speedup=t["trimesh"] / t["ours"],
+                setup_share=setup / t["ours"], convex=int(tracer._convex),
+                hull=int(tracer._hull_sign is not None))
+
+
+def run_models(args):
+    cases = [(f"bumpy{n // 1000}k", lambda n=n: bumpy_sphere(n)) for n in args.model_sizes]
+    cases += [(name, lambda name=name: make_mesh(name)) for name in args.meshes]
+    print(f"\nper model: fresh trimesh.Trimesh -> setup + {args.model_views} perspective views "
+          f"at {args.model_px}^2 (defaults), vs trimesh's RayMeshIntersector build + the same "
+          f"views; ms")
+    print(f"{'mesh':10s} {'faces':>8s} {'setup':>8s} {'tm build':>8s} {'x build':>7s} "
+          f"{'view':>6s} {'model':>8s} {'tm model':>8s} {'speed-up':>8s} {'setup %':>7s}")
+    rows = []
+    for name, make in cases:
+        r = bench_model(name, make(), args.model_views, args.model_px, args.repeats)
+        rows.append(r)
+        print(f"{name:10s} {r['faces']:8d} {r['setup_ms']:8.1f} {r['trimesh_build_ms']:8.1f} "
+              f"{r['setup_x_build']:7.2f} {r['view_ms']:6.1f} {r['model_ms']:8.1f} "
+              f"{r['trimesh_model_ms']:8.1f} {r['model_speedup']:8.2f} "
+              f"{100 * r['setup_share']:6.1f}%", flush=True)
+    sx = np.array([r["setup_x_build"] for r in rows])
+    ms = np.array([r["model_speedup"] for r in rows])
+    print(f"\nsetup / trimesh build: max {sx.max():.2f} (target <= 2 every size)")
+    print(f"per model vs trimesh: median {np.median(ms):.2f}x, min {ms.min():.2f}x "
+          f"(target >= 1.5x median, >= 1x every case)")
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      epilog=__doc__[__doc__.index("Examples"):],
@@ -204,12 +306,28 @@ def main(argv=None) -> int:
                              "runs on one thread); wall: elapsed time (default cpu)")
     parser.add_argument("--no-open3d", action="store_true")
     parser.add_argument("--json", help="also write the rows to this JSON file")
+    parser.add_argument("--model-sizes", nargs="*", type=int,
+                        default=[1000, 10000, 100000, 1000000],
+                        help="bumpy-sphere face counts for the per-model figures")
+    parser.add_argument("--model-views", type=int, default=10)
+    parser.add_argument("--model-px", type=int, default=256)
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--models-only", action="store_true",
+                       help="only the setup and per-model figures")
+    group.add_argument("--no-models", action="store_true",
+                       help="only the per-view figures")
     args = parser.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats = [256], 2
     global _clock
     _clock = CLOCK[args.clock]
     print(f"clock: {args.clock}; best of {args.repeats}; one thread")
+    model_rows = [] if args.no_models else run_models(args)
+    if args.models_only:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"models": model_rows}, f, indent=1)
+        return 0
 
     o3d = None
     if not args.no_open3d:
@@ -226,7 +344,9 @@ def main(argv=None) -> int:
     print(head)
     for name in args.meshes:
         mesh = make_mesh(name)
-        tracer = Tracer(mesh)
+        # per view: a long-lived tracer, hull faces included (built at once here; by
+        # default after hull_exit_after rays per vertex)
+        tracer = Tracer(mesh, TraceOptions(hull_exit_after=0))
         tracer._get_scene()
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
@@ -273,7 +393,7 @@ def main(argv=None) -> int:
           f"differ by more than 1e-4 x scale")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+            json.dump({"views": rows, "models": model_rows}, f, indent=1)
     return 0
 
 

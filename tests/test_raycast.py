@@ -332,3 +332,111 @@ def test_bounding_sphere_culling_keeps_every_hit():
         assert np.count_nonzero(img.hits) > 50
         np.testing.assert_array_equal(img.hits.ravel(), rays.hits)
         np.testing.assert_allclose(img.thickness.ravel(), rays.thickness, atol=1e-5)
+
+
+def test_one_shot_trace_reuses_the_tracer_until_the_geometry_changes(monkeypatch):
+    # render.trace caches its Tracer on the mesh (as trimesh caches mesh.ray): a loop of
+    # one-shot calls prepares the mesh once; moving or editing the mesh, or other options,
+    # start afresh. Counted on the real prepare (wrapped, not replaced).
+    import render.raycast as raycast
+
+    calls = []
+    real = raycast.prepare
+    monkeypatch.setattr(raycast, "prepare", lambda *a, **k: calls.append(1) or real(*a, **k))
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    cams = [Camera.orthographic(33, 33, 0.6, 0.6, look_at(2.0 * v / np.linalg.norm(v), [0, 0, 0]))
+            for v in np.random.default_rng(11).normal(size=(6, 3))]
+    shots = [trace(mesh, c) for c in cams]
+    assert len(calls) == 1  # one preparation for six one-shot images
+    for c, s in zip(cams, shots):
+        ref = Tracer(mesh).trace(c)
+        np.testing.assert_array_equal(s.thickness, ref.thickness)
+        assert abs(float(s.thickness[16, 16]) - 1.0) < 2e-3  # the diameter through the centre
+    assert len(calls) == 1 + len(cams)
+    n = len(calls)
+    trace(mesh, cams[0], step=2e-6)  # other options: another tracer ...
+    trace(mesh, cams[1], step=2e-6)  # ... kept as well
+    assert len(calls) == n + 1
+    mesh.apply_translation([0.3, 0.0, 0.0])  # geometry changed: trimesh clears its cache
+    moved = trace(mesh, cams[0])
+    assert len(calls) == n + 2
+    np.testing.assert_array_equal(moved.thickness, Tracer(mesh).trace(cams[0]).thickness)
+    assert not np.array_equal(moved.thickness, shots[0].thickness)
+    trace(mesh, cams[1])
+    assert len(calls) == n + 3  # the Tracer just above; this trace reuses the cached one
+    mesh.vertices[0] += 0.01  # an in-place edit of the vertex array, too
+    trace(mesh, cams[0])
+    assert len(calls) == n + 4
+    # the cache pickles empty: a pickled mesh traces the same, preparing once
+    copy = pickle.loads(pickle.dumps(mesh))
+    np.testing.assert_array_equal(trace(copy, cams[2]).thickness, trace(mesh, cams[2]).thickness)
+    assert len(calls) == n + 5
+
+
+def _supporting_side(mesh_prepared):
+    """Brute force: +1 / -1 where a face's plane (normal / reversed) supports all the
+    vertices (to 1e-7 x scale), else 0."""
+    v = mesh_prepared.vertices.astype(np.float64)
+    tri = v[mesh_prepared.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = n @ v.T - np.einsum("ij,ij->i", n, tri[:, 0])[:, None]  # (faces, vertices)
+    eps = 1e-7 * mesh_prepared.scale
+    return np.where(h.max(1) <= eps, 1, np.where(h.min(1) >= -eps, -1, 0))
+
+
+def test_hull_faces_are_faces_in_supporting_planes():
+    # hull_signs marks a face only if no vertex lies beyond its plane (so a ray leaving
+    # through it can hit nothing more), and finds the faces inside large flat hull facets
+    # (a subdivided box: most of their corners are no hull vertices) and on curved hulls
+    from render._intervals import hull_signs
+    from render._prepare import prepare
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0)).subdivide().subdivide()
+    torus = make_solid("torus", np.random.default_rng(8)).mesh
+    inverted = trimesh.creation.icosphere(subdivisions=2)
+    inverted = trimesh.Trimesh(inverted.vertices, inverted.faces[:, ::-1], process=False)
+    cup = make_solid("cup", np.random.default_rng(9)).mesh
+    for mesh in (box, torus, inverted, cup):
+        p = prepare(mesh)
+        truth = _supporting_side(p)
+        got = hull_signs(p)
+        assert np.all((got == 0) | (got == truth))  # never a wrong face or side
+        assert np.count_nonzero(got) >= 0.85 * np.count_nonzero(truth)
+    assert np.count_nonzero(hull_signs(prepare(box))) == len(box.faces)
+
+
+def test_convexity_test_gives_trimesh_answer():
+    # the shortcut's convexity test answers as trimesh's is_watertight, is_winding_consistent
+    # and is_convex would, from integer edge keys (no trimesh adjacency), with a definite
+    # answer away from trimesh's threshold
+    from render._intervals import _convexity
+    from render._prepare import prepare
+
+    dent = trimesh.creation.icosphere(subdivisions=2)
+    v = np.array(dent.vertices)
+    v[0] *= 0.8  # one vertex pushed in: locally concave
+    meshes = [trimesh.creation.box(extents=(1.0, 2.0, 3.0)),
+              trimesh.creation.box().subdivide(),  # coplanar faces: still convex
+              trimesh.creation.icosphere(subdivisions=3),
+              trimesh.creation.cylinder(radius=0.5, height=1.0, sections=48),
+              trimesh.creation.capsule(),
+              trimesh.Trimesh(v, dent.faces, process=False),
+              make_solid("torus", np.random.default_rng(1)).mesh,
+              make_solid("cup", np.random.default_rng(2)).mesh,
+              trimesh.creation.box().subdivide().subdivide()]
+    open_box = trimesh.creation.box()
+    meshes.append(trimesh.Trimesh(open_box.vertices, open_box.faces[1:], process=False))
+    answers = []
+    for m in meshes:
+        p = prepare(m)
+        mm = trimesh.Trimesh(p.vertices.astype(np.float64), p.faces, process=False)
+        want = bool(mm.is_watertight and mm.is_winding_consistent and mm.is_convex)
+        got = _convexity(p.vertices.astype(np.float64), p.faces.astype(np.int64))
+        assert got is want
+        answers.append(got)
+    assert answers == [True, True, True, True, True, False, False, False, True, False]
+    # an unused vertex makes two "bodies" for trimesh, hence not convex
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    extra = np.vstack([ico.vertices, [[0.0, 0.0, 0.0]]]).astype(np.float64)
+    assert _convexity(extra, np.asarray(ico.faces, np.int64)) is False
