@@ -14,8 +14,14 @@ multi-hit ray casting (``mesh.ray.intersects_location(multiple_hits=True)``) pai
 entry/exit segments, a new ``pyrender.OffscreenRenderer`` per view, PNG encoding and a
 tar write. Prints samples/s per core, the per-stage split and the ratios.
 
+and heavy meshes (``--heavy-models`` YCB scans subdivided to >= ``--heavy-faces`` faces,
+250k by default, read from the mesh cache, a cold tracer per model), where the tracer's
+setup (``Tracer(mesh)`` and its Embree BVH, timed apart as "setup") is a large part of a
+model's cost.
+
 Targets (issue 5): >= 10 samples/s per core at 256^2 RGB + 152^2 thickness on ~20k-face
-meshes, and >= 3x the naive pipeline.
+meshes, and >= 3x the naive pipeline; (issue 10) >= 5 samples/s per core on the heavy
+meshes with 10 views per model.
 
     python scripts/bench_generate.py                      # defaults: 6 models x 10 views
     python scripts/bench_generate.py --models 12 --views 10 --naive-samples 12
@@ -61,8 +67,10 @@ def make_folder(files, root):
 
 
 # ---------------------------------------------------------------------------- thickgen
-def run_pipeline(source, records, views, cfg, out_dir, label):
-    """The worker's code path in this process; returns (samples, seconds, stage timings)."""
+def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_counter):
+    """The worker's code path in this process; returns (samples, seconds, stage timings,
+    warm-up seconds), timed with ``clock`` (the stage timings of make_sample are wall
+    time)."""
     from render.raycast import Tracer
     from render.rgb import RGBRenderer
     from shards.writer import ShardWriter
@@ -71,36 +79,41 @@ def run_pipeline(source, records, views, cfg, out_dir, label):
     scfg = cfg.sample_config()
     renderer = RGBRenderer()
     # warm the OpenGL context outside the timing (once per process in a real run)
-    t = time.perf_counter()
+    t = clock()
     loaded0 = source.load(records[0])
     from render.rgb import render_rgb, sample_scene_options
 
     render_rgb(loaded0, sample_view(object_points(loaded0.mesh), np.random.default_rng(0),
                                     scfg.view, width=scfg.rgb_size, height=scfg.rgb_size).camera,
                sample_scene_options(np.random.default_rng(0)), renderer=renderer)
-    warm = time.perf_counter() - t
+    warm = clock() - t
     timings = {}
     n = 0
-    t0 = time.perf_counter()
+    t0 = clock()
     with ShardWriter(os.path.join(out_dir, f"{label}-000000.tar")) as w:
         for rec in records:
-            ts = time.perf_counter()
+            ts = clock()
             loaded = source.load(rec)
-            tracer = Tracer(loaded.trace_mesh)
             pts = object_points(loaded.mesh)
-            timings["load"] = timings.get("load", 0.0) + time.perf_counter() - ts
+            t1 = clock()
+            timings["load"] = timings.get("load", 0.0) + t1 - ts
+            # a cold tracer per model: prepare, convexity test and (through one ray) the
+            # Embree BVH, which the first view would build otherwise
+            tracer = Tracer(loaded.trace_mesh)
+            tracer.trace_rays(np.zeros((1, 3)), np.ones((1, 3)))
+            timings["setup"] = timings.get("setup", 0.0) + clock() - t1
             for v in range(views):
                 seed = sample_seed(0, rec.id, v)
                 view = sample_view(pts, view_rng(seed), scfg.view, width=scfg.rgb_size,
                                    height=scfg.rgb_size)
                 s = make_sample(loaded, view, tracer, renderer, scfg, seed, view_index=v,
                                 timings=timings)
-                tw = time.perf_counter()
+                tw = clock()
                 w.write(s)
-                timings["write"] = timings.get("write", 0.0) + time.perf_counter() - tw
+                timings["write"] = timings.get("write", 0.0) + clock() - tw
                 n += 1
     timings["write"] = timings.get("write", 0.0)
-    secs = time.perf_counter() - t0
+    secs = clock() - t0
     renderer.close()
     return n, secs, timings, warm
 
@@ -176,13 +189,60 @@ def run_naive(files, n_samples, cfg, out_dir):
     return n_samples, time.perf_counter() - t0, timings
 
 
+def heavy(args, cfg, tmp):
+    """The heavy-mesh case: samples/s per core and the share of the tracer setup."""
+    from thickgen.sources import open_source
+
+    files = ycb_files(max(args.heavy_models * 4, 8))[1::4][: args.heavy_models]
+    folder, counts = make_heavy(files, args.heavy_faces, os.path.join(tmp, "heavy"))
+    print(f"heavy meshes: {len(files)} YCB scans subdivided to {min(counts)}-{max(counts)} "
+          f"faces; {args.views} views each, a cold tracer per model")
+    cache = os.path.join(tmp, "heavy-cache")
+    out = os.path.join(tmp, "heavy-out")
+    os.makedirs(out)
+    src = open_source(f"meshes:{folder}", cache=cache)
+    recs = src.records()
+    # process CPU time: the machine may be shared (every stage runs on this one thread)
+    n, s, t, _ = run_pipeline(src, recs, args.views, cfg, out, "heavy-cold",
+                              clock=time.process_time)
+    line("thickgen, heavy, cold cache", n, s, t)
+    src = open_source(f"meshes:{folder}", cache=cache)
+    n, s, t, _ = run_pipeline(src, src.records(), args.views, cfg, out, "heavy-warm",
+                              clock=time.process_time)
+    rate = line("thickgen, heavy, warm cache", n, s, t)
+    setup = t.get("setup", 0.0)
+    print(f"heavy meshes (warm mesh cache, process CPU time): {rate:.2f} samples/s/core; "
+          f"tracer setup {setup / len(recs):.2f} s per model = {100 * setup / s:.0f} % of the "
+          f"time; RGB {100 * t.get('rgb', 0.0) / s:.0f} %; without RGB "
+          f"{n / (s - t.get('rgb', 0.0)):.2f} samples/s/core. Target >= 5 samples/s/core: "
+          f"{'met' if rate >= 5 else 'NOT met'}")
+    return rate
+
+
 # ---------------------------------------------------------------------------- report
 def line(label, n, secs, timings):
     parts = "  ".join(f"{k} {timings.get(k, 0.0) / n * 1e3:6.1f}ms"
-                      for k in ("load", "thickness", "rgb", "encode", "write"))
+                      for k in ("load", "setup", "thickness", "rgb", "encode", "write"))
     print(f"{label:28s} {n:4d} samples {secs:7.2f} s  {n / secs:6.2f} samples/s/core  | per "
           f"sample: {parts}")
     return n / secs
+
+
+def make_heavy(files, min_faces, root):
+    """YCB scans subdivided (each face into 4) until they have >= ``min_faces`` faces,
+    written as binary PLY under ``root``; returns (folder, face counts)."""
+    import trimesh
+
+    counts = []
+    for i, f in enumerate(files):
+        m = trimesh.load(f, force="mesh")
+        while len(m.faces) < min_faces:
+            m = m.subdivide()
+        cat = os.path.join(root, f"c{i % 3}")
+        os.makedirs(cat, exist_ok=True)
+        m.export(os.path.join(cat, os.path.splitext(os.path.basename(f))[0] + ".ply"))
+        counts.append(len(m.faces))
+    return root, counts
 
 
 def main(argv=None):
@@ -192,6 +252,10 @@ def main(argv=None):
     p.add_argument("--rgb-size", type=int, default=256)
     p.add_argument("--thickness-size", type=int, default=152)
     p.add_argument("--naive-samples", type=int, default=8)
+    p.add_argument("--heavy-models", type=int, default=3,
+                   help="heavy-mesh models (0: skip the heavy case)")
+    p.add_argument("--heavy-faces", type=int, default=250_000)
+    p.add_argument("--heavy-only", action="store_true", help="only the heavy-mesh case")
     p.add_argument("--e2e-workers", type=int, default=0,
                    help="also time a full `generate` run on the real meshes with N workers")
     args = p.parse_args(argv)
@@ -202,6 +266,10 @@ def main(argv=None):
     cfg = GenerateConfig(rgb_size=args.rgb_size, thickness_size=args.thickness_size, grid=19)
     tmp = tempfile.mkdtemp(prefix="bench_generate_")
     try:
+        if args.heavy_models:
+            heavy(args, cfg, tmp)
+        if args.heavy_only:
+            return 0
         files = ycb_files(args.models)
         folder = make_folder(files, os.path.join(tmp, "meshes"))
         import trimesh
