@@ -146,6 +146,19 @@ def _camera_rays(camera: Camera, bounds, pad, sphere=None):
     return ids, start, dirs, t0, inv
 
 
+def _csr(rows, values, n):
+    """CSR of (row, value) pairs: ``(indptr (n + 1,), values ordered by row)``."""
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    return indptr, values[np.argsort(rows, kind="stable")]
+
+
+def _ranges(starts, counts):
+    """Concatenated ``arange(s, s + c)`` for each start and count (int64)."""
+    first = np.cumsum(counts) - counts
+    return np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
+
+
 def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.ndarray:
     """Which faces lie on the convex hull of the mesh, and which side faces out.
 
@@ -153,8 +166,9 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     (within ``tol`` x scale; the facet planes are supporting planes of the mesh) and its
     normal is that plane's normal (``1 - |cos| <= parallel``); the sign says which side of
     the face is outside. The facets tried for a face are those of its corners: the hull
-    facets at a hull vertex, the facet qhull reports a coplanar point with. One qhull
-    call and O(faces) array work, no ray casting. Faces that fail the test (a corner off
+    facets at a hull vertex; for a coplanar point the facet qhull reports it with and
+    those of its nearest hull vertex. One qhull call and O(faces) array work, no ray
+    casting. Faces that fail the test (a corner off
     the hull, float32 noise above the tolerances) are left at 0 and are simply re-cast
     past as usual.
 
@@ -177,14 +191,17 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
         return out
     eq = np.asarray(hull.equations, dtype=np.float64)  # outward unit normal, offset
     cop = np.asarray(hull.coplanar, dtype=np.int64).reshape(-1, 3)
-    # (point, facet) pairs: the facets of every hull vertex, and for points qhull kept
-    # as coplanar the facet they are coplanar with
-    pt = np.concatenate([simp.reshape(-1), cop[:, 0]])
-    fc = np.concatenate([np.repeat(np.arange(len(simp)), 3), cop[:, 1]])
-    order = np.argsort(pt, kind="stable")
-    facet_of = fc[order]
-    indptr = np.zeros(len(v) + 1, np.int64)
-    np.cumsum(np.bincount(pt, minlength=len(v)), out=indptr[1:])
+    # (point, facet) pairs: the facets of every hull vertex; for the points qhull kept as
+    # coplanar the facet they are coplanar with and the facets of their nearest vertex
+    # (a point on an edge of a flat facet may be reported with the neighbouring one)
+    pt = simp.reshape(-1)
+    fc = np.repeat(np.arange(len(simp)), 3)
+    indptr, facet_of = _csr(pt, fc, len(v))
+    near = cop[:, 2]
+    k = indptr[near + 1] - indptr[near]
+    pt = np.concatenate([pt, cop[:, 0], np.repeat(cop[:, 0], k)])
+    fc = np.concatenate([fc, cop[:, 1], facet_of[_ranges(indptr[near], k)]])
+    indptr, facet_of = _csr(pt, fc, len(v))
     deg = np.diff(indptr)
     f = np.asarray(p.faces, dtype=np.int64)
     fi = np.flatnonzero((deg[f] > 0).all(axis=1))  # all three corners on the hull
@@ -194,10 +211,8 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     reps, facets = [], []
     for j in range(3):
         corner = f[fi, j]
-        dj = deg[corner]
-        first = np.cumsum(dj) - dj
-        reps.append(np.repeat(np.arange(len(fi)), dj))
-        facets.append(facet_of[np.repeat(indptr[corner] - first, dj) + np.arange(int(dj.sum()))])
+        reps.append(np.repeat(np.arange(len(fi)), deg[corner]))
+        facets.append(facet_of[_ranges(indptr[corner], deg[corner])])
     rep, facet = np.concatenate(reps), np.concatenate(facets)
     fv = v[f[fi]]  # (k, 3, 3)
     n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])

@@ -11,10 +11,10 @@ than 1e-4 x scale).
 
 Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
 
-* **setup**: ``Tracer(mesh)`` and its first image, minus what a later image of the same
-  camera costs (prepare, convexity test, Embree BVH build: what a new mesh costs on top of
-  its views), against trimesh's build: ``RayMeshIntersector(mesh)`` plus a one-ray
-  multi-hit query, which builds its embreex BVH;
+* **setup**: ``Tracer(mesh)`` plus a one-ray ``trace_rays`` (prepare, convexity test,
+  Embree scene and BVH: what the first image builds that later ones do not), against
+  trimesh's build: ``RayMeshIntersector(mesh)`` plus a one-ray multi-hit query, which
+  builds its embreex BVH;
 * **per model**: setup + 10 perspective views at 256^2 (``--model-views``,
   ``--model-px``) with default options, against trimesh's build + the same 10 views with
   the same interval pairing;
@@ -231,16 +231,16 @@ def bench_model(name, mesh, views, px, repeats):
     cams = model_cameras(mesh, views, px)
     rays = [c.rays() for c in cams]
     one_o, one_d = np.float64([[0, 0, 10]]), np.float64([[0, 0, -1]])
-    t = {k: np.inf for k in ("first", "view", "build", "ours", "trimesh")}
+    t = {k: np.inf for k in ("setup", "view", "build", "ours", "trimesh")}
     for _ in range(repeats):
         fresh = trimesh.Trimesh(V, F, process=False)
         t0 = _clock()
         tracer = Tracer(fresh)
-        tracer.trace(cams[0])
+        tracer.trace_rays(one_o, one_d)  # builds the Embree BVH, as the first image would
         t1 = _clock()
         tracer.trace(cams[0])
         t2 = _clock()
-        t["first"], t["view"] = min(t["first"], t1 - t0), min(t["view"], t2 - t1)
+        t["setup"], t["view"] = min(t["setup"], t1 - t0), min(t["view"], t2 - t1)
         fresh = trimesh.Trimesh(V, F, process=False)
         t0 = _clock()
         RayMeshIntersector(fresh).intersects_location(one_o, one_d, multiple_hits=True)
@@ -257,9 +257,8 @@ def bench_model(name, mesh, views, px, repeats):
         for o, d in rays:
             run_trimesh(inter, fresh, o, d)
         t["trimesh"] = min(t["trimesh"], _clock() - t0)
-    setup = t["first"] - t["view"]
-    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, first_image_ms=t["first"] * 1e3,
-                view_ms=t["view"] * 1e3, trimesh_build_ms=t["build"] * 1e3,
+    setup = t["setup"]
+    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3, trimesh_build_ms=t["build"] * 1e3,
                 setup_x_build=setup / t["build"], model_ms=t["ours"] * 1e3,
                 trimesh_model_ms=t["trimesh"] * 1e3, model_speedup=t["trimesh"] / t["ours"],
                 setup_share=setup / t["ours"], convex=int(tracer._convex),
