@@ -210,7 +210,8 @@ def _corners(vertices, faces):
     coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
     columns of (m, 3) arrays)."""
     vt = np.ascontiguousarray(vertices.T)
-    return [[vt[k][faces[:, i]] for k in range(3)] for i in range(3)]
+    ft = np.ascontiguousarray(faces.T)
+    return [[vt[k].take(ft[i]) for k in range(3)] for i in range(3)]
 
 
 def _cross(a, b):
