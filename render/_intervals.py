@@ -15,7 +15,7 @@ import logging
 
 import numpy as np
 
-from ._prepare import Prepared
+from ._prepare import SOLID, Prepared
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -321,6 +321,8 @@ def _is_convex_solid(p: Prepared) -> bool:
     (trimesh's test, answered by :func:`_convexity` unless it is a close call)."""
     if p.info.get("bodies") != 1 or p.info.get("solid_bodies") != 1 or len(p.faces) < 4:
         return False
+    if (np.asarray(p.kind) != SOLID).any():
+        return False  # e.g. a body solid by winding number: open, so not watertight
     v = p.vertices.astype(np.float64)
     f = p.faces.astype(np.int64)
     verdict = _convexity(v, f)
