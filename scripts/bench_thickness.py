@@ -299,7 +299,8 @@ def main(argv=None) -> int:
                         choices=["ortho", "persp"])
     parser.add_argument("--repeats", type=int, default=3, help="best of N (default 3)")
     parser.add_argument("--quick", action="store_true",
-                        help="256 px only, 2 repeats (about a minute)")
+                        help="256 px only, 2 repeats, per-model sizes up to 100k faces "
+                             "(a few minutes)")
     parser.add_argument("--clock", choices=sorted(CLOCK), default="cpu",
                         help="cpu: process CPU time (robust on a shared machine; every method "
                              "runs on one thread); wall: elapsed time (default cpu)")
@@ -318,6 +319,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats = [256], 2
+        args.model_sizes = [n for n in args.model_sizes if n <= 100000]
     global _clock
     _clock = CLOCK[args.clock]
     print(f"clock: {args.clock}; best of {args.repeats}; one thread")
