@@ -7,15 +7,19 @@ so all crossings are found by re-casting the live rays from just past each hit
 
 Inside rule (see docs/thickness.md):
 
-* faces of **solid** bodies (closed, consistently oriented; repaired when possible, see
-  :mod:`render._prepare`) drive a winding counter: +1 when the ray enters (the face
-  normal points against the ray), -1 when it leaves, clamped at 0. The ray is inside the
-  material while the counter is positive, so overlapping solids count their union once
-  and spurious exits of grazing rays cannot produce negative or bogus intervals.
-* every crossing of an **open shell** (a body with boundaries that are not small holes:
-  a sheet, a zero-thickness-wall mug, a lamp shade) adds ``shell_thickness`` x scale,
-  unless the ray is already inside a solid. A shell never makes the ray "inside", so a
-  container's cavity stays air and no ray can flood through the object.
+* faces of **solid** bodies (closed, consistently oriented, repaired when possible; or
+  open but judged closed in intent by their generalised winding number, see
+  :mod:`render._prepare` and :mod:`render._inside`) drive a winding counter: +1 when the
+  ray enters (the face normal points against the ray), -1 when it leaves, clamped at 0.
+  The ray is inside the material while the counter is positive, so overlapping solids
+  count their union once and spurious exits of grazing rays cannot produce negative or
+  bogus intervals. Rays through a hole of a body solid by winding number (unmatched
+  crossings, or none at all but through the fans closing its openings) get their
+  intervals decided by the winding number.
+* every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
+  adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
+  never makes the ray "inside", so a container's cavity stays air and no ray can flood
+  through the object.
 * a ray is **unresolved** when its crossings cannot be made consistent: the counter
   ends above 0, an exit was clamped, it crossed open shells an odd number of times, it
   started inside a solid, or it reached ``max_hits``.
@@ -36,7 +40,7 @@ import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._inside import WindingField, hole_caps, resolve_rays
+from ._inside import WindingField, embree_scene, fans, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
@@ -233,13 +237,11 @@ class Tracer:
             self._prepared.info["convex"] = int(self._convex)
             if (self._kind == WSOLID).any():
                 self._has_wsolid = True
-                cv, cf = hole_caps(self._prepared.vertices, self._prepared.openings)
-                if len(cf):
-                    from embreex import rtcore_scene
-                    from embreex.mesh_construction import TriangleMesh
-
-                    self._caps = rtcore_scene.EmbreeScene(robust=self.options.robust)
-                    TriangleMesh(self._caps, cv, cf)
+                caps = fans(self._prepared.vertices, self._prepared.openings)
+                if len(caps):
+                    self._caps = embree_scene(caps.reshape(-1, 3),
+                                              np.arange(3 * len(caps)).reshape(-1, 3),
+                                              self.options.robust)
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
@@ -344,6 +346,9 @@ class Tracer:
         hull_sign = self._hull(k)
         solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
+        # the casts advance their origins in place: keep the starts for the rays that the
+        # winding number decides afterwards
+        start0 = start.copy() if self._has_wsolid else start
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -365,7 +370,7 @@ class Tracer:
             return res
 
         if o.threads == 1 or k < 4096:
-            return self._resolve(list(work(slice(0, k))), start, dirs)
+            return self._resolve(list(work(slice(0, k))), start0, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
                np.zeros(k, bool), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
@@ -377,14 +382,15 @@ class Tracer:
 
         with ThreadPoolExecutor(o.threads) as ex:
             list(ex.map(work_into, pieces))
-        return self._resolve(out, start, dirs)
+        return self._resolve(out, start0, dirs)
 
     def _winding_field(self) -> WindingField:
+        """libigl's winding number of the faces solid by winding number, built on first
+        need (a ray through one of their holes): about 1 us per face, once per model."""
         with self._lock:
             if self._wfield is None:
                 p = self._prepare()
-                self._wfield = p.winding if p.winding is not None else \
-                    WindingField(p.vertices, p.faces[p.kind == WSOLID])
+                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
             return self._wfield
 
     def _resolve(self, res, start, dirs):
@@ -440,7 +446,8 @@ class Tracer:
         ------
         ValueError
             If the image is empty or the camera (its rays' origins) is inside a solid
-            part of the mesh.
+            part of the mesh; never for a camera outside the bounding box (see
+            :meth:`_really_inside`).
         """
         if not isinstance(camera, Camera):
             raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
