@@ -311,8 +311,6 @@ def closing_caps(vertices, faces, dome: float = 0.01) -> np.ndarray:
     -------
     (c, 3, 3) float64
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
     nv = len(vertices)
     d = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
