@@ -326,16 +326,39 @@ def _is_convex_solid(p: Prepared) -> bool:
     v = p.vertices.astype(np.float64)
     f = p.faces.astype(np.int64)
     verdict = _convexity(v, f)
-    if verdict is not None:
-        return verdict
-    import trimesh
+    if verdict is None:
+        import trimesh
 
-    m = trimesh.Trimesh(v, p.faces, process=False)
-    try:
-        return bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
-    except Exception:  # trimesh's adjacency code on an odd mesh: just take the general path
-        log.debug("convexity test failed", exc_info=True)
+        m = trimesh.Trimesh(v, p.faces, process=False)
+        try:
+            verdict = bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
+        except Exception:  # trimesh's adjacency code on an odd mesh: take the general path
+            log.debug("convexity test failed", exc_info=True)
+            return False
+    return bool(verdict) and _bounds_its_hull(v, f)
+
+
+def _bounds_its_hull(v, f) -> bool:
+    """Whether a closed surface whose every edge is convex really is the boundary of one
+    convex solid: convex edges alone also hold for two convex bodies that touch at a vertex
+    or pass through each other, where one backward cast would skip the gap between them.
+    Tests the topology of a sphere (V - E + F = 2 for the vertices used) and the volume of
+    the convex hull (equal to the enclosed volume)."""
+    used = np.unique(f)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    n_edges = len(np.unique(e[:, 0] * (int(used.max()) + 1) + e[:, 1]))
+    if len(used) - n_edges + len(f) != 2:
         return False
+    tri = v[f]
+    vol = float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
+    try:
+        from scipy.spatial import ConvexHull
+
+        hull_vol = float(ConvexHull(v[used]).volume)
+    except Exception:  # flat or degenerate point set: not a solid
+        log.debug("convex hull failed", exc_info=True)
+        return False
+    return abs(vol - hull_vol) <= 1e-6 * max(hull_vol, 1e-300)
 
 
 def _dot(a, d):

@@ -239,3 +239,24 @@ def test_decimation_fins_and_collapsed_faces_keep_a_scan_solid():
                             process=False)
     t2 = Tracer(sheet)
     assert t2.info["shell_bodies"] == 1 and t2.trace(_ortho(16, 1.0)).mask.any()
+
+
+@pytest.mark.parametrize("shift", [1.0, 0.75])
+def test_convex_parts_touching_or_crossing_are_not_one_convex_solid(shift):
+    """Two convex spheres sharing a vertex (one body, every edge convex) or passing through
+    each other: the convex shortcut (one backward cast per ray) would count the gap between
+    them as material; the result must equal the general loop's."""
+    a = trimesh.creation.icosphere(3, radius=0.5)
+    b = a.copy()
+    b.apply_translation([shift, 0, 0])
+    m = trimesh.util.concatenate([a, b])
+    m.merge_vertices()
+    cam = Camera.orthographic(96, 96, 1.3, 1.3, look_at([shift / 2, 0.013, 4], [shift / 2, 0, 0]))
+    fast = Tracer(m).trace(cam)
+    ref = Tracer(m, TraceOptions(convex_shortcut=False)).trace(cam)
+    assert Tracer(m).info["convex"] == 0
+    np.testing.assert_allclose(fast.thickness, ref.thickness, atol=1e-5)
+    # across the middle row the rays through both spheres (not the gap) count both chords
+    exact = 2 * a.volume - (0 if shift >= 1.0 else np.pi * (4 * 0.5 + shift) * (1 - shift) ** 2 / 12)
+    got = float(fast.thickness.astype(np.float64).sum()) * (2.6 / 96) ** 2
+    assert got == pytest.approx(exact, rel=0.03)
