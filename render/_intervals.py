@@ -335,30 +335,19 @@ def _is_convex_solid(p: Prepared) -> bool:
         except Exception:  # trimesh's adjacency code on an odd mesh: take the general path
             log.debug("convexity test failed", exc_info=True)
             return False
-    return bool(verdict) and _bounds_its_hull(v, f)
+    return bool(verdict) and _sphere_topology(f)
 
 
-def _bounds_its_hull(v, f) -> bool:
-    """Whether a closed surface whose every edge is convex really is the boundary of one
-    convex solid: convex edges alone also hold for two convex bodies that touch at a vertex
-    or pass through each other, where one backward cast would skip the gap between them.
-    Tests the topology of a sphere (V - E + F = 2 for the vertices used) and the volume of
-    the convex hull (equal to the enclosed volume)."""
+def _sphere_topology(f) -> bool:
+    """Whether a closed surface whose every edge is convex has the topology of a sphere
+    (V - E + F = 2 over the vertices used). Convex edges alone also hold for convex bodies
+    that touch at a vertex (V - E + F = 3 for two), where one backward cast would count the
+    gap between them as material. (Checking the convex hull's volume as well costs a qhull
+    run, over a second per 100k vertices: more than the shortcut saves.)"""
     used = np.unique(f)
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     n_edges = len(np.unique(e[:, 0] * (int(used.max()) + 1) + e[:, 1]))
-    if len(used) - n_edges + len(f) != 2:
-        return False
-    tri = v[f]
-    vol = float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
-    try:
-        from scipy.spatial import ConvexHull
-
-        hull_vol = float(ConvexHull(v[used]).volume)
-    except Exception:  # flat or degenerate point set: not a solid
-        log.debug("convex hull failed", exc_info=True)
-        return False
-    return abs(vol - hull_vol) <= 1e-6 * max(hull_vol, 1e-300)
+    return len(used) - n_edges + len(f) == 2
 
 
 def _dot(a, d):

@@ -241,22 +241,43 @@ def test_decimation_fins_and_collapsed_faces_keep_a_scan_solid():
     assert t2.info["shell_bodies"] == 1 and t2.trace(_ortho(16, 1.0)).mask.any()
 
 
-@pytest.mark.parametrize("shift", [1.0, 0.75])
+@pytest.mark.parametrize("shift", [0.0, 0.2])
 def test_convex_parts_touching_or_crossing_are_not_one_convex_solid(shift):
     """Two convex spheres sharing a vertex (one body, every edge convex) or passing through
     each other: the convex shortcut (one backward cast per ray) would count the gap between
     them as material; the result must equal the general loop's."""
     a = trimesh.creation.icosphere(3, radius=0.5)
-    b = a.copy()
-    b.apply_translation([shift, 0, 0])
+    p = a.vertices[np.argmax(a.vertices[:, 0])]
+    # b = a mirrored about the plane x = p.x (+ a shift): at shift 0 they share vertex p
+    v = a.vertices * [-1.0, 1.0, 1.0] + [2 * p[0] - shift, 0.0, 0.0]
+    b = trimesh.Trimesh(v, a.faces[:, ::-1], process=False)
     m = trimesh.util.concatenate([a, b])
     m.merge_vertices()
-    cam = Camera.orthographic(96, 96, 1.3, 1.3, look_at([shift / 2, 0.013, 4], [shift / 2, 0, 0]))
+    assert len(m.vertices) == 2 * len(a.vertices) - (1 if shift == 0 else 0)
+    c = (m.bounds[0] + m.bounds[1]) / 2
+    cam = Camera.orthographic(128, 128, 1.2, 1.2, look_at(c + [0, 0.013, 4], c))
     fast = Tracer(m).trace(cam)
     ref = Tracer(m, TraceOptions(convex_shortcut=False)).trace(cam)
     assert Tracer(m).info["convex"] == 0
     np.testing.assert_allclose(fast.thickness, ref.thickness, atol=1e-5)
-    # across the middle row the rays through both spheres (not the gap) count both chords
-    exact = 2 * a.volume - (0 if shift >= 1.0 else np.pi * (4 * 0.5 + shift) * (1 - shift) ** 2 / 12)
-    got = float(fast.thickness.astype(np.float64).sum()) * (2.6 / 96) ** 2
-    assert got == pytest.approx(exact, rel=0.03)
+    # the volume identity: the union of the two (their overlap counted once)
+    got = float(fast.thickness.astype(np.float64).sum()) * (2.4 / 128) ** 2
+    if shift == 0:
+        assert got == pytest.approx(2 * a.volume, rel=0.02)
+    else:
+        assert got < 2 * a.volume * 0.99  # the lens where they overlap counts once
+
+
+def test_convex_edges_alone_do_not_make_one_convex_solid():
+    """trimesh's edge test calls two spheres sharing a vertex convex; the shortcut also
+    needs the topology of a sphere."""
+    from render._intervals import _sphere_topology
+
+    a = trimesh.creation.icosphere(2, radius=0.5)
+    p = a.vertices[np.argmax(a.vertices[:, 0])]
+    b = trimesh.Trimesh(a.vertices * [-1.0, 1.0, 1.0] + [2 * p[0], 0.0, 0.0], a.faces[:, ::-1],
+                        process=False)
+    m = trimesh.util.concatenate([a, b])
+    m.merge_vertices()
+    assert m.is_convex  # what trimesh says
+    assert _sphere_topology(np.asarray(a.faces)) and not _sphere_topology(np.asarray(m.faces))
