@@ -215,7 +215,7 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     -------
     (n,) float64 thickness
     """
-    from ._intervals import collect_crossings
+    from ._crossings import collect_crossings
 
     n = len(org)
     ray, t, prim, enter = collect_crossings(scene, org, dirs, step, max_hits)
@@ -404,7 +404,7 @@ class CappedWinding:
     def crossings(self, org, dirs):
         """Signed crossings (``ray, t, sign``; +1 = leaving) of F and its caps by rays from
         ``org`` along unit ``dirs`` ((n, 3) or (1, 3)), sorted along each ray."""
-        from ._intervals import collect_crossings
+        from ._crossings import collect_crossings
 
         org32 = np.ascontiguousarray(org, dtype=np.float32)
         d32 = np.ascontiguousarray(dirs, dtype=np.float32)

@@ -15,6 +15,7 @@ import logging
 
 import numpy as np
 
+from ._crossings import _advance, _dot
 from ._prepare import SOLID, Prepared
 from .camera import Camera
 
@@ -350,26 +351,6 @@ def _sphere_topology(f) -> bool:
     return len(used) - n_edges + len(f) == 2
 
 
-def _dot(a, d):
-    """Row-wise dot products of (n, 3) ``a`` with (n, 3) or (1, 3) ``d`` (per column:
-    much faster than einsum or broadcasting on rows of three)."""
-    with np.errstate(over="ignore", invalid="ignore"):  # a may hold a miss's garbage
-        if d.shape[0] == 1:
-            return a[:, 0] * d[0, 0] + a[:, 1] * d[0, 1] + a[:, 2] * d[0, 2]
-        return a[:, 0] * d[:, 0] + a[:, 1] * d[:, 1] + a[:, 2] * d[:, 2]
-
-
-def _advance(org, dirs, dist):
-    """``org += dirs * dist[:, None]`` in place, column by column (same float32 result,
-    several times faster than broadcasting a (1, 3) or (n, 3) direction)."""
-    if dirs.shape[0] == 1:
-        for j in range(3):
-            org[:, j] += dist * dirs[0, j]
-    else:
-        for j in range(3):
-            org[:, j] += dirs[:, j] * dist
-
-
 def _cast_convex(scene, org, dirs, t0, step, length):
     """Two casts per ray for a single convex solid: forwards to the entry, backwards from
     ``length`` past it to the exit.
@@ -573,65 +554,3 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 if not shared:
                     dirs = np.take(dirs, keep, axis=0)
     return o_thick, o_first, o_last, o_hits, o_bad, o_in
-
-
-def collect_crossings(scene, org, dirs, step, max_hits):
-    """Every crossing of a few rays, in order along each ray.
-
-    Parameters
-    ----------
-    scene : embreex EmbreeScene
-    org : (n, 3) float32
-        Ray start points (parameter 0); not modified.
-    dirs : (n, 3) or (1, 3) float32
-        Unit directions.
-    step : float
-        Re-cast offset, world units.
-    max_hits : int
-
-    Returns
-    -------
-    ray : (m,) int64
-        Ray of each crossing, non-decreasing.
-    t : (m,) float64
-        Parameter of the crossing along its ray.
-    prim : (m,) int64
-        Face crossed.
-    enter : (m,) bool
-        The face normal points against the ray.
-    """
-    n = len(org)
-    shared = dirs.shape[0] == 1
-    org = np.array(org, dtype=np.float32)
-    live = np.arange(n)
-    tb = np.zeros(n)
-    lastp = np.full(n, -1, np.int64)
-    step32 = np.float32(step)
-    out_r, out_t, out_p, out_e = [], [], [], []
-    for _ in range(max_hits):
-        d = dirs if shared else np.take(dirs, live, axis=0)
-        res = scene.run(org, d, output=1)
-        prim = res["primID"].astype(np.int64)
-        keep = np.flatnonzero(prim >= 0)
-        if not len(keep):
-            break
-        if len(keep) < len(live):
-            live, org, tb, lastp = live[keep], np.take(org, keep, axis=0), tb[keep], lastp[keep]
-            d = dirs if shared else np.take(d, keep, axis=0)
-        prim = prim[keep]
-        tf = res["tfar"][keep]
-        dup = prim == lastp
-        real = ~dup
-        out_r.append(live[real])
-        out_t.append((tb + tf.astype(np.float64))[real])
-        out_p.append(prim[real])
-        out_e.append((_dot(np.take(res["Ng"], keep, axis=0), d) < 0)[real])
-        adv = tf + step32 + np.where(dup, np.float32(15 * step), np.float32(0))
-        _advance(org, d, adv)
-        tb = tb + adv.astype(np.float64)
-        lastp = prim
-    if not out_r:
-        return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool))
-    ray, t, prim, enter = (np.concatenate(x) for x in (out_r, out_t, out_p, out_e))
-    o = np.lexsort((t, ray))
-    return ray[o], t[o], prim[o], enter[o]

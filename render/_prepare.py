@@ -90,7 +90,7 @@ def check_mesh(mesh):
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces)
     except AttributeError:
-        raise ValueError(f"expected a trimesh.Trimesh with vertices and faces, got "
+        raise TypeError(f"expected a trimesh.Trimesh with vertices and faces, got "
                          f"{type(mesh).__name__}") from None
     if vertices.size == 0 or faces.size == 0:
         raise ValueError(f"{name} is empty ({len(vertices)} vertices, {len(faces)} faces)")

@@ -450,7 +450,7 @@ class Tracer:
             :meth:`_really_inside`).
         """
         if not isinstance(camera, Camera):
-            raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
+            raise TypeError(f"expected a render.Camera, got {type(camera).__name__}")
         h, w = int(camera.height), int(camera.width)
         if h <= 0 or w <= 0:
             raise ValueError(f"camera image size must be positive, got {w} x {h}")

@@ -102,9 +102,6 @@ def test_render_wrong_type_is_type_error():
         pyrender_camera(None)
 
 
-@pytest.mark.xfail(strict=True, reason="render/raycast.py (Tracer.trace) still raises ValueError "
-                   "for a non-Camera; it changes with the tracer work in raycast.py: then drop "
-                   "this marker")
 def test_tracer_wrong_type_is_type_error():
     import trimesh
 
@@ -112,3 +109,5 @@ def test_tracer_wrong_type_is_type_error():
 
     with pytest.raises(TypeError, match="Camera"):
         Tracer(trimesh.creation.box()).trace("camera")
+    with pytest.raises(TypeError, match="trimesh.Trimesh"):
+        Tracer("mesh")
