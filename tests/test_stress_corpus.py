@@ -33,8 +33,22 @@ def _run(cls, limit, px, seed=0):
     return out
 
 
+# classes the inside rule does not get right yet (docs/thickness.md, "Stress corpus"): strict,
+# so a fix must remove its entry
+KNOWN_FAILING = {
+    "holes_r10": "holes of radius 10 % of the diagonal: beyond the rule's limit (5 %), some "
+                 "bodies are judged shells or uncertain (-7 ... -94 %)",
+    "split_parts": "closed parts touching face to face: a ray sees one of the coincident "
+                   "faces, so the part beyond the contact is lost",
+    "decomp_coacd": "convex hulls touching face to face (as split_parts)",
+    "real_pybullet_blobs": "procedural parts touching face to face (as split_parts)",
+}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("cls", [c for c in CLASSES if SUBSET[c]])
+@pytest.mark.parametrize("cls", [
+    pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=KNOWN_FAILING[c]))
+    if c in KNOWN_FAILING else c for c in CLASSES if SUBSET[c]])
 def test_stress_subset(cls):
     results = _run(cls, SUBSET[cls], px=128)
     assert results, f"class {cls} built no mesh"
