@@ -66,7 +66,7 @@ def run_pipeline(source, records, views, cfg, out_dir, label):
     from render.raycast import Tracer
     from render.rgb import RGBRenderer
     from shards.writer import ShardWriter
-    from thickgen.sample import make_sample, object_points, sample_seed, sample_view, view_rng
+    from thickgen.sample import build_sample, object_points, sample_seed, sample_view
 
     scfg = cfg.sample_config()
     renderer = RGBRenderer()
@@ -91,10 +91,8 @@ def run_pipeline(source, records, views, cfg, out_dir, label):
             timings["load"] = timings.get("load", 0.0) + time.perf_counter() - ts
             for v in range(views):
                 seed = sample_seed(0, rec.id, v)
-                view = sample_view(pts, view_rng(seed), scfg.view, width=scfg.rgb_size,
-                                   height=scfg.rgb_size)
-                s = make_sample(loaded, view, tracer, renderer, scfg, seed, view_index=v,
-                                timings=timings)
+                s = build_sample(loaded, tracer, pts, renderer, scfg, seed, view_index=v,
+                                 timings=timings)
                 tw = time.perf_counter()
                 w.write(s)
                 timings["write"] = timings.get("write", 0.0) + time.perf_counter() - tw

@@ -29,7 +29,7 @@ import os
 import re
 from typing import Any, Dict, Iterable, List, Mapping, Optional
 
-from .atomic import atomic_write
+from .atomic import write_json
 
 __all__ = ["MANIFEST_NAME", "shard_name", "parse_shard_name", "build_manifest",
            "write_manifest", "read_manifest", "split_info", "split_urls"]
@@ -100,13 +100,10 @@ def build_manifest(entries: Iterable[Mapping[str, Any]], *, name: str = "thickge
 
 
 def write_manifest(directory: str, manifest: Mapping[str, Any]) -> str:
-    """Write ``directory/_info.json`` atomically (:func:`shards.atomic.atomic_write`; a full
+    """Write ``directory/_info.json`` atomically (:func:`shards.atomic.write_json`; a full
     disk raises ``DiskFullError``); returns its path."""
     path = os.path.join(directory, MANIFEST_NAME)
-    with atomic_write(path, "w") as f:
-        json.dump(manifest, f, indent=1, sort_keys=True)
-        f.write("\n")
-    return path
+    return write_json(path, manifest, end="\n")
 
 
 def read_manifest(directory: str) -> Dict[str, Any]:

@@ -32,7 +32,7 @@ import os
 import tarfile
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional
 
-from .manifest import read_manifest, split_info, split_urls
+from .manifest import split_info, split_urls
 from .schema import decode_sample
 
 __all__ = ["open_split", "iter_samples", "iter_raw_samples", "split_urls", "split_info",
@@ -266,8 +266,3 @@ def iter_samples(directory: str, split: str = "train", *, decode: bool = True
     for url in split_urls(directory, split):
         for raw in iter_raw_samples(url):
             yield decode_sample(raw) if decode else raw
-
-
-def splits(directory: str) -> List[str]:
-    """Split names in the manifest."""
-    return sorted(read_manifest(directory)["splits"])

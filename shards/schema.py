@@ -25,7 +25,7 @@ from __future__ import annotations
 import io
 import json
 import re
-from typing import Any, Dict, Iterable, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
@@ -33,7 +33,7 @@ __all__ = [
     "SCHEMA_VERSION", "RGB_FIELDS", "THICK_FIELD", "MASK_FIELD", "JSON_FIELD",
     "SchemaError", "sanitize", "make_key", "grid_field", "grid_of_field", "area_average",
     "encode_png", "encode_jpeg", "encode_npy", "encode_json", "decode_npy", "decode_image",
-    "decode_sample", "validate_sample", "sample_fields", "check_unique_keys",
+    "decode_sample", "validate_sample", "sample_fields",
 ]
 
 SCHEMA_VERSION = 1
@@ -296,11 +296,3 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
     if meta.get("key") not in (None, key):
         raise SchemaError(f"sample {key!r}: json metadata key {meta.get('key')!r} differs")
     return s
-
-
-def check_unique_keys(keys: Iterable[str]) -> List[str]:
-    """Keys that occur more than once (sorted)."""
-    seen, dup = set(), set()
-    for k in keys:
-        (dup if k in seen else seen).add(k)
-    return sorted(dup)

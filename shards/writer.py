@@ -5,10 +5,10 @@ by sample in the order the samples were written and, inside a sample, in sorted 
 Every member header is fixed: mtime :data:`MTIME`, mode 0o444, uid/gid 0, uname/gname
 ``thickgen``. The same samples therefore always give the same bytes.
 
-The tar is written to a hidden temporary file in the destination folder
-(``.{name}.{pid}.tmp``), flushed, fsynced and then moved into place with :func:`os.replace`,
-so a shard is either absent or complete; a crashed writer leaves only a temporary file, which
-:func:`remove_stale_temporaries` cleans up. Use one writer per task/process.
+The tar is streamed into a :class:`shards.atomic.AtomicFile` (a hidden temporary file in the
+destination folder, ``.{name}.{pid}.tmp``, flushed, fsynced and then moved into place with
+:func:`os.replace`), so a shard is either absent or complete; a crashed writer leaves only a
+temporary file, which the next run of the shard removes. Use one writer per task/process.
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ import tarfile
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional
 
-from .atomic import temp_path
+from .atomic import AtomicFile, temp_path
 
-__all__ = ["MTIME", "ShardInfo", "ShardWriter", "write_shard", "sha256_file",
-           "remove_stale_temporaries", "temp_path"]
+__all__ = ["MTIME", "ShardInfo", "ShardWriter", "write_shard", "sha256_file", "temp_path"]
 
 log = logging.getLogger(__name__)
 
@@ -56,24 +55,6 @@ def sha256_file(path: str, chunk: int = 1 << 20) -> str:
                 break
             h.update(b)
     return h.hexdigest()
-
-
-def remove_stale_temporaries(directory: str) -> int:
-    """Delete temporary files left by killed writers (``.*.tmp``); returns how many.
-
-    Only call this when no writer is running in ``directory``.
-    """
-    n = 0
-    if not os.path.isdir(directory):
-        return 0
-    for name in os.listdir(directory):
-        if name.startswith(".") and name.endswith(".tmp"):
-            try:
-                os.remove(os.path.join(directory, name))
-                n += 1
-            except FileNotFoundError:
-                pass
-    return n
 
 
 class _HashingFile(io.RawIOBase):
@@ -121,9 +102,9 @@ class ShardWriter:
         self.path = os.path.abspath(os.fspath(path))
         if not os.path.isdir(os.path.dirname(self.path)):
             raise ValueError(f"{self.path}: output folder does not exist")
-        self.tmp = temp_path(self.path)
-        self._file = open(self.tmp, "wb")
-        self._hf = _HashingFile(self._file)
+        self._af = AtomicFile(self.path, "wb")
+        self.tmp = self._af.tmp
+        self._hf = _HashingFile(self._af.file)
         self._tar = tarfile.open(fileobj=self._hf, mode="w", format=tarfile.GNU_FORMAT)
         self._keys = set()
         self.count = 0
@@ -161,10 +142,7 @@ class ShardWriter:
     def commit(self) -> ShardInfo:
         """Finish the tar, fsync and rename it into place."""
         self._tar.close()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        os.replace(self.tmp, self.path)
+        self._af.commit()
         self.info = ShardInfo(self.path, self.count, self._hf.size, self._hf.hash.hexdigest())
         return self.info
 
@@ -174,14 +152,7 @@ class ShardWriter:
             self._tar.close()
         except Exception:  # the tar may be in any state; we are discarding it anyway
             pass
-        try:
-            self._file.close()
-        except OSError:  # flushing the rest failed (ENOSPC): the file is dropped anyway
-            pass
-        try:
-            os.remove(self.tmp)
-        except FileNotFoundError:
-            pass
+        self._af.abort()
 
     def __enter__(self):
         return self

@@ -198,3 +198,27 @@ def test_verify_finds_corruption(tmp_path):
 def test_decode_sample_needs_fields():
     with pytest.raises(SchemaError, match="no rgb"):
         decode_sample({"__key__": "a_000"})
+
+
+def test_atomic_file_commit_abort_and_json(tmp_path):
+    """shards.atomic: the one atomic write (a held-open file, JSON form, unique temporaries)."""
+    import json as _json
+
+    from shards.atomic import AtomicFile, temp_path, write_json
+
+    dest = tmp_path / "a.bin"
+    dest.write_bytes(b"old")
+    af = AtomicFile(dest)
+    af.file.write(b"new")
+    assert dest.read_bytes() == b"old" and os.path.exists(af.tmp)  # not visible before commit
+    af.abort()
+    assert dest.read_bytes() == b"old" and os.listdir(tmp_path) == ["a.bin"]
+    af = AtomicFile(dest)
+    af.file.write(b"new")
+    af.commit()
+    assert dest.read_bytes() == b"new" and os.listdir(tmp_path) == ["a.bin"]
+    write_json(tmp_path / "c.json", {"b": 1, "a": [1, 2]}, end="\n")
+    assert (tmp_path / "c.json").read_text() == _json.dumps({"a": [1, 2], "b": 1}, indent=1,
+                                                            sort_keys=True) + "\n"
+    assert temp_path(dest) == temp_path(dest) != temp_path(dest, unique=True)
+    assert temp_path(dest, unique=True) != temp_path(dest, unique=True)

@@ -14,8 +14,8 @@ uncompressed .npz file** per entry::
   format version. The files the model pulled in (MTL, textures) are
   fingerprinted in the entry and checked on every hit: edit a texture and
   the entry is rebuilt.
-* **Atomic**: an entry is written to a temporary file in the same folder and
-  moved into place with ``os.replace``: readers see a complete old entry, a
+* **Atomic**: an entry is written with :func:`shards.atomic.atomic_write` (a
+  temporary file in the same folder moved into place with ``os.replace``): readers see a complete old entry, a
   complete new one, or none, whatever the number of concurrent workers. Two
   workers preparing the same model both write identical bytes.
 * A corrupt entry is treated as a miss, removed and rebuilt.
@@ -30,13 +30,14 @@ import io
 import json
 import logging
 import os
-import uuid
 import zipfile
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 from PIL import Image
+
+from shards.atomic import atomic_write
 
 from .meshes import LoadedMesh, build_part, combine_parts
 
@@ -241,14 +242,9 @@ class MeshCache:
         arrays = _encode(loaded, deps)
         final = self.entry_path(key)
         os.makedirs(os.path.dirname(final), exist_ok=True)
-        tmp = os.path.join(os.path.dirname(final), f".{key}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, final)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        # a cache entry need not survive a crash (no fsync); threads may write the same key
+        with atomic_write(final, "wb", fsync=False, unique=True) as f:
+            np.savez(f, **arrays)
         return final
 
     def get_or_create(self, path: str, options_key: dict, create: Callable[[], LoadedMesh],

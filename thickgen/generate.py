@@ -41,6 +41,7 @@ from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+from shards.atomic import write_json
 from shards.manifest import build_manifest, parse_shard_name, write_manifest
 from shards.schema import SCHEMA_VERSION, sample_fields
 from shards.writer import sha256_file
@@ -51,7 +52,7 @@ from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_sh
 from thickgen.progress import progress_bar
 from thickgen.worker import (FAILURES_NAME, RetryAlone, ShardTask, build_shard,
                              build_shard_or_retry, read_done,
-                             read_progress, state_dir, worker_init, write_json_atomic)
+                             read_progress, state_dir, worker_init)
 
 __all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
            "prepare_run", "default_workers",
@@ -77,7 +78,7 @@ def save_config(config: GenerateConfig) -> str:
                          f"different configuration (differs in {diff}); use another --out or "
                          f"delete the old shards")
     if old is None:
-        write_json_atomic(path, dict(config.to_dict(), config_sha256=config.fingerprint()))
+        write_json(path, dict(config.to_dict(), config_sha256=config.fingerprint()))
     return path
 
 
@@ -183,7 +184,7 @@ def _load_exclusions(out: str, name: str) -> Dict[str, str]:
 def _save_exclusion(out: str, name: str, model_id: str, reason: str) -> None:
     ex = _load_exclusions(out, name)
     ex[model_id] = reason
-    write_json_atomic(_exclusions_path(out, name), ex)
+    write_json(_exclusions_path(out, name), ex)
 
 
 def rebuild_manifest(out: str, plans: Optional[Sequence[ShardPlan]] = None,
@@ -720,7 +721,7 @@ def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: 
             if len(items) >= measure:
                 break
         items = sorted(items[:measure], key=lambda it: (it.record.id, it.view))
-        from thickgen.sample import make_sample, sample_view, view_rng
+        from thickgen.sample import build_sample
 
         scfg = config.sample_config()
         source = _STATE.source(config)
@@ -729,10 +730,8 @@ def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: 
         for it in items:
             t = time.perf_counter()
             loaded, tracer, pts = _STATE.model(source, it.record)
-            view = sample_view(pts, view_rng(it.seed), scfg.view, width=scfg.rgb_size,
-                               height=scfg.rgb_size)
-            s = make_sample(loaded, view, tracer, renderer, scfg, it.seed, view_index=it.view,
-                            run_seed=config.seed)
+            s = build_sample(loaded, tracer, pts, renderer, scfg, it.seed, view_index=it.view,
+                             run_seed=config.seed)
             times.append(time.perf_counter() - t)
             nbytes += sum(len(v) + 1024 for k, v in s.items() if not k.startswith("__"))
         per_s = float(np.median(times[1:] if len(times) > 2 else times))

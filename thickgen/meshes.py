@@ -27,7 +27,7 @@ import importlib.util
 import logging
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -51,7 +51,6 @@ __all__ = [
     "build_part",
     "time_limit",
     "axis_matrix",
-    "with_record",
 ]
 
 log = logging.getLogger(__name__)
@@ -437,8 +436,3 @@ def load_mesh_file(path: str, axes="y_up", options: PrepareOptions = PrepareOpti
                                 stage="prepare") from exc
     log.debug("%s: loaded in %.3f s", path, time.perf_counter() - start)
     return loaded
-
-
-def with_record(loaded: LoadedMesh, record) -> LoadedMesh:
-    """The same prepared mesh with another record."""
-    return replace(loaded, record=record)

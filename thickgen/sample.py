@@ -1,6 +1,7 @@
 """Assemble one training sample (the flat webdataset dict of ``shards.schema``).
 
-:func:`make_sample` traces thickness with a reused :class:`render.raycast.Tracer`, renders
+:func:`build_sample` (the one path every caller takes) draws the view and calls
+:func:`make_sample`, which traces thickness with a reused :class:`render.raycast.Tracer`, renders
 RGB with a reused :class:`render.rgb.RGBRenderer`, and encodes everything to bytes. The
 per-sample random state comes from one integer seed (recorded in the metadata), split into
 two independent streams: one for the view (:func:`view_rng`) and one for the scene
@@ -22,7 +23,7 @@ from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
 __all__ = ["SampleConfig", "sample_seed", "view_rng", "scene_rng", "object_points",
-           "make_sample", "render_sample", "package_versions"]
+           "make_sample", "build_sample", "package_versions"]
 
 
 @dataclass(frozen=True)
@@ -278,13 +279,27 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     return out
 
 
-def render_sample(loaded, view_index: int, run_seed: int, tracer, renderer, config: SampleConfig,
-                  points: Optional[np.ndarray] = None,
-                  timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
-    """Sample the view and build the sample of ``(loaded model, view_index)`` for a run seed."""
-    seed = sample_seed(run_seed, loaded.record.id, view_index)
-    pts = object_points(loaded.mesh) if points is None else points
-    view = sample_view(pts, view_rng(seed), config.view, width=config.rgb_size,
+def build_sample(loaded, tracer, points, renderer, config: SampleConfig, seed: int, *,
+                 view_index: int = 0, run_seed: Optional[int] = None,
+                 timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
+    """The one sample path: draw the view of sample ``seed`` (:func:`view_rng`) around the
+    silhouette ``points`` and build the encoded sample (:func:`make_sample`).
+
+    Parameters
+    ----------
+    loaded : thickgen.sources.LoadedMesh
+    tracer : render.raycast.Tracer
+        Built on ``loaded.trace_mesh``.
+    points : (n, 3) float array
+        :func:`object_points` of ``loaded.mesh``.
+    renderer : render.rgb.RGBRenderer
+    config : SampleConfig
+    seed : int
+        The sample seed (:func:`sample_seed`).
+    view_index, run_seed, timings
+        As for :func:`make_sample`.
+    """
+    view = sample_view(points, view_rng(seed), config.view, width=config.rgb_size,
                        height=config.rgb_size)
     return make_sample(loaded, view, tracer, renderer, config, seed, view_index=view_index,
                        run_seed=run_seed, timings=timings)

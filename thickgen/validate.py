@@ -24,11 +24,12 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field, fields
 from typing import Dict, Iterable, List, Optional, Sequence, Union
 
 import numpy as np
+
+from shards.atomic import atomic_write
 
 from .solids import KINDS, MIN_COS, Solid, make_solid, random_pose
 
@@ -341,13 +342,9 @@ def write_heatmaps(path: str, rows: Sequence[ValidationRow]) -> str:
                  label="log10 |error| / size (faded: not interior)")
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
+        with atomic_write(path) as f:
+            fig.savefig(f, dpi=100, format="png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -18,7 +18,6 @@ commit record.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -30,10 +29,11 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Dict, FrozenSet, List, Optional, Tuple
 
+from shards.atomic import write_json
 from shards.writer import ShardWriter
 from thickgen.failures import MeshLoadError, NodeFault, node_fault
 from thickgen.plan import GenerateConfig, PlanItem, ShardPlan, resolve_source
-from thickgen.sample import make_sample, object_points, sample_view, view_rng
+from thickgen.sample import build_sample, object_points
 
 __all__ = ["ShardTask", "build_shard", "worker_init", "state_dir", "progress_path", "done_path",
            "read_progress", "read_done", "ModelTimeout", "RetryAlone", "check_renderer",
@@ -55,21 +55,6 @@ def progress_path(out: str, name: str) -> str:
 
 def done_path(out: str, name: str) -> str:
     return os.path.join(state_dir(out), f"{name}.done.json")
-
-
-def write_json_atomic(path: str, obj) -> None:
-    """Write JSON to ``path`` atomically; a failed write (full disk) leaves no temporary."""
-    tmp = f"{os.path.dirname(path)}/.{os.path.basename(path)}.{os.getpid()}.tmp"
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, sort_keys=True, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
 
 
 def read_done(out: str, name: str) -> Optional[Dict[str, Any]]:
@@ -240,9 +225,8 @@ def check_renderer(renderer) -> None:
         src = SolidsSource(1, kinds=("box",))
         loaded = src.load(src.records()[0])
         scfg = SampleConfig(rgb_size=32, thickness_size=19, grid=19)
-        pts = object_points(loaded.mesh)
-        view = sample_view(pts, view_rng(1), scfg.view, width=32, height=32)
-        s = make_sample(loaded, view, Tracer(loaded.trace_mesh), renderer, scfg, 1)
+        s = build_sample(loaded, Tracer(loaded.trace_mesh), object_points(loaded.mesh), renderer,
+                         scfg, 1)
         rgb = np.asarray(Image.open(io.BytesIO(s["rgb.png"])))
     except Exception as exc:  # whatever it is, a built-in box must render on a healthy node
         raise NodeFault(f"the renderer does not work on this node (a built-in box failed: "
@@ -316,11 +300,9 @@ class _Shard:
             with _Alarm(cfg.model_timeout_s):
                 loaded, tracer, pts = _STATE.model(self.source, rec, timings=self.timings)
                 for it in items:
-                    view = sample_view(pts, view_rng(it.seed), self.scfg.view,
-                                       width=self.scfg.rgb_size, height=self.scfg.rgb_size)
-                    got[it.key] = make_sample(loaded, view, tracer, self.renderer, self.scfg,
-                                              it.seed, view_index=it.view, run_seed=cfg.seed,
-                                              timings=self.timings)
+                    got[it.key] = build_sample(loaded, tracer, pts, self.renderer, self.scfg,
+                                               it.seed, view_index=it.view, run_seed=cfg.seed,
+                                               timings=self.timings)
         except Exception as exc:  # sorted below: node fault, timeout or the model's failure
             got = {}
             self._failed(rec, exc)
@@ -402,7 +384,7 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
             "excluded": sorted(task.exclude), "redrawn": len(fill),
             "failures": sh.failures,
         }
-        write_json_atomic(done_path(out, plan.name), record)
+        write_json(done_path(out, plan.name), record)
         prog.event(event="commit", samples=info.count)
         timings["total"] = time.perf_counter() - t_start
         return dict(record, timings=timings)

@@ -69,8 +69,13 @@ def contact_sheet(directory: str, out_png: str, split: str = "train", num: int =
             a.set_yticks([])
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-    fig.savefig(out_png, dpi=80)
-    plt.close(fig)
+    from shards.atomic import atomic_write
+
+    try:
+        with atomic_write(out_png) as f:
+            fig.savefig(f, dpi=80, format=os.path.splitext(out_png)[1][1:] or "png")
+    finally:
+        plt.close(fig)
     return out_png
 
 
