@@ -68,7 +68,7 @@ def run_pipeline(source, records, views, cfg, out_dir, label):
     from shards.writer import ShardWriter
     from thickgen.sample import build_sample, object_points, sample_seed, sample_view
 
-    scfg = cfg.sample_config()
+    scfg = cfg.sample
     renderer = RGBRenderer()
     # warm the OpenGL context outside the timing (once per process in a real run)
     t = time.perf_counter()
@@ -132,7 +132,7 @@ def run_naive(files, n_samples, cfg, out_dir):
     from thickgen.sample import object_points, sample_view
 
     setup_headless_gl()
-    scfg = cfg.sample_config()
+    scfg = cfg.sample
     timings = {"load": 0.0, "thickness": 0.0, "rgb": 0.0, "encode": 0.0, "write": 0.0}
     t0 = time.perf_counter()
     with tarfile.open(os.path.join(out_dir, "naive.tar"), "w") as tf:
@@ -197,7 +197,8 @@ def main(argv=None):
     from thickgen.plan import GenerateConfig
     from thickgen.sources import open_source
 
-    cfg = GenerateConfig(rgb_size=args.rgb_size, thickness_size=args.thickness_size, grid=19)
+    cfg = GenerateConfig.from_dict(dict(rgb_size=args.rgb_size, thickness_size=args.thickness_size,
+                                        grid=19))
     tmp = tempfile.mkdtemp(prefix="bench_generate_")
     try:
         files = ycb_files(args.models)
@@ -235,11 +236,11 @@ def main(argv=None):
         if args.e2e_workers:
             from thickgen.generate import generate
 
-            g = GenerateConfig(source=f"meshes:{folder}", source_split=None,
-                               source_options={"cache": cache}, out=os.path.join(tmp, "e2e"),
-                               views_per_model=args.views, rgb_size=args.rgb_size,
-                               thickness_size=args.thickness_size,
-                               samples_per_shard=max(1, args.views * 2))
+            g = GenerateConfig.from_dict(dict(
+                source=f"meshes:{folder}", source_split=None, source_options={"cache": cache},
+                out=os.path.join(tmp, "e2e"), views_per_model=args.views,
+                rgb_size=args.rgb_size, thickness_size=args.thickness_size,
+                samples_per_shard=max(1, args.views * 2)))
             summ = generate(g, workers=args.e2e_workers, progress=False)
             print(f"generate, {args.e2e_workers} workers: {summ.line()} -> "
                   f"{summ.samples_per_s / args.e2e_workers:.2f} samples/s per worker "

@@ -38,6 +38,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import numbers
 import os
 import typing
 from importlib import import_module
@@ -45,7 +46,8 @@ from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Sequence, T
 
 __all__ = ["build_parser", "main", "load_config_file", "opt", "FLAT", "flat_names", "flatten",
            "unflatten",
-           "fingerprint", "add_dataclass_arguments", "dataclass_kwargs", "merge_flat"]
+           "fingerprint", "check_field_types", "add_dataclass_arguments", "dataclass_kwargs",
+           "merge_flat"]
 
 FLAT = {"flat": True}
 _EXPLICIT_NONE = object()   # "" given to an Optional field: keep None, do not prune it
@@ -230,6 +232,45 @@ def fingerprint(obj: Any) -> Dict[str, Any]:
     continued without a warning)."""
     runtime = {f.name for f, _, _ in _walk(type(obj)) if f.metadata.get("runtime")}
     return {k: v for k, v in flatten(obj).items() if k not in runtime}
+
+
+def _is_int(v: Any) -> bool:
+    return (not isinstance(v, bool) and isinstance(v, numbers.Real)
+            and float(v).is_integer())
+
+
+def _is_number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, numbers.Real)
+
+
+def check_field_types(obj: Any) -> None:
+    """Check the scalar fields of a dataclass instance against their annotations (values
+    read from YAML/JSON): ``int`` fields take integral numbers (stored as ``int``: ``256.0``
+    becomes ``256``), ``float`` fields any number (kept as given), ``str`` fields strings,
+    ``Mapping`` fields mappings; ``None`` passes ``Optional`` and mapping fields. Other
+    annotations (nested dataclasses, tuples) are left to the dataclass. A ``ValueError``
+    names the field: ``rgb_size: expected an integer, got 'x' (str)``."""
+    hints = _hints(type(obj))
+    for f in dataclasses.fields(obj):
+        tp, optional = _strip_optional(hints[f.name])
+        origin = typing.get_origin(tp) or tp
+        v = getattr(obj, f.name)
+        if tp is int:
+            ok, want = _is_int(v), "an integer"
+        elif tp is float:
+            ok, want = _is_number(v), "a number"
+        elif tp is str:
+            ok, want = isinstance(v, str), "a string"
+        elif isinstance(origin, type) and issubclass(origin, Mapping):
+            ok, want, optional = isinstance(v, Mapping), "a mapping (KEY: VALUE)", True
+        else:
+            continue
+        if v is None and optional:
+            continue
+        if not ok:
+            raise ValueError(f"{f.name}: expected {want}, got {v!r} ({type(v).__name__})")
+        if tp is int:
+            object.__setattr__(obj, f.name, int(v))
 
 
 def merge_flat(base: Mapping[str, Any], over: Mapping[str, Any]) -> Dict[str, Any]:

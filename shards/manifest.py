@@ -11,14 +11,20 @@ The layout is the one timm's webdataset reader (``timm.data.readers.reader_wds``
           "filenames": ["train-000000.tar", "train-000001.tar"],   # relative to the folder
           "shard_lengths": [1000, 1000],
           "sha256": ["<hex>", "<hex>"],                            # thickgen additions
-          "bytes": [151234560, 150987776]
+          "bytes": [151234560, 150987776],
+          "thickgen": {                                            # per split, from its config
+            "schema_version": 1, "fields": ["json", "mask.png", ...],
+            "rgb_size": 256, "thickness_size": 152, "grid": 19,
+            "config_sha256": "...",                                # the config's fingerprint
+            "planned_shards": 2, "planned_samples": 2000, "complete": true
+          }
         }
-      },
-      "schema": {...},          # thickgen: fields, sizes, grid, schema version
-      "config_sha256": "..."    # thickgen: fingerprint of the generation config
+      }
     }
 
-timm ignores the extra keys. The manifest is rebuilt from the per-shard records after
+timm ignores the extra keys. :func:`build_manifest` can also store a top-level ``"schema"``
+mapping and merge ``extra`` keys, but ``thickgen generate`` writes neither (see
+:func:`thickgen.generate.rebuild_manifest`). The manifest is rebuilt from the per-shard records after
 every run (deterministically: no timestamps), and written atomically.
 """
 

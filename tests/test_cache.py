@@ -96,6 +96,35 @@ def test_keys_follow_options_and_file_content(tmp_path):
         MeshCache(tmp_path, fingerprint="guess")
 
 
+def test_cache_keys_derive_from_the_options_and_stay_stable(tmp_path):
+    """``PrepareOptions.key()`` lists every field but ``timeout_s`` (a new option joins the key
+    by itself), and the keys are those of the hand-written list it replaced: cache entries
+    written before stay valid (the hashes were computed with that code)."""
+    import dataclasses
+
+    path = tmp_path / "m.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    cache = MeshCache(tmp_path / "c")
+    other = PrepareOptions(max_faces=100, face_limit="simplify", missing_mtl="error",
+                           nonfinite="drop", max_texture_size=None, timeout_s=5,
+                           remove_duplicate_faces=True, strict_materials=True)
+    assert cache.key(str(path), PrepareOptions().key()) == \
+        "85be8a98694656a5af87910a2d96e2da6466fc17b43723e3ae26f1cdeefd0d7f"
+    assert cache.key(str(path), PrepareOptions().key(), extra={"axes": "z_up"}) == \
+        "3ff322e7c7862f7b66aa47c1561820c9b577111d45eeeb8b638fdee72ee86133"
+    assert cache.key(str(path), other.key()) == \
+        "96bc3d334ff5d6a0d09557012bfd0ceabc1fb38059509b18b91a2921c1b0612a"
+    assert PrepareOptions(timeout_s=1).key() == PrepareOptions().key()
+    names = {f.name for f in dataclasses.fields(PrepareOptions)} - {"timeout_s"}
+    assert set(PrepareOptions().key()) == names
+
+    @dataclasses.dataclass(frozen=True)
+    class MoreOptions(PrepareOptions):
+        weld_tolerance: float = 0.0
+
+    assert MoreOptions(weld_tolerance=1e-3).key() != MoreOptions().key()
+
+
 def test_changed_texture_rebuilds_the_entry(tmp_path):
     obj = textured_obj(str(tmp_path / "m"), image=texture_image(1))
     cache = MeshCache(tmp_path / "cache")
@@ -120,7 +149,8 @@ def test_corrupt_entry_is_removed_and_rebuilt(tmp_path):
         f.truncate(os.path.getsize(entry) // 2)
     assert cache.get(cache.key(path, opts.key())) is None and not os.path.exists(entry)
     again = cache.get_or_create(path, opts.key(), lambda: load_mesh_file(path, options=opts))
-    assert_same(ref, again) and os.path.exists(entry)
+    assert_same(ref, again)
+    assert os.path.exists(entry) and cache.misses == 2  # rebuilt and written back
 
 
 def _load_in_worker(args):

@@ -44,9 +44,10 @@ def generated(tmp_path_factory):
 
     out = str(tmp_path_factory.mktemp("gen"))
     for split, n in (("train", 16), ("val", 8)):
-        cfg = GenerateConfig(source="solids", source_options={"n": 8}, out=out, split=split,
-                             num_samples=n, samples_per_shard=PER_SHARD, rgb_size=64,
-                             thickness_size=38, grid=19, seed=3)
+        cfg = GenerateConfig.from_dict(dict(source="solids", source_options={"n": 8}, out=out,
+                                            split=split, num_samples=n,
+                                            samples_per_shard=PER_SHARD, rgb_size=64,
+                                            thickness_size=38, grid=19, seed=3))
         s = generate(cfg, workers=1, progress=False)
         assert s.written_samples == n
     return out

@@ -71,7 +71,7 @@ def _config(out, **kw):
     base = dict(source="solids", source_options={"n": 16}, out=str(out), views_per_model=2,
                 samples_per_shard=6, **SMALL)
     base.update(kw)
-    return GenerateConfig(**base)
+    return GenerateConfig.from_dict(base)
 
 
 def _tree_bytes(d):
@@ -230,8 +230,9 @@ def test_plain_webdataset_reads_shards(reference):
 
 
 def test_real_mesh_folder(tmp_path, ycb_folder):
-    cfg = GenerateConfig(source=f"meshes:{ycb_folder}", source_split=None, out=str(tmp_path),
-                         views_per_model=2, samples_per_shard=3, image_format="jpg", **SMALL)
+    cfg = GenerateConfig.from_dict(dict(source=f"meshes:{ycb_folder}", source_split=None,
+                                        out=str(tmp_path), views_per_model=2,
+                                        samples_per_shard=3, image_format="jpg", **SMALL))
     s = generate(cfg, workers=2, progress=False)
     assert s.written_samples == 8 and s.failed_models == 0
     rep = verify_split(str(tmp_path), "train")
@@ -554,8 +555,9 @@ def test_discovery_failures_are_recorded(tmp_path):
     (root / "box").mkdir(parents=True)
     trimesh.creation.box().export(str(root / "box" / "a.stl"))
     (root / "manifest.csv").write_text("path,category\nbox/a.stl,box\nbox/gone.stl,box\n")
-    cfg = GenerateConfig(source=f"meshes:{root}", source_split=None, out=str(tmp_path / "o"),
-                         views_per_model=1, rgb_size=32, thickness_size=19, grid=19)
+    cfg = GenerateConfig.from_dict(dict(source=f"meshes:{root}", source_split=None,
+                                        out=str(tmp_path / "o"), views_per_model=1, rgb_size=32,
+                                        thickness_size=19, grid=19))
     s = generate(cfg, workers=1, progress=False)
     assert s.written_samples == 1 and s.failed_models == 1
     generate(cfg, workers=1, progress=False)  # resume: not logged twice
@@ -859,3 +861,33 @@ def test_sigterm_summary_counts_every_committed_shard(reference, tmp_path):
     assert listed == sorted(os.path.basename(p) for p in glob.glob(str(out / "*.tar")))
     said = re.search(r"(\d+) samples written in (\d+) shards this run", stdout)
     assert said and int(said.group(2)) == len(listed) >= 1, stdout
+
+
+def test_config_nests_sample_settings_with_a_stable_flat_form():
+    """``GenerateConfig.sample`` holds the sample settings (no copies); the flat on-disk form
+    and the plan fingerprint are those the flat config wrote (hashes computed with it), so
+    existing output folders resume."""
+    from thickgen.sample import SampleConfig
+
+    flat = dict(source="meshes:/m", out="/y", split="val", source_split=None,
+                source_options={"n": 3, "prepare": {"strict_materials": True}}, num_samples=40,
+                seed=3, rgb_size=64, thickness_size=38, grid=19, image_format="jpg",
+                jpeg_quality=80, png_compression=5,
+                view={"distribution": "sphere", "fov_range": [30, 40]}, samples_per_shard=10,
+                model_timeout_s=5, name="n")
+    cfg = GenerateConfig.from_dict(flat)
+    assert isinstance(cfg.sample, SampleConfig) and cfg.sample.rgb_size == 64
+    assert cfg.sample.view.fov_range == (30.0, 40.0) and not hasattr(cfg, "rgb_size")
+    assert cfg.fingerprint() == "d2f594cd90ef0b8b74fcfbdeb6cff8f3c578287fa1e7d26df59e9c10805e1c92"
+    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+        "4ebe0061dc2c74e0350998149ce2f1073f79c3d257aa2a8204c91117c360827a"
+    d = cfg.to_dict()
+    assert "sample" not in d and d["rgb_size"] == 64 and d["view"]["fov_range"] == [30.0, 40.0]
+    assert GenerateConfig.from_dict(d) == cfg
+    assert cfg.with_(out="/z").fingerprint() == cfg.fingerprint()  # out is a runtime field
+    assert cfg.with_(rgb_size=32).sample.rgb_size == 32
+    with pytest.raises(ValueError, match=r"rgb_size: expected an integer, got 'x' \(str\)"):
+        GenerateConfig.from_dict(dict(flat, rgb_size="x"))
+    with pytest.raises(ValueError, match="unknown configuration keys"):
+        GenerateConfig.from_dict(dict(flat, sample={}))
+    assert GenerateConfig.from_dict(dict(flat, rgb_size=64.0)).fingerprint() == cfg.fingerprint()

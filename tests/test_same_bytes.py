@@ -46,7 +46,7 @@ def test_repeated_generation_is_byte_identical_under_load(tmp_path, cpu_load):
     runs = []
     for i, workers in enumerate(WORKERS):
         out = tmp_path / f"run{i}-w{workers}"
-        summary = generate(GenerateConfig(out=str(out), **CONFIG), workers=workers,
+        summary = generate(GenerateConfig.from_dict(dict(CONFIG, out=str(out))), workers=workers,
                            progress=False)
         assert summary.written_samples == CONFIG["num_samples"] and summary.failed_models == 0
         runs.append(_tree_bytes(out))

@@ -31,8 +31,6 @@ model failed.
 
 from __future__ import annotations
 
-import glob
-import json
 import logging
 import os
 import signal
@@ -41,55 +39,24 @@ from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from shards.atomic import write_json
-from shards.manifest import build_manifest, parse_shard_name, write_manifest
+from shards.manifest import build_manifest, write_manifest
 from shards.schema import SCHEMA_VERSION, sample_fields
-from shards.writer import sha256_file
 from thickgen.failures import FailureLog, NodeFault, exc_chain
 from thickgen.locks import ShardLocks, manifest_lock
-from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
-                           plan_shards, resolve_source, select_records)
+from thickgen.plan import (GenerateConfig, ShardPlan, parse_shard_range, plan_shards,
+                           resolve_source, select_records)
 from thickgen.progress import progress_bar
-from thickgen.worker import (FAILURES_NAME, RetryAlone, ShardTask, build_shard,
-                             build_shard_or_retry, read_done,
-                             read_progress, state_dir, worker_init)
+from thickgen.runstate import (current_model, done_records, failures_path,
+                               load_exclusions, load_saved_config, read_progress,
+                               remove_temporaries, save_config, save_exclusion, shard_status,
+                               started_since, state_dir)
+from thickgen.worker import RetryAlone, ShardTask, build_shard, build_shard_or_retry, worker_init
 
 __all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
-           "prepare_run", "default_workers",
-           "shard_status", "rebuild_manifest", "config_path", "save_config", "load_saved_config",
-           "dry_run", "load_config_file"]
+           "prepare_run", "default_workers", "rebuild_manifest", "dry_run"]
 
 log = logging.getLogger(__name__)
 
-
-
-def config_path(out: str, split: str) -> str:
-    return os.path.join(out, f"config-{split}.json")
-
-
-def save_config(config: GenerateConfig) -> str:
-    """Save the resolved config beside the shards (refuses to mix different configs)."""
-    path = config_path(config.out, config.split)
-    old = load_saved_config(config.out, config.split)
-    if old is not None and old.fingerprint() != config.fingerprint():
-        diff = sorted(k for k, v in config.fingerprint_dict().items()
-                      if old.fingerprint_dict().get(k) != v)
-        raise ValueError(f"{path}: {config.out} holds split {config.split!r} generated with a "
-                         f"different configuration (differs in {diff}); use another --out or "
-                         f"delete the old shards")
-    if old is None:
-        write_json(path, dict(config.to_dict(), config_sha256=config.fingerprint()))
-    return path
-
-
-def load_saved_config(out: str, split: str) -> Optional[GenerateConfig]:
-    path = config_path(out, split)
-    if not os.path.isfile(path):
-        return None
-    d = load_config_file(path)
-    d.pop("config_sha256", None)
-    d["out"] = out
-    return GenerateConfig.from_dict(d)
 
 
 # ---------------------------------------------------------------------------- summary
@@ -152,41 +119,7 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# ---------------------------------------------------------------------------- state
-def shard_status(config: GenerateConfig, plan: ShardPlan, check: str = "checksum") -> Optional[dict]:
-    """The done record of a shard when it is complete and valid for this plan, else None.
-
-    ``check``: ``'checksum'`` (sha256 of the tar), ``'size'`` or ``'exists'``.
-    """
-    rec = read_done(config.out, plan.name)
-    path = os.path.join(config.out, plan.name)
-    if rec is None or rec.get("fingerprint") != plan.fingerprint or not os.path.isfile(path):
-        return None
-    if check in ("size", "checksum") and os.path.getsize(path) != rec.get("size"):
-        return None
-    if check == "checksum" and sha256_file(path) != rec.get("sha256"):
-        return None
-    return rec
-
-
-def _exclusions_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.exclude.json")
-
-
-def _load_exclusions(out: str, name: str) -> Dict[str, str]:
-    try:
-        with open(_exclusions_path(out, name), encoding="utf-8") as f:
-            return dict(json.load(f))
-    except (FileNotFoundError, ValueError):
-        return {}
-
-
-def _save_exclusion(out: str, name: str, model_id: str, reason: str) -> None:
-    ex = _load_exclusions(out, name)
-    ex[model_id] = reason
-    write_json(_exclusions_path(out, name), ex)
-
-
+# ---------------------------------------------------------------------------- manifest
 def rebuild_manifest(out: str, plans: Optional[Sequence[ShardPlan]] = None,
                      config: Optional[GenerateConfig] = None) -> Dict[str, Any]:
     """Rebuild ``_info.json`` from the shards' done records.
@@ -202,15 +135,7 @@ def _rebuild_manifest(out, plans, config) -> Dict[str, Any]:
     planned = {p.name: p for p in plans} if plans else {}
     split_of_plan = plans[0].split if plans else None
     entries = []
-    for path in sorted(glob.glob(os.path.join(state_dir(out), "*.done.json"))):
-        name = os.path.basename(path)[: -len(".done.json")]
-        parsed = parse_shard_name(name)
-        if parsed is None or not os.path.isfile(os.path.join(out, name)):
-            continue
-        split = parsed[0]
-        rec = read_done(out, name)
-        if rec is None:
-            continue
+    for split, name, rec in done_records(out):
         if split == split_of_plan:
             p = planned.get(name)
             if p is None or rec.get("fingerprint") != p.fingerprint:
@@ -223,9 +148,9 @@ def _rebuild_manifest(out, plans, config) -> Dict[str, Any]:
         if cfg is not None:
             info["thickgen"] = {
                 "schema_version": SCHEMA_VERSION,
-                "fields": sample_fields(cfg.grid, cfg.image_format),
-                "rgb_size": cfg.rgb_size, "thickness_size": cfg.thickness_size,
-                "grid": cfg.grid, "config_sha256": cfg.fingerprint(),
+                "fields": sample_fields(cfg.sample.grid, cfg.sample.image_format),
+                "rgb_size": cfg.sample.rgb_size, "thickness_size": cfg.sample.thickness_size,
+                "grid": cfg.sample.grid, "config_sha256": cfg.fingerprint(),
             }
         if plans and split == split_of_plan:
             info["thickgen"]["planned_shards"] = len(plans)
@@ -243,7 +168,7 @@ class _Run:
                  total: int):
         self.config = config
         self.summary = summary
-        self.flog = FailureLog(os.path.join(config.out, FAILURES_NAME))
+        self.flog = FailureLog(failures_path(config.out))
         self.bar = progress_bar(total=total, unit="sample", disable=not progress,
                                 desc=f"generate {config.split}")
         self.credited: Dict[str, int] = {}
@@ -287,24 +212,6 @@ class _Run:
 
     def close(self):
         self.bar.close()
-
-
-def _current_model(out: str, name: str):
-    """(model id, pid, start time) of the model being processed, or None."""
-    ev = read_progress(out, name)
-    if not ev or ev[-1].get("event") != "start":
-        return None
-    e = ev[-1]
-    return e.get("model"), e.get("pid"), float(e.get("t", 0.0))
-
-
-def _started_since(out: str, name: str, since: float, inside: bool = True) -> bool:
-    """Whether the last attempt at a shard began after ``since`` (and, with ``inside``, is
-    in the middle of a model)."""
-    ev = read_progress(out, name)
-    begin = [e for e in ev if e.get("event") == "begin"]
-    return bool(begin and float(begin[-1].get("t", 0)) >= since - 1.0
-                and (not inside or ev[-1].get("event") == "start"))
 
 
 def _hard_timeout(config: GenerateConfig) -> float:
@@ -357,19 +264,19 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                 raise exc
         # only progress files of attempts begun in this round (not stale ones of a killed run)
         running = [futures[f].plan for f in pending
-                   if _started_since(cfg.out, futures[f].plan.name, since, inside=False)]
+                   if started_since(cfg.out, futures[f].plan.name, since, inside=False)]
         run.poll(running)
         if hard:
             pids = set(getattr(executor, "_processes", {}) or {})
             for p in running:
-                cur = _current_model(cfg.out, p.name)
+                cur = current_model(cfg.out, p.name)
                 if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
                         and time.time() - cur[2] > hard):
                     killed[p.name] = cur[0]
                     if run.isolated:  # alone on the node and still stuck: the model's fault
                         log.warning("model %s in %s exceeded the hard timeout (%.0f s) running "
                                     "alone: killing worker %s", cur[0], p.name, hard, cur[1])
-                        _save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
+                        save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
                         run.fail(cur[0], "timeout",
                                  f"worker killed after {hard:.0f} s (hard timeout)")
                     else:
@@ -403,7 +310,7 @@ def _is_worker_death(exc: BaseException) -> bool:
 
 def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0,
           isolated: bool = False) -> ShardTask:
-    return ShardTask(config, plan, frozenset(_load_exclusions(config.out, plan.name)), attempt,
+    return ShardTask(config, plan, frozenset(load_exclusions(config.out, plan.name)), attempt,
                      isolated)
 
 
@@ -423,7 +330,7 @@ def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -
                 run.summary.crashes += 1
                 if broken[0][1] == HARD_TIMEOUT:  # excluded and recorded when it was killed
                     continue
-                cur = _current_model(cfg.out, t.plan.name)
+                cur = current_model(cfg.out, t.plan.name)
                 if cur is None or attempt >= max_attempts:
                     raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times "
                                        f"outside any model (last error: "
@@ -435,7 +342,7 @@ def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -
                           f"({_death_reason(broken[0][1])})")
                 log.warning("model %s (%s) crashed its worker; rebuilding %s without it",
                             model_id, rec.path, t.plan.name)
-                _save_exclusion(cfg.out, t.plan.name, model_id, reason)
+                save_exclusion(cfg.out, t.plan.name, model_id, reason)
                 run.fail(model_id, "crash", reason, str(rec.path), rec.source)
     finally:
         run.isolated = False
@@ -592,7 +499,7 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     with ShardLocks(config.out, config.split) as locks:
         todo: List[ShardPlan] = []
         for p in prep.selected:
-            rec = shard_status(config, p, check)
+            rec = shard_status(config.out, p, check)
             if rec is not None:
                 summary.skipped_shards += 1
                 summary.skipped_samples += int(rec["count"])
@@ -601,7 +508,7 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         # one run per shard: a second run on these shards refuses (disjoint ranges run on)
         locks.acquire([(p.index, p.name) for p in todo])
         for p in todo:
-            _remove_temporaries(config.out, p.name)  # left by a killed writer of this shard
+            remove_temporaries(config.out, p.name)  # left by a killed writer of this shard
         if not prep.selected:
             log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)",
                         shard_range, len(prep.plans), len(prep.plans))
@@ -657,24 +564,12 @@ def _run_rounds(run: _Run, todo: List[ShardPlan], workers: int, backend: str,
         # shards that were being worked on when the worker died are suspects: rerun them
         # one at a time; the others were only cancelled and go back to the pool
         suspects = [(t, why) for t, why in dead
-                    if why == HARD_TIMEOUT or _started_since(config.out, t.plan.name, round_start)]
+                    if why == HARD_TIMEOUT or started_since(config.out, t.plan.name, round_start)]
         rest = [t for t, why in dead if (t, why) not in suspects]
         if dead and not suspects:
             suspects, rest = dead, []
         _isolate(run, retry + suspects, max_crash_attempts)
         queue = [_task(config, t.plan) for t in rest]
-
-
-def _remove_temporaries(out: str, name: str) -> None:
-    """Remove the hidden temporaries of one shard (the tar and its state files); only
-    call it holding the shard's lock."""
-    for pattern in (os.path.join(out, f".{name}.*.tmp"),
-                    os.path.join(state_dir(out), f".{name}.*.tmp")):
-        for tmp in glob.glob(pattern):
-            try:
-                os.remove(tmp)
-            except FileNotFoundError:
-                pass
 
 
 def _stop(run: _Run, todo: Sequence[ShardPlan], plans: Sequence[ShardPlan]) -> None:
@@ -684,8 +579,8 @@ def _stop(run: _Run, todo: Sequence[ShardPlan], plans: Sequence[ShardPlan]) -> N
     s = run.summary
     s.written_shards = s.written_samples = 0
     for p in todo:
-        _remove_temporaries(run.config.out, p.name)
-        rec = shard_status(run.config, p, "size")
+        remove_temporaries(run.config.out, p.name)
+        rec = shard_status(run.config.out, p, "size")
         if rec is not None:
             s.written_shards += 1
             s.written_samples += int(rec["count"])
@@ -723,7 +618,7 @@ def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: 
         items = sorted(items[:measure], key=lambda it: (it.record.id, it.view))
         from thickgen.sample import build_sample
 
-        scfg = config.sample_config()
+        scfg = config.sample
         source = _STATE.source(config)
         renderer = _STATE.get_renderer()
         nbytes, times = 0, []

@@ -25,7 +25,7 @@ import os
 import struct
 from typing import Iterator, List, Optional, Sequence
 
-from thickgen.worker import state_dir
+from thickgen.runstate import state_dir
 
 __all__ = ["ShardLocks", "ShardsBusy", "manifest_lock"]
 

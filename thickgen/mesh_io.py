@@ -20,7 +20,7 @@ import re
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -104,7 +104,8 @@ class PrepareOptions:
     missing_mtl: str = "color"
     nonfinite: str = "error"
     max_texture_size: Optional[int] = 4096
-    timeout_s: Optional[float] = 120.0
+    # how long loading may take does not change the arrays: not part of the cache key
+    timeout_s: Optional[float] = field(default=120.0, metadata={"cache_key": False})
     remove_duplicate_faces: bool = False
     strict_materials: bool = False
 
@@ -121,12 +122,10 @@ class PrepareOptions:
             raise ValueError(f"timeout_s must be positive or None, got {self.timeout_s}")
 
     def key(self) -> dict:
-        """The options that change the prepared arrays (for cache keys)."""
-        return {"max_faces": self.max_faces, "face_limit": self.face_limit,
-                "missing_mtl": self.missing_mtl, "nonfinite": self.nonfinite,
-                "max_texture_size": self.max_texture_size,
-                "remove_duplicate_faces": self.remove_duplicate_faces,
-                "strict_materials": self.strict_materials}
+        """The options that change the prepared arrays (for cache keys): every field but
+        those marked ``cache_key: False`` (``timeout_s``), so a new option is in the key."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.metadata.get("cache_key", True)}
 
 
 # --------------------------------------------------------------------------- timeouts

@@ -26,28 +26,25 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from importlib import import_module
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from shards.cli import FLAT, check_field_types, fingerprint, flat_names, flatten, opt
 from shards.manifest import shard_name
 from shards.schema import make_key
 from thickgen.sample import SampleConfig, sample_seed
 from thickgen.views import ViewConfig
 
 __all__ = ["GenerateConfig", "PlanItem", "ShardPlan", "resolve_source", "select_records",
-           "plan_shards", "parse_shard_range", "load_config_file"]
+           "plan_shards", "parse_shard_range"]
 
 _PLAN_TAG = 0x7468696B  # "thik": separates the plan's random stream from sample seeds
 
 #: candidate models in each shard's reserve
 RESERVE_MODELS = 16
-
-# fields that do not change the output bytes (left out of the fingerprint)
-RUNTIME_FIELDS = ("out",)
 
 
 @dataclass(frozen=True)
@@ -74,9 +71,11 @@ class GenerateConfig:
     max_models : int or None
         Use only the first N models of the seeded mix.
     seed : int
-    rgb_size, thickness_size, grid, image_format, jpeg_quality, png_compression
-        See :class:`thickgen.sample.SampleConfig`.
-    view : ViewConfig
+    sample : SampleConfig
+        What one sample looks like (``rgb_size``, ``thickness_size``, ``grid``,
+        ``image_format``, ``jpeg_quality``, ``png_compression``, ``view``). Nested here, but
+        flat in the on-disk form (:meth:`to_dict`, ``config-{split}.json``, the
+        fingerprint) and in :meth:`from_dict`: ``{"rgb_size": 256, "view": {...}, ...}``.
     samples_per_shard : int
     model_timeout_s : float
         Per model and shard (load + its views); 0 disables.
@@ -85,7 +84,7 @@ class GenerateConfig:
     """
 
     source: str = "solids"
-    out: str = "shards"
+    out: str = opt("shards", runtime=True)  # does not change the output bytes
     split: str = "train"
     source_split: Optional[str] = "auto"
     source_options: Mapping[str, Any] = field(default_factory=dict)
@@ -93,27 +92,15 @@ class GenerateConfig:
     views_per_model: Optional[int] = None
     max_models: Optional[int] = None
     seed: int = 0
-    rgb_size: int = 256
-    thickness_size: int = 152
-    grid: int = 19
-    image_format: str = "png"
-    jpeg_quality: int = 95
-    png_compression: int = 3
-    view: ViewConfig = field(default_factory=ViewConfig)
+    sample: SampleConfig = field(default_factory=SampleConfig, metadata=FLAT)
     samples_per_shard: int = 1000
     model_timeout_s: float = 600.0
     name: str = "thickgen"
 
     def __post_init__(self):
-        _check_types(self)
-        if isinstance(self.view, Mapping):
-            try:
-                object.__setattr__(self, "view", ViewConfig.from_dict(dict(self.view)))
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"view{_bad_view_key(dict(self.view))}: {exc}") from None
-        elif not isinstance(self.view, ViewConfig):
-            raise ValueError(f"view: expected a mapping of view settings, got {self.view!r} "
-                             f"({type(self.view).__name__})")
+        check_field_types(self)
+        if not isinstance(self.sample, SampleConfig):
+            raise ValueError(f"sample: expected a SampleConfig, got {type(self.sample).__name__}")
         object.__setattr__(self, "source_options", dict(self.source_options or {}))
         if not isinstance(self.source, str) or not self.source:
             raise ValueError(f"source must be a non-empty spec string, got {self.source!r}")
@@ -129,7 +116,6 @@ class GenerateConfig:
                              f"got {self.samples_per_shard!r}")
         if self.model_timeout_s < 0:
             raise ValueError(f"model_timeout_s must be >= 0, got {self.model_timeout_s}")
-        self.sample_config()  # validates sizes and formats
 
     # ------------------------------------------------------------------ derived
     @property
@@ -138,68 +124,51 @@ class GenerateConfig:
             return 10
         return self.views_per_model
 
-    def sample_config(self) -> SampleConfig:
-        return SampleConfig(rgb_size=self.rgb_size, thickness_size=self.thickness_size,
-                            grid=self.grid, image_format=self.image_format,
-                            jpeg_quality=self.jpeg_quality, png_compression=self.png_compression,
-                            view=self.view)
-
     def to_dict(self) -> Dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["view"] = self.view.to_dict()
-        d["source_options"] = dict(self.source_options)
-        return d
+        """The flat on-disk form (:func:`shards.cli.flatten`: ``sample``'s fields at the top
+        level, ``view`` a mapping)."""
+        return flatten(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "GenerateConfig":
-        known = {f.name for f in fields(cls)}
+        """Build from the flat form (``ValueError`` naming an unknown or wrong key)."""
+        known = set(flat_names(cls))
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown configuration keys {unknown}; known: {sorted(known)}")
-        return cls(**dict(d))
+        d = dict(d)
+        sample = {k: d.pop(k) for k in _SAMPLE_KEYS if k in d}
+        if "view" in sample:
+            sample["view"] = _view_config(sample["view"])
+        return cls(sample=SampleConfig(**sample), **d)
 
     def fingerprint_dict(self) -> Dict[str, Any]:
-        d = self.to_dict()
-        for k in RUNTIME_FIELDS:
-            d.pop(k, None)
-        return d
+        """:meth:`to_dict` without the runtime fields (``out``)."""
+        return fingerprint(self)
 
     def fingerprint(self) -> str:
         """sha256 of everything that shapes the output bytes."""
         return _sha(self.fingerprint_dict())
 
     def with_(self, **changes) -> "GenerateConfig":
-        return replace(self, **changes)
+        """A copy with flat-form keys changed (``cfg.with_(out=..., rgb_size=64)``)."""
+        return type(self).from_dict({**self.to_dict(), **changes})
 
 
-_INT_FIELDS = ("num_samples", "views_per_model", "max_models", "seed", "rgb_size",
-               "thickness_size", "grid", "jpeg_quality", "png_compression", "samples_per_shard")
-_OPTIONAL = ("num_samples", "views_per_model", "max_models", "source_split")
-_NUMBER_FIELDS = ("model_timeout_s",)
-_STR_FIELDS = ("source", "out", "split", "source_split", "image_format", "name")
+_SAMPLE_KEYS = tuple(f.name for f in fields(SampleConfig))
 
 
-def _check_types(cfg: "GenerateConfig") -> None:
-    """A ``ValueError`` naming the key when a value has the wrong type (config files)."""
-    for name in _INT_FIELDS + _NUMBER_FIELDS + _STR_FIELDS + ("source_options",):
-        v = getattr(cfg, name)
-        if v is None and (name in _OPTIONAL or name == "source_options"):
-            continue
-        if name in _INT_FIELDS:
-            ok = (not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
-                  and float(v).is_integer())
-            want = "an integer"
-        elif name in _NUMBER_FIELDS:
-            ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
-            want = "a number"
-        elif name == "source_options":
-            ok, want = isinstance(v, Mapping), "a mapping (KEY: VALUE)"
-        else:
-            ok, want = isinstance(v, str), "a string"
-        if not ok:
-            raise ValueError(f"{name}: expected {want}, got {v!r} ({type(v).__name__})")
-        if name in _INT_FIELDS:
-            object.__setattr__(cfg, name, int(v))
+def _view_config(v: Any) -> ViewConfig:
+    """``view`` of a config mapping as a :class:`ViewConfig` (``ValueError`` naming the key)."""
+    if isinstance(v, ViewConfig):
+        return v
+    if not isinstance(v, Mapping):
+        raise ValueError(f"view: expected a mapping of view settings, got {v!r} "
+                         f"({type(v).__name__})")
+    try:
+        return ViewConfig.from_dict(dict(v))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"view{_bad_view_key(dict(v))}: {exc}") from None
 
 
 def _bad_view_key(d: Dict[str, Any]) -> str:
@@ -215,26 +184,6 @@ def _bad_view_key(d: Dict[str, Any]) -> str:
 def _sha(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":"),
                                      default=str).encode("utf-8")).hexdigest()
-
-
-def load_config_file(path: str) -> Dict[str, Any]:
-    """Read a JSON or YAML configuration file into a dict (``ValueError`` naming the file)."""
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: configuration file not found")
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    try:
-        if path.endswith((".yaml", ".yml")):
-            import yaml
-
-            d = yaml.safe_load(text)
-        else:
-            d = json.loads(text)
-    except Exception as exc:  # yaml and json raise different error types
-        raise ValueError(f"{path}: cannot parse configuration ({exc})") from exc
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: configuration must be a mapping, got {type(d).__name__}")
-    return d
 
 
 # ---------------------------------------------------------------------------- sources

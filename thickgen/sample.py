@@ -19,6 +19,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from shards import schema
+from shards.cli import check_field_types
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
@@ -52,6 +53,7 @@ class SampleConfig:
     view: ViewConfig = field(default_factory=ViewConfig)
 
     def __post_init__(self):
+        check_field_types(self)  # a ValueError naming the key (config files)
         for name in ("rgb_size", "thickness_size", "grid"):
             v = getattr(self, name)
             if int(v) != v or v <= 0:

@@ -10,10 +10,11 @@ Per process (per thread under threaded backends) the worker keeps
   shard, so a shard's bytes never depend on what the process did before.
 
 While it works the task appends JSON lines to ``_state/{shard}.progress``
-(``start``/``done`` per model, with the pid and time), so the driver can tell which model was
-being processed when a worker died or hung. When the tar is in place it writes
-``_state/{shard}.done.json`` (count, size, sha256, plan fingerprint, failures): the shard's
-commit record.
+(:class:`thickgen.runstate.ProgressLog`: ``start``/``done`` per model, with the pid and
+time), so the driver can tell which model was being processed when a worker died or hung.
+When the tar is in place it writes ``_state/{shard}.done.json``
+(:func:`thickgen.runstate.write_done`: count, size, sha256, plan fingerprint, failures): the
+shard's commit record.
 """
 
 from __future__ import annotations
@@ -29,56 +30,16 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Dict, FrozenSet, List, Optional, Tuple
 
-from shards.atomic import write_json
 from shards.writer import ShardWriter
 from thickgen.failures import MeshLoadError, NodeFault, node_fault
 from thickgen.plan import GenerateConfig, PlanItem, ShardPlan, resolve_source
+from thickgen.runstate import ProgressLog, failures_path, write_done
 from thickgen.sample import build_sample, object_points
 
-__all__ = ["ShardTask", "build_shard", "worker_init", "state_dir", "progress_path", "done_path",
-           "read_progress", "read_done", "ModelTimeout", "RetryAlone", "check_renderer",
-           "build_shard_or_retry"]
+__all__ = ["ShardTask", "build_shard", "worker_init", "ModelTimeout", "RetryAlone",
+           "check_renderer", "build_shard_or_retry"]
 
 log = logging.getLogger(__name__)
-
-STATE_DIR = "_state"
-FAILURES_NAME = "failures.jsonl"
-
-
-def state_dir(out: str) -> str:
-    return os.path.join(out, STATE_DIR)
-
-
-def progress_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.progress")
-
-
-def done_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.done.json")
-
-
-def read_done(out: str, name: str) -> Optional[Dict[str, Any]]:
-    try:
-        with open(done_path(out, name), encoding="utf-8") as f:
-            return json.load(f)
-    except (FileNotFoundError, ValueError):
-        return None
-
-
-def read_progress(out: str, name: str) -> List[Dict[str, Any]]:
-    """Events of the last attempt at a shard (a torn last line is ignored)."""
-    events = []
-    try:
-        with open(progress_path(out, name), encoding="utf-8") as f:
-            for line in f:
-                try:
-                    events.append(json.loads(line))
-                except ValueError:
-                    pass
-    except FileNotFoundError:
-        pass
-    return events
-
 
 def worker_init(parent_pid: Optional[int] = None) -> None:
     """Initializer of the driver's worker processes: ignore SIGINT, die with the driver.
@@ -260,28 +221,14 @@ class _Alarm:
         return False
 
 
-class _Progress:
-    def __init__(self, path: str):
-        self.path = path
-        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-
-    def event(self, **ev):
-        ev.setdefault("pid", os.getpid())
-        ev.setdefault("t", time.time())
-        os.write(self.fd, (json.dumps(ev, sort_keys=True) + "\n").encode("utf-8"))
-
-    def close(self):
-        os.close(self.fd)
-
-
 # ---------------------------------------------------------------------------- the task
 class _Shard:
     """One attempt at a shard inside a worker: builds models' views, sorts failures."""
 
-    def __init__(self, task: ShardTask, prog: "_Progress", timings: Dict[str, float]):
+    def __init__(self, task: ShardTask, prog: ProgressLog, timings: Dict[str, float]):
         self.task, self.prog, self.timings = task, prog, timings
         self.cfg = task.config
-        self.scfg = self.cfg.sample_config()
+        self.scfg = self.cfg.sample
         self.source = _STATE.source(self.cfg)
         self.renderer = _STATE.checked_renderer()
         self.bad = set(task.exclude)  # models that crashed a worker or failed in this shard
@@ -348,8 +295,7 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
     t_start = time.perf_counter()
     timings: Dict[str, float] = {}
     try:
-        os.makedirs(state_dir(out), exist_ok=True)
-        prog = _Progress(progress_path(out, plan.name))
+        prog = ProgressLog(out, plan.name)
     except OSError as exc:
         raise (node_fault(exc) or exc) from exc
     try:
@@ -384,7 +330,7 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
             "excluded": sorted(task.exclude), "redrawn": len(fill),
             "failures": sh.failures,
         }
-        write_json(done_path(out, plan.name), record)
+        write_done(out, plan.name, record)
         prog.event(event="commit", samples=info.count)
         timings["total"] = time.perf_counter() - t_start
         return dict(record, timings=timings)
@@ -426,7 +372,7 @@ def _record(out: str, f: Dict[str, Any]) -> None:
     """Append a failure to ``failures.jsonl`` right away (survives a later crash)."""
     from thickgen.failures import FailureLog
 
-    FailureLog(os.path.join(out, FAILURES_NAME)).record(f["id"], f["stage"], f["error"],
+    FailureLog(failures_path(out)).record(f["id"], f["stage"], f["error"],
                                                         path=f["path"], source=f["source"])
 
 

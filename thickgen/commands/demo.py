@@ -32,8 +32,8 @@ def demo_configs(args):
     common = dict(source="solids", source_options={"n": int(args.models)},
                   out=os.path.join(args.out, "shards"), seed=args.seed, rgb_size=args.rgb_size,
                   thickness_size=args.thickness_size, grid=args.grid, samples_per_shard=96)
-    return [GenerateConfig(split="train", num_samples=args.num_samples, **common),
-            GenerateConfig(split="val", num_samples=args.val_samples, **common)]
+    return [GenerateConfig.from_dict(dict(common, split="train", num_samples=args.num_samples)),
+            GenerateConfig.from_dict(dict(common, split="val", num_samples=args.val_samples))]
 
 
 def run(args) -> int:

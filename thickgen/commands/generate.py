@@ -8,7 +8,6 @@ import logging
 import os
 import signal
 import threading
-from dataclasses import fields
 
 HELP = "generate thickness + RGB training shards from a mesh source"
 
@@ -110,12 +109,12 @@ _VIEW_FLAGS = {"view_distribution": "distribution", "azimuth": "azimuth_range",
 
 def config_from_args(args):
     """Defaults < --config file < explicit flags."""
-    from thickgen.plan import GenerateConfig, load_config_file
+    from shards.cli import flat_names, load_config_file
+    from thickgen.plan import GenerateConfig
 
     d = load_config_file(args.config) if args.config else {}
     view = dict(d.pop("view", {}) or {})
-    names = {f.name for f in fields(GenerateConfig)}
-    for name in names - {"view", "source_options"}:
+    for name in set(flat_names(GenerateConfig)) - {"view", "source_options"}:
         val = getattr(args, name, None)
         if val is not None:
             d[name] = val
