@@ -891,3 +891,24 @@ def test_config_nests_sample_settings_with_a_stable_flat_form():
     with pytest.raises(ValueError, match="unknown configuration keys"):
         GenerateConfig.from_dict(dict(flat, sample={}))
     assert GenerateConfig.from_dict(dict(flat, rgb_size=64.0)).fingerprint() == cfg.fingerprint()
+
+
+def _slow_pid(_):
+    time.sleep(0.5)
+    return os.getpid()
+
+
+def test_worker_pids_are_the_pools_workers():
+    """The hard timeout reads loky's private ``executor._processes``: fail here (not silently in
+    a run) when a loky release changes it."""
+    from joblib.externals.loky import ProcessPoolExecutor
+
+    from thickgen.generate import worker_pids
+
+    ex = ProcessPoolExecutor(max_workers=2, timeout=60)
+    try:
+        seen = set(ex.map(_slow_pid, range(4)))
+        pids = worker_pids(ex)
+        assert len(pids) == 2 and seen <= pids and os.getpid() not in pids
+    finally:
+        ex.shutdown(wait=True, kill_workers=True)

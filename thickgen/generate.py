@@ -53,7 +53,7 @@ from thickgen.runstate import (current_model, done_records, failures_path,
 from thickgen.worker import RetryAlone, ShardTask, build_shard, build_shard_or_retry, worker_init
 
 __all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
-           "prepare_run", "default_workers", "rebuild_manifest", "dry_run"]
+           "prepare_run", "default_workers", "rebuild_manifest", "dry_run", "worker_pids"]
 
 log = logging.getLogger(__name__)
 
@@ -267,7 +267,7 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                    if started_since(cfg.out, futures[f].plan.name, since, inside=False)]
         run.poll(running)
         if hard:
-            pids = set(getattr(executor, "_processes", {}) or {})
+            pids = worker_pids(executor)
             for p in running:
                 cur = current_model(cfg.out, p.name)
                 if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
@@ -289,6 +289,20 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                     except (ProcessLookupError, PermissionError):
                         pass
     return broken
+
+
+def worker_pids(executor) -> set:
+    """The pids of a loky pool's live workers (the hard timeout kills only those).
+
+    loky has no public API for it: this reads ``executor._processes`` (pid -> process), which
+    ``tests/test_generate.py::test_worker_pids_are_the_pools_workers`` checks against the pids
+    the workers report, so a loky release that changes it fails that test instead of silently
+    disabling the hard timeout."""
+    procs = getattr(executor, "_processes", None)
+    if procs is None:
+        raise RuntimeError("this loky version has no executor._processes: the hard timeout "
+                           "cannot tell its workers (see thickgen.generate.worker_pids)")
+    return {int(pid) for pid in dict(procs)}
 
 
 def _worker_env(workers: int) -> Dict[str, str]:
@@ -497,18 +511,7 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     save_config(config)
     summary = GenerateSummary(planned_shards=len(prep.plans), selected_shards=len(prep.selected))
     with ShardLocks(config.out, config.split) as locks:
-        todo: List[ShardPlan] = []
-        for p in prep.selected:
-            rec = shard_status(config.out, p, check)
-            if rec is not None:
-                summary.skipped_shards += 1
-                summary.skipped_samples += int(rec["count"])
-            else:
-                todo.append(p)
-        # one run per shard: a second run on these shards refuses (disjoint ranges run on)
-        locks.acquire([(p.index, p.name) for p in todo])
-        for p in todo:
-            remove_temporaries(config.out, p.name)  # left by a killed writer of this shard
+        todo = _claim_shards(prep, check, summary, locks)
         if not prep.selected:
             log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)",
                         shard_range, len(prep.plans), len(prep.plans))
@@ -541,6 +544,26 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         rebuild_manifest(config.out, prep.plans, config)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _claim_shards(prep: PreparedRun, check: str, summary: GenerateSummary,
+                  locks: ShardLocks) -> List[ShardPlan]:
+    """The selected shards that are not done yet (done ones are counted as skipped), locked
+    for this run and cleaned of a killed writer's temporaries."""
+    out = prep.config.out
+    todo: List[ShardPlan] = []
+    for p in prep.selected:
+        rec = shard_status(out, p, check)
+        if rec is not None:
+            summary.skipped_shards += 1
+            summary.skipped_samples += int(rec["count"])
+        else:
+            todo.append(p)
+    # one run per shard: a second run on these shards refuses (disjoint ranges run on)
+    locks.acquire([(p.index, p.name) for p in todo])
+    for p in todo:
+        remove_temporaries(out, p.name)  # left by a killed writer of this shard
+    return todo
 
 
 def _run_rounds(run: _Run, todo: List[ShardPlan], workers: int, backend: str,

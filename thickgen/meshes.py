@@ -284,43 +284,12 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
     info = dict(info or {})
     missing = list(info.get("missing_files", []))
     rot = axis_matrix(axes)
-    raw = []
-    nonfinite = 0
+    raw, nonfinite = [], 0
     for p in parts:
-        v = np.asarray(p.vertices, dtype=np.float64)
-        f = np.asarray(p.faces, dtype=np.int64).reshape(-1, 3)
-        if len(f) == 0:
-            continue
-        if f.min() < 0 or f.max() >= len(v):
-            raise MeshLoadError(path, f"face index out of range (0..{len(v) - 1})", stage="prepare")
-        kind, data = canonical_part(p, options, path, missing)
-        normals = None
-        cached = getattr(getattr(p, "_cache", None), "cache", {})
-        if "vertex_normals" in cached:  # normals from the file (not recomputed)
-            normals = np.asarray(cached["vertex_normals"], dtype=np.float64)
-            if normals.shape != v.shape or not np.all(np.isfinite(normals)):
-                normals = None
-        if kind == "face":  # unmerge so that colours become per-vertex (pyrender smooth shading)
-            fc = data.pop("face_colors")
-            v, f = v[f].reshape(-1, 3), np.arange(3 * len(f), dtype=np.int64).reshape(-1, 3)
-            normals = None
-            kind, data["vertex_colors"] = "vertex", np.repeat(fc, 3, axis=0)
-            data["per_face"] = True
-        bad = ~np.all(np.isfinite(v), axis=1)
-        if bad.any():
-            nonfinite += int(bad.sum())
-            if options.nonfinite == "error":
-                raise MeshLoadError(path, f"{int(bad.sum())} NaN/inf vertices", stage="prepare")
-            f = f[~np.any(bad[f], axis=1)]
-            if len(f) == 0:
-                continue
-        extra = {"uv": data.get("uv"), "vertex_colors": data.get("vertex_colors"),
-                 "normals": normals}
-        v, f, extra = _compact(v, f, extra)
-        for k in ("uv", "vertex_colors"):
-            if k in data:
-                data[k] = extra[k]
-        raw.append((v, f, extra["normals"], kind, data))
+        part, dropped = _raw_part(p, options, path, missing)
+        nonfinite += dropped
+        if part is not None:
+            raw.append(part)
     if not raw:
         raise MeshLoadError(path, "zero vertices" if nonfinite == 0 else "no finite faces",
                             stage="prepare")
@@ -332,13 +301,9 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
                             stage="prepare")
     allv = np.concatenate([r[0] for r in raw]) @ rot.T
     lo, hi = allv.min(axis=0), allv.max(axis=0)
-    centre = (lo + hi) / 2.0
-    radius = float(np.sqrt(np.max(np.sum((allv - centre) ** 2, axis=1))))
+    centre, radius = _bounding_sphere(allv)
     if not np.isfinite(radius) or radius <= 0.0:
         raise MeshLoadError(path, "degenerate mesh: all vertices coincide", stage="prepare")
-    transform = np.eye(4)
-    transform[:3, :3] = rot / radius
-    transform[:3, 3] = -centre / radius
 
     stats: Dict[str, Any] = {}
     render = []
@@ -351,53 +316,23 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
             # (UVs and file normals kept apart) so that pyrender shades smoothly
             part.merge_vertices()
         render.append(part)
-
     if over_limit:  # face_limit == "simplify"
-        offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
-        allf = np.concatenate([r.faces + o for r, o in zip(render, offsets)])
-        merged, _, _ = _merge_positions(np.concatenate([r.vertices for r in render]), allf, True)
-        sv, sf, method = _simplify(np.asarray(merged.vertices), np.asarray(merged.faces),
-                                   options.max_faces)
-        # quadric decimation moves vertices (outwards too): normalise the result again so
-        # that the mesh keeps its unit bounding sphere about the origin
-        slo, shi = sv.min(axis=0), sv.max(axis=0)
-        sc = (slo + shi) / 2.0
-        sr = float(np.sqrt(np.max(np.sum((sv - sc) ** 2, axis=1))))
-        if np.isfinite(sr) and sr > 0.0:
-            sv = (sv - sc) / sr
-            centre = centre + sc * radius
-            radius = radius * sr
-            transform[:3, :3] = rot / radius
-            transform[:3, 3] = -centre / radius
-        main = int(np.argmax([len(r.faces) for r in render]))
-        colour = np.asarray(render[main].metadata["fallback_color"], dtype=np.uint8)
-        render = [build_part(sv, sf, None, "vertex",
-                             {"vertex_colors": np.tile(colour, (len(sv), 1)), "fallback": colour})]
-        stats["simplified"] = {"from": int(total_faces), "to": int(len(sf)), "method": method,
-                               "reason": f"{total_faces} faces > max_faces {options.max_faces}"}
+        render, centre, radius, stats["simplified"] = _simplify_parts(
+            render, options.max_faces, total_faces, centre, radius)
+    transform = np.eye(4)
+    transform[:3, :3] = rot / radius
+    transform[:3, 3] = -centre / radius
 
-    offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
-    allf = np.concatenate([r.faces + o for r, o in zip(render, offsets)])
-    allv = np.concatenate([r.vertices for r in render])
-    trace, degenerate, dup_removed = _merge_positions(allv, allf, options.remove_duplicate_faces)
+    trace, degenerate, dup_removed = _merge_positions(*_concatenated(render),
+                                                      options.remove_duplicate_faces)
     if len(trace.faces) == 0:
         raise MeshLoadError(path, "no non-degenerate faces", stage="prepare")
     mesh = combine_parts(render)
-
     stats.update(mesh_stats(trace, radius))
     if not stats["area"] > 0.0:  # e.g. collinear vertices: nothing a ray can hit
         raise MeshLoadError(path, f"all {len(trace.faces)} faces have zero area", stage="prepare")
-    uv_outside = False
-    for r in render:
-        uv = getattr(r.visual, "uv", None)
-        if uv is not None and len(uv) and (uv.min() < 0.0 or uv.max() > 1.0):
-            uv_outside = True
+    stats.update(_render_stats(render))
     stats.update({
-        "render_faces": int(sum(len(r.faces) for r in render)),
-        "render_vertices": int(sum(len(r.vertices) for r in render)),
-        "parts": len(render),
-        "textured_parts": int(sum(1 for r in render if _texture_of(r) is not None)),
-        "uv_outside_unit": bool(uv_outside),
         "degenerate_faces_removed": int(degenerate),
         "duplicate_faces_removed": int(dup_removed),
         "nonfinite_vertices_dropped": int(nonfinite),
@@ -410,6 +345,99 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
     })
     return LoadedMesh(record=record, mesh=mesh, render_meshes=tuple(render), trace_mesh=trace,
                       scale=radius, transform=transform, stats=stats)
+
+
+def _raw_part(p: trimesh.Trimesh, options: PrepareOptions, path: str, missing: List[str]):
+    """One raw part as ``((v, f, normals, kind, data), nonfinite vertices)``: checked indices,
+    canonical visuals, face colours unmerged to vertex colours, non-finite vertices dropped
+    (or a :class:`MeshLoadError`), unused vertices compacted. The part is ``None`` when no
+    face is left."""
+    v = np.asarray(p.vertices, dtype=np.float64)
+    f = np.asarray(p.faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        return None, 0
+    if f.min() < 0 or f.max() >= len(v):
+        raise MeshLoadError(path, f"face index out of range (0..{len(v) - 1})", stage="prepare")
+    kind, data = canonical_part(p, options, path, missing)
+    normals = None
+    cached = getattr(getattr(p, "_cache", None), "cache", {})
+    if "vertex_normals" in cached:  # normals from the file (not recomputed)
+        normals = np.asarray(cached["vertex_normals"], dtype=np.float64)
+        if normals.shape != v.shape or not np.all(np.isfinite(normals)):
+            normals = None
+    if kind == "face":  # unmerge so that colours become per-vertex (pyrender smooth shading)
+        fc = data.pop("face_colors")
+        v, f = v[f].reshape(-1, 3), np.arange(3 * len(f), dtype=np.int64).reshape(-1, 3)
+        normals = None
+        kind, data["vertex_colors"] = "vertex", np.repeat(fc, 3, axis=0)
+        data["per_face"] = True
+    bad = ~np.all(np.isfinite(v), axis=1)
+    dropped = int(bad.sum())
+    if bad.any():
+        if options.nonfinite == "error":
+            raise MeshLoadError(path, f"{dropped} NaN/inf vertices", stage="prepare")
+        f = f[~np.any(bad[f], axis=1)]
+        if len(f) == 0:
+            return None, dropped
+    extra = {"uv": data.get("uv"), "vertex_colors": data.get("vertex_colors"),
+             "normals": normals}
+    v, f, extra = _compact(v, f, extra)
+    for k in ("uv", "vertex_colors"):
+        if k in data:
+            data[k] = extra[k]
+    return (v, f, extra["normals"], kind, data), dropped
+
+
+def _bounding_sphere(v: np.ndarray) -> Tuple[np.ndarray, float]:
+    """Centre of the bounding box of (n, 3) points and the radius about it."""
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    centre = (lo + hi) / 2.0
+    return centre, float(np.sqrt(np.max(np.sum((v - centre) ** 2, axis=1))))
+
+
+def _concatenated(render: Sequence[trimesh.Trimesh]) -> Tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of all parts in one array pair."""
+    offsets = np.cumsum([0] + [len(r.vertices) for r in render[:-1]])
+    allf = np.concatenate([r.faces + o for r, o in zip(render, offsets)])
+    return np.concatenate([r.vertices for r in render]), allf
+
+
+def _simplify_parts(render, max_faces: int, total_faces: int, centre, radius: float):
+    """``face_limit="simplify"``: one simplified part in the main material's colour, back on
+    the unit sphere; returns ``(parts, centre, radius, stats["simplified"])``."""
+    allv, allf = _concatenated(render)
+    merged, _, _ = _merge_positions(allv, allf, True)
+    sv, sf, method = _simplify(np.asarray(merged.vertices), np.asarray(merged.faces), max_faces)
+    # quadric decimation moves vertices (outwards too): normalise the result again so
+    # that the mesh keeps its unit bounding sphere about the origin
+    sc, sr = _bounding_sphere(sv)
+    if np.isfinite(sr) and sr > 0.0:
+        sv = (sv - sc) / sr
+        centre = centre + sc * radius
+        radius = radius * sr
+    main = int(np.argmax([len(r.faces) for r in render]))
+    colour = np.asarray(render[main].metadata["fallback_color"], dtype=np.uint8)
+    parts = [build_part(sv, sf, None, "vertex",
+                        {"vertex_colors": np.tile(colour, (len(sv), 1)), "fallback": colour})]
+    simplified = {"from": int(total_faces), "to": int(len(sf)), "method": method,
+                  "reason": f"{total_faces} faces > max_faces {max_faces}"}
+    return parts, centre, radius, simplified
+
+
+def _render_stats(render: Sequence[trimesh.Trimesh]) -> Dict[str, Any]:
+    """Counts of the render parts for ``stats``."""
+    uv_outside = False
+    for r in render:
+        uv = getattr(r.visual, "uv", None)
+        if uv is not None and len(uv) and (uv.min() < 0.0 or uv.max() > 1.0):
+            uv_outside = True
+    return {
+        "render_faces": int(sum(len(r.faces) for r in render)),
+        "render_vertices": int(sum(len(r.vertices) for r in render)),
+        "parts": len(render),
+        "textured_parts": int(sum(1 for r in render if _texture_of(r) is not None)),
+        "uv_outside_unit": bool(uv_outside),
+    }
 
 
 def load_mesh_file(path: str, axes="y_up", options: PrepareOptions = PrepareOptions(),

@@ -179,26 +179,55 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         ``__key__`` plus ``rgb.png``/``rgb.jpg``, ``thick.npy``, ``thick{grid}.npy``,
         ``mask.png`` and ``json``, all bytes.
     """
-    from render.raycast import to_image_width_units
-    from render.rgb import render_rgb, sample_scene_options
-
     timings = timings if timings is not None else {}
-    rec = loaded.record
     cam = view.camera
     if cam.width != config.rgb_size or cam.height != config.rgb_size:
         cam = cam.with_size(config.rgb_size, config.rgb_size)
     tcam = cam.with_size(config.thickness_size, config.thickness_size)
-    depth = view.target_depth
 
     t0 = time.perf_counter()
+    th = _trace_thickness(tracer, tcam, view.target_depth, config.grid)
+    t1 = time.perf_counter()
+    timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
+
+    options, rgb, mask = _render(loaded, cam, seed, renderer)
+    t2 = time.perf_counter()
+    timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
+
+    key = schema.make_key(loaded.record.category, loaded.record.id, view_index)
+    meta = _metadata(loaded, view, cam, tcam, tracer, th, options, mask, key, seed,
+                     view_index, run_seed)
+    out = _encode(key, config, rgb, mask, th, meta)
+    timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
+    return out
+
+
+@dataclass(frozen=True)
+class _Thickness:
+    """The traced thickness of one view: image-width units, world units, grid, layers."""
+
+    image: np.ndarray  # (H, W) float32, image-width units, 0 where there is no material
+    world: np.ndarray  # (H, W) float32, world units
+    grid: np.ndarray  # (grid, grid) float32 exact block mean of ``image``
+    layers: Any  # render.raycast.Layers
+
+
+def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
+    """Trace the thickness camera; thickness in image widths and its grid target."""
+    from render.raycast import to_image_width_units
+
     layers = tracer.trace(tcam)
     thick_world = np.asarray(layers.thickness, dtype=np.float32)
     thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
     thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
     # exact block mean (the size is a multiple of the grid), the same bits on every machine
-    target = schema.area_average(thick, config.grid).astype(np.float32)
-    t1 = time.perf_counter()
-    timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
+    target = schema.area_average(thick, grid).astype(np.float32)
+    return _Thickness(thick, thick_world, target, layers)
+
+
+def _render(loaded, cam, seed: int, renderer):
+    """The scene drawn from :func:`scene_rng` and the RGB image and coverage mask (uint8)."""
+    from render.rgb import render_rgb, sample_scene_options
 
     options = sample_scene_options(scene_rng(seed))
     # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
@@ -207,16 +236,20 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
                      depth=False)
     rgb = np.ascontiguousarray(res.rgb, dtype=np.uint8)
     mask = np.ascontiguousarray(res.mask, dtype=np.uint8)
-    t2 = time.perf_counter()
-    timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
+    return options, rgb, mask
 
+
+def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, mask, key: str,
+              seed: int, view_index: int, run_seed: Optional[int]) -> Dict[str, Any]:
+    """The sample's ``json`` (JSON-safe): provenance, cameras, units, object, statistics."""
+    rec = loaded.record
+    depth = view.target_depth
     width_world = float(tcam.image_width_at(depth))  # normalised-mesh units per image width
     scale = float(getattr(loaded, "scale", 1.0) or 1.0)
-    hits = np.asarray(layers.hits)
+    hits = np.asarray(th.layers.hits)
     hit = hits > 0
-    unresolved = np.asarray(layers.unresolved, dtype=bool)
+    unresolved = np.asarray(th.layers.unresolved, dtype=bool)
     extents = np.asarray(loaded.mesh.extents, dtype=np.float64)
-    key = schema.make_key(rec.category, rec.id, view_index)
     opt_dict = options.to_dict() if hasattr(options, "to_dict") else asdict(options)
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
@@ -249,9 +282,9 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             **object_fields(rec.category, getattr(loaded, "stats", None), tracer),
         },
         "thickness": {
-            "image": _stats(thick, hit),
-            "world": _stats(thick_world, hit),
-            "grid_max": float(target.max()),
+            "image": _stats(th.image, hit),
+            "world": _stats(th.world, hit),
+            "grid_max": float(th.grid.max()),
         },
         "hits": {
             "pixels": int(hit.sum()),
@@ -264,21 +297,24 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         "mesh": dict(getattr(loaded, "stats", {}) or {}),
         "versions": package_versions(),
     }
-    meta = _json_safe(meta)
+    return _json_safe(meta)
+
+
+def _encode(key: str, config: SampleConfig, rgb, mask, th: _Thickness,
+            meta: Dict[str, Any]) -> Dict[str, Any]:
+    """The flat webdataset sample: every field encoded to bytes."""
     if config.image_format == "png":
         rgb_bytes = schema.encode_png(rgb, config.png_compression)
     else:
         rgb_bytes = schema.encode_jpeg(rgb, config.jpeg_quality)
-    out = {
+    return {
         "__key__": key,
         f"rgb.{config.image_format}": rgb_bytes,
-        schema.THICK_FIELD: schema.encode_npy(thick.astype(np.float16)),
-        schema.grid_field(config.grid): schema.encode_npy(target),
+        schema.THICK_FIELD: schema.encode_npy(th.image.astype(np.float16)),
+        schema.grid_field(config.grid): schema.encode_npy(th.grid),
         schema.MASK_FIELD: schema.encode_png(mask, config.png_compression),
         schema.JSON_FIELD: schema.encode_json(meta),
     }
-    timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
-    return out
 
 
 def build_sample(loaded, tracer, points, renderer, config: SampleConfig, seed: int, *,

@@ -195,23 +195,8 @@ def validate(kinds: Sequence[str] = KINDS, size: int = 96,
     """
     from render import Tracer
 
-    kinds = tuple(kinds)
-    bad = [k for k in kinds if k not in KINDS]
-    if bad or not kinds:
-        raise ValueError(f"unknown solid kind(s) {bad}; expected some of {KINDS}")
-    cameras = tuple(cameras)
-    bad = [c for c in cameras if c not in CAMERAS]
-    if bad or not cameras:
-        raise ValueError(f"unknown camera type(s) {bad}; expected some of {CAMERAS}")
-    if int(size) != size or size < 8:
-        raise ValueError(f"size must be an integer >= 8, got {size!r}")
-    if int(poses) != poses or poses < 1:
-        raise ValueError(f"poses must be a positive integer, got {poses!r}")
-    for name, value in (("tolerance", tolerance), ("volume_tolerance", volume_tolerance),
-                        ("margin", margin)):
-        if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive number, got {value!r}")
-
+    kinds, cameras = tuple(kinds), tuple(cameras)
+    _check_arguments(kinds, cameras, size, poses, tolerance, volume_tolerance, margin)
     rows: List[ValidationRow] = []
     for kind in kinds:
         # one independent stream per kind: adding a kind does not change the others
@@ -229,55 +214,85 @@ def validate(kinds: Sequence[str] = KINDS, size: int = 96,
             tracer = Tracer(solid.mesh_at(pose), trace_options)
             for cam_kind in cameras:
                 cam = _camera(cam_kind, solid, pose[:3, 3], rng, int(size))
-                layers = tracer.trace(cam)
-                o, d = cam.rays()
-                ref = solid.thickness(o, d, transform=pose).reshape(cam.height, cam.width)
-                interior = solid.interior_mask(o, d, margin * solid.size, transform=pose,
-                                               min_cos=min_cos)
-                interior = interior.reshape(cam.height, cam.width)
-                traced = layers.thickness.astype(np.float64)
-                err = np.abs(traced - ref) / solid.size
-                a = acc[cam_kind]
-                a["err"].append(err[interior])
-                hit = ref > 0
-                a["pixels"] += int(hit.sum())
-                a["unres"] += int(layers.unresolved.sum())
-                if cam.is_orthographic:
-                    area = cam.pixel_area_at(1.0)
-                    a["vol"].append(traced.sum() * area / solid.volume - 1.0)
-                    a["volg"].append(ref.sum() * area / solid.volume - 1.0)
-                if a["map"] is None:
-                    a["map"] = np.where(hit | (layers.hits > 0), err, np.nan).astype(np.float32)
-                    a["imap"] = interior
-                log.debug("%s %s pose %d: %d interior, max %.3g", kind, cam_kind, p,
-                          int(interior.sum()), float(err[interior].max(initial=0.0)))
+                e = _compare_view(acc[cam_kind], solid, pose, cam, tracer.trace(cam), margin,
+                                  min_cos)
+                log.debug("%s %s pose %d: %d interior, max %.3g", kind, cam_kind, p, e.size,
+                          float(e.max(initial=0.0)))
         for cam_kind in cameras:
-            a = acc[cam_kind]
-            e = np.concatenate(a["err"])
-            n_int = int(e.size)
-            med = float(np.median(e)) if n_int else float("nan")
-            mx = float(e.max()) if n_int else float("nan")
-            vol = volg = None
-            if a["vol"]:
-                worst = int(np.argmax(np.abs(np.array(a["vol"]) - np.array(a["volg"]))))
-                vol, volg = float(a["vol"][worst]), float(a["volg"][worst])
-            reasons = []
-            if not n_int:
-                reasons.append("no interior pixels (increase --size)")
-            elif not mx <= tolerance:
-                reasons.append(f"max error {mx:.2e} > {tolerance:.0e}")
-            if vol is not None and not abs(vol - volg) <= volume_tolerance + abs(mesh_err):
-                reasons.append(f"volume identity off by {abs(vol - volg):.2e}")
-            if a["unres"] > max_unresolved * max(a["pixels"], 1):
-                reasons.append(f"{a['unres']} unresolved rays")
-            rows.append(ValidationRow(
-                kind=kind, camera=cam_kind, poses=int(poses), faces=int(faces),
-                pixels=a["pixels"], interior=n_int, median_error=med, max_error=mx,
-                volume_error=vol, volume_grid_error=volg, mesh_volume_error=mesh_err,
-                unresolved=a["unres"],
-                tolerance=float(tolerance), passed=not reasons, reason="; ".join(reasons),
-                error_map=a["map"], interior_map=a["imap"]))
+            rows.append(_row(kind, cam_kind, acc[cam_kind], int(poses), int(faces), mesh_err,
+                             tolerance, volume_tolerance, max_unresolved))
     return rows
+
+
+def _check_arguments(kinds, cameras, size, poses, tolerance, volume_tolerance, margin) -> None:
+    """``ValueError`` for an unknown kind or camera type or an out-of-range number."""
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise ValueError(f"unknown solid kind(s) {bad}; expected some of {KINDS}")
+    bad = [c for c in cameras if c not in CAMERAS]
+    if bad or not cameras:
+        raise ValueError(f"unknown camera type(s) {bad}; expected some of {CAMERAS}")
+    if int(size) != size or size < 8:
+        raise ValueError(f"size must be an integer >= 8, got {size!r}")
+    if int(poses) != poses or poses < 1:
+        raise ValueError(f"poses must be a positive integer, got {poses!r}")
+    for name, value in (("tolerance", tolerance), ("volume_tolerance", volume_tolerance),
+                        ("margin", margin)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def _compare_view(a: Dict, solid: Solid, pose, cam, layers, margin: float,
+                  min_cos: float) -> np.ndarray:
+    """Add one traced view's errors against the closed form to the accumulator ``a``;
+    returns the errors of its interior pixels."""
+    o, d = cam.rays()
+    ref = solid.thickness(o, d, transform=pose).reshape(cam.height, cam.width)
+    interior = solid.interior_mask(o, d, margin * solid.size, transform=pose, min_cos=min_cos)
+    interior = interior.reshape(cam.height, cam.width)
+    traced = layers.thickness.astype(np.float64)
+    err = np.abs(traced - ref) / solid.size
+    a["err"].append(err[interior])
+    hit = ref > 0
+    a["pixels"] += int(hit.sum())
+    a["unres"] += int(layers.unresolved.sum())
+    if cam.is_orthographic:
+        area = cam.pixel_area_at(1.0)
+        a["vol"].append(traced.sum() * area / solid.volume - 1.0)
+        a["volg"].append(ref.sum() * area / solid.volume - 1.0)
+    if a["map"] is None:
+        a["map"] = np.where(hit | (layers.hits > 0), err, np.nan).astype(np.float32)
+        a["imap"] = interior
+    return a["err"][-1]
+
+
+def _row(kind: str, cam_kind: str, a: Dict, poses: int, faces: int, mesh_err: float,
+         tolerance: float, volume_tolerance: float, max_unresolved: float) -> ValidationRow:
+    """The verdict of one kind and camera type from its accumulated errors."""
+    e = np.concatenate(a["err"])
+    n_int = int(e.size)
+    med = float(np.median(e)) if n_int else float("nan")
+    mx = float(e.max()) if n_int else float("nan")
+    vol = volg = None
+    if a["vol"]:
+        worst = int(np.argmax(np.abs(np.array(a["vol"]) - np.array(a["volg"]))))
+        vol, volg = float(a["vol"][worst]), float(a["volg"][worst])
+    reasons = []
+    if not n_int:
+        reasons.append("no interior pixels (increase --size)")
+    elif not mx <= tolerance:
+        reasons.append(f"max error {mx:.2e} > {tolerance:.0e}")
+    if vol is not None and not abs(vol - volg) <= volume_tolerance + abs(mesh_err):
+        reasons.append(f"volume identity off by {abs(vol - volg):.2e}")
+    if a["unres"] > max_unresolved * max(a["pixels"], 1):
+        reasons.append(f"{a['unres']} unresolved rays")
+    return ValidationRow(
+        kind=kind, camera=cam_kind, poses=poses, faces=faces,
+        pixels=a["pixels"], interior=n_int, median_error=med, max_error=mx,
+        volume_error=vol, volume_grid_error=volg, mesh_volume_error=mesh_err,
+        unresolved=a["unres"],
+        tolerance=float(tolerance), passed=not reasons, reason="; ".join(reasons),
+        error_map=a["map"], interior_map=a["imap"])
 
 
 def _fmt(x: Optional[float], spec: str = ".2e") -> str:
