@@ -265,6 +265,23 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
     g = s["grid"]
     if grid is not None and g != grid:
         raise SchemaError(f"sample {key!r}: grid field thick{g}.npy, expected thick{grid}.npy")
+    _check_grid_targets(key, raw, s, atol)
+    _check_images(key, s, rgb_size)
+    meta = s.get("meta")
+    if not isinstance(meta, dict):
+        raise SchemaError(f"sample {key!r}: json metadata is not an object")
+    for f in ("model_id", "category", "seed", "camera", "view", "units"):
+        if f not in meta:
+            raise SchemaError(f"sample {key!r}: json metadata lacks {f!r}")
+    if meta.get("key") not in (None, key):
+        raise SchemaError(f"sample {key!r}: json metadata key {meta.get('key')!r} differs")
+    return s
+
+
+def _check_grid_targets(key: str, raw: Mapping[str, Any], s: Dict[str, Any],
+                        atol: float) -> None:
+    """Every ``thick{g}.npy`` is float32 (g, g) and the area average of ``thick.npy``."""
+    t = s["thick"]
     for name in [k for k in s if k.startswith("thick") and k != "thick"]:
         gg = int(name[5:])
         tgt_raw = decode_npy(raw[grid_field(gg)])
@@ -279,6 +296,10 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
         if np.any(err > atol + 1e-3 * np.abs(expect)):
             raise SchemaError(f"sample {key!r}: {grid_field(gg)} differs from the area average of "
                               f"thick.npy by up to {err.max():.3g}")
+
+
+def _check_images(key: str, s: Dict[str, Any], rgb_size: Optional[int]) -> None:
+    """``rgb`` is (H, W, 3) uint8 (of ``rgb_size`` when given), ``mask`` uint8 (H, W)."""
     rgb = s["rgb"]
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise SchemaError(f"sample {key!r}: rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
@@ -287,12 +308,4 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
     m = s["mask"]
     if m.dtype != np.uint8 or m.shape != rgb.shape[:2]:
         raise SchemaError(f"sample {key!r}: mask must be uint8 {rgb.shape[:2]}, got {m.dtype} {m.shape}")
-    meta = s.get("meta")
-    if not isinstance(meta, dict):
-        raise SchemaError(f"sample {key!r}: json metadata is not an object")
-    for f in ("model_id", "category", "seed", "camera", "view", "units"):
-        if f not in meta:
-            raise SchemaError(f"sample {key!r}: json metadata lacks {f!r}")
-    if meta.get("key") not in (None, key):
-        raise SchemaError(f"sample {key!r}: json metadata key {meta.get('key')!r} differs")
-    return s
+

@@ -520,30 +520,38 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         log.info("%d shards planned, %d selected, %d to do, %d workers", len(prep.plans),
                  len(prep.selected), len(todo), summary.workers)
         run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
-        try:
-            _record_discovery_failures(run, prep.discovery_failures)
-            if hard_timeout_s is not None:
-                run.hard_timeout = float(hard_timeout_s)
-            _run_rounds(run, todo, summary.workers, backend, dask_scheduler, max_crash_attempts)
-        except KeyboardInterrupt:
-            # Ctrl-C: the workers are gone (their pool was shut down on the way out) and
-            # shards in flight never became visible; list the committed ones so the output
-            # is usable, then let the interrupt through (rerunning the command resumes)
-            summary.interrupted = True
-            _stop(run, todo, prep.plans)
-            summary.seconds = time.perf_counter() - t0
-            raise GenerateInterrupted(summary) from None
-        except NodeFault as fault:
-            # the node, not the models: nothing built under it is committed or recorded as
-            # a model failure; the shards committed before it stay (a rerun resumes)
-            _stop(run, todo, prep.plans)
-            summary.seconds = time.perf_counter() - t0
-            raise GenerateFault(fault, summary) from fault
-        finally:
-            run.close()
+        if hard_timeout_s is not None:
+            run.hard_timeout = float(hard_timeout_s)
+        _run_or_stop(run, prep, todo, t0, backend, dask_scheduler, max_crash_attempts)
         rebuild_manifest(config.out, prep.plans, config)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _run_or_stop(run: _Run, prep: PreparedRun, todo: List[ShardPlan], t0: float, backend: str,
+                 dask_scheduler: Optional[str], max_crash_attempts: int) -> None:
+    """Run the shards to do; on Ctrl-C or a node fault, list what was committed and raise
+    :class:`GenerateInterrupted` / :class:`GenerateFault` with the summary."""
+    summary = run.summary
+    try:
+        _record_discovery_failures(run, prep.discovery_failures)
+        _run_rounds(run, todo, summary.workers, backend, dask_scheduler, max_crash_attempts)
+    except KeyboardInterrupt:
+        # Ctrl-C: the workers are gone (their pool was shut down on the way out) and
+        # shards in flight never became visible; list the committed ones so the output
+        # is usable, then let the interrupt through (rerunning the command resumes)
+        summary.interrupted = True
+        _stop(run, todo, prep.plans)
+        summary.seconds = time.perf_counter() - t0
+        raise GenerateInterrupted(summary) from None
+    except NodeFault as fault:
+        # the node, not the models: nothing built under it is committed or recorded as
+        # a model failure; the shards committed before it stay (a rerun resumes)
+        _stop(run, todo, prep.plans)
+        summary.seconds = time.perf_counter() - t0
+        raise GenerateFault(fault, summary) from fault
+    finally:
+        run.close()
 
 
 def _claim_shards(prep: PreparedRun, check: str, summary: GenerateSummary,

@@ -193,6 +193,46 @@ def fit_points(points, rotation, target, fill, *, projection, width, height, yfo
     return distance, None
 
 
+def _object_frame(points_or_bounds):
+    """``(points or None, target, radius)``: the object's points (``None`` for a bare bounding
+    radius), the centre of their bounding box and the radius about it."""
+    if np.ndim(points_or_bounds) == 0:
+        radius = float(points_or_bounds)
+        if not (np.isfinite(radius) and radius > 0):
+            raise ValueError(f"bounding radius must be positive, got {points_or_bounds!r}")
+        return None, np.zeros(3), radius
+    pts = _as_points(points_or_bounds)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    target = (lo + hi) / 2.0
+    radius = float(np.max(np.linalg.norm(pts - target, axis=1)))
+    if radius <= 0:
+        raise ValueError("object points are all identical: cannot frame a view")
+    return pts, target, radius
+
+
+def _frame_sphere(radius: float, fill: float, yfov, aspect: float):
+    """``(distance, xmag)`` framing a sphere exactly: its silhouette reaches ``fill``
+    (orthographic when ``yfov`` is None; ``xmag`` None for perspective)."""
+    if yfov is None:
+        return 2.0 * radius + 1.0, radius * max(1.0, aspect) / fill
+    h = np.tan(np.radians(yfov) / 2.0) * min(1.0, aspect)
+    return radius * float(np.sqrt(1.0 + 1.0 / (fill * h) ** 2)), None
+
+
+def _achieved_fill(cam: Camera, pts, radius: float, distance: float, xmag, yfov) -> float:
+    """The fill the camera reached: exact for a sphere (``pts`` None), else the largest
+    normalised image coordinate of the projected points."""
+    width, height = cam.width, cam.height
+    if pts is None:
+        if yfov is None:
+            return radius / min(xmag, xmag * height / width)
+        ty = np.tan(np.radians(yfov) / 2.0)
+        return radius / np.sqrt(distance ** 2 - radius ** 2) / (ty * min(1.0, width / height))
+    pix, _ = cam.project(pts)
+    return np.abs(np.stack([pix[:, 0] / width * 2 - 1, pix[:, 1] / height * 2 - 1],
+                           axis=1)).max()
+
+
 def sample_view(points_or_bounds, rng: np.random.Generator, config: ViewConfig = ViewConfig(),
                 *, width: int = 256, height: int = 256) -> View:
     """Sample one camera looking at an object.
@@ -217,20 +257,8 @@ def sample_view(points_or_bounds, rng: np.random.Generator, config: ViewConfig =
     """
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"sample_view needs an np.random.Generator, got {type(rng).__name__}")
-    sphere = np.ndim(points_or_bounds) == 0
-    if sphere:
-        radius = float(points_or_bounds)
-        if not (np.isfinite(radius) and radius > 0):
-            raise ValueError(f"bounding radius must be positive, got {points_or_bounds!r}")
-        target = np.zeros(3)
-        pts = None
-    else:
-        pts = _as_points(points_or_bounds)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        target = (lo + hi) / 2.0
-        radius = float(np.max(np.linalg.norm(pts - target, axis=1)))
-    if radius <= 0:
-        raise ValueError("object points are all identical: cannot frame a view")
+    pts, target, radius = _object_frame(points_or_bounds)
+    sphere = pts is None
 
     az, el = _direction(rng, config)
     roll = _uniform(rng, config.roll_range)
@@ -247,13 +275,7 @@ def sample_view(points_or_bounds, rng: np.random.Generator, config: ViewConfig =
     projection = "orthographic" if ortho else "perspective"
     aspect = width / height
     if sphere:  # exact: the tangent cone (perspective) / circle (orthographic) reaches fill
-        if ortho:
-            xmag = radius * max(1.0, aspect) / fill
-            distance = 2.0 * radius + 1.0
-        else:
-            h = np.tan(np.radians(yfov) / 2.0) * min(1.0, aspect)
-            distance = radius * float(np.sqrt(1.0 + 1.0 / (fill * h) ** 2))
-            xmag = None
+        distance, xmag = _frame_sphere(radius, fill, yfov, aspect)
         depths = np.array([distance - radius, distance + radius])
     else:
         distance, xmag = fit_points(pts, rot, target, fill, projection=projection,
@@ -269,16 +291,7 @@ def sample_view(points_or_bounds, rng: np.random.Generator, config: ViewConfig =
                                   znear=znear, zfar=zfar)
     else:
         cam = Camera.perspective(width, height, np.radians(yfov), pose, znear=znear, zfar=zfar)
-    if sphere:
-        if ortho:
-            achieved = radius / min(xmag, xmag * height / width)
-        else:
-            ty = np.tan(np.radians(yfov) / 2.0)
-            achieved = radius / np.sqrt(distance ** 2 - radius ** 2) / (ty * min(1.0, aspect))
-    else:
-        pix, _ = cam.project(pts)
-        achieved = np.abs(np.stack([pix[:, 0] / width * 2 - 1, pix[:, 1] / height * 2 - 1],
-                                   axis=1)).max()
+    achieved = _achieved_fill(cam, pts, radius, distance, xmag, yfov)
     params = {
         "distribution": config.distribution,
         "azimuth_deg": az,
