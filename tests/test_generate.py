@@ -912,3 +912,59 @@ def test_worker_pids_are_the_pools_workers():
         assert len(pids) == 2 and seen <= pids and os.getpid() not in pids
     finally:
         ex.shutdown(wait=True, kill_workers=True)
+
+
+def test_plan_fingerprints_are_stable():
+    """The config and shard-plan fingerprints of a fixed run are those integ's code wrote
+    into ``_state/*.done.json`` before the config was nested and run state moved to
+    :mod:`thickgen.runstate` (a changed fingerprint makes every existing folder rebuild)."""
+    from thickgen.plan import plan_shards, resolve_source, select_records
+
+    cfg = GenerateConfig.from_dict(dict(source="solids", out="/x", num_samples=40,
+                                        samples_per_shard=10, seed=3))
+    plans = plan_shards(cfg, select_records(resolve_source(cfg.source), cfg))
+    assert cfg.fingerprint() == "5d5c29c8ad75bfc6283679ffd70bc01b1bd17e43cd02d1e24501e4a47e835974"
+    assert [p.fingerprint[:16] for p in plans] == [
+        "05900a7472b1269f", "f71a5c5657d5c763", "4f8922f9f46a8125", "a65506bec3fa00ce"]
+
+
+def test_runstate_is_one_api_for_driver_and_workers(tmp_path):
+    """thickgen.runstate: config, done records, progress, exclusions and temporaries of an
+    output folder, written and read back through one module."""
+    from thickgen import runstate as rs
+    from thickgen.plan import plan_shards, resolve_source, select_records
+
+    out = str(tmp_path)
+    cfg = GenerateConfig.from_dict(dict(source="solids", out=out, num_samples=4,
+                                        samples_per_shard=2))
+    os.makedirs(rs.state_dir(out))
+    rs.save_config(cfg)
+    assert rs.load_saved_config(out, "train") == cfg
+    with open(rs.config_path(out, "train")) as f:
+        assert json.load(f)["config_sha256"] == cfg.fingerprint()
+    with pytest.raises(ValueError, match="different configuration"):
+        rs.save_config(cfg.with_(seed=1))
+    plan = plan_shards(cfg, select_records(resolve_source("solids"), cfg))[0]
+    log = rs.ProgressLog(out, plan.name)
+    log.event(event="begin", shard=plan.name)
+    log.event(event="start", model="m1")
+    log.close()
+    model, pid, _ = rs.current_model(out, plan.name)
+    assert (model, pid) == ("m1", os.getpid())
+    assert rs.started_since(out, plan.name, time.time() - 60)
+    assert rs.shard_status(out, plan) is None  # no record yet
+    with open(os.path.join(out, plan.name), "wb") as f:
+        f.write(b"tar bytes")
+    from shards.writer import sha256_file
+
+    rec = {"count": 2, "size": 9, "sha256": sha256_file(os.path.join(out, plan.name)),
+           "fingerprint": plan.fingerprint}
+    rs.write_done(out, plan.name, rec)
+    assert rs.shard_status(out, plan) == rec
+    assert list(rs.done_records(out)) == [("train", plan.name, rec)]
+    rs.save_exclusion(out, plan.name, "m1", "crashed")
+    assert rs.load_exclusions(out, plan.name) == {"m1": "crashed"}
+    tmp = os.path.join(out, f".{plan.name}.123.tmp")
+    open(tmp, "w").close()
+    rs.remove_temporaries(out, plan.name)
+    assert not os.path.exists(tmp)
