@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from importlib import import_module
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -152,7 +152,12 @@ class GenerateConfig:
 
     def with_(self, **changes) -> "GenerateConfig":
         """A copy with flat-form keys changed (``cfg.with_(out=..., rgb_size=64)``)."""
-        return type(self).from_dict({**self.to_dict(), **changes})
+        sample = {k: changes.pop(k) for k in _SAMPLE_KEYS if k in changes}
+        if "view" in sample:
+            sample["view"] = _view_config(sample["view"])
+        if sample:
+            changes["sample"] = replace(self.sample, **sample)
+        return replace(self, **changes)
 
 
 _SAMPLE_KEYS = tuple(f.name for f in fields(SampleConfig))
