@@ -12,15 +12,16 @@ import sys
 import time
 from typing import Any, Dict, Optional, TextIO
 
-__all__ = ["LineProgress", "progress_bar", "LOG_INTERVAL_S"]
+__all__ = ["LineProgress", "progress_bar", "LOG_INTERVAL_S", "format_duration"]
 
 #: seconds between two progress lines in a non-terminal stream
 LOG_INTERVAL_S = 10.0
 
 
-def _duration(s: float) -> str:
+def format_duration(s: float, hour_digits: int = 1) -> str:
+    """``'42 s'``, ``'3.5 min'`` or ``'1.2 h'`` (``hour_digits`` decimals for hours)."""
     if s >= 3600:
-        return f"{s / 3600:.1f} h"
+        return f"{s / 3600:.{hour_digits}f} h"
     if s >= 60:
         return f"{s / 60:.1f} min"
     return f"{s:.0f} s"
@@ -62,7 +63,7 @@ class LineProgress:
         dt = max(now - self._t0, 1e-9)
         rate = self.n / dt
         pct = f" ({100.0 * self.n / self.total:.0f}%)" if self.total else ""
-        eta = (f", {_duration((self.total - self.n) / rate)} left"
+        eta = (f", {format_duration((self.total - self.n) / rate)} left"
                if rate > 0 and self.n < self.total else "")
         extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
         self.file.write(f"{self.desc}: {self.n}/{self.total} {self.unit}s{pct}, "

@@ -156,16 +156,9 @@ def _size(n: float) -> str:
     return f"{n / 1e3:.1f} kB"
 
 
-def _duration(s: float) -> str:
-    if s >= 3600:
-        return f"{s / 3600:.2f} h"
-    if s >= 60:
-        return f"{s / 60:.1f} min"
-    return f"{s:.0f} s"
-
-
 def run(args) -> int:
     from thickgen.generate import GenerateFault, GenerateInterrupted, dry_run, generate
+    from thickgen.progress import format_duration
 
     try:
         if args.workers is not None and args.workers < 1:
@@ -187,7 +180,7 @@ def run(args) -> int:
                   f"{info['seconds_per_sample']:.3f} s/sample/worker (median), "
                   f"{info['bytes_per_sample'] / 1e3:.1f} kB/sample")
             print(f"  estimate    {_size(info['estimated_bytes'])} on disk, "
-                  f"{_duration(info['estimated_seconds'])} with {info['workers']} workers")
+                  f"{format_duration(info['estimated_seconds'], 2)} with {info['workers']} workers")
         return 0
     got = [signal.SIGINT]
 
