@@ -15,7 +15,7 @@ import logging
 
 import numpy as np
 
-from ._prepare import Prepared
+from ._prepare import SOLID, Prepared
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -146,12 +146,31 @@ def _camera_rays(camera: Camera, bounds, pad, sphere=None):
     return ids, start, dirs, t0, inv
 
 
-def hull_signs(p: Prepared, robust: bool = True) -> np.ndarray:
+def _csr(rows, values, n):
+    """CSR of (row, value) pairs: ``(indptr (n + 1,), values ordered by row)``."""
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    return indptr, values[np.argsort(rows, kind="stable")]
+
+
+def _ranges(starts, counts):
+    """Concatenated ``arange(s, s + c)`` for each start and count (int64)."""
+    first = np.cumsum(counts) - counts
+    return np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
+
+
+def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.ndarray:
     """Which faces lie on the convex hull of the mesh, and which side faces out.
 
-    A face lies on the hull when a ray from just off its centroid, along its normal (or
-    against it), never meets the hull: then that side is outside. Exact up to
-    1e-5 x scale; faces that fail the test are simply re-cast past as usual.
+    A face lies on the hull when its three corners lie on the plane of a hull facet
+    (within ``tol`` x scale; the facet planes are supporting planes of the mesh) and its
+    normal is that plane's normal (``1 - |cos| <= parallel``); the sign says which side of
+    the face is outside. The facets tried for a face are those of its corners: the hull
+    facets at a hull vertex; for a coplanar point the facet qhull reports it with and
+    those of its nearest hull vertex. One qhull call and O(faces) array work, no ray
+    casting. Faces that fail the test (a corner off
+    the hull, float32 noise above the tolerances) are left at 0 and are simply re-cast
+    past as usual.
 
     Returns
     -------
@@ -159,44 +178,187 @@ def hull_signs(p: Prepared, robust: bool = True) -> np.ndarray:
         +1 (normal points out of the hull), -1 (reversed normal does), 0 (not on the hull).
     """
     out = np.zeros(len(p.faces), np.int8)
+    v = np.asarray(p.vertices, dtype=np.float64)
     try:
-        import trimesh
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
+        from scipy.spatial import ConvexHull
 
-        hull = trimesh.convex.convex_hull(np.asarray(p.vertices, dtype=np.float64))
-        if len(hull.faces) < 4:
-            return out
-        scene = rtcore_scene.EmbreeScene(robust=robust)
-        TriangleMesh(scene, np.asarray(hull.vertices, np.float32),
-                     np.asarray(hull.faces, np.int32))
-    except Exception:  # a flat or degenerate point set has no hull: no shortcut
+        hull = ConvexHull(v, qhull_options="Qc")  # Qc: also list the coplanar points
+    except (RuntimeError, ValueError):  # a flat or degenerate point set has no hull
         log.debug("no convex hull", exc_info=True)
         return out
-    tri = p.vertices[p.faces].astype(np.float64)
-    c = tri.mean(axis=1)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    simp = np.asarray(hull.simplices, dtype=np.int64)
+    if len(simp) < 4:
+        return out
+    eq = np.asarray(hull.equations, dtype=np.float64)  # outward unit normal, offset
+    cop = np.asarray(hull.coplanar, dtype=np.int64).reshape(-1, 3)
+    # (point, facet) pairs: the facets of every hull vertex; for the points qhull kept as
+    # coplanar the facet they are coplanar with and the facets of their nearest vertex
+    # (a point on an edge of a flat facet may be reported with the neighbouring one)
+    pt = simp.reshape(-1)
+    fc = np.repeat(np.arange(len(simp)), 3)
+    indptr, facet_of = _csr(pt, fc, len(v))
+    near = cop[:, 2]
+    k = indptr[near + 1] - indptr[near]
+    pt = np.concatenate([pt, cop[:, 0], np.repeat(cop[:, 0], k)])
+    fc = np.concatenate([fc, cop[:, 1], facet_of[_ranges(indptr[near], k)]])
+    indptr, facet_of = _csr(pt, fc, len(v))
+    deg = np.diff(indptr)
+    f = np.asarray(p.faces, dtype=np.int64)
+    fi = np.flatnonzero((deg[f] > 0).all(axis=1))  # all three corners on the hull
+    if not len(fi):
+        return out
+    # candidate (face, facet) pairs: the facets of each of the three corners
+    reps, facets = [], []
+    for j in range(3):
+        corner = f[fi, j]
+        reps.append(np.repeat(np.arange(len(fi)), deg[corner]))
+        facets.append(facet_of[_ranges(indptr[corner], deg[corner])])
+    rep, facet = np.concatenate(reps), np.concatenate(facets)
+    fv = v[f[fi]]  # (k, 3, 3)
+    n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    eps = 1e-5 * p.scale
-    for sign in (1, -1):
-        d = (sign * n).astype(np.float32)
-        miss = scene.run((c + d * eps).astype(np.float32), d) < 0
-        out[miss & (out == 0)] = sign
+    e = eq[facet]
+    cos = np.einsum("ij,ij->i", n[rep], e[:, :3])
+    dist = np.abs(np.einsum("ikj,ij->ik", fv[rep], e[:, :3]) + e[:, 3:]).max(axis=1)
+    inplane = dist <= tol * p.scale
+    sign = np.where(inplane & (cos >= 1 - parallel), 1,
+                    np.where(inplane & (cos <= parallel - 1), -1, 0)).astype(np.int8)
+    # a face is on the hull if any of its candidate facets says so (+1 preferred)
+    best = np.zeros(len(fi), np.int8)
+    np.minimum.at(best, rep[sign < 0], -1)
+    np.maximum.at(best, rep[sign > 0], 1)
+    out[fi] = best
     return out
 
 
+def _convexity(v, f):
+    """trimesh's ``is_watertight and is_winding_consistent and is_convex`` of the mesh
+    (v float64 (n, 3), f int64 (m, 3)), computed with sorts of integer edge keys; None
+    when the answer is within rounding of trimesh's threshold (then ask trimesh).
+
+    trimesh: closed (every edge in exactly two faces), consistently wound, one connected
+    vertex set (unused vertices count as bodies), and for every pair of faces sharing an
+    edge (both with area > 1e-12) the unshared vertex of the second lies less than
+    1e-5 x scale above the first's plane. Both orders of every pair are evaluated, so a
+    clear answer here is trimesh's answer whichever order it takes.
+    """
+    from ._prepare import _components, _corners, _cross, _directed_edges, _norm
+
+    nv = len(v)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0)))  # trimesh's mesh.scale (all used)
+    # quick certificates of non-convexity first. (1) a vertex clearly above the plane of
+    # one of 16 faces spread over the mesh: not convex (neither for trimesh, except a
+    # finely tessellated dented mesh, which its local edge test can call convex although
+    # it is not: the general loop is right for it too)
+    tri = v[f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 2e-12
+    if keep.any():
+        n = n[keep] / length[keep, None]
+        height = v @ n.T - np.einsum("ij,ij->i", tri[keep, 0], n)
+        if height.max() > 1e-3 * scale:
+            return False
+    if np.bincount(f.reshape(-1), minlength=nv).min() == 0:
+        return False  # an unused vertex is a body of its own for trimesh
+    thr = 1e-5 * scale
+    margin = 1e-9 * scale
+    c = _corners(v, f)
+    nrm = _cross([c[1][k] - c[0][k] for k in range(3)], [c[2][k] - c[0][k] for k in range(3)])
+    area = _norm(nrm) / 2.0
+    unit = [x / np.maximum(2.0 * area, 1e-300) for x in nrm]
+
+    def above(face, base, other):  # height of vertex `other` over the plane of `face`
+        return sum((v[other, k] - v[base, k]) * unit[k][face] for k in range(3))
+
+    # (2) faces stored one after the other usually share an edge (strips, fans); one such
+    # pair clearly concave both ways settles it (trimesh also answers False when the mesh
+    # is not closed, so closedness need not be known for this)
+    a = np.ascontiguousarray(f[:-1].T)
+    b = np.ascontiguousarray(f[1:].T)
+    in_a = [(b[j] == a[0]) | (b[j] == a[1]) | (b[j] == a[2]) for j in range(3)]
+    in_b = [(a[j] == b[0]) | (a[j] == b[1]) | (a[j] == b[2]) for j in range(3)]
+    pair = np.flatnonzero((in_a[0].astype(np.int8) + in_a[1] + in_a[2] == 2)
+                          & (area[:-1] > 1e-12) & (area[1:] > 1e-12))
+    if len(pair):
+        # the vertex of one face that the other lacks, and a shared one
+        ob = np.where(~in_a[0][pair], b[0][pair], np.where(~in_a[1][pair], b[1][pair],
+                                                           b[2][pair]))
+        oa = np.where(~in_b[0][pair], a[0][pair], np.where(~in_b[1][pair], a[1][pair],
+                                                           a[2][pair]))
+        shared = np.where(in_b[0][pair], a[0][pair], a[1][pair])
+        if (np.minimum(above(pair, shared, ob), above(pair + 1, shared, oa))
+                > thr + margin).any():
+            return False
+    src, dst = _directed_edges(f)
+    fwd, rev = src * nv + dst, dst * nv + src
+    order = np.argsort(fwd)
+    sf = fwd[order]
+    if not ((sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev))):
+        return False  # not watertight or not consistently wound
+    if _components(f, nv).max() != 0:
+        return False
+    e = np.flatnonzero(src < dst)  # one directed edge per undirected edge ...
+    r = order[np.searchsorted(sf, rev[e])]  # ... and its reverse
+    fa, fb = e // 3, r // 3
+    # the vertex of a face opposite its edge j (j -> j+1) is corner j+2
+    oa = f[fa, (e % 3 + 2) % 3]
+    ob = f[fb, (r % 3 + 2) % 3]
+    ok = (area[fa] > 1e-12) & (area[fb] > 1e-12)
+    if not ok.any():
+        return False
+    e, fa, fb, oa, ob = e[ok], fa[ok], fb[ok], oa[ok], ob[ok]
+    p_ab, p_ba = above(fa, src[e], ob), above(fb, src[e], oa)
+    if np.maximum(p_ab, p_ba).max() < thr - margin:
+        return True
+    if np.minimum(p_ab, p_ba).max() > thr + margin:
+        return False
+    return None
+
+
 def _is_convex_solid(p: Prepared) -> bool:
-    """Whether the prepared mesh is a single closed solid whose every edge is convex."""
+    """Whether the prepared mesh is a single closed solid whose every edge is convex
+    (trimesh's test, answered by :func:`_convexity` unless it is a close call)."""
     if p.info.get("bodies") != 1 or p.info.get("solid_bodies") != 1 or len(p.faces) < 4:
         return False
-    import trimesh
+    if (np.asarray(p.kind) != SOLID).any():
+        return False  # e.g. a body solid by winding number: open, so not watertight
+    v = p.vertices.astype(np.float64)
+    f = p.faces.astype(np.int64)
+    verdict = _convexity(v, f)
+    if verdict is None:
+        import trimesh
 
-    m = trimesh.Trimesh(p.vertices.astype(np.float64), p.faces, process=False)
-    try:
-        return bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
-    except Exception:  # trimesh's adjacency code on an odd mesh: just take the general path
-        log.debug("convexity test failed", exc_info=True)
+        m = trimesh.Trimesh(v, p.faces, process=False)
+        try:
+            verdict = bool(m.is_watertight and m.is_winding_consistent and m.is_convex)
+        except Exception:  # trimesh's adjacency code on an odd mesh: take the general path
+            log.debug("convexity test failed", exc_info=True)
+            return False
+    return bool(verdict) and _bounds_its_hull(v, f)
+
+
+def _bounds_its_hull(v, f) -> bool:
+    """Whether a closed surface whose every edge is convex really is the boundary of one
+    convex solid: convex edges alone also hold for two convex bodies that touch at a vertex
+    or pass through each other, where one backward cast would skip the gap between them.
+    Tests the topology of a sphere (V - E + F = 2 for the vertices used) and the volume of
+    the convex hull (equal to the enclosed volume)."""
+    used = np.unique(f)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    n_edges = len(np.unique(e[:, 0] * (int(used.max()) + 1) + e[:, 1]))
+    if len(used) - n_edges + len(f) != 2:
         return False
+    tri = v[f]
+    vol = float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
+    try:
+        from scipy.spatial import ConvexHull
+
+        hull_vol = float(ConvexHull(v[used]).volume)
+    except Exception:  # flat or degenerate point set: not a solid
+        log.debug("convex hull failed", exc_info=True)
+        return False
+    return abs(vol - hull_vol) <= 1e-6 * max(hull_vol, 1e-300)
 
 
 def _dot(a, d):
@@ -422,3 +584,65 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 if not shared:
                     dirs = np.take(dirs, keep, axis=0)
     return o_thick, o_first, o_last, o_hits, o_bad, o_in
+
+
+def collect_crossings(scene, org, dirs, step, max_hits):
+    """Every crossing of a few rays, in order along each ray.
+
+    Parameters
+    ----------
+    scene : embreex EmbreeScene
+    org : (n, 3) float32
+        Ray start points (parameter 0); not modified.
+    dirs : (n, 3) or (1, 3) float32
+        Unit directions.
+    step : float
+        Re-cast offset, world units.
+    max_hits : int
+
+    Returns
+    -------
+    ray : (m,) int64
+        Ray of each crossing, non-decreasing.
+    t : (m,) float64
+        Parameter of the crossing along its ray.
+    prim : (m,) int64
+        Face crossed.
+    enter : (m,) bool
+        The face normal points against the ray.
+    """
+    n = len(org)
+    shared = dirs.shape[0] == 1
+    org = np.array(org, dtype=np.float32)
+    live = np.arange(n)
+    tb = np.zeros(n)
+    lastp = np.full(n, -1, np.int64)
+    step32 = np.float32(step)
+    out_r, out_t, out_p, out_e = [], [], [], []
+    for _ in range(max_hits):
+        d = dirs if shared else np.take(dirs, live, axis=0)
+        res = scene.run(org, d, output=1)
+        prim = res["primID"].astype(np.int64)
+        keep = np.flatnonzero(prim >= 0)
+        if not len(keep):
+            break
+        if len(keep) < len(live):
+            live, org, tb, lastp = live[keep], np.take(org, keep, axis=0), tb[keep], lastp[keep]
+            d = dirs if shared else np.take(d, keep, axis=0)
+        prim = prim[keep]
+        tf = res["tfar"][keep]
+        dup = prim == lastp
+        real = ~dup
+        out_r.append(live[real])
+        out_t.append((tb + tf.astype(np.float64))[real])
+        out_p.append(prim[real])
+        out_e.append((_dot(np.take(res["Ng"], keep, axis=0), d) < 0)[real])
+        adv = tf + step32 + np.where(dup, np.float32(15 * step), np.float32(0))
+        _advance(org, d, adv)
+        tb = tb + adv.astype(np.float64)
+        lastp = prim
+    if not out_r:
+        return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool))
+    ray, t, prim, enter = (np.concatenate(x) for x in (out_r, out_t, out_p, out_e))
+    o = np.lexsort((t, ray))
+    return ray[o], t[o], prim[o], enter[o]

@@ -7,15 +7,19 @@ so all crossings are found by re-casting the live rays from just past each hit
 
 Inside rule (see docs/thickness.md):
 
-* faces of **solid** bodies (closed, consistently oriented; repaired when possible, see
-  :mod:`render._prepare`) drive a winding counter: +1 when the ray enters (the face
-  normal points against the ray), -1 when it leaves, clamped at 0. The ray is inside the
-  material while the counter is positive, so overlapping solids count their union once
-  and spurious exits of grazing rays cannot produce negative or bogus intervals.
-* every crossing of an **open shell** (a body with boundaries that are not small holes:
-  a sheet, a zero-thickness-wall mug, a lamp shade) adds ``shell_thickness`` x scale,
-  unless the ray is already inside a solid. A shell never makes the ray "inside", so a
-  container's cavity stays air and no ray can flood through the object.
+* faces of **solid** bodies (closed, consistently oriented, repaired when possible; or
+  open but judged closed in intent by their generalised winding number, see
+  :mod:`render._prepare` and :mod:`render._inside`) drive a winding counter: +1 when the
+  ray enters (the face normal points against the ray), -1 when it leaves, clamped at 0.
+  The ray is inside the material while the counter is positive, so overlapping solids
+  count their union once and spurious exits of grazing rays cannot produce negative or
+  bogus intervals. Rays through a hole of a body solid by winding number (unmatched
+  crossings, or none at all but through the fans closing its openings) get their
+  intervals decided by the winding number.
+* every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
+  adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
+  never makes the ray "inside", so a container's cavity stays air and no ray can flood
+  through the object.
 * a ray is **unresolved** when its crossings cannot be made consistent: the counter
   ends above 0, an exit was clamped, it crossed open shells an odd number of times, it
   started inside a solid, or it reached ``max_hits``.
@@ -30,21 +34,25 @@ import logging
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
-from typing import Optional, Tuple, Union
+from typing import Optional
 
 import numpy as np
 
 from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
                          hull_signs)
-from ._prepare import SOLID, Prepared, prepare
+from ._inside import WindingField, embree_scene, fans, resolve_rays
+from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "to_image_width_units",
-           "area_downsample"]
+__all__ = ["TraceOptions", "Tracer", "Layers", "RayLayers", "trace", "cached_tracer",
+           "to_image_width_units"]
 
 _BIG = np.float32(3.0e38)
+# rays per call whose thickness is decided by the winding number (the rest keep the
+# counter's value, flagged)
+_MAX_RESOLVE = 65536
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,12 @@ class TraceOptions:
     hull_exit : bool
         A ray that leaves through a face on the mesh's convex hull cannot hit anything
         more: finish it there instead of casting once more to see it miss.
+    hull_exit_after : float
+        The hull faces cost one qhull call (up to ~10 us per hull vertex) and save about
+        a tenth of a view's casts on meshes with large hull faces, so they are found only
+        once the tracer has cast this many rays per mesh vertex (0: before the first
+        cast). The default keeps them out of a 10-view model's setup; a long-lived tracer
+        gets them. Not used for a convex solid (its shortcut needs no hull).
     """
 
     step: float = 1e-6
@@ -91,6 +105,7 @@ class TraceOptions:
     inside_tolerance: float = 0.01
     convex_shortcut: bool = True
     hull_exit: bool = True
+    hull_exit_after: float = 128.0
 
     def __post_init__(self):
         if not (0 < self.step < 1e-2):
@@ -106,6 +121,9 @@ class TraceOptions:
         if int(self.threads) != self.threads or self.threads < 1:
             raise ValueError(f"TraceOptions.threads must be a positive integer, got "
                              f"{self.threads}")
+        if not (self.hull_exit_after >= 0):
+            raise ValueError(f"TraceOptions.hull_exit_after must be >= 0, got "
+                             f"{self.hull_exit_after}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,8 +213,13 @@ class Tracer:
         self._kind = None
         self._convex = False
         self._hull_sign = None
+        self._hull_done = False
+        self._rays_cast = 0
         self._solid_face = None
         self._sphere = None
+        self._wfield = None
+        self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
+        self._caps = None  # Embree scene of the fans closing their openings
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
 
@@ -212,7 +235,14 @@ class Tracer:
             self._kind = self._prepared.kind
             self._convex = self.options.convex_shortcut and _is_convex_solid(self._prepared)
             self._prepared.info["convex"] = int(self._convex)
-            solid = self._kind == SOLID
+            if (self._kind == WSOLID).any():
+                self._has_wsolid = True
+                caps = fans(self._prepared.vertices, self._prepared.openings)
+                if len(caps):
+                    self._caps = embree_scene(caps.reshape(-1, 3),
+                                              np.arange(3 * len(caps)).reshape(-1, 3),
+                                              self.options.robust)
+            solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
@@ -240,10 +270,23 @@ class Tracer:
                 scene = rtcore_scene.EmbreeScene(robust=self.options.robust)
                 TriangleMesh(scene, np.ascontiguousarray(p.vertices),
                              np.ascontiguousarray(p.faces))
-                if self.options.hull_exit:
-                    self._hull_sign = hull_signs(p, self.options.robust)
                 self._scene = scene
             return self._scene
+
+    def _hull(self, n_rays: int):
+        """The hull-face signs to use for a cast of ``n_rays`` rays (None: no hull exit).
+
+        Found once, when the rays cast so far (this cast included) reach
+        ``hull_exit_after`` per vertex; fixed for the whole of one cast, so threads and
+        chunks see the same state."""
+        o = self.options
+        with self._lock:
+            self._rays_cast += n_rays
+            if not self._hull_done and o.hull_exit and not self._convex and \
+                    self._rays_cast >= o.hull_exit_after * len(self._prepare().vertices):
+                self._hull_sign = hull_signs(self._prepare())
+                self._hull_done = True
+            return self._hull_sign
 
     # ------------------------------------------------------------------ casting
     def trace_rays(self, origins, directions) -> RayLayers:
@@ -300,8 +343,12 @@ class Tracer:
             return (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, np.int32),
                     np.zeros(0, bool), np.zeros(0, bool))
         scene = self._get_scene()
+        hull_sign = self._hull(k)
         solid_face = self._solid_face
         start = np.ascontiguousarray(start, dtype=np.float32)
+        # the casts advance their origins in place: keep the starts for the rays that the
+        # winding number decides afterwards
+        start0 = start.copy() if self._has_wsolid else start
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -312,18 +359,18 @@ class Tracer:
             dsel = dirs if shared else dirs[sel]
             if not self._convex:
                 return _cast(scene, solid_face, org, dsel, tsel, step, shell,
-                             int(o.max_hits), self._hull_sign)
+                             int(o.max_hits), hull_sign)
             res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
             if len(redo):
                 sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
                             dsel if shared else np.take(dsel, redo, axis=0),
-                            tsel[redo], step, shell, int(o.max_hits), self._hull_sign)
+                            tsel[redo], step, shell, int(o.max_hits), hull_sign)
                 for arr, val in zip(res, sub):
                     arr[redo] = val
             return res
 
         if o.threads == 1 or k < 4096:
-            return work(slice(0, k))
+            return self._resolve(list(work(slice(0, k))), start0, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
                np.zeros(k, bool), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
@@ -335,7 +382,62 @@ class Tracer:
 
         with ThreadPoolExecutor(o.threads) as ex:
             list(ex.map(work_into, pieces))
-        return out
+        return self._resolve(out, start0, dirs)
+
+    def _winding_field(self) -> WindingField:
+        """libigl's winding number of the faces solid by winding number, built on first
+        need (a ray through one of their holes): about 1 us per face, once per model."""
+        with self._lock:
+            if self._wfield is None:
+                p = self._prepare()
+                self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
+            return self._wfield
+
+    def _resolve(self, res, start, dirs):
+        """Rays with unmatched crossings on a mesh with bodies solid by winding number (open,
+        closed in intent): their thickness is decided by the winding number
+        (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
+        p = self._prepare()
+        if not self._has_wsolid:
+            return res
+        bad = res[4]
+        # rays that hit nothing may still pass through two holes of such a body: those
+        # cross the fans that close its openings
+        miss = np.flatnonzero(res[3] == 0)
+        if len(miss) and self._caps is not None:
+            d = dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)
+            through = self._caps.run(np.take(start, miss, axis=0), d) >= 0
+            if through.any():
+                bad = bad.copy()
+                bad[miss[through]] = True
+        if not bad.any():
+            return res
+        sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
+        o = self.options
+        org = np.take(start, sel, axis=0)
+        d = dirs if len(dirs) == 1 else np.take(dirs, sel, axis=0)
+        pad = 1e-4 * p.scale
+        t_end = _ray_box(org.astype(np.float64), d.astype(np.float64), p.bounds[0] - pad,
+                         p.bounds[1] + pad)[1]
+        res[0][sel] = resolve_rays(self._get_scene(), p.kind, self._winding_field(), org, d,
+                                   t_end, o.step * p.scale, o.shell_thickness * p.scale,
+                                   int(o.max_hits))
+        return res
+
+    def _really_inside(self, camera, start, inside) -> bool:
+        """Whether rays that met more exits than entries really start inside the material:
+        never for a camera outside the bounding box (perspective) or with the whole box in
+        front of its image plane (orthographic); otherwise when the winding number of the
+        solid faces exceeds 1/2 at most of (up to 64 of) their origins. Rays through a hole
+        or an inside-out part from an outside camera are only flagged unresolved."""
+        p = self._prepare()
+        if _outside_box(camera, p.bounds, 1e-4 * p.scale):
+            return False
+        idx = np.flatnonzero(inside)
+        idx = idx[np.linspace(0, len(idx) - 1, min(64, len(idx))).astype(np.int64)]
+        pts = start if len(start) == 1 else np.take(start, idx, axis=0)
+        w = WindingField(p.vertices, p.faces[p.kind != SHELL])(pts)
+        return bool(np.mean(w > 0.5) > 0.5)
 
     def trace(self, camera: Camera) -> Layers:
         """Thickness image of ``camera``.
@@ -344,7 +446,8 @@ class Tracer:
         ------
         ValueError
             If the image is empty or the camera (its rays' origins) is inside a solid
-            part of the mesh.
+            part of the mesh; never for a camera outside the bounding box (see
+            :meth:`_really_inside`).
         """
         if not isinstance(camera, Camera):
             raise ValueError(f"expected a render.Camera, got {type(camera).__name__}")
@@ -357,7 +460,8 @@ class Tracer:
         thick, first, last, hits, unresolved, inside = self._run(h * w, ids, start, dirs, t0)
         n_hit = int(np.count_nonzero(hits))
         n_in = int(np.count_nonzero(inside))
-        if n_in > max(1, self.options.inside_tolerance * n_hit):
+        if n_in > max(1, self.options.inside_tolerance * n_hit) and \
+                self._really_inside(camera, start, inside):
             raise ValueError(
                 f"camera at {np.round(camera.position, 4).tolist()} is inside the mesh: "
                 f"{n_in} of {n_hit} rays that hit start inside a closed part "
@@ -377,6 +481,19 @@ class Tracer:
                       unresolved=img_bad.reshape(h, w), camera=camera)
 
 
+def _outside_box(camera: Camera, bounds, pad) -> bool:
+    """Whether no ray of ``camera`` can start inside the (padded) bounding box: the
+    perspective centre lies outside it, or the whole box is in front of an orthographic
+    camera's image plane."""
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+    if camera.is_orthographic:
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        return bool(camera.project(corners)[1].min() > 0)
+    pos = np.asarray(camera.position, dtype=np.float64)
+    return bool((pos < lo).any() or (pos > hi).any())
+
+
 def _ray_layers(thick, first, last, hits, unresolved, inside) -> RayLayers:
     hit = hits > 0
     return RayLayers(thickness=thick.astype(np.float32),
@@ -390,8 +507,53 @@ def _describe(mesh) -> str:
     return str(meta.get("file_path") or meta.get("file_name") or f"{len(mesh.faces)} faces")
 
 
+_CACHE_KEY = "render_tracers"
+
+
+class _TracerCache:
+    """The tracers of one mesh by :class:`TraceOptions`, kept in the mesh's trimesh cache.
+
+    Pickles (and so deep-copies) empty: a tracer is rebuilt from its mesh anyway, and
+    restoring one while its mesh is still being unpickled cannot work."""
+
+    def __init__(self):
+        self.by_options = {}
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        self.by_options = {}
+
+
+def cached_tracer(mesh, options: Optional[TraceOptions] = None) -> "Tracer":
+    """The :class:`Tracer` of ``mesh`` for ``options``, built once and cached on the mesh.
+
+    Like trimesh's ``mesh.ray``, the tracer lives in ``mesh._cache``, which trimesh clears
+    whenever the geometry changes (it checks a hash of the vertex and face arrays on
+    every access), so a changed mesh gets a new tracer. Objects without a trimesh cache
+    get a new tracer each time.
+    """
+    options = options if options is not None else TraceOptions()
+    cache = getattr(mesh, "_cache", None)
+    if cache is None or not callable(getattr(cache, "verify", None)):
+        return Tracer(mesh, options)
+    holder = cache[_CACHE_KEY]  # verifies the geometry hash first
+    if not isinstance(holder, _TracerCache):
+        holder = _TracerCache()
+        cache[_CACHE_KEY] = holder
+    tracer = holder.by_options.get(options)
+    if tracer is None:
+        tracer = holder.by_options[options] = Tracer(mesh, options)
+    return tracer
+
+
 def trace(mesh, camera: Camera, **options) -> Layers:
     """One-shot thickness image: ``Tracer(mesh, TraceOptions(**options)).trace(camera)``.
+
+    The tracer is cached on the mesh (see :func:`cached_tracer`): a loop of one-shot
+    calls on one mesh prepares it and builds its Embree scene once, like a reused
+    :class:`Tracer`, and a change of the mesh's vertices or faces starts afresh.
 
     Parameters
     ----------
@@ -404,7 +566,7 @@ def trace(mesh, camera: Camera, **options) -> Layers:
     unknown = set(options) - names
     if unknown:
         raise ValueError(f"unknown trace options {sorted(unknown)}; expected {sorted(names)}")
-    return Tracer(mesh, TraceOptions(**options)).trace(camera)
+    return cached_tracer(mesh, TraceOptions(**options)).trace(camera)
 
 
 def to_image_width_units(thickness, camera: Camera, depth: float):
@@ -422,41 +584,3 @@ def to_image_width_units(thickness, camera: Camera, depth: float):
     if not camera.is_orthographic and not (np.isfinite(depth) and depth > 0):
         raise ValueError(f"depth must be positive for a perspective camera, got {depth}")
     return np.asarray(thickness) / camera.image_width_at(depth)
-
-
-def _area_weights(n: int, g: int) -> np.ndarray:
-    """(g, n) matrix averaging n unit cells onto g equal cells by overlap length."""
-    edges = np.arange(g + 1) * (n / g)
-    lo = np.maximum(edges[:-1, None], np.arange(n)[None, :])
-    hi = np.minimum(edges[1:, None], np.arange(n)[None, :] + 1.0)
-    return np.clip(hi - lo, 0.0, None) * (g / n)
-
-
-def area_downsample(a, grid: Union[int, Tuple[int, int]]) -> np.ndarray:
-    """Exact area average of an (H, W) array onto a (grid, grid) (or (gh, gw)) grid.
-
-    Each output cell is the mean of the input over the cell's rectangle, with partly
-    covered input pixels weighted by their overlap, so H and W need not be multiples of
-    the grid. Computed in float64 without BLAS (a block mean when H and W are multiples of
-    the grid, plain einsum loops otherwise), so the result has the same bits on every
-    machine, process and thread count: shard targets depend on it.
-
-    Returns
-    -------
-    (gh, gw) float32 (float64 for float64 input)
-    """
-    a = np.asarray(a)
-    if a.ndim != 2 or a.size == 0:
-        raise ValueError(f"area_downsample expects a non-empty (H, W) array, got {a.shape}")
-    gh, gw = (grid, grid) if np.isscalar(grid) else tuple(grid)
-    if int(gh) != gh or int(gw) != gw or gh < 1 or gw < 1:
-        raise ValueError(f"grid must be positive integers, got {grid}")
-    gh, gw = int(gh), int(gw)
-    h, w = a.shape
-    a64 = a.astype(np.float64)
-    if h % gh == 0 and w % gw == 0:
-        out = a64.reshape(gh, h // gh, gw, w // gw).mean(axis=(1, 3))
-    else:
-        out = np.einsum("ih,hw,jw->ij", _area_weights(h, gh), a64, _area_weights(w, gw),
-                        optimize=False)
-    return out if a.dtype == np.float64 else out.astype(np.float32)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from shards import manifest as mf
+from shards.grid import area_average
 from shards.reader import iter_raw_samples, iter_samples, open_split
-from shards.schema import (SchemaError, area_average, decode_sample, encode_json, encode_npy,
+from shards.schema import (SchemaError, decode_sample, encode_json, encode_npy,
                            encode_png, grid_field, grid_of_field, make_key, sanitize,
                            validate_sample)
 from shards.verify import verify_split
@@ -66,10 +67,22 @@ def test_keys_are_sanitised_without_dots():
 def test_area_average_is_exact():
     a = np.arange(36, dtype=np.float64).reshape(6, 6)
     g = area_average(a, 3)
-    assert g[0, 0] == np.mean([0, 1, 6, 7]) and g.shape == (3, 3)
+    assert g[0, 0] == np.mean([0, 1, 6, 7]) and g.shape == (3, 3) and g.dtype == np.float64
     assert g.mean() == pytest.approx(a.mean())
-    with pytest.raises(ValueError, match="multiple"):
-        area_average(a, 4)
+    assert area_average(a.astype(np.float32), 3).dtype == np.float32
+    rng = np.random.default_rng(0)
+    for h, w, g in ((64, 64, 32), (101, 99, 19), (50, 37, 19), (10, 10, (3, 4))):
+        a = rng.random((h, w))
+        out = area_average(a, g)
+        gh, gw = (g, g) if np.isscalar(g) else g
+        assert out.shape == (gh, gw)
+        # exact area average: brute force by supersampling by the grid size
+        sup = np.repeat(np.repeat(a, gh, axis=0), gw, axis=1)
+        brute = sup.reshape(gh, h, gw, w).mean(axis=(1, 3))
+        np.testing.assert_allclose(out, brute, rtol=1e-5, atol=1e-6)
+    for bad, grid in ((np.zeros((0, 4)), 2), (np.zeros(4), 2), (np.zeros((4, 4)), 0)):
+        with pytest.raises(ValueError):
+            area_average(bad, grid)
 
 
 def test_validate_sample_accepts_good_and_names_the_problem():

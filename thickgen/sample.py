@@ -20,6 +20,7 @@ import numpy as np
 
 from shards import schema
 from shards.cli import check_field_types
+from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
@@ -166,7 +167,9 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         Camera at ``config.rgb_size`` (see :func:`thickgen.views.sample_view`).
     tracer : render.raycast.Tracer
         Built on ``loaded.trace_mesh``.
-    renderer : render.rgb.RGBRenderer
+    renderer : render.rgb.RGBRenderer or render.raycast_shading.RaycastRGBRenderer
+        (see :func:`render.renderers.make_renderer`); its name and platform go into the
+        JSON (``renderer``).
     config : SampleConfig
     seed : int
         The sample seed (:func:`sample_seed`); the scene is drawn from :func:`scene_rng`.
@@ -190,12 +193,12 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     t1 = time.perf_counter()
     timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
 
-    options, rgb, mask = _render(loaded, cam, seed, renderer)
+    options, rgb, mask, used = _render(loaded, cam, seed, renderer)
     t2 = time.perf_counter()
     timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
 
     key = schema.make_key(loaded.record.category, loaded.record.id, view_index)
-    meta = _metadata(loaded, view, cam, tcam, tracer, th, options, mask, key, seed,
+    meta = _metadata(loaded, view, cam, tcam, tracer, th, options, used, mask, key, seed,
                      view_index, run_seed)
     out = _encode(key, config, rgb, mask, th, meta)
     timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
@@ -221,13 +224,15 @@ def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
     thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
     thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
     # exact block mean (the size is a multiple of the grid), the same bits on every machine
-    target = schema.area_average(thick, grid).astype(np.float32)
+    target = area_average(thick, grid).astype(np.float32)
     return _Thickness(thick, thick_world, target, layers)
 
 
 def _render(loaded, cam, seed: int, renderer):
-    """The scene drawn from :func:`scene_rng` and the RGB image and coverage mask (uint8)."""
-    from render.rgb import render_rgb, sample_scene_options
+    """The scene drawn from :func:`scene_rng`, the RGB image and coverage mask (uint8) and
+    the renderer's ``{backend, platform}`` for the JSON."""
+    from render.renderers import render_rgb
+    from render.scene_options import sample_scene_options
 
     options = sample_scene_options(scene_rng(seed))
     # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
@@ -236,11 +241,12 @@ def _render(loaded, cam, seed: int, renderer):
                      depth=False)
     rgb = np.ascontiguousarray(res.rgb, dtype=np.uint8)
     mask = np.ascontiguousarray(res.mask, dtype=np.uint8)
-    return options, rgb, mask
+    return options, rgb, mask, {"backend": res.backend, "platform": res.platform}
 
 
-def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, mask, key: str,
-              seed: int, view_index: int, run_seed: Optional[int]) -> Dict[str, Any]:
+def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, renderer_used,
+              mask, key: str, seed: int, view_index: int,
+              run_seed: Optional[int]) -> Dict[str, Any]:
     """The sample's ``json`` (JSON-safe): provenance, cameras, units, object, statistics."""
     rec = loaded.record
     depth = view.target_depth
@@ -294,6 +300,7 @@ def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, ma
             "unresolved": int(unresolved.sum()),
         },
         "scene": opt_dict,
+        "renderer": renderer_used,
         "mesh": dict(getattr(loaded, "stats", {}) or {}),
         "versions": package_versions(),
     }

@@ -1,0 +1,459 @@
+"""Winding-number inside rule for bodies that are not closed (private to :mod:`render`).
+
+A body that stays open after the repairs of :mod:`render._prepare` (a scan with holes in
+its base, walls modelled with thickness but open along a rim, a nearly closed fuselage) is
+judged once per model by the generalised winding number ``w`` (Jacobson et al. 2013) of
+all open bodies together (:func:`judge_open_bodies`):
+
+* **surface test**: at points just behind and just in front of area-sampled faces
+  (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
+  ``w`` close to 1 behind and close to 0 in front (or 0 / -1: the body is inside out and
+  is flipped); a sheet or a single-surface lamp shade has about +-1/2 on either side;
+* **volume test**: at points spread over the body's bounding box, a solid has ``w`` close
+  to 0 or 1 almost everywhere; a big opening (a zero-thickness mug, a bowl) leaves a region
+  of ``1/4 < |w| < 3/4`` near it.
+
+``w`` is computed exactly from Embree rays (:class:`CappedWinding`: the faces plus fans
+closing their unbalanced edges are a closed surface, whose winding number is an integer
+ray count, minus the fans' own winding number). A body passing both tests is **solid by
+winding number** (``WSOLID``): its faces drive the winding counter like a closed solid's,
+and the rays whose crossings do not match (through a hole) get their intervals decided by
+``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A
+body failing either test is a thin shell; one in between is **uncertain** and also kept as
+a shell (never a flood).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# decision thresholds (measured on the cases of tests/test_inside_rule.py)
+W_IN = 0.75          # |w| above: inside
+W_OUT = 0.25         # |w| below: outside
+SOLID_SURFACE = 0.9  # share of surface samples that must look like a closed surface
+SHELL_SURFACE = 0.6  # below: a shell for sure
+SOLID_AMBIGUOUS = 0.08  # share of ambiguous volume samples (of the non-outside ones)
+SHELL_AMBIGUOUS = 0.25
+N_SURFACE = 64       # surface samples per body (each gives two queries)
+N_VOLUME = 256       # volume samples per body
+MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
+MIN_FACES = 4        # smaller bodies are shells without a test
+
+
+class WindingField:
+    """Generalised winding number of a fixed triangle set (libigl's BVH, built once).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+    """
+
+    def __init__(self, vertices, faces):
+        import igl
+
+        self.n_faces = len(faces)
+        self._bvh = igl.FastWindingNumberBVH()
+        self._bvh.init(np.ascontiguousarray(vertices, dtype=np.float64),
+                       np.ascontiguousarray(faces, dtype=np.int64))
+
+    def __call__(self, points) -> np.ndarray:
+        """(k,) float64 winding numbers at (k, 3) ``points``."""
+        q = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        if not len(q):
+            return np.zeros(0)
+        return np.asarray(self._bvh.winding_number(q), dtype=np.float64).reshape(-1)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """Outcome of :func:`judge_open_bodies` for the bodies judged.
+
+    Attributes
+    ----------
+    bodies : (k,) int64
+        Body ids judged.
+    verdict : (k,) int8
+        ``SOLID_W`` (1), ``UNCERTAIN`` (2) or ``SHELL_W`` (3).
+    flip : (k,) bool
+        The body is inside out (w close to -1 behind its faces): flip it.
+    surface : (k,) float64
+        Share of surface samples that look like a closed surface.
+    ambiguous : (k,) float64
+        Share of ambiguous volume samples among the non-outside ones (or among a quarter
+        of all, when fewer are not outside).
+    field : CappedWinding or None
+        The winding number of the judged bodies (as found, before any flip).
+    """
+
+    bodies: np.ndarray
+    verdict: np.ndarray
+    flip: np.ndarray
+    surface: np.ndarray
+    ambiguous: np.ndarray
+    field: Optional["CappedWinding"] = None
+
+
+SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
+
+
+def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judgement:
+    """Judge open bodies by the winding number of all of them together.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (nf, 3) int64
+    body : (nf,) int64
+        Body of each face.
+    candidates : (k,) int64
+        Open bodies to judge, sorted (already capped and filtered by size).
+    seed : int
+        Seed of the sample points (fixed: same mesh, same decision).
+
+    Returns
+    -------
+    Judgement
+    """
+    candidates = np.asarray(candidates, dtype=np.int64)
+    k = len(candidates)
+    empty = Judgement(candidates, np.full(k, SHELL_W, np.int8), np.zeros(k, bool),
+                      np.zeros(k), np.ones(k))
+    if not k:
+        return empty
+    member = np.isin(body, candidates)
+    fidx = np.flatnonzero(member)
+    f = faces[fidx]
+    field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))))
+    rng = np.random.default_rng(seed)
+    v0 = vertices[f[:, 0]]
+    cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
+    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
+    fb = body[fidx]
+    order = np.argsort(fb, kind="stable")
+    starts = np.searchsorted(fb[order], candidates)
+    ends = np.searchsorted(fb[order], candidates, side="right")
+    # bounding box of each body from its vertices
+    vb = np.full(len(vertices), -1, np.int64)
+    vb[f.reshape(-1)] = np.repeat(np.searchsorted(candidates, fb), 3)
+    vo = np.argsort(vb, kind="stable")
+    vo = vo[vb[vo] >= 0]
+    cut = np.searchsorted(vb[vo], np.arange(k))
+    lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
+    hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
+    size = np.linalg.norm(hi - lo, axis=1)
+    sel = np.empty((k, N_SURFACE), np.int64)
+    for j in range(k):
+        loc = order[starts[j]:ends[j]]
+        a = area[loc]
+        pick = rng.integers(0, len(loc), N_SURFACE) if a.sum() <= 0 else \
+            rng.choice(len(loc), N_SURFACE, p=a / a.sum())
+        sel[j] = loc[pick]
+    sel = sel.reshape(-1)
+    tri = vertices[f[sel]]
+    normal = cross[sel] / np.maximum(area[sel], 1e-300)[:, None]
+    off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
+    c = tri.mean(axis=1)
+    vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
+    queries = np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
+                              (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+    w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
+    behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
+                          w[:, 2 * N_SURFACE:])
+    good_out = ((behind > W_IN) & (np.abs(front) < W_OUT)).mean(axis=1)
+    good_in = ((front < -W_IN) & (np.abs(behind) < W_OUT)).mean(axis=1)
+    flip = good_in > good_out
+    surface = np.maximum(good_out, good_in)
+    av = np.abs(vol)
+    amb = ((av > W_OUT) & (av < W_IN)).sum(axis=1)
+    inn = (av >= W_IN).sum(axis=1)
+    # share of the ambiguous among the non-outside samples (at least a quarter of all:
+    # the bounding box of a cavity's wall holds almost no material)
+    ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
+    verdict = np.full(k, UNCERTAIN, np.int8)
+    verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
+    verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
+    return Judgement(candidates, verdict, flip, surface, ambiguous, field)
+
+
+def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
+                 rounds: int = 6):
+    """Thickness of rays whose crossings do not match, decided by the winding number.
+
+    Along each ray the crossings split ``[0, t_end]`` into segments. A segment is material
+    where the winding counter of the closed solids (``kind == 0``, clamped at 0) is
+    positive, or where ``field`` (the winding number of the bodies solid by winding
+    number) exceeds 1/2: tested just after its start, at its middle and just before its
+    end; where two of these disagree the transition (a ray entering through a hole) is
+    found by bisection (``rounds`` halvings, then linear interpolation of ``w``). Shell
+    crossings outside the material add ``shell``.
+
+    Parameters
+    ----------
+    scene : embreex EmbreeScene
+    kind : (nf,) int8
+        Face kinds of the scene (``render._prepare.SOLID`` / ``SHELL`` / ``WSOLID``).
+    field : WindingField
+        Winding number of the ``WSOLID`` faces.
+    org : (n, 3) float32
+        Ray starts (outside the mesh's bounding box, or the camera).
+    dirs : (n, 3) or (1, 3) float32
+        Unit directions.
+    t_end : (n,) float64
+        Ray parameter where the ray leaves the bounding box.
+    step, shell : float
+        World units.
+    max_hits : int
+
+    Returns
+    -------
+    (n,) float64 thickness
+    """
+    from ._intervals import collect_crossings
+
+    n = len(org)
+    ray, t, prim, enter = collect_crossings(scene, org, dirs, step, max_hits)
+    counts = np.bincount(ray, minlength=n)
+    nseg = counts + 1
+    off = np.concatenate([[0], np.cumsum(nseg)])
+    pos = np.arange(len(ray)) - np.repeat(np.cumsum(counts) - counts, counts)
+    a = np.zeros(off[-1])
+    b = np.empty(off[-1])
+    b[off[1:] - 1] = np.maximum(t_end, 0.0)
+    b[off[ray] + pos] = t
+    a[off[ray] + pos + 1] = t
+    seg_ray = np.repeat(np.arange(n), nseg)
+    # clamped winding counter of the closed solids: S_i - min(0, min_{j<=i} S_j) per ray
+    fk = kind[prim]
+    delta = np.where(fk == 0, np.where(enter, 1, -1), 0)
+    state = np.zeros(off[-1], np.int64)
+    if len(ray):
+        mm = int(counts.max())
+        run = np.zeros(n, np.int64)
+        low = np.zeros(n, np.int64)
+        dm = np.zeros((n, mm), np.int64)
+        dm[ray, pos] = delta
+        for i in range(mm):
+            run += dm[:, i]
+            np.minimum(low, run, out=low)
+            has = counts > i
+            state[off[:-1][has] + i + 1] = (run - low)[has]
+    d = np.asarray(dirs, dtype=np.float64)
+    o = np.asarray(org, dtype=np.float64)
+
+    def wat(r, x):
+        dd = d if len(d) == 1 else d[r]
+        return field(o[r] + dd * x[:, None])
+
+    length = np.maximum(b - a, 0.0)
+    inside_len = np.where(state > 0, length, 0.0)
+    test = np.flatnonzero((state == 0) & (length > 0))
+    ia = np.zeros(len(a), bool)
+    ib = np.zeros(len(a), bool)
+    if len(test):
+        ta, tb_ = a[test], b[test]
+        e = np.minimum(50 * step, 0.25 * (tb_ - ta))
+        pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
+        r = seg_ray[test]
+        wv = wat(np.concatenate([r, r, r]), np.concatenate([pa, pm, pb]))
+        w = wv > 0.5
+        sa, sm, sb = w[:len(test)], w[len(test):2 * len(test)], w[2 * len(test):]
+        ia[test], ib[test] = sa, sb
+        # the bits [a, pa] and [pb, b] follow their end's state
+        total = e * sa + e * sb
+        x0 = np.concatenate([pa, pm])
+        x1 = np.concatenate([pm, pb])
+        w0 = np.concatenate([wv[:len(test)], wv[len(test):2 * len(test)]])
+        w1 = np.concatenate([wv[len(test):2 * len(test)], wv[2 * len(test):]])
+        s0 = w0 > 0.5
+        rr = np.concatenate([r, r])
+        half = np.where(s0, x1 - x0, 0.0)
+        mix = np.flatnonzero(s0 != (w1 > 0.5))
+        if len(mix):
+            # bisection, then linear interpolation of w - 1/2 inside the last bracket
+            lo, hi, wl, wh, sl = x0[mix], x1[mix], w0[mix], w1[mix], s0[mix]
+            for _ in range(rounds):
+                mid = 0.5 * (lo + hi)
+                wm = wat(rr[mix], mid)
+                same = (wm > 0.5) == sl
+                lo, wl = np.where(same, mid, lo), np.where(same, wm, wl)
+                hi, wh = np.where(same, hi, mid), np.where(same, wh, wm)
+            frac = np.clip((0.5 - wl) / np.where(wh != wl, wh - wl, 1.0), 0.0, 1.0)
+            xs = lo + frac * (hi - lo)
+            half[mix] = np.where(sl, xs - x0[mix], x1[mix] - xs)
+        total += half[:len(test)] + half[len(test):]
+        inside_len[test] = total
+    thick = np.bincount(seg_ray, weights=inside_len, minlength=n)
+    if len(ray):
+        before = off[ray] + pos  # the segment ending at each crossing
+        outside = (state[before] == 0) & ~ib[before] & (state[before + 1] == 0) & \
+            ~ia[before + 1]
+        sh = (fk == 1) & outside
+        thick += shell * np.bincount(ray, weights=sh, minlength=n)
+    return thick
+
+
+def closing_caps(vertices, faces, dome: float = 0.01) -> np.ndarray:
+    """Triangles that close ``faces``: one fan triangle per unit of edge imbalance (an edge
+    used more often in one direction than in the other: a boundary edge, an inconsistently
+    wound non-manifold edge), to the centroid of the connected chain of such edges. The
+    faces together with their caps are balanced (a closed, consistently oriented surface),
+    so their winding number is an integer: the signed crossing count of any ray. Each apex
+    is raised by ``dome`` x its chain's mean radius along the fan's normal.
+
+    Returns
+    -------
+    (c, 3, 3) float64
+    """
+
+    nv = len(vertices)
+    d = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
+    uniq, first, inv = np.unique(lo * nv + hi, return_index=True, return_inverse=True)
+    net = np.bincount(inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
+                      minlength=len(uniq)).astype(np.int64)
+    bad = np.flatnonzero(net != 0)
+    if not len(bad):
+        return np.zeros((0, 3, 3))
+    a, b = lo[first[bad]], hi[first[bad]]
+    u = np.where(net[bad] > 0, a, b)  # the surplus direction u -> v
+    v = np.where(net[bad] > 0, b, a)
+    rep = np.abs(net[bad])
+    return fans(vertices, np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1), dome)
+
+
+def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
+    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
+    being the centroid of the connected chain of edges it belongs to (non-simple
+    boundaries, such as two holes touching at a vertex, make one chain), raised by
+    ``dome`` x the chain's mean radius along the fan's normal (so that the fans of two
+    coplanar openings, the outer and inner rim of a cup, never coincide).
+
+    Returns
+    -------
+    (b, 3, 3) float64
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if not len(e):
+        return np.zeros((0, 3, 3))
+    u, v = e[:, 0], e[:, 1]
+    nv = len(vertices)
+    g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    _, ci = np.unique(lab[u], return_inverse=True)
+    ci = ci.reshape(-1)
+    pts = np.asarray(vertices, np.float64)
+    cnt = np.bincount(ci)
+    centre = np.stack([np.bincount(ci, weights=pts[u, k]) for k in range(3)], axis=1)
+    centre /= cnt[:, None]
+    pu, pv = pts[u] - centre[ci], pts[v] - centre[ci]
+    vec = np.stack([np.bincount(ci, weights=x) for x in np.cross(pv, pu).T], axis=1)
+    nrm = np.linalg.norm(vec, axis=1, keepdims=True)
+    radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
+    centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
+    return np.stack([centre[ci], pts[v], pts[u]], axis=1)
+
+
+class CappedWinding:
+    """Generalised winding number of a face set F from Embree rays.
+
+    With C = :func:`closing_caps` (F), F and C together are a closed, consistently oriented
+    surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the signed count of the crossings of
+    F and C by one ray from ``p`` (an integer, from Embree casts), ``w_C`` the winding
+    number of the few caps (libigl, on the caps only). No hierarchy is built over F: the
+    cost is an Embree scene (shared with the tracer when given) and a few casts per point.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+        F.
+    scene : embreex EmbreeScene, optional
+        A scene whose primitive ids index ``counted`` (default: a new scene of F).
+    counted : (n_scene,) bool, optional
+        Which scene primitives belong to F (default: all).
+    step : float
+        Re-cast offset (world units).
+    max_hits : int
+    """
+
+    def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        self.caps = closing_caps(vertices, faces)
+        self.scene = scene if scene is not None else embree_scene(vertices, faces)
+        self.counted = counted
+        self.step = float(step)
+        self.max_hits = int(max_hits)
+        self._cap_scene = self._cap_field = None
+        if len(self.caps):
+            cv = self.caps.reshape(-1, 3)
+            cf = np.arange(len(cv)).reshape(-1, 3)
+            self._cap_scene = embree_scene(cv, cf)
+            self._cap_field = WindingField(cv, cf)
+
+    def crossings(self, org, dirs):
+        """Signed crossings (``ray, t, sign``; +1 = leaving) of F and its caps by rays from
+        ``org`` along unit ``dirs`` ((n, 3) or (1, 3)), sorted along each ray."""
+        from ._intervals import collect_crossings
+
+        org32 = np.ascontiguousarray(org, dtype=np.float32)
+        d32 = np.ascontiguousarray(dirs, dtype=np.float32)
+        ray, t, prim, enter = collect_crossings(self.scene, org32, d32, self.step,
+                                                self.max_hits)
+        if self.counted is not None:
+            keep = self.counted[prim]
+            ray, t, enter = ray[keep], t[keep], enter[keep]
+        if self._cap_scene is not None:
+            cr, ct, _, ce = collect_crossings(self._cap_scene, org32, d32, self.step,
+                                              self.max_hits)
+            ray, t, enter = (np.concatenate([ray, cr]), np.concatenate([t, ct]),
+                             np.concatenate([enter, ce]))
+        o = np.lexsort((t, ray))
+        return ray[o], t[o], np.where(enter[o], -1, 1)
+
+    def at_rays(self, org, dirs, ray, s, events=None) -> np.ndarray:
+        """w_F at the points ``org[ray] + s * dirs[ray]``; ``events`` are the crossings of
+        the rays (:meth:`crossings`), computed when not given."""
+        org = np.asarray(org, dtype=np.float64)
+        d = np.asarray(dirs, dtype=np.float64)
+        s = np.asarray(s, dtype=np.float64)
+        er, et, es = self.crossings(org, d) if events is None else events
+        # W at s = the sum of the signs of the crossings beyond s on the same ray
+        span = float(max(et.max(initial=0.0), s.max(initial=0.0))) + 1.0
+        suffix = np.concatenate([np.cumsum(es[::-1])[::-1], [0]])
+        ray_end = np.searchsorted(er, np.arange(len(org)), side="right")
+        pos = np.searchsorted(er * span + et, ray * span + s, side="right")
+        W = suffix[pos] - suffix[ray_end[ray]]
+        if self._cap_field is None:
+            return W.astype(np.float64)
+        dd = d if len(d) == 1 else d[ray]
+        return W - self._cap_field(org[ray] + dd * s[:, None])
+
+    def __call__(self, points, seed: int = 0) -> np.ndarray:
+        """w_F at (k, 3) ``points`` (one ray each, in random directions)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        d = np.random.default_rng(seed).normal(size=points.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        k = len(points)
+        return self.at_rays(points, d, np.arange(k), np.zeros(k))
+
+
+def embree_scene(vertices, faces, robust: bool = True):
+    """An embreex scene of one triangle mesh (float32 vertices, int32 faces)."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcore_scene.EmbreeScene(robust=robust)
+    TriangleMesh(scene, np.ascontiguousarray(vertices, dtype=np.float32),
+                 np.ascontiguousarray(faces, dtype=np.int32))
+    return scene
