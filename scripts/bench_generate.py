@@ -74,9 +74,9 @@ def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_co
     from render.raycast import Tracer
     from render.rgb import RGBRenderer
     from shards.writer import ShardWriter
-    from thickgen.sample import make_sample, object_points, sample_seed, sample_view, view_rng
+    from thickgen.sample import build_sample, object_points, sample_seed, sample_view
 
-    scfg = cfg.sample_config()
+    scfg = cfg.sample
     renderer = RGBRenderer()
     # warm the OpenGL context outside the timing (once per process in a real run)
     t = clock()
@@ -105,10 +105,8 @@ def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_co
             timings["setup"] = timings.get("setup", 0.0) + clock() - t1
             for v in range(views):
                 seed = sample_seed(0, rec.id, v)
-                view = sample_view(pts, view_rng(seed), scfg.view, width=scfg.rgb_size,
-                                   height=scfg.rgb_size)
-                s = make_sample(loaded, view, tracer, renderer, scfg, seed, view_index=v,
-                                timings=timings)
+                s = build_sample(loaded, tracer, pts, renderer, scfg, seed, view_index=v,
+                                 timings=timings)
                 tw = clock()
                 w.write(s)
                 timings["write"] = timings.get("write", 0.0) + clock() - tw
@@ -148,7 +146,7 @@ def run_naive(files, n_samples, cfg, out_dir):
     from thickgen.sample import object_points, sample_view
 
     setup_headless_gl()
-    scfg = cfg.sample_config()
+    scfg = cfg.sample
     timings = {"load": 0.0, "thickness": 0.0, "rgb": 0.0, "encode": 0.0, "write": 0.0}
     t0 = time.perf_counter()
     with tarfile.open(os.path.join(out_dir, "naive.tar"), "w") as tf:
@@ -264,7 +262,8 @@ def main(argv=None):
     from thickgen.plan import GenerateConfig
     from thickgen.sources import open_source
 
-    cfg = GenerateConfig(rgb_size=args.rgb_size, thickness_size=args.thickness_size, grid=19)
+    cfg = GenerateConfig.from_dict(dict(rgb_size=args.rgb_size, thickness_size=args.thickness_size,
+                                        grid=19))
     tmp = tempfile.mkdtemp(prefix="bench_generate_")
     try:
         if args.heavy_models:
@@ -306,11 +305,11 @@ def main(argv=None):
         if args.e2e_workers:
             from thickgen.generate import generate
 
-            g = GenerateConfig(source=f"meshes:{folder}", source_split=None,
-                               source_options={"cache": cache}, out=os.path.join(tmp, "e2e"),
-                               views_per_model=args.views, rgb_size=args.rgb_size,
-                               thickness_size=args.thickness_size,
-                               samples_per_shard=max(1, args.views * 2))
+            g = GenerateConfig.from_dict(dict(
+                source=f"meshes:{folder}", source_split=None, source_options={"cache": cache},
+                out=os.path.join(tmp, "e2e"), views_per_model=args.views,
+                rgb_size=args.rgb_size, thickness_size=args.thickness_size,
+                samples_per_shard=max(1, args.views * 2)))
             summ = generate(g, workers=args.e2e_workers, progress=False)
             print(f"generate, {args.e2e_workers} workers: {summ.line()} -> "
                   f"{summ.samples_per_s / args.e2e_workers:.2f} samples/s per worker "

@@ -28,7 +28,7 @@ from __future__ import annotations
 import io
 import json
 import re
-from typing import Any, Dict, Iterable, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
@@ -38,7 +38,7 @@ __all__ = [
     "SCHEMA_VERSION", "RGB_FIELDS", "THICK_FIELD", "MASK_FIELD", "JSON_FIELD",
     "SchemaError", "sanitize", "make_key", "grid_field", "grid_of_field",
     "encode_png", "encode_jpeg", "encode_npy", "encode_json", "decode_npy", "decode_image",
-    "decode_sample", "validate_sample", "sample_fields", "check_unique_keys",
+    "decode_sample", "validate_sample", "sample_fields",
 ]
 
 SCHEMA_VERSION = 1
@@ -251,6 +251,23 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
     g = s["grid"]
     if grid is not None and g != grid:
         raise SchemaError(f"sample {key!r}: grid field thick{g}.npy, expected thick{grid}.npy")
+    _check_grid_targets(key, raw, s, atol)
+    _check_images(key, s, rgb_size)
+    meta = s.get("meta")
+    if not isinstance(meta, dict):
+        raise SchemaError(f"sample {key!r}: json metadata is not an object")
+    for f in ("model_id", "category", "seed", "camera", "view", "units"):
+        if f not in meta:
+            raise SchemaError(f"sample {key!r}: json metadata lacks {f!r}")
+    if meta.get("key") not in (None, key):
+        raise SchemaError(f"sample {key!r}: json metadata key {meta.get('key')!r} differs")
+    return s
+
+
+def _check_grid_targets(key: str, raw: Mapping[str, Any], s: Dict[str, Any],
+                        atol: float) -> None:
+    """Every ``thick{g}.npy`` is float32 (g, g) and the area average of ``thick.npy``."""
+    t = s["thick"]
     for name in [k for k in s if k.startswith("thick") and k != "thick"]:
         gg = int(name[5:])
         tgt_raw = decode_npy(raw[grid_field(gg)])
@@ -265,6 +282,10 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
         if np.any(err > atol + 1e-3 * np.abs(expect)):
             raise SchemaError(f"sample {key!r}: {grid_field(gg)} differs from the area average of "
                               f"thick.npy by up to {err.max():.3g}")
+
+
+def _check_images(key: str, s: Dict[str, Any], rgb_size: Optional[int]) -> None:
+    """``rgb`` is (H, W, 3) uint8 (of ``rgb_size`` when given), ``mask`` uint8 (H, W)."""
     rgb = s["rgb"]
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise SchemaError(f"sample {key!r}: rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
@@ -273,20 +294,4 @@ def validate_sample(raw: Mapping[str, Any], *, rgb_size: Optional[int] = None,
     m = s["mask"]
     if m.dtype != np.uint8 or m.shape != rgb.shape[:2]:
         raise SchemaError(f"sample {key!r}: mask must be uint8 {rgb.shape[:2]}, got {m.dtype} {m.shape}")
-    meta = s.get("meta")
-    if not isinstance(meta, dict):
-        raise SchemaError(f"sample {key!r}: json metadata is not an object")
-    for f in ("model_id", "category", "seed", "camera", "view", "units"):
-        if f not in meta:
-            raise SchemaError(f"sample {key!r}: json metadata lacks {f!r}")
-    if meta.get("key") not in (None, key):
-        raise SchemaError(f"sample {key!r}: json metadata key {meta.get('key')!r} differs")
-    return s
 
-
-def check_unique_keys(keys: Iterable[str]) -> List[str]:
-    """Keys that occur more than once (sorted)."""
-    seen, dup = set(), set()
-    for k in keys:
-        (dup if k in seen else seen).add(k)
-    return sorted(dup)

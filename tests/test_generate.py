@@ -72,7 +72,7 @@ def _config(out, **kw):
     base = dict(source="solids", source_options={"n": 16}, out=str(out), views_per_model=2,
                 samples_per_shard=6, **SMALL)
     base.update(kw)
-    return GenerateConfig(**base)
+    return GenerateConfig.from_dict(base)
 
 
 def _tree_bytes(d):
@@ -264,8 +264,9 @@ def test_plain_webdataset_reads_shards(reference):
 
 
 def test_real_mesh_folder(tmp_path, ycb_folder):
-    cfg = GenerateConfig(source=f"meshes:{ycb_folder}", source_split=None, out=str(tmp_path),
-                         views_per_model=2, samples_per_shard=3, image_format="jpg", **SMALL)
+    cfg = GenerateConfig.from_dict(dict(source=f"meshes:{ycb_folder}", source_split=None,
+                                        out=str(tmp_path), views_per_model=2,
+                                        samples_per_shard=3, image_format="jpg", **SMALL))
     s = generate(cfg, workers=2, progress=False)
     assert s.written_samples == 8 and s.failed_models == 0
     rep = verify_split(str(tmp_path), "train")
@@ -588,8 +589,9 @@ def test_discovery_failures_are_recorded(tmp_path):
     (root / "box").mkdir(parents=True)
     trimesh.creation.box().export(str(root / "box" / "a.stl"))
     (root / "manifest.csv").write_text("path,category\nbox/a.stl,box\nbox/gone.stl,box\n")
-    cfg = GenerateConfig(source=f"meshes:{root}", source_split=None, out=str(tmp_path / "o"),
-                         views_per_model=1, rgb_size=32, thickness_size=19, grid=19)
+    cfg = GenerateConfig.from_dict(dict(source=f"meshes:{root}", source_split=None,
+                                        out=str(tmp_path / "o"), views_per_model=1, rgb_size=32,
+                                        thickness_size=19, grid=19))
     s = generate(cfg, workers=1, progress=False)
     assert s.written_samples == 1 and s.failed_models == 1
     generate(cfg, workers=1, progress=False)  # resume: not logged twice
@@ -893,3 +895,110 @@ def test_sigterm_summary_counts_every_committed_shard(reference, tmp_path):
     assert listed == sorted(os.path.basename(p) for p in glob.glob(str(out / "*.tar")))
     said = re.search(r"(\d+) samples written in (\d+) shards this run", stdout)
     assert said and int(said.group(2)) == len(listed) >= 1, stdout
+
+
+def test_config_nests_sample_settings_with_a_stable_flat_form():
+    """``GenerateConfig.sample`` holds the sample settings (no copies); the flat on-disk form
+    and the plan fingerprint are those the flat config wrote (hashes computed with it), so
+    existing output folders resume."""
+    from thickgen.sample import SampleConfig
+
+    flat = dict(source="meshes:/m", out="/y", split="val", source_split=None,
+                source_options={"n": 3, "prepare": {"strict_materials": True}}, num_samples=40,
+                seed=3, rgb_size=64, thickness_size=38, grid=19, image_format="jpg",
+                jpeg_quality=80, png_compression=5,
+                view={"distribution": "sphere", "fov_range": [30, 40]}, samples_per_shard=10,
+                model_timeout_s=5, name="n")
+    cfg = GenerateConfig.from_dict(flat)
+    assert isinstance(cfg.sample, SampleConfig) and cfg.sample.rgb_size == 64
+    assert cfg.sample.view.fov_range == (30.0, 40.0) and not hasattr(cfg, "rgb_size")
+    assert cfg.fingerprint() == "d2f594cd90ef0b8b74fcfbdeb6cff8f3c578287fa1e7d26df59e9c10805e1c92"
+    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+        "4ebe0061dc2c74e0350998149ce2f1073f79c3d257aa2a8204c91117c360827a"
+    d = cfg.to_dict()
+    assert "sample" not in d and d["rgb_size"] == 64 and d["view"]["fov_range"] == [30.0, 40.0]
+    assert GenerateConfig.from_dict(d) == cfg
+    assert cfg.with_(out="/z").fingerprint() == cfg.fingerprint()  # out is a runtime field
+    assert cfg.with_(rgb_size=32).sample.rgb_size == 32
+    with pytest.raises(ValueError, match=r"rgb_size: expected an integer, got 'x' \(str\)"):
+        GenerateConfig.from_dict(dict(flat, rgb_size="x"))
+    with pytest.raises(ValueError, match="unknown configuration keys"):
+        GenerateConfig.from_dict(dict(flat, sample={}))
+    assert GenerateConfig.from_dict(dict(flat, rgb_size=64.0)).fingerprint() == cfg.fingerprint()
+
+
+def _slow_pid(_):
+    time.sleep(0.5)
+    return os.getpid()
+
+
+def test_worker_pids_are_the_pools_workers():
+    """The hard timeout reads loky's private ``executor._processes``: fail here (not silently in
+    a run) when a loky release changes it."""
+    from joblib.externals.loky import ProcessPoolExecutor
+
+    from thickgen.generate import worker_pids
+
+    ex = ProcessPoolExecutor(max_workers=2, timeout=60)
+    try:
+        seen = set(ex.map(_slow_pid, range(4)))
+        pids = worker_pids(ex)
+        assert len(pids) == 2 and seen <= pids and os.getpid() not in pids
+    finally:
+        ex.shutdown(wait=True, kill_workers=True)
+
+
+def test_plan_fingerprints_are_stable():
+    """The config and shard-plan fingerprints of a fixed run are those integ's code wrote
+    into ``_state/*.done.json`` before the config was nested and run state moved to
+    :mod:`thickgen.runstate` (a changed fingerprint makes every existing folder rebuild)."""
+    from thickgen.plan import plan_shards, resolve_source, select_records
+
+    cfg = GenerateConfig.from_dict(dict(source="solids", out="/x", num_samples=40,
+                                        samples_per_shard=10, seed=3))
+    plans = plan_shards(cfg, select_records(resolve_source(cfg.source), cfg))
+    assert cfg.fingerprint() == "5d5c29c8ad75bfc6283679ffd70bc01b1bd17e43cd02d1e24501e4a47e835974"
+    assert [p.fingerprint[:16] for p in plans] == [
+        "05900a7472b1269f", "f71a5c5657d5c763", "4f8922f9f46a8125", "a65506bec3fa00ce"]
+
+
+def test_runstate_is_one_api_for_driver_and_workers(tmp_path):
+    """thickgen.runstate: config, done records, progress, exclusions and temporaries of an
+    output folder, written and read back through one module."""
+    from thickgen import runstate as rs
+    from thickgen.plan import plan_shards, resolve_source, select_records
+
+    out = str(tmp_path)
+    cfg = GenerateConfig.from_dict(dict(source="solids", out=out, num_samples=4,
+                                        samples_per_shard=2))
+    os.makedirs(rs.state_dir(out))
+    rs.save_config(cfg)
+    assert rs.load_saved_config(out, "train") == cfg
+    with open(rs.config_path(out, "train")) as f:
+        assert json.load(f)["config_sha256"] == cfg.fingerprint()
+    with pytest.raises(ValueError, match="different configuration"):
+        rs.save_config(cfg.with_(seed=1))
+    plan = plan_shards(cfg, select_records(resolve_source("solids"), cfg))[0]
+    log = rs.ProgressLog(out, plan.name)
+    log.event(event="begin", shard=plan.name)
+    log.event(event="start", model="m1")
+    log.close()
+    model, pid, _ = rs.current_model(out, plan.name)
+    assert (model, pid) == ("m1", os.getpid())
+    assert rs.started_since(out, plan.name, time.time() - 60)
+    assert rs.shard_status(out, plan) is None  # no record yet
+    with open(os.path.join(out, plan.name), "wb") as f:
+        f.write(b"tar bytes")
+    from shards.writer import sha256_file
+
+    rec = {"count": 2, "size": 9, "sha256": sha256_file(os.path.join(out, plan.name)),
+           "fingerprint": plan.fingerprint}
+    rs.write_done(out, plan.name, rec)
+    assert rs.shard_status(out, plan) == rec
+    assert list(rs.done_records(out)) == [("train", plan.name, rec)]
+    rs.save_exclusion(out, plan.name, "m1", "crashed")
+    assert rs.load_exclusions(out, plan.name) == {"m1": "crashed"}
+    tmp = os.path.join(out, f".{plan.name}.123.tmp")
+    open(tmp, "w").close()
+    rs.remove_temporaries(out, plan.name)
+    assert not os.path.exists(tmp)

@@ -31,8 +31,6 @@ model failed.
 
 from __future__ import annotations
 
-import glob
-import json
 import logging
 import os
 import signal
@@ -41,54 +39,24 @@ from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from shards.manifest import build_manifest, parse_shard_name, write_manifest
+from shards.manifest import build_manifest, write_manifest
 from shards.schema import SCHEMA_VERSION, sample_fields
-from shards.writer import sha256_file
 from thickgen.failures import FailureLog, NodeFault, exc_chain
 from thickgen.locks import ShardLocks, manifest_lock
-from thickgen.plan import (GenerateConfig, ShardPlan, load_config_file, parse_shard_range,
-                           plan_shards, resolve_source, select_records)
+from thickgen.plan import (GenerateConfig, ShardPlan, parse_shard_range, plan_shards,
+                           resolve_source, select_records)
 from thickgen.progress import progress_bar
-from thickgen.worker import (FAILURES_NAME, RetryAlone, ShardTask, build_shard,
-                             build_shard_or_retry, read_done,
-                             read_progress, state_dir, worker_init, write_json_atomic)
+from thickgen.runstate import (current_model, done_records, failures_path,
+                               load_exclusions, load_saved_config, read_progress,
+                               remove_temporaries, save_config, save_exclusion, shard_status,
+                               started_since, state_dir)
+from thickgen.worker import RetryAlone, ShardTask, build_shard, build_shard_or_retry, worker_init
 
 __all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
-           "prepare_run", "default_workers",
-           "shard_status", "rebuild_manifest", "config_path", "save_config", "load_saved_config",
-           "dry_run", "load_config_file"]
+           "prepare_run", "default_workers", "rebuild_manifest", "dry_run", "worker_pids"]
 
 log = logging.getLogger(__name__)
 
-
-
-def config_path(out: str, split: str) -> str:
-    return os.path.join(out, f"config-{split}.json")
-
-
-def save_config(config: GenerateConfig) -> str:
-    """Save the resolved config beside the shards (refuses to mix different configs)."""
-    path = config_path(config.out, config.split)
-    old = load_saved_config(config.out, config.split)
-    if old is not None and old.fingerprint() != config.fingerprint():
-        diff = sorted(k for k, v in config.fingerprint_dict().items()
-                      if old.fingerprint_dict().get(k) != v)
-        raise ValueError(f"{path}: {config.out} holds split {config.split!r} generated with a "
-                         f"different configuration (differs in {diff}); use another --out or "
-                         f"delete the old shards")
-    if old is None:
-        write_json_atomic(path, dict(config.to_dict(), config_sha256=config.fingerprint()))
-    return path
-
-
-def load_saved_config(out: str, split: str) -> Optional[GenerateConfig]:
-    path = config_path(out, split)
-    if not os.path.isfile(path):
-        return None
-    d = load_config_file(path)
-    d.pop("config_sha256", None)
-    d["out"] = out
-    return GenerateConfig.from_dict(d)
 
 
 # ---------------------------------------------------------------------------- summary
@@ -151,41 +119,7 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# ---------------------------------------------------------------------------- state
-def shard_status(config: GenerateConfig, plan: ShardPlan, check: str = "checksum") -> Optional[dict]:
-    """The done record of a shard when it is complete and valid for this plan, else None.
-
-    ``check``: ``'checksum'`` (sha256 of the tar), ``'size'`` or ``'exists'``.
-    """
-    rec = read_done(config.out, plan.name)
-    path = os.path.join(config.out, plan.name)
-    if rec is None or rec.get("fingerprint") != plan.fingerprint or not os.path.isfile(path):
-        return None
-    if check in ("size", "checksum") and os.path.getsize(path) != rec.get("size"):
-        return None
-    if check == "checksum" and sha256_file(path) != rec.get("sha256"):
-        return None
-    return rec
-
-
-def _exclusions_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.exclude.json")
-
-
-def _load_exclusions(out: str, name: str) -> Dict[str, str]:
-    try:
-        with open(_exclusions_path(out, name), encoding="utf-8") as f:
-            return dict(json.load(f))
-    except (FileNotFoundError, ValueError):
-        return {}
-
-
-def _save_exclusion(out: str, name: str, model_id: str, reason: str) -> None:
-    ex = _load_exclusions(out, name)
-    ex[model_id] = reason
-    write_json_atomic(_exclusions_path(out, name), ex)
-
-
+# ---------------------------------------------------------------------------- manifest
 def rebuild_manifest(out: str, plans: Optional[Sequence[ShardPlan]] = None,
                      config: Optional[GenerateConfig] = None) -> Dict[str, Any]:
     """Rebuild ``_info.json`` from the shards' done records.
@@ -201,15 +135,7 @@ def _rebuild_manifest(out, plans, config) -> Dict[str, Any]:
     planned = {p.name: p for p in plans} if plans else {}
     split_of_plan = plans[0].split if plans else None
     entries = []
-    for path in sorted(glob.glob(os.path.join(state_dir(out), "*.done.json"))):
-        name = os.path.basename(path)[: -len(".done.json")]
-        parsed = parse_shard_name(name)
-        if parsed is None or not os.path.isfile(os.path.join(out, name)):
-            continue
-        split = parsed[0]
-        rec = read_done(out, name)
-        if rec is None:
-            continue
+    for split, name, rec in done_records(out):
         if split == split_of_plan:
             p = planned.get(name)
             if p is None or rec.get("fingerprint") != p.fingerprint:
@@ -222,9 +148,9 @@ def _rebuild_manifest(out, plans, config) -> Dict[str, Any]:
         if cfg is not None:
             info["thickgen"] = {
                 "schema_version": SCHEMA_VERSION,
-                "fields": sample_fields(cfg.grid, cfg.image_format),
-                "rgb_size": cfg.rgb_size, "thickness_size": cfg.thickness_size,
-                "grid": cfg.grid, "config_sha256": cfg.fingerprint(),
+                "fields": sample_fields(cfg.sample.grid, cfg.sample.image_format),
+                "rgb_size": cfg.sample.rgb_size, "thickness_size": cfg.sample.thickness_size,
+                "grid": cfg.sample.grid, "config_sha256": cfg.fingerprint(),
             }
         if plans and split == split_of_plan:
             info["thickgen"]["planned_shards"] = len(plans)
@@ -242,7 +168,7 @@ class _Run:
                  total: int):
         self.config = config
         self.summary = summary
-        self.flog = FailureLog(os.path.join(config.out, FAILURES_NAME))
+        self.flog = FailureLog(failures_path(config.out))
         self.bar = progress_bar(total=total, unit="sample", disable=not progress,
                                 desc=f"generate {config.split}")
         self.credited: Dict[str, int] = {}
@@ -286,24 +212,6 @@ class _Run:
 
     def close(self):
         self.bar.close()
-
-
-def _current_model(out: str, name: str):
-    """(model id, pid, start time) of the model being processed, or None."""
-    ev = read_progress(out, name)
-    if not ev or ev[-1].get("event") != "start":
-        return None
-    e = ev[-1]
-    return e.get("model"), e.get("pid"), float(e.get("t", 0.0))
-
-
-def _started_since(out: str, name: str, since: float, inside: bool = True) -> bool:
-    """Whether the last attempt at a shard began after ``since`` (and, with ``inside``, is
-    in the middle of a model)."""
-    ev = read_progress(out, name)
-    begin = [e for e in ev if e.get("event") == "begin"]
-    return bool(begin and float(begin[-1].get("t", 0)) >= since - 1.0
-                and (not inside or ev[-1].get("event") == "start"))
 
 
 def _hard_timeout(config: GenerateConfig) -> float:
@@ -356,19 +264,19 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                 raise exc
         # only progress files of attempts begun in this round (not stale ones of a killed run)
         running = [futures[f].plan for f in pending
-                   if _started_since(cfg.out, futures[f].plan.name, since, inside=False)]
+                   if started_since(cfg.out, futures[f].plan.name, since, inside=False)]
         run.poll(running)
         if hard:
-            pids = set(getattr(executor, "_processes", {}) or {})
+            pids = worker_pids(executor)
             for p in running:
-                cur = _current_model(cfg.out, p.name)
+                cur = current_model(cfg.out, p.name)
                 if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
                         and time.time() - cur[2] > hard):
                     killed[p.name] = cur[0]
                     if run.isolated:  # alone on the node and still stuck: the model's fault
                         log.warning("model %s in %s exceeded the hard timeout (%.0f s) running "
                                     "alone: killing worker %s", cur[0], p.name, hard, cur[1])
-                        _save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
+                        save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
                         run.fail(cur[0], "timeout",
                                  f"worker killed after {hard:.0f} s (hard timeout)")
                     else:
@@ -381,6 +289,20 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
                     except (ProcessLookupError, PermissionError):
                         pass
     return broken
+
+
+def worker_pids(executor) -> set:
+    """The pids of a loky pool's live workers (the hard timeout kills only those).
+
+    loky has no public API for it: this reads ``executor._processes`` (pid -> process), which
+    ``tests/test_generate.py::test_worker_pids_are_the_pools_workers`` checks against the pids
+    the workers report, so a loky release that changes it fails that test instead of silently
+    disabling the hard timeout."""
+    procs = getattr(executor, "_processes", None)
+    if procs is None:
+        raise RuntimeError("this loky version has no executor._processes: the hard timeout "
+                           "cannot tell its workers (see thickgen.generate.worker_pids)")
+    return {int(pid) for pid in dict(procs)}
 
 
 def _worker_env(workers: int) -> Dict[str, str]:
@@ -402,7 +324,7 @@ def _is_worker_death(exc: BaseException) -> bool:
 
 def _task(config: GenerateConfig, plan: ShardPlan, attempt: int = 0,
           isolated: bool = False) -> ShardTask:
-    return ShardTask(config, plan, frozenset(_load_exclusions(config.out, plan.name)), attempt,
+    return ShardTask(config, plan, frozenset(load_exclusions(config.out, plan.name)), attempt,
                      isolated)
 
 
@@ -422,7 +344,7 @@ def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -
                 run.summary.crashes += 1
                 if broken[0][1] == HARD_TIMEOUT:  # excluded and recorded when it was killed
                     continue
-                cur = _current_model(cfg.out, t.plan.name)
+                cur = current_model(cfg.out, t.plan.name)
                 if cur is None or attempt >= max_attempts:
                     raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times "
                                        f"outside any model (last error: "
@@ -434,7 +356,7 @@ def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -
                           f"({_death_reason(broken[0][1])})")
                 log.warning("model %s (%s) crashed its worker; rebuilding %s without it",
                             model_id, rec.path, t.plan.name)
-                _save_exclusion(cfg.out, t.plan.name, model_id, reason)
+                save_exclusion(cfg.out, t.plan.name, model_id, reason)
                 run.fail(model_id, "crash", reason, str(rec.path), rec.source)
     finally:
         run.isolated = False
@@ -589,18 +511,7 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
     save_config(config)
     summary = GenerateSummary(planned_shards=len(prep.plans), selected_shards=len(prep.selected))
     with ShardLocks(config.out, config.split) as locks:
-        todo: List[ShardPlan] = []
-        for p in prep.selected:
-            rec = shard_status(config, p, check)
-            if rec is not None:
-                summary.skipped_shards += 1
-                summary.skipped_samples += int(rec["count"])
-            else:
-                todo.append(p)
-        # one run per shard: a second run on these shards refuses (disjoint ranges run on)
-        locks.acquire([(p.index, p.name) for p in todo])
-        for p in todo:
-            _remove_temporaries(config.out, p.name)  # left by a killed writer of this shard
+        todo = _claim_shards(prep, check, summary, locks)
         if not prep.selected:
             log.warning("--shard-range %s selects no shards: the plan has %d (0:%d)",
                         shard_range, len(prep.plans), len(prep.plans))
@@ -609,30 +520,58 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         log.info("%d shards planned, %d selected, %d to do, %d workers", len(prep.plans),
                  len(prep.selected), len(todo), summary.workers)
         run = _Run(config, summary, progress, sum(len(p.items) for p in todo))
-        try:
-            _record_discovery_failures(run, prep.discovery_failures)
-            if hard_timeout_s is not None:
-                run.hard_timeout = float(hard_timeout_s)
-            _run_rounds(run, todo, summary.workers, backend, dask_scheduler, max_crash_attempts)
-        except KeyboardInterrupt:
-            # Ctrl-C: the workers are gone (their pool was shut down on the way out) and
-            # shards in flight never became visible; list the committed ones so the output
-            # is usable, then let the interrupt through (rerunning the command resumes)
-            summary.interrupted = True
-            _stop(run, todo, prep.plans)
-            summary.seconds = time.perf_counter() - t0
-            raise GenerateInterrupted(summary) from None
-        except NodeFault as fault:
-            # the node, not the models: nothing built under it is committed or recorded as
-            # a model failure; the shards committed before it stay (a rerun resumes)
-            _stop(run, todo, prep.plans)
-            summary.seconds = time.perf_counter() - t0
-            raise GenerateFault(fault, summary) from fault
-        finally:
-            run.close()
+        if hard_timeout_s is not None:
+            run.hard_timeout = float(hard_timeout_s)
+        _run_or_stop(run, prep, todo, t0, backend, dask_scheduler, max_crash_attempts)
         rebuild_manifest(config.out, prep.plans, config)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _run_or_stop(run: _Run, prep: PreparedRun, todo: List[ShardPlan], t0: float, backend: str,
+                 dask_scheduler: Optional[str], max_crash_attempts: int) -> None:
+    """Run the shards to do; on Ctrl-C or a node fault, list what was committed and raise
+    :class:`GenerateInterrupted` / :class:`GenerateFault` with the summary."""
+    summary = run.summary
+    try:
+        _record_discovery_failures(run, prep.discovery_failures)
+        _run_rounds(run, todo, summary.workers, backend, dask_scheduler, max_crash_attempts)
+    except KeyboardInterrupt:
+        # Ctrl-C: the workers are gone (their pool was shut down on the way out) and
+        # shards in flight never became visible; list the committed ones so the output
+        # is usable, then let the interrupt through (rerunning the command resumes)
+        summary.interrupted = True
+        _stop(run, todo, prep.plans)
+        summary.seconds = time.perf_counter() - t0
+        raise GenerateInterrupted(summary) from None
+    except NodeFault as fault:
+        # the node, not the models: nothing built under it is committed or recorded as
+        # a model failure; the shards committed before it stay (a rerun resumes)
+        _stop(run, todo, prep.plans)
+        summary.seconds = time.perf_counter() - t0
+        raise GenerateFault(fault, summary) from fault
+    finally:
+        run.close()
+
+
+def _claim_shards(prep: PreparedRun, check: str, summary: GenerateSummary,
+                  locks: ShardLocks) -> List[ShardPlan]:
+    """The selected shards that are not done yet (done ones are counted as skipped), locked
+    for this run and cleaned of a killed writer's temporaries."""
+    out = prep.config.out
+    todo: List[ShardPlan] = []
+    for p in prep.selected:
+        rec = shard_status(out, p, check)
+        if rec is not None:
+            summary.skipped_shards += 1
+            summary.skipped_samples += int(rec["count"])
+        else:
+            todo.append(p)
+    # one run per shard: a second run on these shards refuses (disjoint ranges run on)
+    locks.acquire([(p.index, p.name) for p in todo])
+    for p in todo:
+        remove_temporaries(out, p.name)  # left by a killed writer of this shard
+    return todo
 
 
 def _run_rounds(run: _Run, todo: List[ShardPlan], workers: int, backend: str,
@@ -656,24 +595,12 @@ def _run_rounds(run: _Run, todo: List[ShardPlan], workers: int, backend: str,
         # shards that were being worked on when the worker died are suspects: rerun them
         # one at a time; the others were only cancelled and go back to the pool
         suspects = [(t, why) for t, why in dead
-                    if why == HARD_TIMEOUT or _started_since(config.out, t.plan.name, round_start)]
+                    if why == HARD_TIMEOUT or started_since(config.out, t.plan.name, round_start)]
         rest = [t for t, why in dead if (t, why) not in suspects]
         if dead and not suspects:
             suspects, rest = dead, []
         _isolate(run, retry + suspects, max_crash_attempts)
         queue = [_task(config, t.plan) for t in rest]
-
-
-def _remove_temporaries(out: str, name: str) -> None:
-    """Remove the hidden temporaries of one shard (the tar and its state files); only
-    call it holding the shard's lock."""
-    for pattern in (os.path.join(out, f".{name}.*.tmp"),
-                    os.path.join(state_dir(out), f".{name}.*.tmp")):
-        for tmp in glob.glob(pattern):
-            try:
-                os.remove(tmp)
-            except FileNotFoundError:
-                pass
 
 
 def _stop(run: _Run, todo: Sequence[ShardPlan], plans: Sequence[ShardPlan]) -> None:
@@ -683,8 +610,8 @@ def _stop(run: _Run, todo: Sequence[ShardPlan], plans: Sequence[ShardPlan]) -> N
     s = run.summary
     s.written_shards = s.written_samples = 0
     for p in todo:
-        _remove_temporaries(run.config.out, p.name)
-        rec = shard_status(run.config, p, "size")
+        remove_temporaries(run.config.out, p.name)
+        rec = shard_status(run.config.out, p, "size")
         if rec is not None:
             s.written_shards += 1
             s.written_samples += int(rec["count"])
@@ -720,19 +647,17 @@ def dry_run(config: GenerateConfig, shard_range: Optional[str] = None, workers: 
             if len(items) >= measure:
                 break
         items = sorted(items[:measure], key=lambda it: (it.record.id, it.view))
-        from thickgen.sample import make_sample, sample_view, view_rng
+        from thickgen.sample import build_sample
 
-        scfg = config.sample_config()
+        scfg = config.sample
         source = _STATE.source(config)
         renderer = _STATE.get_renderer()
         nbytes, times = 0, []
         for it in items:
             t = time.perf_counter()
             loaded, tracer, pts = _STATE.model(source, it.record)
-            view = sample_view(pts, view_rng(it.seed), scfg.view, width=scfg.rgb_size,
-                               height=scfg.rgb_size)
-            s = make_sample(loaded, view, tracer, renderer, scfg, it.seed, view_index=it.view,
-                            run_seed=config.seed)
+            s = build_sample(loaded, tracer, pts, renderer, scfg, it.seed, view_index=it.view,
+                             run_seed=config.seed)
             times.append(time.perf_counter() - t)
             nbytes += sum(len(v) + 1024 for k, v in s.items() if not k.startswith("__"))
         per_s = float(np.median(times[1:] if len(times) > 2 else times))

@@ -1,6 +1,7 @@
 """Assemble one training sample (the flat webdataset dict of ``shards.schema``).
 
-:func:`make_sample` traces thickness with a reused :class:`render.raycast.Tracer`, renders
+:func:`build_sample` (the one path every caller takes) draws the view and calls
+:func:`make_sample`, which traces thickness with a reused :class:`render.raycast.Tracer`, renders
 RGB with a reused :class:`render.rgb.RGBRenderer`, and encodes everything to bytes. The
 per-sample random state comes from one integer seed (recorded in the metadata), split into
 two independent streams: one for the view (:func:`view_rng`) and one for the scene
@@ -18,12 +19,13 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from shards import schema
+from shards.cli import check_field_types
 from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
 
 __all__ = ["SampleConfig", "sample_seed", "view_rng", "scene_rng", "object_points",
-           "make_sample", "render_sample", "package_versions"]
+           "make_sample", "build_sample", "package_versions"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,7 @@ class SampleConfig:
     view: ViewConfig = field(default_factory=ViewConfig)
 
     def __post_init__(self):
+        check_field_types(self)  # a ValueError naming the key (config files)
         for name in ("rgb_size", "thickness_size", "grid"):
             v = getattr(self, name)
             if int(v) != v or v <= 0:
@@ -179,27 +182,57 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
         ``__key__`` plus ``rgb.png``/``rgb.jpg``, ``thick.npy``, ``thick{grid}.npy``,
         ``mask.png`` and ``json``, all bytes.
     """
-    from render.raycast import to_image_width_units
-    from render.renderers import render_rgb
-    from render.scene_options import sample_scene_options
-
     timings = timings if timings is not None else {}
-    rec = loaded.record
     cam = view.camera
     if cam.width != config.rgb_size or cam.height != config.rgb_size:
         cam = cam.with_size(config.rgb_size, config.rgb_size)
     tcam = cam.with_size(config.thickness_size, config.thickness_size)
-    depth = view.target_depth
 
     t0 = time.perf_counter()
+    th = _trace_thickness(tracer, tcam, view.target_depth, config.grid)
+    t1 = time.perf_counter()
+    timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
+
+    options, rgb, mask, used = _render(loaded, cam, seed, renderer)
+    t2 = time.perf_counter()
+    timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
+
+    key = schema.make_key(loaded.record.category, loaded.record.id, view_index)
+    meta = _metadata(loaded, view, cam, tcam, tracer, th, options, used, mask, key, seed,
+                     view_index, run_seed)
+    out = _encode(key, config, rgb, mask, th, meta)
+    timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
+    return out
+
+
+@dataclass(frozen=True)
+class _Thickness:
+    """The traced thickness of one view: image-width units, world units, grid, layers."""
+
+    image: np.ndarray  # (H, W) float32, image-width units, 0 where there is no material
+    world: np.ndarray  # (H, W) float32, world units
+    grid: np.ndarray  # (grid, grid) float32 exact block mean of ``image``
+    layers: Any  # render.raycast.Layers
+
+
+def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
+    """Trace the thickness camera; thickness in image widths and its grid target."""
+    from render.raycast import to_image_width_units
+
     layers = tracer.trace(tcam)
     thick_world = np.asarray(layers.thickness, dtype=np.float32)
     thick = np.asarray(to_image_width_units(thick_world, tcam, depth), dtype=np.float32)
     thick = np.where(np.isfinite(thick) & (thick > 0), thick, np.float32(0)).astype(np.float32)
     # exact block mean (the size is a multiple of the grid), the same bits on every machine
-    target = area_average(thick, config.grid).astype(np.float32)
-    t1 = time.perf_counter()
-    timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
+    target = area_average(thick, grid).astype(np.float32)
+    return _Thickness(thick, thick_world, target, layers)
+
+
+def _render(loaded, cam, seed: int, renderer):
+    """The scene drawn from :func:`scene_rng`, the RGB image and coverage mask (uint8) and
+    the renderer's ``{backend, platform}`` for the JSON."""
+    from render.renderers import render_rgb
+    from render.scene_options import sample_scene_options
 
     options = sample_scene_options(scene_rng(seed))
     # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
@@ -208,16 +241,21 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
                      depth=False)
     rgb = np.ascontiguousarray(res.rgb, dtype=np.uint8)
     mask = np.ascontiguousarray(res.mask, dtype=np.uint8)
-    t2 = time.perf_counter()
-    timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
+    return options, rgb, mask, {"backend": res.backend, "platform": res.platform}
 
+
+def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, renderer_used,
+              mask, key: str, seed: int, view_index: int,
+              run_seed: Optional[int]) -> Dict[str, Any]:
+    """The sample's ``json`` (JSON-safe): provenance, cameras, units, object, statistics."""
+    rec = loaded.record
+    depth = view.target_depth
     width_world = float(tcam.image_width_at(depth))  # normalised-mesh units per image width
     scale = float(getattr(loaded, "scale", 1.0) or 1.0)
-    hits = np.asarray(layers.hits)
+    hits = np.asarray(th.layers.hits)
     hit = hits > 0
-    unresolved = np.asarray(layers.unresolved, dtype=bool)
+    unresolved = np.asarray(th.layers.unresolved, dtype=bool)
     extents = np.asarray(loaded.mesh.extents, dtype=np.float64)
-    key = schema.make_key(rec.category, rec.id, view_index)
     opt_dict = options.to_dict() if hasattr(options, "to_dict") else asdict(options)
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
@@ -250,9 +288,9 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             **object_fields(rec.category, getattr(loaded, "stats", None), tracer),
         },
         "thickness": {
-            "image": _stats(thick, hit),
-            "world": _stats(thick_world, hit),
-            "grid_max": float(target.max()),
+            "image": _stats(th.image, hit),
+            "world": _stats(th.world, hit),
+            "grid_max": float(th.grid.max()),
         },
         "hits": {
             "pixels": int(hit.sum()),
@@ -262,34 +300,51 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
             "unresolved": int(unresolved.sum()),
         },
         "scene": opt_dict,
-        "renderer": {"backend": res.backend, "platform": res.platform},
+        "renderer": renderer_used,
         "mesh": dict(getattr(loaded, "stats", {}) or {}),
         "versions": package_versions(),
     }
-    meta = _json_safe(meta)
+    return _json_safe(meta)
+
+
+def _encode(key: str, config: SampleConfig, rgb, mask, th: _Thickness,
+            meta: Dict[str, Any]) -> Dict[str, Any]:
+    """The flat webdataset sample: every field encoded to bytes."""
     if config.image_format == "png":
         rgb_bytes = schema.encode_png(rgb, config.png_compression)
     else:
         rgb_bytes = schema.encode_jpeg(rgb, config.jpeg_quality)
-    out = {
+    return {
         "__key__": key,
         f"rgb.{config.image_format}": rgb_bytes,
-        schema.THICK_FIELD: schema.encode_npy(thick.astype(np.float16)),
-        schema.grid_field(config.grid): schema.encode_npy(target),
+        schema.THICK_FIELD: schema.encode_npy(th.image.astype(np.float16)),
+        schema.grid_field(config.grid): schema.encode_npy(th.grid),
         schema.MASK_FIELD: schema.encode_png(mask, config.png_compression),
         schema.JSON_FIELD: schema.encode_json(meta),
     }
-    timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
-    return out
 
 
-def render_sample(loaded, view_index: int, run_seed: int, tracer, renderer, config: SampleConfig,
-                  points: Optional[np.ndarray] = None,
-                  timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
-    """Sample the view and build the sample of ``(loaded model, view_index)`` for a run seed."""
-    seed = sample_seed(run_seed, loaded.record.id, view_index)
-    pts = object_points(loaded.mesh) if points is None else points
-    view = sample_view(pts, view_rng(seed), config.view, width=config.rgb_size,
+def build_sample(loaded, tracer, points, renderer, config: SampleConfig, seed: int, *,
+                 view_index: int = 0, run_seed: Optional[int] = None,
+                 timings: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
+    """The one sample path: draw the view of sample ``seed`` (:func:`view_rng`) around the
+    silhouette ``points`` and build the encoded sample (:func:`make_sample`).
+
+    Parameters
+    ----------
+    loaded : thickgen.sources.LoadedMesh
+    tracer : render.raycast.Tracer
+        Built on ``loaded.trace_mesh``.
+    points : (n, 3) float array
+        :func:`object_points` of ``loaded.mesh``.
+    renderer : render.rgb.RGBRenderer
+    config : SampleConfig
+    seed : int
+        The sample seed (:func:`sample_seed`).
+    view_index, run_seed, timings
+        As for :func:`make_sample`.
+    """
+    view = sample_view(points, view_rng(seed), config.view, width=config.rgb_size,
                        height=config.rgb_size)
     return make_sample(loaded, view, tracer, renderer, config, seed, view_index=view_index,
                        run_seed=run_seed, timings=timings)

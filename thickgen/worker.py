@@ -11,15 +11,15 @@ Per process (per thread under threaded backends) the worker keeps
   shard, so a shard's bytes never depend on what the process did before.
 
 While it works the task appends JSON lines to ``_state/{shard}.progress``
-(``start``/``done`` per model, with the pid and time), so the driver can tell which model was
-being processed when a worker died or hung. When the tar is in place it writes
-``_state/{shard}.done.json`` (count, size, sha256, plan fingerprint, failures): the shard's
-commit record.
+(:class:`thickgen.runstate.ProgressLog`: ``start``/``done`` per model, with the pid and
+time), so the driver can tell which model was being processed when a worker died or hung.
+When the tar is in place it writes ``_state/{shard}.done.json``
+(:func:`thickgen.runstate.write_done`: count, size, sha256, plan fingerprint, failures): the
+shard's commit record.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -34,67 +34,13 @@ from typing import Any, Dict, FrozenSet, List, Optional, Tuple
 from shards.writer import ShardWriter
 from thickgen.failures import MeshLoadError, NodeFault, node_fault
 from thickgen.plan import GenerateConfig, PlanItem, ShardPlan, resolve_source
-from thickgen.sample import make_sample, object_points, sample_view, view_rng
+from thickgen.runstate import ProgressLog, failures_path, write_done
+from thickgen.sample import build_sample, object_points
 
-__all__ = ["ShardTask", "build_shard", "worker_init", "state_dir", "progress_path", "done_path",
-           "read_progress", "read_done", "ModelTimeout", "RetryAlone", "check_renderer",
-           "build_shard_or_retry"]
+__all__ = ["ShardTask", "build_shard", "worker_init", "ModelTimeout", "RetryAlone",
+           "check_renderer", "build_shard_or_retry"]
 
 log = logging.getLogger(__name__)
-
-STATE_DIR = "_state"
-FAILURES_NAME = "failures.jsonl"
-
-
-def state_dir(out: str) -> str:
-    return os.path.join(out, STATE_DIR)
-
-
-def progress_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.progress")
-
-
-def done_path(out: str, name: str) -> str:
-    return os.path.join(state_dir(out), f"{name}.done.json")
-
-
-def write_json_atomic(path: str, obj) -> None:
-    """Write JSON to ``path`` atomically; a failed write (full disk) leaves no temporary."""
-    tmp = f"{os.path.dirname(path)}/.{os.path.basename(path)}.{os.getpid()}.tmp"
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, sort_keys=True, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
-
-
-def read_done(out: str, name: str) -> Optional[Dict[str, Any]]:
-    try:
-        with open(done_path(out, name), encoding="utf-8") as f:
-            return json.load(f)
-    except (FileNotFoundError, ValueError):
-        return None
-
-
-def read_progress(out: str, name: str) -> List[Dict[str, Any]]:
-    """Events of the last attempt at a shard (a torn last line is ignored)."""
-    events = []
-    try:
-        with open(progress_path(out, name), encoding="utf-8") as f:
-            for line in f:
-                try:
-                    events.append(json.loads(line))
-                except ValueError:
-                    pass
-    except FileNotFoundError:
-        pass
-    return events
-
 
 def worker_init(parent_pid: Optional[int] = None) -> None:
     """Initializer of the driver's worker processes: ignore SIGINT, die with the driver.
@@ -241,9 +187,8 @@ def check_renderer(renderer) -> None:
         src = SolidsSource(1, kinds=("box",))
         loaded = src.load(src.records()[0])
         scfg = SampleConfig(rgb_size=32, thickness_size=19, grid=19)
-        pts = object_points(loaded.mesh)
-        view = sample_view(pts, view_rng(1), scfg.view, width=32, height=32)
-        s = make_sample(loaded, view, Tracer(loaded.trace_mesh), renderer, scfg, 1)
+        s = build_sample(loaded, Tracer(loaded.trace_mesh), object_points(loaded.mesh), renderer,
+                         scfg, 1)
         rgb = np.asarray(Image.open(io.BytesIO(s["rgb.png"])))
     except Exception as exc:  # whatever it is, a built-in box must render on a healthy node
         raise NodeFault(f"the renderer does not work on this node (a built-in box failed: "
@@ -277,28 +222,14 @@ class _Alarm:
         return False
 
 
-class _Progress:
-    def __init__(self, path: str):
-        self.path = path
-        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-
-    def event(self, **ev):
-        ev.setdefault("pid", os.getpid())
-        ev.setdefault("t", time.time())
-        os.write(self.fd, (json.dumps(ev, sort_keys=True) + "\n").encode("utf-8"))
-
-    def close(self):
-        os.close(self.fd)
-
-
 # ---------------------------------------------------------------------------- the task
 class _Shard:
     """One attempt at a shard inside a worker: builds models' views, sorts failures."""
 
-    def __init__(self, task: ShardTask, prog: "_Progress", timings: Dict[str, float]):
+    def __init__(self, task: ShardTask, prog: ProgressLog, timings: Dict[str, float]):
         self.task, self.prog, self.timings = task, prog, timings
         self.cfg = task.config
-        self.scfg = self.cfg.sample_config()
+        self.scfg = self.cfg.sample
         self.source = _STATE.source(self.cfg)
         self.renderer = _STATE.checked_renderer()
         self.bad = set(task.exclude)  # models that crashed a worker or failed in this shard
@@ -317,11 +248,9 @@ class _Shard:
             with _Alarm(cfg.model_timeout_s):
                 loaded, tracer, pts = _STATE.model(self.source, rec, timings=self.timings)
                 for it in items:
-                    view = sample_view(pts, view_rng(it.seed), self.scfg.view,
-                                       width=self.scfg.rgb_size, height=self.scfg.rgb_size)
-                    got[it.key] = make_sample(loaded, view, tracer, self.renderer, self.scfg,
-                                              it.seed, view_index=it.view, run_seed=cfg.seed,
-                                              timings=self.timings)
+                    got[it.key] = build_sample(loaded, tracer, pts, self.renderer, self.scfg,
+                                               it.seed, view_index=it.view, run_seed=cfg.seed,
+                                               timings=self.timings)
         except Exception as exc:  # sorted below: node fault, timeout or the model's failure
             got = {}
             self._failed(rec, exc)
@@ -367,8 +296,7 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
     t_start = time.perf_counter()
     timings: Dict[str, float] = {}
     try:
-        os.makedirs(state_dir(out), exist_ok=True)
-        prog = _Progress(progress_path(out, plan.name))
+        prog = ProgressLog(out, plan.name)
     except OSError as exc:
         raise (node_fault(exc) or exc) from exc
     try:
@@ -403,7 +331,7 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
             "excluded": sorted(task.exclude), "redrawn": len(fill),
             "failures": sh.failures,
         }
-        write_json_atomic(done_path(out, plan.name), record)
+        write_done(out, plan.name, record)
         prog.event(event="commit", samples=info.count)
         timings["total"] = time.perf_counter() - t_start
         return dict(record, timings=timings)
@@ -445,7 +373,7 @@ def _record(out: str, f: Dict[str, Any]) -> None:
     """Append a failure to ``failures.jsonl`` right away (survives a later crash)."""
     from thickgen.failures import FailureLog
 
-    FailureLog(os.path.join(out, FAILURES_NAME)).record(f["id"], f["stage"], f["error"],
+    FailureLog(failures_path(out)).record(f["id"], f["stage"], f["error"],
                                                         path=f["path"], source=f["source"])
 
 

@@ -8,7 +8,6 @@ import logging
 import os
 import signal
 import threading
-from dataclasses import fields
 
 HELP = "generate thickness + RGB training shards from a mesh source"
 
@@ -110,12 +109,12 @@ _VIEW_FLAGS = {"view_distribution": "distribution", "azimuth": "azimuth_range",
 
 def config_from_args(args):
     """Defaults < --config file < explicit flags."""
-    from thickgen.plan import GenerateConfig, load_config_file
+    from shards.cli import flat_names, load_config_file
+    from thickgen.plan import GenerateConfig
 
     d = load_config_file(args.config) if args.config else {}
     view = dict(d.pop("view", {}) or {})
-    names = {f.name for f in fields(GenerateConfig)}
-    for name in names - {"view", "source_options"}:
+    for name in set(flat_names(GenerateConfig)) - {"view", "source_options"}:
         val = getattr(args, name, None)
         if val is not None:
             d[name] = val
@@ -157,16 +156,9 @@ def _size(n: float) -> str:
     return f"{n / 1e3:.1f} kB"
 
 
-def _duration(s: float) -> str:
-    if s >= 3600:
-        return f"{s / 3600:.2f} h"
-    if s >= 60:
-        return f"{s / 60:.1f} min"
-    return f"{s:.0f} s"
-
-
 def run(args) -> int:
     from thickgen.generate import GenerateFault, GenerateInterrupted, dry_run, generate
+    from thickgen.progress import format_duration
 
     try:
         if args.workers is not None and args.workers < 1:
@@ -188,7 +180,7 @@ def run(args) -> int:
                   f"{info['seconds_per_sample']:.3f} s/sample/worker (median), "
                   f"{info['bytes_per_sample'] / 1e3:.1f} kB/sample")
             print(f"  estimate    {_size(info['estimated_bytes'])} on disk, "
-                  f"{_duration(info['estimated_seconds'])} with {info['workers']} workers")
+                  f"{format_duration(info['estimated_seconds'], 2)} with {info['workers']} workers")
         return 0
     got = [signal.SIGINT]
 
