@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 EXTRAS ?= train,dev
 DEMO_DIR ?= demo
 
-.PHONY: demo test venv system-deps bench clean
+.PHONY: demo test venv system-deps bench heldout clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@$(MAKE) --no-print-directory system-deps
@@ -43,6 +43,14 @@ demo: $(STAMP)
 	@echo "  checkpoint   $(DEMO_DIR)/run/best.pt (config: $(DEMO_DIR)/run/config.yaml, metrics: $(DEMO_DIR)/run/metrics.csv)"
 	@echo "  evaluation   $(DEMO_DIR)/eval.json (worst cases: $(DEMO_DIR)/eval_worst.png, per category $(DEMO_DIR)/eval_worst_<kind>.png)"
 
+# Held-out protocol (docs/train.md): train on solids + YCB, test on real meshes from other
+# packages. About an hour on 2 cores; HELDOUT_ARGS=--quick runs the chain in a few minutes.
+HELDOUT_DIR ?= heldout
+HELDOUT_ARGS ?=
+
+heldout: $(STAMP)
+	$(PY) scripts/heldout_protocol.py --out $(HELDOUT_DIR) $(HELDOUT_ARGS)
+
 test: $(STAMP)
 	$(PY) -m pytest -q
 
@@ -50,4 +58,4 @@ bench: $(STAMP)
 	$(PY) scripts/bench_thickness.py
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) .pytest_cache
+	rm -rf $(VENV) $(DEMO_DIR) $(HELDOUT_DIR) .pytest_cache
