@@ -31,6 +31,8 @@ Examples::
     python scripts/heldout_protocol.py --out heldout            # the CPU recipe (about an hour)
     python scripts/heldout_protocol.py --out /tmp/ho --quick    # the whole chain in minutes
     python scripts/heldout_protocol.py --out heldout --steps collect   # only list the meshes
+    python scripts/heldout_protocol.py --out /data/ho --recipe gpu --workers 16 \
+        --pretrained-file ~/weights/xception41.pth                 # the paper's scale, one GPU
     python scripts/heldout_protocol.py --out heldout --steps eval,report --checkpoint runs/x41/best.pt
     make heldout                                                 # = the CPU recipe into heldout/
 """
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import hashlib
 import json
 import os
@@ -158,9 +161,16 @@ RECIPES = {
     # about an hour on 2 idle cores (docs/train.md gives the measured times)
     "cpu": Recipe(solid_models=1000, solid_views=2, ycb_models=0, ycb_views=20, test_views=8,
                   rgb_size=128, fit=CPU_FIT + ("--epochs", "12")),
+    # the paper's scale on one GPU (docs/train.md): xception41 at 299 px from ImageNet weights in
+    # a local file (--pretrained-file), bf16, the default joint augmentation (rotation 0-360,
+    # translation +-12 %, zoom 0.8-1.07, mirror 0.5, colour shifts); throughput unmeasured
+    "gpu": Recipe(solid_models=10000, solid_views=2, ycb_models=0, ycb_views=100, test_views=8,
+                  rgb_size=299, fit=("--backbone", "xception41", "--input-size", "299",
+                                     "--batch-size", "64", "--epochs", "30", "--amp", "bf16",
+                                     "--device", "cuda", "--workers", "8", "--no-progress")),
     # the whole chain in a few minutes
     "quick": Recipe(solid_models=150, solid_views=1, ycb_models=12, ycb_views=4, test_views=2,
-                    rgb_size=128, fit=CPU_FIT + ("--epochs", "2")),
+                    rgb_size=128, fit=CPU_FIT + ("--epochs", "4", "--warmup-steps", "5")),
 }
 
 # --------------------------------------------------------------------------- package files
@@ -518,7 +528,13 @@ def main(argv=None) -> int:
         description=__doc__.split("\n\n")[0], epilog=__doc__.split("Examples::")[1],
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="heldout", help="output folder (default heldout/)")
-    p.add_argument("--quick", action="store_true", help="the quick recipe (a few minutes)")
+    p.add_argument("--recipe", choices=sorted(RECIPES), default="cpu",
+                   help="cpu (default, about an hour on 2 cores), quick (minutes), gpu (the "
+                        "paper's scale; needs --pretrained-file)")
+    p.add_argument("--quick", action="store_true", help="same as --recipe quick")
+    p.add_argument("--pretrained-file",
+                   help="local timm checkpoint for the backbone (train-geometry fit "
+                        "--pretrained-file); nothing is fetched at run time")
     p.add_argument("--steps", default=",".join(STEPS),
                    help=f"comma-separated steps to run (default all: {','.join(STEPS)})")
     p.add_argument("--checkpoint", help="evaluate this checkpoint instead of OUT/run/best.pt")
@@ -531,8 +547,13 @@ def main(argv=None) -> int:
     bad = [s for s in steps if s not in STEPS]
     if bad:
         p.error(f"unknown step(s) {bad}; choose from {STEPS}")
-    recipe_name = "quick" if a.quick else "cpu"
+    recipe_name = "quick" if a.quick else a.recipe
     recipe = RECIPES[recipe_name]
+    if a.pretrained_file:
+        recipe = dataclasses.replace(
+            recipe, fit=recipe.fit + ("--pretrained-file", os.path.abspath(a.pretrained_file)))
+    elif recipe_name == "gpu" and "fit" in steps:
+        p.error("--recipe gpu trains from ImageNet weights: pass --pretrained-file PATH")
     out = os.path.abspath(a.out)
     os.makedirs(out, exist_ok=True)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
