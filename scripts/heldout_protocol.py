@@ -154,13 +154,12 @@ class Recipe:
 
 
 CPU_FIT = ("--backbone", "resnet18", "--input-size", "128", "--head-channels", "128",
-           "--batch-size", "32", "--lr", "2e-3", "--warmup-steps", "100",
-           "--threads", "2", "--workers", "1", "--no-progress")
+           "--batch-size", "32", "--lr", "2e-3", "--threads", "2", "--workers", "1", "--no-progress")
 
 RECIPES = {
     # about an hour on 2 idle cores (docs/train.md gives the measured times)
     "cpu": Recipe(solid_models=1000, solid_views=2, ycb_models=0, ycb_views=20, test_views=8,
-                  rgb_size=128, fit=CPU_FIT + ("--epochs", "12")),
+                  rgb_size=128, fit=CPU_FIT + ("--epochs", "12", "--warmup-steps", "100")),
     # the paper's scale on one GPU (docs/train.md): xception41 at 299 px from ImageNet weights in
     # a local file (--pretrained-file), bf16, the default joint augmentation (rotation 0-360,
     # translation +-12 %, zoom 0.8-1.07, mirror 0.5, colour shifts); throughput unmeasured
