@@ -403,13 +403,32 @@ def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
              "--views-per-model", str(views), *common, *extra], log)
 
 
-def fit(out: str, recipe: Recipe, log: str) -> str:
+def generated(out: str) -> bool:
+    """Whether the last generate job (the held-out test split) has completed."""
+    info = os.path.join(out, "shards", "heldout", "_info.json")
+    if not os.path.exists(info):
+        return False
+    with open(info) as f:
+        return bool(_get(json.load(f), "splits", "test", "thickgen", "complete"))
+
+
+def fit(out: str, recipe: Recipe, log: str, resume: bool) -> str:
     """Step 3: ``train-geometry fit`` on the solids + YCB mix; returns best.pt."""
     sh = os.path.join(out, "shards")
     run_dir = os.path.join(out, "run")
+    # an interrupted fit (last.pt without the done marker) continues; a finished one restarts
+    again = "--resume" if (resume and os.path.exists(os.path.join(run_dir, "last.pt"))
+                           and not os.path.exists(fit_marker(out))) else "--overwrite"
     run([venv_bin("train-geometry"), "fit", "--data", os.path.join(sh, "solids"),
-         "--data", os.path.join(sh, "ycb"), "--out", run_dir, "--overwrite", *recipe.fit], log)
+         "--data", os.path.join(sh, "ycb"), "--out", run_dir, again, *recipe.fit], log)
+    with open(fit_marker(out), "w") as f:
+        f.write("done\n")
     return os.path.join(run_dir, "best.pt")
+
+
+def fit_marker(out: str) -> str:
+    """File written when the protocol's fit has finished (best.pt alone is written mid-run)."""
+    return os.path.join(out, "run", "heldout_fit_done")
 
 
 def evaluate(out: str, checkpoint: str, log: str) -> str:
@@ -566,14 +585,17 @@ def main(argv=None) -> int:
     checkpoint = a.checkpoint or os.path.join(out, "run", "best.pt")
     eval_json = os.path.join(out, "heldout_eval.json")
     done = {"collect": os.path.exists(os.path.join(out, "heldout_models.csv")),
-            "generate": os.path.exists(os.path.join(out, "shards", "heldout", "_info.json")),
-            "fit": os.path.exists(checkpoint), "eval": os.path.exists(eval_json)}
+            "generate": generated(out),
+            "fit": bool(a.checkpoint) or os.path.exists(fit_marker(out)), "eval": os.path.exists(eval_json)}
+    redo, ran = False, set()
     for step in STEPS:
         if step not in steps:
             continue
-        if done.get(step) and not a.force and step != "report":
+        if done.get(step) and not (a.force or redo) and step != "report":
             print(f"[{step}] outputs exist, skipped (--force redoes it)", flush=True)
             continue
+        redo = True  # the steps after one that ran depend on its new outputs
+        ran.add(step)
         t0 = time.perf_counter()
         print(f"[{step}]", flush=True)
         if step == "collect":
@@ -581,7 +603,7 @@ def main(argv=None) -> int:
         elif step == "generate":
             generate(out, recipe, a.workers, log)
         elif step == "fit":
-            checkpoint = fit(out, recipe, log)
+            checkpoint = fit(out, recipe, log, resume=not (a.force or "generate" in ran))
         elif step == "eval":
             evaluate(out, checkpoint, log)
         else:
