@@ -96,7 +96,7 @@ HELDOUT: Tuple[HeldOut, ...] = (
     HeldOut("pybullet", PB + "toys/cylinder.obj", "toy", "toy cylinder"),
     HeldOut("pybullet", PB + "toys/prism.obj", "toy", "toy prism"),
     HeldOut("pybullet", PB + "soccerball.obj", "ball", "soccer ball"),
-    HeldOut("pybullet", PB + "sphere_smooth.obj", "ball", "white ball"),
+    HeldOut("pybullet", PB + "sphere_smooth.obj", "ball", "smooth red ball"),
     HeldOut("pybullet", PB + "kiva_shelf/meshes/pod_lowres.stl", "furniture", "Kiva shelf pod"),
     HeldOut("pybullet", PB + "cloth_z_up.obj", "cloth", "cloth sheet (single surface)"),
     # robosuite (MIT)
