@@ -33,7 +33,7 @@ DEMO_FIT ?= --backbone resnet18 --input-size 76 --head-channels 64 --batch-size 
 
 demo: $(STAMP)
 	$(VENV)/bin/thickgen demo --out $(DEMO_DIR)
-	$(VENV)/bin/train-geometry fit --data $(DEMO_DIR)/shards --out $(DEMO_DIR)/run $(DEMO_FIT)
+	$(VENV)/bin/train-geometry fit --data $(DEMO_DIR)/shards --out $(DEMO_DIR)/run --overwrite $(DEMO_FIT)
 	$(VENV)/bin/train-geometry eval --checkpoint $(DEMO_DIR)/run/best.pt --data $(DEMO_DIR)/shards \
 	  --split val --out $(DEMO_DIR)/eval.json
 	@echo
