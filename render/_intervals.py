@@ -362,7 +362,7 @@ def _cast_convex(scene, org, dirs, t0, step, length):
     shared = dirs.shape[0] == 1
     o_thick, o_first, o_last = np.zeros(n), np.zeros(n), np.zeros(n)
     o_hits = np.zeros(n, np.int32)
-    o_bad = np.zeros(n, bool)
+    o_bad = np.zeros(n, np.int8)
     o_in = np.zeros(n, bool)
     res = scene.run(org, dirs, output=1)
     hit = np.flatnonzero(res["primID"] >= 0)
@@ -391,7 +391,68 @@ def _cast_convex(scene, org, dirs, t0, step, length):
     return (o_thick, o_first, o_last, o_hits, o_bad, o_in), hit[~ok]
 
 
-def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None):
+# bits of the ray code of :func:`_cast` (bit 0: unresolved)
+CLAMPED = 2  # an exit of a solid was clamped
+CONTACT = 4  # the ray crossed a contact face (see :func:`contact_faces`)
+FIRST_EXIT = 8  # its first crossing was an exit of a solid (it may start inside)
+
+
+def _bad_code(w, flag, net, hit):
+    """Ray code of finished rays (see :func:`_cast`)."""
+    bad = (w != 0) | ((flag & np.int8(~CONTACT)) != 0) | (net < 0) | hit
+    return bad.astype(np.int8) | (flag & np.int8(CLAMPED | CONTACT | FIRST_EXIT))
+
+
+def contact_faces(vertices, faces, solid, tol: float = 1e-6):
+    """Solid faces in a plane that holds solid faces of both orientations: where closed
+    parts touch face to face (coincident opposite faces, triangulated differently). A ray
+    crossing there is returned only one of the coincident faces, so its counter cannot see
+    the second part. Planes are compared after rounding the unit normal and the offset to
+    ``tol`` (x the mesh size); a split plane group only loses its flag.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+    solid : (nf,) bool
+
+    Returns
+    -------
+    (nf,) bool or None (no contact face)
+    """
+    idx = np.flatnonzero(solid)
+    if len(idx) < 2:
+        return None
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)[idx]
+    v0 = v[f[:, 0]]
+    nrm = np.cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
+    ln = np.linalg.norm(nrm, axis=1)
+    ok = ln > 0
+    nrm = nrm[ok] / ln[ok, None]
+    idx, v0 = idx[ok], v0[ok]
+    # canonical orientation: the first non-zero component of the rounded normal positive
+    q = np.round(nrm / tol).astype(np.int64)
+    lead = np.argmax(q != 0, axis=1)
+    sign = np.sign(q[np.arange(len(q)), lead])
+    sign[sign == 0] = 1
+    size = float(np.ptp(v, axis=0).max()) or 1.0
+    off = np.round((np.einsum("ij,ij->i", nrm, v0) * sign) / (tol * size)).astype(np.int64)
+    key = np.concatenate([q * sign[:, None], off[:, None]], axis=1)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    pos = np.bincount(inv, weights=sign > 0)
+    neg = np.bincount(inv, weights=sign < 0)
+    both = (pos > 0) & (neg > 0)
+    if not both.any():
+        return None
+    out = np.zeros(len(faces), bool)
+    out[idx[both[inv]]] = True
+    return out
+
+
+def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None,
+          contact=None):
     """The re-cast loop over compact arrays of live rays.
 
     Parameters
@@ -411,12 +472,20 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         +1 / -1 for faces on the mesh's convex hull whose normal / reversed normal points
         out of the hull, 0 for the others. A ray that crosses such a face outwards has left
         the hull for good: it is finished without another cast.
+    contact : (nf,) bool or None
+        Contact faces (:func:`contact_faces`): rays crossing one get the ``CONTACT`` bit.
 
     Returns
     -------
     thickness, first, last : (n,) float64
     hits : (n,) int32
-    unresolved, origin_inside : (n,) bool
+    unresolved : (n,) int8
+        Ray code: bit 0 unresolved; bit 1 (``CLAMPED``, with bit 0) an exit of a solid was
+        clamped (the counter was already 0: a missed entry, such as the coincident entry
+        of a second part touching the first face to face); bit 2 (``CONTACT``) the ray
+        crossed a contact face; bit 3 (``FIRST_EXIT``, with bit 0) its first crossing was
+        an exit of a solid.
+    origin_inside : (n,) bool
     """
     n = len(org)
     shared = dirs.shape[0] == 1
@@ -424,7 +493,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
     o_first = np.zeros(n)
     o_last = np.zeros(n)
     o_hits = np.zeros(n, np.int32)
-    o_bad = np.zeros(n, bool)
+    o_bad = np.zeros(n, np.int8)
     o_in = np.zeros(n, bool)
     step32 = np.float32(step)
     d0 = dirs[0].astype(np.float64)
@@ -442,7 +511,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             ids = idx
             o_thick[ids], o_last[ids], o_hits[ids] = thick, tlast, nh
             o_in[ids] = net < 0
-            o_bad[ids] = (w != 0) | (flag != 0) | (net < 0) | hit
+            o_bad[ids] = _bad_code(w, flag, net, hit)
             break
         if nhit < len(prim):
             if it > 0:
@@ -452,7 +521,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 nm = net[miss]
                 o_thick[ids], o_last[ids], o_hits[ids] = thick[miss], tlast[miss], nh[miss]
                 o_in[ids] = nm < 0
-                o_bad[ids] = (w[miss] != 0) | (flag[miss] != 0) | (nm < 0)
+                o_bad[ids] = _bad_code(w[miss], flag[miss], nm, False)
             if nhit == 0:
                 break
             keep = np.flatnonzero(hit)
@@ -495,12 +564,13 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             if solid_face is None:
                 w = enter.astype(np.int32)
                 net = w * 2 - 1
-                flag = (~enter).astype(np.int8) * 2
+                flag = (~enter).astype(np.int8) * np.int8(FIRST_EXIT)
             else:
                 solid = solid_face[prim]
                 w = (enter & solid).astype(np.int32)
                 net = np.where(solid, w * 2 - 1, 0).astype(np.int32)
-                flag = ((solid & ~enter).astype(np.int8) * 2) | (~solid).astype(np.int8)
+                flag = ((solid & ~enter).astype(np.int8) * np.int8(FIRST_EXIT)) | \
+                    (~solid).astype(np.int8)
                 thick[~solid] = shell
         else:
             inside = w > 0
@@ -526,6 +596,8 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             if neg.any():
                 flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
                 np.maximum(w, 0, out=w)
+        if contact is not None:
+            flag |= contact[prim].astype(np.int8) * np.int8(CONTACT)
         tlast = t
         tb_next = adv.astype(np.float64)
         tb_next += tb
@@ -543,7 +615,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 nl = net[gone]
                 o_thick[ids], o_last[ids], o_hits[ids] = thick[gone], tlast[gone], nh[gone]
                 o_in[ids] = nl < 0
-                o_bad[ids] = (w[gone] != 0) | (flag[gone] != 0) | (nl < 0)
+                o_bad[ids] = _bad_code(w[gone], flag[gone], nl, False)
                 keep = np.flatnonzero(~leave)
                 if not len(keep):
                     break

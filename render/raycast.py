@@ -16,6 +16,10 @@ Inside rule (see docs/thickness.md):
   bogus intervals. Rays through a hole of a body solid by winding number (unmatched
   crossings, or none at all but through the fans closing its openings) get their
   intervals decided by the winding number.
+* closed parts touching face to face: a ray is returned only one of two coincident faces,
+  so rays crossing a *contact face* (:func:`render._intervals.contact_faces`) or with a
+  clamped exit are decided by the winding number of all solid faces (1 inside either
+  part).
 * every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
   adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
   never makes the ray "inside", so a container's cavity stays air and no ray can flood
@@ -38,7 +42,8 @@ from typing import Optional
 
 import numpy as np
 
-from ._intervals import (_camera_rays, _cast, _cast_convex, _is_convex_solid, _ray_box,
+from ._intervals import (CLAMPED, CONTACT, FIRST_EXIT, _camera_rays, _cast,
+                         _cast_convex, _is_convex_solid, _ray_box, contact_faces,
                          hull_signs)
 from ._inside import WindingField, embree_scene, fans, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
@@ -219,6 +224,10 @@ class Tracer:
         self._sphere = None
         self._wfield = None
         self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
+        self._any_solid = False  # solid faces (closed bodies may touch face to face)
+        self._contact = None  # solid faces where parts touch face to face
+        self._sfield = None  # winding number of all solid faces (built on first need)
+        self._wkind = None  # face kinds with every solid face WSOLID (with _sfield)
         self._caps = None  # Embree scene of the fans closing their openings
         # check the mesh at entry (clear ValueErrors before any casting)
         self._prepare()
@@ -244,6 +253,12 @@ class Tracer:
                                               self.options.robust)
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
+            self._any_solid = bool(solid.any())
+            if not self._convex:
+                self._contact = contact_faces(self._prepared.vertices, self._prepared.faces,
+                                              solid)
+            self._prepared.info["contact_faces"] = int(
+                0 if self._contact is None else self._contact.sum())
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
             radius = float(np.sqrt(((self._prepared.vertices - centre) ** 2).sum(1).max()))
@@ -348,7 +363,7 @@ class Tracer:
         start = np.ascontiguousarray(start, dtype=np.float32)
         # the casts advance their origins in place: keep the starts for the rays that the
         # winding number decides afterwards
-        start0 = start.copy() if self._has_wsolid else start
+        start0 = start.copy() if self._has_wsolid or self._any_solid else start
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -359,20 +374,21 @@ class Tracer:
             dsel = dirs if shared else dirs[sel]
             if not self._convex:
                 return _cast(scene, solid_face, org, dsel, tsel, step, shell,
-                             int(o.max_hits), hull_sign)
+                             int(o.max_hits), hull_sign, self._contact)
             res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
             if len(redo):
                 sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
                             dsel if shared else np.take(dsel, redo, axis=0),
-                            tsel[redo], step, shell, int(o.max_hits), hull_sign)
+                            tsel[redo], step, shell, int(o.max_hits), hull_sign,
+                            self._contact)
                 for arr, val in zip(res, sub):
                     arr[redo] = val
             return res
 
         if o.threads == 1 or k < 4096:
-            return self._resolve(list(work(slice(0, k))), start0, dirs)
+            return self._resolve(work(slice(0, k)), start0, dirs)
         out = (np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k, np.int32),
-               np.zeros(k, bool), np.zeros(k, bool))
+               np.zeros(k, np.int8), np.zeros(k, bool))
         bounds = np.linspace(0, k, o.threads * 4 + 1).astype(np.int64)
         pieces = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
@@ -384,44 +400,77 @@ class Tracer:
             list(ex.map(work_into, pieces))
         return self._resolve(out, start0, dirs)
 
-    def _winding_field(self) -> WindingField:
-        """libigl's winding number of the faces solid by winding number, built on first
-        need (a ray through one of their holes): about 1 us per face, once per model."""
+    def _winding_field(self, all_solid: bool = False) -> WindingField:
+        """libigl's winding number of the faces solid by winding number (``all_solid``:
+        of all solid faces), built on first need (a ray through one of their holes; a
+        clamped exit): about 1 us per face, once per model."""
         with self._lock:
+            p = self._prepare()
+            if all_solid:
+                if self._sfield is None:
+                    self._sfield = WindingField(p.vertices, p.faces[p.kind != SHELL])
+                    # decided by w alone: every solid face as solid by winding number
+                    self._wkind = np.where(p.kind == SHELL, SHELL, WSOLID).astype(np.int8)
+                return self._sfield
             if self._wfield is None:
-                p = self._prepare()
                 self._wfield = WindingField(p.vertices, p.faces[p.kind == WSOLID])
             return self._wfield
 
     def _resolve(self, res, start, dirs):
-        """Rays with unmatched crossings on a mesh with bodies solid by winding number (open,
-        closed in intent): their thickness is decided by the winding number
-        (:func:`render._inside.resolve_rays`). At most ``_MAX_RESOLVE`` rays per call."""
+        """Re-decide rays whose crossings do not match by the winding number
+        (:func:`render._inside.resolve_rays`), at most ``_MAX_RESOLVE`` rays per call:
+
+        * on a mesh with bodies solid by winding number (open, closed in intent), the
+          unresolved rays and those through the fans closing their openings, by ``w`` of
+          those bodies;
+        * the rays with a clamped exit of a solid (closed parts touching face to face,
+          whose vertices may be merged into one non-manifold body: the ray hit one of two
+          coincident faces and missed the second part's entry, which looks like a ray
+          starting inside), by ``w`` of all solid faces (1 inside either part; a ray
+          really starting inside gets its thickness from its origin); likewise the rays
+          crossing a contact face (:func:`render._intervals.contact_faces`: a missed
+          entry there may be followed by a coincident exit and entry, which the counter
+          cannot see). The field is built on the first such ray.
+
+        Returns ``res`` with its unresolved code turned into a bool."""
         p = self._prepare()
-        if not self._has_wsolid:
+        res = list(res)
+        code = res[4]
+        res[4] = (code & 1) != 0
+        if not (self._has_wsolid or self._any_solid):
             return res
-        bad = res[4]
-        # rays that hit nothing may still pass through two holes of such a body: those
-        # cross the fans that close its openings
-        miss = np.flatnonzero(res[3] == 0)
-        if len(miss) and self._caps is not None:
-            d = dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)
-            through = self._caps.run(np.take(start, miss, axis=0), d) >= 0
-            if through.any():
-                bad = bad.copy()
-                bad[miss[through]] = True
-        if not bad.any():
+        bad = res[4] if self._has_wsolid else np.zeros(len(code), bool)
+        if self._has_wsolid:
+            # rays that hit nothing may still pass through two holes of such a body:
+            # those cross the fans that close its openings
+            miss = np.flatnonzero(res[3] == 0)
+            if len(miss) and self._caps is not None:
+                d = dirs if len(dirs) == 1 else np.take(dirs, miss, axis=0)
+                through = self._caps.run(np.take(start, miss, axis=0), d) >= 0
+                if through.any():
+                    bad = bad.copy()
+                    bad[miss[through]] = True
+        # (not those whose first crossing is an exit: they may start inside, and keep
+        # the counter's value, as documented)
+        clamped = ((code & (CLAMPED | CONTACT)) != 0) & ((code & FIRST_EXIT) == 0)
+        todo = np.flatnonzero(bad | clamped)[:_MAX_RESOLVE]
+        if not len(todo):
             return res
-        sel = np.flatnonzero(bad)[:_MAX_RESOLVE]
         o = self.options
-        org = np.take(start, sel, axis=0)
-        d = dirs if len(dirs) == 1 else np.take(dirs, sel, axis=0)
         pad = 1e-4 * p.scale
-        t_end = _ray_box(org.astype(np.float64), d.astype(np.float64), p.bounds[0] - pad,
-                         p.bounds[1] + pad)[1]
-        res[0][sel] = resolve_rays(self._get_scene(), p.kind, self._winding_field(), org, d,
-                                   t_end, o.step * p.scale, o.shell_thickness * p.scale,
-                                   int(o.max_hits))
+        for sel in (todo[~clamped[todo]], todo[clamped[todo]]):
+            if not len(sel):
+                continue
+            org = np.take(start, sel, axis=0)
+            d = dirs if len(dirs) == 1 else np.take(dirs, sel, axis=0)
+            t_end = _ray_box(org.astype(np.float64), d.astype(np.float64),
+                             p.bounds[0] - pad, p.bounds[1] + pad)[1]
+            by_w = bool(clamped[sel[0]])
+            field = self._winding_field(all_solid=by_w)
+            kind = self._wkind if by_w else p.kind
+            res[0][sel] = resolve_rays(self._get_scene(), kind, field, org, d, t_end,
+                                       o.step * p.scale, o.shell_thickness * p.scale,
+                                       int(o.max_hits))
         return res
 
     def _really_inside(self, camera, start, inside) -> bool:

@@ -335,3 +335,40 @@ def test_rays_decided_by_winding_number_do_not_depend_on_threads():
         b, lb = _ortho_volume(two, holed, rot)
         assert la.num_unresolved > 100
         np.testing.assert_array_equal(la.thickness, lb.thickness)
+
+
+def _ray_volume(tracer, direction, lo, hi, n=120):
+    """Volume from parallel rays along unit ``direction`` over a plane grid: the sum of
+    thickness x cell area (a midpoint rule, exact for a box seen face-on)."""
+    d = np.asarray(direction, np.float64)
+    d /= np.linalg.norm(d)
+    u = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(d, u)
+    centre = 0.5 * (np.asarray(lo) + np.asarray(hi))
+    r = np.linalg.norm(np.asarray(hi) - np.asarray(lo))
+    s = (np.arange(n) + 0.5) / n * 2 * r - r
+    a, b = np.meshgrid(s, s)
+    org = centre - 2 * r * d + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+    lay = tracer.trace_rays(org, d[None, :])
+    return float(lay.thickness.sum()) * (2 * r / n) ** 2, lay
+
+
+@pytest.mark.parametrize("direction", [(1, 0, 0), (1, 0.31, 0.17), (0.6, -0.5, 0.4)])
+def test_closed_boxes_touching_face_to_face_keep_their_volume(direction):
+    # two closed boxes sharing the plane x = 1 with different triangulations (2 vs 8
+    # triangles on the contact face): a ray crossing the contact hits one of the two
+    # coincident faces; seeing only A's exit, B's exit was clamped and B's chord lost
+    a = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]])
+    b = trimesh.creation.box(bounds=[[1, 0, 0], [2, 1, 1]]).subdivide()
+    c = trimesh.creation.box(bounds=[[-1, 0, 0], [0, 1, 1]])
+    mesh = trimesh.util.concatenate([a, b, c])
+    for threads in (1, 2):
+        tr = Tracer(mesh, TraceOptions(threads=threads))
+        assert tr.info["shell_faces"] == 0
+        vol, lay = _ray_volume(tr, direction, [-1, 0, 0], [2, 1, 1])
+        assert vol == pytest.approx(3.0, rel=0.01)
+        if threads == 1:
+            first = lay.thickness
+        else:
+            np.testing.assert_array_equal(first, lay.thickness)
