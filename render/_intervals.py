@@ -393,14 +393,13 @@ def _cast_convex(scene, org, dirs, t0, step, length):
 
 # bits of the ray code of :func:`_cast` (bit 0: unresolved)
 CLAMPED = 2  # an exit of a solid was clamped
-CONTACT = 4  # the ray crossed a contact face (see :func:`contact_faces`)
 FIRST_EXIT = 8  # its first crossing was an exit of a solid (it may start inside)
 
 
 def _bad_code(w, flag, net, hit):
     """Ray code of finished rays (see :func:`_cast`)."""
-    bad = (w != 0) | ((flag & np.int8(~CONTACT)) != 0) | (net < 0) | hit
-    return bad.astype(np.int8) | (flag & np.int8(CLAMPED | CONTACT | FIRST_EXIT))
+    bad = (w != 0) | (flag != 0) | (net < 0) | hit
+    return bad.astype(np.int8) | (flag & np.int8(CLAMPED | FIRST_EXIT))
 
 
 def contact_faces(vertices, faces, solid, tol: float = 1e-6):
@@ -418,7 +417,9 @@ def contact_faces(vertices, faces, solid, tol: float = 1e-6):
 
     Returns
     -------
-    (nf,) bool or None (no contact face)
+    (nf,) int8 or None (no contact face)
+        +1 / -1: a contact face and the sign of its normal's canonical orientation (the
+        first non-zero component positive); 0 for the other faces.
     """
     idx = np.flatnonzero(solid)
     if len(idx) < 2:
@@ -438,16 +439,53 @@ def contact_faces(vertices, faces, solid, tol: float = 1e-6):
     sign[sign == 0] = 1
     size = float(np.ptp(v, axis=0).max()) or 1.0
     off = np.round((np.einsum("ij,ij->i", nrm, v0) * sign) / (tol * size)).astype(np.int64)
-    key = np.concatenate([q * sign[:, None], off[:, None]], axis=1)
-    _, inv = np.unique(key, axis=0, return_inverse=True)
+    # one int64 hash of the plane (wrapping; a collision only adds a contact face, which
+    # costs one short cast per crossing)
+    qs = q * sign[:, None]
+    with np.errstate(over="ignore"):
+        key = (qs[:, 0] * np.int64(0x9E3779B97F4A7C15 - (1 << 64)) +
+               qs[:, 1] * np.int64(0x7F4A7C159E3779B9) +
+               qs[:, 2] * np.int64(0x3C6EF372FE94F82B) + off * np.int64(0x1B873593))
+    _, inv = np.unique(key, return_inverse=True)
     inv = inv.reshape(-1)
     pos = np.bincount(inv, weights=sign > 0)
     neg = np.bincount(inv, weights=sign < 0)
     both = (pos > 0) & (neg > 0)
     if not both.any():
         return None
-    out = np.zeros(len(faces), bool)
-    out[idx[both[inv]]] = True
+    out = np.zeros(len(faces), np.int8)
+    on = both[inv]
+    out[idx[on]] = sign[on]
+    return out
+
+
+def contact_scenes(vertices, faces, csign, robust: bool = True):
+    """``(csign, scene of the +1 contact faces, scene of the -1 ones)`` for :func:`_cast`
+    (a scene is None when it has no face; primitive ids are not used)."""
+    from ._inside import embree_scene
+
+    out = [csign]
+    for s in (1, -1):
+        f = np.asarray(faces)[csign == s]
+        out.append(embree_scene(vertices, f, robust) if len(f) else None)
+    return tuple(out)
+
+
+def _paired(contact, cs, org, dirs, tf, e):
+    """Which contact crossings (signs ``cs`` (c,), ray starts ``org`` (c, 3), hits at
+    ``tf``) have a coincident contact face of the other orientation (within ``2 e``): a
+    crossing from one part into another that touches it, exit and entry at once."""
+    _, pos_scene, neg_scene = contact
+    back = (tf - np.float32(e)).astype(np.float32)
+    p = org.copy()
+    _advance(p, dirs, back)
+    out = np.zeros(len(cs), bool)
+    for s, scene in ((1, neg_scene), (-1, pos_scene)):
+        sel = np.flatnonzero(cs == s)
+        if len(sel) and scene is not None:
+            d = dirs if dirs.shape[0] == 1 else np.take(dirs, sel, axis=0)
+            r = scene.run(np.ascontiguousarray(p[sel]), d, output=1)
+            out[sel] = (r["primID"] >= 0) & (r["tfar"] < np.float32(2 * e))
     return out
 
 
@@ -472,8 +510,10 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         +1 / -1 for faces on the mesh's convex hull whose normal / reversed normal points
         out of the hull, 0 for the others. A ray that crosses such a face outwards has left
         the hull for good: it is finished without another cast.
-    contact : (nf,) bool or None
-        Contact faces (:func:`contact_faces`): rays crossing one get the ``CONTACT`` bit.
+    contact : tuple or None
+        :func:`contact_scenes`: a crossing of a contact face with a coincident contact
+        face of the other orientation is an exit and an entry at once (two parts touching
+        face to face; Embree returns only one of the two): the counter is left as it is.
 
     Returns
     -------
@@ -482,8 +522,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
     unresolved : (n,) int8
         Ray code: bit 0 unresolved; bit 1 (``CLAMPED``, with bit 0) an exit of a solid was
         clamped (the counter was already 0: a missed entry, such as the coincident entry
-        of a second part touching the first face to face); bit 2 (``CONTACT``) the ray
-        crossed a contact face; bit 3 (``FIRST_EXIT``, with bit 0) its first crossing was
+        of a second part touching the first face to face); bit 3 (``FIRST_EXIT``, with bit 0) its first crossing was
         an exit of a solid.
     origin_inside : (n,) bool
     """
@@ -589,6 +628,14 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                     np.add(thick, shell, out=thick, where=sh & ~inside)
             if solid_face is None and dup.any():
                 delta[dup] = 0
+            if contact is not None:
+                cs = contact[0][prim]
+                ci = np.flatnonzero(cs)
+                if len(ci):
+                    pair = _paired(contact, cs[ci], np.take(org, ci, axis=0),
+                                   dirs if shared else np.take(dirs, ci, axis=0), tf[ci],
+                                   8 * step)
+                    delta[ci[pair]] = 0
             nh += 1 if not dup.any() else (~dup).astype(np.int32)
             net += delta
             w += delta
@@ -596,8 +643,6 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             if neg.any():
                 flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
                 np.maximum(w, 0, out=w)
-        if contact is not None:
-            flag |= contact[prim].astype(np.int8) * np.int8(CONTACT)
         tlast = t
         tb_next = adv.astype(np.float64)
         tb_next += tb

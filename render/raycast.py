@@ -17,9 +17,10 @@ Inside rule (see docs/thickness.md):
   crossings, or none at all but through the fans closing its openings) get their
   intervals decided by the winding number.
 * closed parts touching face to face: a ray is returned only one of two coincident faces,
-  so rays crossing a *contact face* (:func:`render._intervals.contact_faces`) or with a
-  clamped exit are decided by the winding number of all solid faces (1 inside either
-  part).
+  so a crossing of a *contact face* (:func:`render._intervals.contact_faces`) with a
+  coincident one of the other orientation (one short cast) is an exit and an entry at once;
+  rays with a clamped exit are decided by the winding number of all solid faces (1 inside
+  either part).
 * every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
   adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
   never makes the ray "inside", so a container's cavity stays air and no ray can flood
@@ -42,8 +43,8 @@ from typing import Optional
 
 import numpy as np
 
-from ._intervals import (CLAMPED, CONTACT, FIRST_EXIT, _camera_rays, _cast,
-                         _cast_convex, _is_convex_solid, _ray_box, contact_faces,
+from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
+                         _cast_convex, _is_convex_solid, _ray_box, contact_faces, contact_scenes,
                          hull_signs)
 from ._inside import WindingField, embree_scene, fans, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
@@ -254,11 +255,14 @@ class Tracer:
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             self._any_solid = bool(solid.any())
-            if not self._convex:
-                self._contact = contact_faces(self._prepared.vertices, self._prepared.faces,
-                                              solid)
+            csign = None if self._convex else contact_faces(
+                self._prepared.vertices, self._prepared.faces, solid)
+            if csign is not None:
+                self._contact = contact_scenes(self._prepared.vertices,
+                                               self._prepared.faces, csign,
+                                               self.options.robust)
             self._prepared.info["contact_faces"] = int(
-                0 if self._contact is None else self._contact.sum())
+                0 if csign is None else np.count_nonzero(csign))
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
             radius = float(np.sqrt(((self._prepared.vertices - centre) ** 2).sum(1).max()))
@@ -423,14 +427,11 @@ class Tracer:
         * on a mesh with bodies solid by winding number (open, closed in intent), the
           unresolved rays and those through the fans closing their openings, by ``w`` of
           those bodies;
-        * the rays with a clamped exit of a solid (closed parts touching face to face,
-          whose vertices may be merged into one non-manifold body: the ray hit one of two
-          coincident faces and missed the second part's entry, which looks like a ray
-          starting inside), by ``w`` of all solid faces (1 inside either part; a ray
-          really starting inside gets its thickness from its origin); likewise the rays
-          crossing a contact face (:func:`render._intervals.contact_faces`: a missed
-          entry there may be followed by a coincident exit and entry, which the counter
-          cannot see). The field is built on the first such ray.
+        * the rays with a clamped exit of a solid, not at their first crossing (closed
+          parts touching face to face where the contact faces were not paired, see
+          :func:`render._intervals.contact_faces`: the ray hit one of two coincident
+          faces and missed the second part's entry), by ``w`` of all solid faces (1
+          inside either part). The field is built on the first such ray.
 
         Returns ``res`` with its unresolved code turned into a bool."""
         p = self._prepare()
@@ -452,7 +453,7 @@ class Tracer:
                     bad[miss[through]] = True
         # (not those whose first crossing is an exit: they may start inside, and keep
         # the counter's value, as documented)
-        clamped = ((code & (CLAMPED | CONTACT)) != 0) & ((code & FIRST_EXIT) == 0)
+        clamped = ((code & CLAMPED) != 0) & ((code & FIRST_EXIT) == 0)
         todo = np.flatnonzero(bad | clamped)[:_MAX_RESOLVE]
         if not len(todo):
             return res
