@@ -402,12 +402,15 @@ def _bad_code(w, flag, net, hit):
     return bad.astype(np.int8) | (flag & np.int8(CLAMPED | FIRST_EXIT))
 
 
-def contact_faces(vertices, faces, solid, tol: float = 1e-6):
+def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
+                  tol_offset: float = 1e-4):
     """Solid faces in a plane that holds solid faces of both orientations: where closed
     parts touch face to face (coincident opposite faces, triangulated differently). A ray
     crossing there is returned only one of the coincident faces, so its counter cannot see
-    the second part. Planes are compared after rounding the unit normal and the offset to
-    ``tol`` (x the mesh size); a split plane group only loses its flag.
+    the second part. Planes are compared after rounding the unit normal to ``tol_normal``
+    and the offset to ``tol_offset`` x the mesh size, on two grids shifted by half a cell
+    (a plane split by one grid's rounding is whole on the other). A false contact face
+    only costs one short cast per crossing (:func:`_paired` checks the coincidence).
 
     Parameters
     ----------
@@ -419,7 +422,7 @@ def contact_faces(vertices, faces, solid, tol: float = 1e-6):
     -------
     (nf,) int8 or None (no contact face)
         +1 / -1: a contact face and the sign of its normal's canonical orientation (the
-        first non-zero component positive); 0 for the other faces.
+        first non-zero component of the rounded normal positive); 0 for the others.
     """
     idx = np.flatnonzero(solid)
     if len(idx) < 2:
@@ -432,29 +435,30 @@ def contact_faces(vertices, faces, solid, tol: float = 1e-6):
     ok = ln > 0
     nrm = nrm[ok] / ln[ok, None]
     idx, v0 = idx[ok], v0[ok]
-    # canonical orientation: the first non-zero component of the rounded normal positive
-    q = np.round(nrm / tol).astype(np.int64)
+    q = np.round(nrm / tol_normal).astype(np.int64)
     lead = np.argmax(q != 0, axis=1)
     sign = np.sign(q[np.arange(len(q)), lead])
     sign[sign == 0] = 1
     size = float(np.ptp(v, axis=0).max()) or 1.0
-    off = np.round((np.einsum("ij,ij->i", nrm, v0) * sign) / (tol * size)).astype(np.int64)
-    # one int64 hash of the plane (wrapping; a collision only adds a contact face, which
-    # costs one short cast per crossing)
-    qs = q * sign[:, None]
-    with np.errstate(over="ignore"):
-        key = (qs[:, 0] * np.int64(0x9E3779B97F4A7C15 - (1 << 64)) +
-               qs[:, 1] * np.int64(0x7F4A7C159E3779B9) +
-               qs[:, 2] * np.int64(0x3C6EF372FE94F82B) + off * np.int64(0x1B873593))
-    _, inv = np.unique(key, return_inverse=True)
-    inv = inv.reshape(-1)
-    pos = np.bincount(inv, weights=sign > 0)
-    neg = np.bincount(inv, weights=sign < 0)
-    both = (pos > 0) & (neg > 0)
-    if not both.any():
+    cn = nrm * sign[:, None] / tol_normal  # canonical normal, in cells
+    cd = np.einsum("ij,ij->i", nrm, v0) * sign / (tol_offset * size)
+    on = np.zeros(len(idx), bool)
+    for shift in (0.0, 0.5):
+        qs = np.floor(cn + shift).astype(np.int64)
+        off = np.floor(cd + shift).astype(np.int64)
+        # one int64 hash of the plane (wrapping; a collision only adds contact faces)
+        with np.errstate(over="ignore"):
+            key = (qs[:, 0] * np.int64(0x9E3779B97F4A7C15 - (1 << 64)) +
+                   qs[:, 1] * np.int64(0x7F4A7C159E3779B9) +
+                   qs[:, 2] * np.int64(0x3C6EF372FE94F82B) + off * np.int64(0x1B873593))
+        _, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        both = (np.bincount(inv, weights=sign > 0) > 0) & \
+            (np.bincount(inv, weights=sign < 0) > 0)
+        on |= both[inv]
+    if not on.any():
         return None
     out = np.zeros(len(faces), np.int8)
-    on = both[inv]
     out[idx[on]] = sign[on]
     return out
 
