@@ -362,7 +362,7 @@ def _cast_convex(scene, org, dirs, t0, step, length):
     shared = dirs.shape[0] == 1
     o_thick, o_first, o_last = np.zeros(n), np.zeros(n), np.zeros(n)
     o_hits = np.zeros(n, np.int32)
-    o_bad = np.zeros(n, bool)
+    o_bad = np.zeros(n, np.int8)
     o_in = np.zeros(n, bool)
     res = scene.run(org, dirs, output=1)
     hit = np.flatnonzero(res["primID"] >= 0)
@@ -391,7 +391,110 @@ def _cast_convex(scene, org, dirs, t0, step, length):
     return (o_thick, o_first, o_last, o_hits, o_bad, o_in), hit[~ok]
 
 
-def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None):
+# bits of the ray code of :func:`_cast` (bit 0: unresolved)
+CLAMPED = 2  # an exit of a solid was clamped
+FIRST_EXIT = 8  # its first crossing was an exit of a solid (it may start inside)
+
+
+def _bad_code(w, flag, net, hit):
+    """Ray code of finished rays (see :func:`_cast`)."""
+    bad = (w != 0) | (flag != 0) | (net < 0) | hit
+    return bad.astype(np.int8) | (flag & np.int8(CLAMPED | FIRST_EXIT))
+
+
+def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
+                  tol_offset: float = 1e-4):
+    """Solid faces in a plane that holds solid faces of both orientations: where closed
+    parts touch face to face (coincident opposite faces, triangulated differently). A ray
+    crossing there is returned only one of the coincident faces, so its counter cannot see
+    the second part. Planes are compared after rounding the unit normal to ``tol_normal``
+    and the offset to ``tol_offset`` x the mesh size, on two grids shifted by half a cell
+    (a plane split by one grid's rounding is whole on the other). A false contact face
+    only costs one short cast per crossing (:func:`_paired` checks the coincidence).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+    solid : (nf,) bool
+
+    Returns
+    -------
+    (nf,) int8 or None (no contact face)
+        +1 / -1: a contact face and the sign of its normal's canonical orientation (the
+        first non-zero component of the rounded normal positive); 0 for the others.
+    """
+    idx = np.flatnonzero(solid)
+    if len(idx) < 2:
+        return None
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)[idx]
+    v0 = v[f[:, 0]]
+    nrm = np.cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
+    ln = np.linalg.norm(nrm, axis=1)
+    ok = ln > 0
+    nrm = nrm[ok] / ln[ok, None]
+    idx, v0 = idx[ok], v0[ok]
+    q = np.round(nrm / tol_normal).astype(np.int64)
+    lead = np.argmax(q != 0, axis=1)
+    sign = np.sign(q[np.arange(len(q)), lead])
+    sign[sign == 0] = 1
+    size = float(np.ptp(v, axis=0).max()) or 1.0
+    cn = nrm * sign[:, None] / tol_normal  # canonical normal, in cells
+    cd = np.einsum("ij,ij->i", nrm, v0) * sign / (tol_offset * size)
+    on = np.zeros(len(idx), bool)
+    for shift in (0.0, 0.5):
+        qs = np.floor(cn + shift).astype(np.int64)
+        off = np.floor(cd + shift).astype(np.int64)
+        # one int64 hash of the plane (wrapping; a collision only adds contact faces)
+        with np.errstate(over="ignore"):
+            key = (qs[:, 0] * np.int64(0x9E3779B97F4A7C15 - (1 << 64)) +
+                   qs[:, 1] * np.int64(0x7F4A7C159E3779B9) +
+                   qs[:, 2] * np.int64(0x3C6EF372FE94F82B) + off * np.int64(0x1B873593))
+        _, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        both = (np.bincount(inv, weights=sign > 0) > 0) & \
+            (np.bincount(inv, weights=sign < 0) > 0)
+        on |= both[inv]
+    if not on.any():
+        return None
+    out = np.zeros(len(faces), np.int8)
+    out[idx[on]] = sign[on]
+    return out
+
+
+def contact_scenes(vertices, faces, csign, robust: bool = True):
+    """``(csign, scene of the +1 contact faces, scene of the -1 ones)`` for :func:`_cast`
+    (a scene is None when it has no face; primitive ids are not used)."""
+    from ._inside import embree_scene
+
+    out = [csign]
+    for s in (1, -1):
+        f = np.asarray(faces)[csign == s]
+        out.append(embree_scene(vertices, f, robust) if len(f) else None)
+    return tuple(out)
+
+
+def _paired(contact, cs, org, dirs, tf, e):
+    """Which contact crossings (signs ``cs`` (c,), ray starts ``org`` (c, 3), hits at
+    ``tf``) have a coincident contact face of the other orientation (within ``2 e``): a
+    crossing from one part into another that touches it, exit and entry at once."""
+    _, pos_scene, neg_scene = contact
+    back = (tf - np.float32(e)).astype(np.float32)
+    p = org.copy()
+    _advance(p, dirs, back)
+    out = np.zeros(len(cs), bool)
+    for s, scene in ((1, neg_scene), (-1, pos_scene)):
+        sel = np.flatnonzero(cs == s)
+        if len(sel) and scene is not None:
+            d = dirs if dirs.shape[0] == 1 else np.take(dirs, sel, axis=0)
+            r = scene.run(np.ascontiguousarray(p[sel]), d, output=1)
+            out[sel] = (r["primID"] >= 0) & (r["tfar"] < np.float32(2 * e))
+    return out
+
+
+def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None,
+          contact=None):
     """The re-cast loop over compact arrays of live rays.
 
     Parameters
@@ -411,12 +514,21 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         +1 / -1 for faces on the mesh's convex hull whose normal / reversed normal points
         out of the hull, 0 for the others. A ray that crosses such a face outwards has left
         the hull for good: it is finished without another cast.
+    contact : tuple or None
+        :func:`contact_scenes`: a crossing of a contact face with a coincident contact
+        face of the other orientation is an exit and an entry at once (two parts touching
+        face to face; Embree returns only one of the two): the counter is left as it is.
 
     Returns
     -------
     thickness, first, last : (n,) float64
     hits : (n,) int32
-    unresolved, origin_inside : (n,) bool
+    unresolved : (n,) int8
+        Ray code: bit 0 unresolved; bit 1 (``CLAMPED``, with bit 0) an exit of a solid was
+        clamped (the counter was already 0: a missed entry, such as the coincident entry
+        of a second part touching the first face to face); bit 3 (``FIRST_EXIT``, with bit 0) its first crossing was
+        an exit of a solid.
+    origin_inside : (n,) bool
     """
     n = len(org)
     shared = dirs.shape[0] == 1
@@ -424,7 +536,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
     o_first = np.zeros(n)
     o_last = np.zeros(n)
     o_hits = np.zeros(n, np.int32)
-    o_bad = np.zeros(n, bool)
+    o_bad = np.zeros(n, np.int8)
     o_in = np.zeros(n, bool)
     step32 = np.float32(step)
     d0 = dirs[0].astype(np.float64)
@@ -442,7 +554,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             ids = idx
             o_thick[ids], o_last[ids], o_hits[ids] = thick, tlast, nh
             o_in[ids] = net < 0
-            o_bad[ids] = (w != 0) | (flag != 0) | (net < 0) | hit
+            o_bad[ids] = _bad_code(w, flag, net, hit)
             break
         if nhit < len(prim):
             if it > 0:
@@ -452,7 +564,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 nm = net[miss]
                 o_thick[ids], o_last[ids], o_hits[ids] = thick[miss], tlast[miss], nh[miss]
                 o_in[ids] = nm < 0
-                o_bad[ids] = (w[miss] != 0) | (flag[miss] != 0) | (nm < 0)
+                o_bad[ids] = _bad_code(w[miss], flag[miss], nm, False)
             if nhit == 0:
                 break
             keep = np.flatnonzero(hit)
@@ -495,12 +607,13 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             if solid_face is None:
                 w = enter.astype(np.int32)
                 net = w * 2 - 1
-                flag = (~enter).astype(np.int8) * 2
+                flag = (~enter).astype(np.int8) * np.int8(FIRST_EXIT)
             else:
                 solid = solid_face[prim]
                 w = (enter & solid).astype(np.int32)
                 net = np.where(solid, w * 2 - 1, 0).astype(np.int32)
-                flag = ((solid & ~enter).astype(np.int8) * 2) | (~solid).astype(np.int8)
+                flag = ((solid & ~enter).astype(np.int8) * np.int8(FIRST_EXIT)) | \
+                    (~solid).astype(np.int8)
                 thick[~solid] = shell
         else:
             inside = w > 0
@@ -519,6 +632,14 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                     np.add(thick, shell, out=thick, where=sh & ~inside)
             if solid_face is None and dup.any():
                 delta[dup] = 0
+            if contact is not None:
+                cs = contact[0][prim]
+                ci = np.flatnonzero(cs)
+                if len(ci):
+                    pair = _paired(contact, cs[ci], np.take(org, ci, axis=0),
+                                   dirs if shared else np.take(dirs, ci, axis=0), tf[ci],
+                                   8 * step)
+                    delta[ci[pair]] = 0
             nh += 1 if not dup.any() else (~dup).astype(np.int32)
             net += delta
             w += delta
@@ -543,7 +664,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
                 nl = net[gone]
                 o_thick[ids], o_last[ids], o_hits[ids] = thick[gone], tlast[gone], nh[gone]
                 o_in[ids] = nl < 0
-                o_bad[ids] = (w[gone] != 0) | (flag[gone] != 0) | (nl < 0)
+                o_bad[ids] = _bad_code(w[gone], flag[gone], nl, False)
                 keep = np.flatnonzero(~leave)
                 if not len(keep):
                     break
