@@ -38,10 +38,6 @@ def _run(cls, limit, px, seed=0):
 KNOWN_FAILING = {
     "holes_r10": "holes of radius 10 % of the diagonal: beyond the rule's limit (5 %), some "
                  "bodies are judged shells or uncertain (-7 ... -94 %)",
-    "split_parts": "closed parts touching face to face: a ray sees one of the coincident "
-                   "faces, so the part beyond the contact is lost",
-    "decomp_coacd": "convex hulls touching face to face (as split_parts)",
-    "real_pybullet_blobs": "procedural parts touching face to face (as split_parts)",
 }
 
 
