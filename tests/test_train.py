@@ -229,3 +229,18 @@ def test_eval_without_worst_cases_and_bad_arguments(trained, shards, tmp_path):
     for kw in ({"worst_k": -1}, {"max_samples": 0}, {"batch_size": 0}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             evaluate(best, shards, "val", num_workers=0, **kw)
+
+
+def test_fit_progress_in_a_log_is_lines_not_frames(shards, tmp_path):
+    """Issue 11 item 18: with stderr not a terminal (SLURM output) the training progress is
+    plain lines (one every few seconds and one at the end), no carriage-return frames."""
+    cmd = [sys.executable, "-m", "train_geometry.cli", "fit", "--data", shards,
+           "--out", str(tmp_path / "run"), "--backbone", "resnet18", "--input-size", "32",
+           "--head-channels", "8", "--epochs", "2", "--batch-size", "4", "--workers", "0",
+           "--threads", "1", "--no-tensorboard", "--warmup-steps", "1", "--val-split", ""]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
+    assert "\r" not in p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("fit: ")]
+    assert 1 <= len(lines) <= 20 and "steps (100%)" in lines[-1], p.stderr[-2000:]

@@ -45,7 +45,7 @@ from thickgen.failures import FailureLog, NodeFault, exc_chain
 from thickgen.locks import ShardLocks, manifest_lock
 from thickgen.plan import (GenerateConfig, ShardPlan, parse_shard_range, plan_shards,
                            resolve_source, select_records)
-from thickgen.progress import progress_bar
+from shards.progress import progress_bar
 from thickgen.runstate import (current_model, done_records, failures_path,
                                load_exclusions, load_saved_config, read_progress,
                                remove_temporaries, save_config, save_exclusion, shard_status,

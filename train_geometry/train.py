@@ -752,9 +752,11 @@ class _Trainer:
         c = self.config
         pbar = None
         if self.is_main and c.progress:
-            from tqdm.auto import tqdm
-            pbar = tqdm(total=self.plan.total_steps, initial=self.step, unit="step",
-                        dynamic_ncols=True)
+            from shards.progress import progress_bar
+
+            # a bar on a terminal, a line every 10 s in a log (SLURM output)
+            pbar = progress_bar(self.plan.total_steps, desc="fit", unit="step",
+                                initial=self.step)
         stream = iter(mixing.make_train_loader(self.plan.mix, c.train_split, self.lcfg,
                                                rank=self.rank, world=self.world,
                                                start_step=self.step))

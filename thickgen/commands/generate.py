@@ -158,7 +158,7 @@ def _size(n: float) -> str:
 
 def run(args) -> int:
     from thickgen.generate import GenerateFault, GenerateInterrupted, dry_run, generate
-    from thickgen.progress import format_duration
+    from shards.progress import format_duration
 
     try:
         if args.workers is not None and args.workers < 1:

@@ -114,7 +114,7 @@ def check_models(source, failures_path=None, progress=True, jobs=1):
 
     The order of both lists follows ``source.records()`` whatever ``jobs`` is.
     """
-    from tqdm import tqdm
+    from shards.progress import progress_bar
 
     from ..failures import FailureLog
 
@@ -127,15 +127,19 @@ def check_models(source, failures_path=None, progress=True, jobs=1):
         batches = [records[i:i + size] for i in range(0, len(records), size)]
         results = Parallel(n_jobs=jobs, return_as="generator")(
             delayed(_check_batch)(source, b) for b in batches)
-        bar = tqdm(total=len(records), desc="checking", unit="model", disable=not progress)
+        bar = progress_bar(len(records), desc="checking", unit="model", disable=not progress)
         flat = []
         for res in results:
             flat.extend(res)
             bar.update(len(res))
         bar.close()
     else:
-        flat = [r for rec in tqdm(records, desc="checking", unit="model", disable=not progress)
-                for r in _check_batch(source, [rec])]
+        bar = progress_bar(len(records), desc="checking", unit="model", disable=not progress)
+        flat = []
+        for rec in records:
+            flat.extend(_check_batch(source, [rec]))
+            bar.update(1)
+        bar.close()
     ok, failed = [], []
     for rec, err in flat:
         if err is None:

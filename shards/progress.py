@@ -28,7 +28,7 @@ def format_duration(s: float, hour_digits: int = 1) -> str:
 
 
 class LineProgress:
-    """The part of tqdm's interface the generator uses, printed as plain lines.
+    """The part of tqdm's interface the generator and the trainer use, printed as plain lines.
 
     Parameters
     ----------
@@ -40,11 +40,12 @@ class LineProgress:
     """
 
     def __init__(self, total: int, desc: str = "", unit: str = "it",
-                 file: Optional[TextIO] = None, interval: float = LOG_INTERVAL_S):
+                 file: Optional[TextIO] = None, interval: float = LOG_INTERVAL_S,
+                 initial: int = 0):
         self.total, self.desc, self.unit = int(total), desc, unit
         self.file = file if file is not None else sys.stderr
         self.interval = float(interval)
-        self.n = 0
+        self.n = self.initial = int(initial)
         self.postfix: Dict[str, Any] = {}
         self._t0 = self._last = time.monotonic()
         self._closed = False
@@ -61,12 +62,13 @@ class LineProgress:
 
     def _print(self, now: float) -> None:
         dt = max(now - self._t0, 1e-9)
-        rate = self.n / dt
+        rate = (self.n - self.initial) / dt
         pct = f" ({100.0 * self.n / self.total:.0f}%)" if self.total else ""
         eta = (f", {format_duration((self.total - self.n) / rate)} left"
                if rate > 0 and self.n < self.total else "")
         extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
-        self.file.write(f"{self.desc}: {self.n}/{self.total} {self.unit}s{pct}, "
+        desc = f"{self.desc}: " if self.desc else ""
+        self.file.write(f"{desc}{self.n}/{self.total} {self.unit}s{pct}, "
                         f"{rate:.2f} {self.unit}s/s{eta}{extra}\n")
         self.file.flush()
 
@@ -77,14 +79,16 @@ class LineProgress:
 
 
 def progress_bar(total: int, desc: str = "", unit: str = "it", disable: bool = False,
-                 file: Optional[TextIO] = None, interval: float = LOG_INTERVAL_S):
+                 file: Optional[TextIO] = None, interval: float = LOG_INTERVAL_S,
+                 initial: int = 0):
     """A tqdm bar on a terminal, a :class:`LineProgress` elsewhere (``disable``: tqdm's
-    silent bar)."""
+    silent bar); ``initial``: units already done (a resumed run)."""
     from tqdm.auto import tqdm
 
     stream = file if file is not None else sys.stderr
     isatty = getattr(stream, "isatty", None)
     if disable or (isatty is not None and isatty()):
         return tqdm(total=total, unit=unit, disable=disable, dynamic_ncols=True, desc=desc,
-                    smoothing=0.1, file=stream)
-    return LineProgress(total, desc=desc, unit=unit, file=stream, interval=interval)
+                    smoothing=0.1, file=stream, initial=initial)
+    return LineProgress(total, desc=desc, unit=unit, file=stream, interval=interval,
+                        initial=initial)
