@@ -741,17 +741,24 @@ def _group_alive(pgid):
         return False
 
 
-def test_kill9_of_the_driver_takes_its_workers(reference, tmp_path):
-    """Item 12: kill -9 of the driver alone (an OOM kill): its workers die with it and
-    commit nothing afterwards."""
+def _start_driver(reference, tmp_path, name, **popen):
+    """The reference run's ``generate`` (2 workers) as a driver process of its own session
+    (signals reach it alone); returns (process, output folder)."""
     cfg, _, _ = reference
-    out = tmp_path / "k"
+    out = tmp_path / name
     conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
     env = dict(os.environ, PYTHONPATH=ROOT)
     proc = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config", conf,
                              "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
-                            start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            start_new_session=True, **popen)
+    return proc, out
+
+
+def test_kill9_of_the_driver_takes_its_workers(reference, tmp_path):
+    """Item 12: kill -9 of the driver alone (an OOM kill): its workers die with it and
+    commit nothing afterwards."""
+    proc, out = _start_driver(reference, tmp_path, "k", stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 90
         while time.time() < deadline and len(glob.glob(str(out / "_state" / "*.progress"))) < 2:
@@ -867,14 +874,8 @@ def test_sigterm_summary_counts_every_committed_shard(reference, tmp_path):
     SIGTERM summary, as they are listed in the manifest."""
     import re
 
-    cfg, _, _ = reference
-    out = tmp_path / "t"
-    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-m", "thickgen.cli", "generate", "--config", conf,
-                             "--workers", "2", "--no-progress"], cwd=ROOT, env=env,
-                            start_new_session=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc, out = _start_driver(reference, tmp_path, "t", stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 90
         while time.time() < deadline and not glob.glob(str(out / "_state" / "*.progress")):
