@@ -263,7 +263,7 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
         r = seg_ray[test]
         wv = wat(np.concatenate([r, r, r]), np.concatenate([pa, pm, pb]))
         w = wv > 0.5
-        sa, sm, sb = w[:len(test)], w[len(test):2 * len(test)], w[2 * len(test):]
+        sa, sb = w[:len(test)], w[2 * len(test):]
         ia[test], ib[test] = sa, sb
         # the bits [a, pa] and [pb, b] follow their end's state
         total = e * sa + e * sb
