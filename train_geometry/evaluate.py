@@ -171,7 +171,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     batches = predict_batches(model, skips.watch(loader), dev, amp,
                               channels_last=dev.type == "cuda")
     n = _score(batches, fg_mean, max_samples, metrics, report, worst)
-    where = ", ".join(os.fspath(d) for d in dirs)
+    where = skips.data_dir
     if n == 0:
         which = f" of categories {categories}" if categories is not None else ""
         raise ValueError(f"{where}: split {split!r} has no samples{which}"
@@ -207,9 +207,11 @@ def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,
             pred, t = pred[:keep], t[:keep]
         per = metrics["model"].update(pred, t)
         metrics["zeros"].update(torch.zeros_like(t), t)
-        metrics["silhouette"].update(batch["silhouette"] * fg_mean, t)
-        report.update(batch, pred, batch["silhouette"] * fg_mean, per.tolist())
-        for i, e in enumerate(per.tolist()):
+        sil = batch["silhouette"] * fg_mean
+        per = per.tolist()
+        metrics["silhouette"].update(sil, t)
+        report.update(batch, pred, sil, per)
+        for i, e in enumerate(per):
             worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),
                                    pred[i].numpy()))
         n += len(t)

@@ -201,7 +201,7 @@ class EvalReport:
     def _offsets(self, rows) -> np.ndarray:
         logv = np.log([r["volume"] for r in rows])
         est = np.log([[max(r["o1"][e], 1e-300) * r["box"] for e in ESTIMATORS] for r in rows])
-        off = np.median(logv[:, None] - est, axis=0)
+        off = volume_errors(est, logv)[1]  # the default calibration
         j = ESTIMATORS.index("silhouette")
         ok = [r["o1"]["silhouette"] > 0 for r in rows]
         if any(ok):
