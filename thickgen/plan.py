@@ -137,10 +137,7 @@ class GenerateConfig:
         if unknown:
             raise ValueError(f"unknown configuration keys {unknown}; known: {sorted(known)}")
         d = dict(d)
-        sample = {k: d.pop(k) for k in _SAMPLE_KEYS if k in d}
-        if "view" in sample:
-            sample["view"] = _view_config(sample["view"])
-        return cls(sample=SampleConfig(**sample), **d)
+        return cls(sample=SampleConfig(**_pop_sample(d)), **d)
 
     def fingerprint_dict(self) -> Dict[str, Any]:
         """:meth:`to_dict` without the runtime fields (``out``)."""
@@ -152,15 +149,22 @@ class GenerateConfig:
 
     def with_(self, **changes) -> "GenerateConfig":
         """A copy with flat-form keys changed (``cfg.with_(out=..., rgb_size=64)``)."""
-        sample = {k: changes.pop(k) for k in _SAMPLE_KEYS if k in changes}
-        if "view" in sample:
-            sample["view"] = _view_config(sample["view"])
+        sample = _pop_sample(changes)
         if sample:
             changes["sample"] = replace(self.sample, **sample)
         return replace(self, **changes)
 
 
 _SAMPLE_KEYS = tuple(f.name for f in fields(SampleConfig))
+
+
+def _pop_sample(d: Dict[str, Any]) -> Dict[str, Any]:
+    """Take the :class:`SampleConfig` keys out of the flat mapping ``d`` (``view`` as a
+    :class:`ViewConfig`)."""
+    sample = {k: d.pop(k) for k in _SAMPLE_KEYS if k in d}
+    if "view" in sample:
+        sample["view"] = _view_config(sample["view"])
+    return sample
 
 
 def _view_config(v: Any) -> ViewConfig:
