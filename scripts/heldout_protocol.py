@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import hashlib
 import json
 import os
 import posixpath
@@ -54,6 +53,8 @@ import time
 import zipfile
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
+
+from shards.writer import sha256_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = ("collect", "generate", "fit", "eval", "report")
@@ -296,11 +297,6 @@ def fingerprint(path: str) -> Tuple[float, ...]:
     return tuple(np.round(np.r_[e / e[-1], m.area / e[-1] ** 2], 3).tolist())
 
 
-def sha256(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
 def collect(out: str, recipe: Recipe, cache: str) -> Dict:
     """Step 1: held-out meshes + list, YCB training links, overlap check."""
     held = os.path.join(out, "heldout_meshes")
@@ -319,7 +315,7 @@ def collect(out: str, recipe: Recipe, cache: str) -> Dict:
         mesh = os.path.join(dest, posixpath.basename(h.path))
         rows.append({"package": h.package, "version": files.version, "file": h.path,
                      "licence": PACKAGES[h.package][1], "category": h.category,
-                     "model": model, "what": h.what, "sha256": sha256(mesh),
+                     "model": model, "what": h.what, "sha256": sha256_file(mesh),
                      "notes": "; ".join(notes), "_mesh": mesh})
     ycb = ycb_files(recipe.ycb_models)
     splits = []
@@ -333,7 +329,7 @@ def collect(out: str, recipe: Recipe, cache: str) -> Dict:
     with open(os.path.join(out, "train_meshes", "ycb_splits.csv"), "w") as f:
         f.write("id,split\n" + "".join(splits))
     # no held-out mesh may be a training mesh: same bytes, or the same shape
-    train_sha = {sha256(f): f for f in ycb}
+    train_sha = {sha256_file(f): f for f in ycb}
     train_fp = {fingerprint(f): f for f in ycb}
     clashes = []
     for r in rows:

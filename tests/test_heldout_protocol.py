@@ -71,4 +71,4 @@ def test_copy_model_loads_and_does_not_match_ycb(tmp_path):
     assert hp.fingerprint(str(root / "mug" / "mug" / "mug.obj")) not in fps
     copy = tmp_path / "renamed.stl"
     shutil.copy(ycb[3], copy)
-    assert hp.fingerprint(str(copy)) in fps and hp.sha256(str(copy)) == hp.sha256(ycb[3])
+    assert hp.fingerprint(str(copy)) in fps and hp.sha256_file(str(copy)) == hp.sha256_file(ycb[3])
