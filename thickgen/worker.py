@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, FrozenSet, List, Optional, Tuple
 
 from shards.writer import ShardWriter
-from thickgen.failures import MeshLoadError, NodeFault, node_fault
+from thickgen.failures import FailureLog, MeshLoadError, NodeFault, node_fault
 from thickgen.plan import GenerateConfig, PlanItem, ShardPlan, resolve_source
 from thickgen.runstate import ProgressLog, failures_path, write_done
 from thickgen.sample import build_sample, object_points
@@ -371,10 +371,8 @@ def _redraw(sh: _Shard, n: int) -> List[Dict[str, Any]]:
 
 def _record(out: str, f: Dict[str, Any]) -> None:
     """Append a failure to ``failures.jsonl`` right away (survives a later crash)."""
-    from thickgen.failures import FailureLog
-
-    FailureLog(failures_path(out)).record(f["id"], f["stage"], f["error"],
-                                                        path=f["path"], source=f["source"])
+    FailureLog(failures_path(out)).record(f["id"], f["stage"], f["error"], path=f["path"],
+                                          source=f["source"])
 
 
 def _failure(rec, stage: str, error: str, path: str = "") -> Dict[str, Any]:
