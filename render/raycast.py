@@ -364,10 +364,10 @@ class Tracer:
         scene = self._get_scene()
         hull_sign = self._hull(k)
         solid_face = self._solid_face
-        start = np.ascontiguousarray(start, dtype=np.float32)
-        # the casts advance their origins in place: keep the starts for the rays that the
-        # winding number decides afterwards
-        start0 = start.copy() if self._has_wsolid or self._any_solid else start
+        # the casts advance their origins in place: cast from a copy, so that the caller's
+        # starts (the inside check) and the winding-number decisions see the ray origins
+        start0 = np.ascontiguousarray(start, dtype=np.float32)
+        start = start0.copy()
         dirs = np.ascontiguousarray(dirs, dtype=np.float32)
         t0 = np.broadcast_to(np.asarray(t0, dtype=np.float64), (k,))
         shared = len(dirs) == 1
@@ -486,7 +486,7 @@ class Tracer:
         idx = np.flatnonzero(inside)
         idx = idx[np.linspace(0, len(idx) - 1, min(64, len(idx))).astype(np.int64)]
         pts = start if len(start) == 1 else np.take(start, idx, axis=0)
-        w = WindingField(p.vertices, p.faces[p.kind != SHELL])(pts)
+        w = self._winding_field(all_solid=True)(pts)
         return bool(np.mean(w > 0.5) > 0.5)
 
     def trace(self, camera: Camera) -> Layers:

@@ -233,6 +233,8 @@ def test_bad_input_raises_clear_errors():
     inside = Camera.perspective(16, 16, 1.0, look_at([0.1, 0, 0.2], [0, 0, -1]))
     with pytest.raises(ValueError, match="inside"):
         trace(box, inside)
+    with pytest.raises(ValueError, match="inside"):  # the general loop too (non-convex path)
+        trace(box, inside, convex_shortcut=False)
     with pytest.raises(ValueError, match="image size"):
         Camera.orthographic(0, 16, 1, 1, np.eye(4))
     with pytest.raises(ValueError, match="unknown trace options"):
