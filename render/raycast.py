@@ -282,14 +282,8 @@ class Tracer:
     def _get_scene(self):
         with self._lock:
             if self._scene is None:
-                from embreex import rtcore_scene
-                from embreex.mesh_construction import TriangleMesh
-
                 p = self._prepare()
-                scene = rtcore_scene.EmbreeScene(robust=self.options.robust)
-                TriangleMesh(scene, np.ascontiguousarray(p.vertices),
-                             np.ascontiguousarray(p.faces))
-                self._scene = scene
+                self._scene = embree_scene(p.vertices, p.faces, self.options.robust)
             return self._scene
 
     def _hull(self, n_rays: int):
