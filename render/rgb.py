@@ -142,17 +142,45 @@ _SRGB_LINE = ("vec3 lin_out = mix( srgb.xyz/vec3(12.92), pow((srgb.xyz+vec3(0.05
 _SRGB_PATCH = "vec3 lin_out = pow(srgb.xyz, vec3(2.2));  // thickgen: inverse of the output pow(1/2.2)"
 
 
+#: Loops of mesh.frag over light kinds RGBRenderer never adds (it adds directional lights
+#: only, so pyrender sets their counts to 0).
+_UNUSED_LIGHT_LOOPS = ("for (int i = 0; i < n_point_lights; i++)",
+                       "for (int i = 0; i < n_spot_lights; i++)")
+
+
+def _drop_block(text: str, header: str) -> Optional[str]:
+    """``text`` without the statement ``header { ... }`` (braces matched), or None when
+    ``header`` is not there once."""
+    if text.count(header) != 1:
+        return None
+    start = text.index(header)
+    i = text.find("{", start + len(header))
+    if i < 0 or text[start + len(header):i].strip():
+        return None
+    depth = 0
+    for j in range(i, len(text)):
+        depth += {"{": 1, "}": -1}.get(text[j], 0)
+        if depth == 0:
+            return text[:start] + "// thickgen: unused light loop removed" + text[j + 1:]
+    return None
+
+
 _shader_dir_cache: Dict[str, Optional[str]] = {}
 
 
 def _patched_shader_dir() -> Optional[str]:
     """A copy of pyrender's shaders with mesh.frag patched (None if pyrender changed).
 
-    Two changes: normals are turned towards the viewer (two-sided lighting of open
-    surfaces and flipped faces), and textures are decoded with ``pow(t, 2.2)``, the exact
+    Three changes: normals are turned towards the viewer (two-sided lighting of open
+    surfaces and flipped faces); textures are decoded with ``pow(t, 2.2)``, the exact
     inverse of pyrender's output encoding ``pow(c, 1/2.2)``, so that a texel under unit
     white light shows its own value (pyrender decodes with the sRGB curve, which darkens
-    dark texels by up to ~6/255).
+    dark texels by up to ~6/255); and the loops over point and spot lights are removed.
+    :class:`RGBRenderer` adds directional lights only, so those loops run zero times and
+    removing them changes no output byte -- but on llvmpipe, which runs the fragment shader
+    once per sample under 4x MSAA, the two empty loops cost about half of the colour pass
+    (measured: 188 -> 100 ms per 256^2 view of a 262k-face mesh, 19 -> 11 ms on 16k faces,
+    the same bytes on every view compared).
 
     The folder is named after a digest of its contents in the temp directory, written once
     (atomically) and shared by all processes; nothing is left per renderer.
@@ -170,6 +198,12 @@ def _patched_shader_dir() -> Optional[str]:
         _shader_dir_cache["dir"] = None
         return None
     text = text.replace(_NORMAL_LINE, _NORMAL_PATCH, 1).replace(_SRGB_LINE, _SRGB_PATCH, 1)
+    for header in _UNUSED_LIGHT_LOOPS:
+        dropped = _drop_block(text, header)
+        if dropped is None:
+            log.warning("pyrender's mesh.frag changed; keeping its loop %r (slower)", header)
+        else:
+            text = dropped
     files = {}
     for name in sorted(os.listdir(src)):
         with open(os.path.join(src, name), "rb") as fh:

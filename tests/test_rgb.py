@@ -581,3 +581,67 @@ def test_raycast_shading_fallback_matches_pyrender(renderer):
                 diff = a.rgb[both].astype(float).mean(0) - b.rgb[both].mean(0)
                 textured = getattr(mesh.visual, "kind", None) == "texture"
                 assert np.abs(diff).max() < (10 if textured else 2), diff
+
+
+def _shader_dir_keeping_light_loops(tmp_path):
+    """pyrender's shaders with only the colour patches of render.rgb (the point and spot light
+    loops kept), as the renderer used them before those loops were removed."""
+    import shutil
+
+    import pyrender
+
+    from render import rgb as rgb_mod
+
+    src = os.path.join(os.path.dirname(pyrender.__file__), "shaders")
+    out = tmp_path / "shaders"
+    shutil.copytree(src, out)
+    text = (out / "mesh.frag").read_text()
+    text = text.replace(rgb_mod._NORMAL_LINE, rgb_mod._NORMAL_PATCH, 1)
+    text = text.replace(rgb_mod._SRGB_LINE, rgb_mod._SRGB_PATCH, 1)
+    (out / "mesh.frag").write_text(text)
+    return str(out)
+
+
+def test_unused_light_loops_are_removed_without_changing_a_byte(tmp_path):
+    """The renderer adds directional lights only; pyrender's mesh.frag also loops over point
+    and spot lights (zero times). Those loops cost about half of the colour pass on llvmpipe
+    (per-sample shading under MSAA); dropping them must leave every byte as it was, for every
+    kind of material, light count and projection."""
+    from render import rgb as rgb_mod
+
+    text = open(os.path.join(rgb_mod._patched_shader_dir(), "mesh.frag")).read()  # sets up GL
+    from pyrender.shader_program import ShaderProgramCache
+
+    assert "n_point_lights; i++" not in text and "n_spot_lights; i++" not in text
+    assert "n_directional_lights; i++" in text
+    assert rgb_mod._drop_block("a; for (x) { b { c; } } d;", "for (x)") == (
+        "a; // thickgen: unused light loop removed d;")
+    assert rgb_mod._drop_block("for (x) { }", "for (y)") is None
+
+    rng = np.random.default_rng(12)
+    face_coloured = trimesh.creation.icosphere(2)
+    face_coloured.visual.face_colors = rng.integers(0, 255, (len(face_coloured.faces), 4))
+    vertex_coloured = trimesh.creation.capsule(height=1.0, radius=0.4)
+    vertex_coloured.visual.vertex_colors = rng.integers(0, 255, (len(vertex_coloured.vertices), 4))
+    open_cup = _ycb("025_mug.stl")
+    open_cup.update_faces(np.arange(len(open_cup.faces)) % 7 != 0)  # holes: two-sided lighting
+    meshes = [textured_cube(), face_coloured, vertex_coloured, _ycb("025_mug.stl"), open_cup]
+    views = []
+    for i, mesh in enumerate(meshes):
+        for proj in ("perspective", "orthographic"):
+            opts = _lights(rng, 1 + (i + len(views)) % 4)
+            if i == 1:
+                opts = sample_scene_options(rng, metallic=(0.5, 1.0))
+            views.append((mesh, random_camera(rng, 96, 80, proj), opts))
+    with RGBRenderer() as new:
+        got = [new.render(m, c, o, depth=False) for m, c, o in views]
+    with RGBRenderer() as old:
+        old.render(meshes[0], views[0][1], views[0][2], depth=False)  # create the context
+        old._offscreen._renderer._program_cache.clear()
+        old._offscreen._renderer._program_cache = ShaderProgramCache(
+            _shader_dir_keeping_light_loops(tmp_path))
+        ref = [old.render(m, c, o, depth=False) for m, c, o in views]
+    for k, (a, b) in enumerate(zip(got, ref)):
+        assert b.mask.any() and np.ptp(b.rgb) > 20, f"view {k} shows nothing"
+        np.testing.assert_array_equal(a.rgb, b.rgb, err_msg=f"view {k}")
+        np.testing.assert_array_equal(a.mask, b.mask, err_msg=f"view {k}")
