@@ -242,10 +242,19 @@ def _corner_normals(part: trimesh.Trimesh, shading: str, return_shared: bool = F
     return (out, shared) if return_shared else out
 
 
+def _signed_volume(part: trimesh.Trimesh) -> float:
+    """Enclosed volume of a closed mesh, positive for outward normals: the sum of the signed
+    tetrahedra (origin, v0, v1, v2). trimesh's ``volume`` gives the same number through the
+    whole inertia integral (``mass_properties``), ~40x slower: 0.4 s at 262k faces."""
+    tri = np.asarray(part.vertices, dtype=np.float64)[np.asarray(part.faces)]
+    return float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
+
+
 def _is_closed_outward(part: trimesh.Trimesh) -> bool:
     """Watertight, consistently wound, positive volume (outward normals)."""
     try:
-        return bool(part.is_watertight and part.is_winding_consistent and part.volume > 0)
+        return bool(part.is_watertight and part.is_winding_consistent
+                    and _signed_volume(part) > 0)
     except Exception:  # degenerate geometry: render it two-sided
         return False
 

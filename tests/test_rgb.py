@@ -645,3 +645,31 @@ def test_unused_light_loops_are_removed_without_changing_a_byte(tmp_path):
         assert b.mask.any() and np.ptp(b.rgb) > 20, f"view {k} shows nothing"
         np.testing.assert_array_equal(a.rgb, b.rgb, err_msg=f"view {k}")
         np.testing.assert_array_equal(a.mask, b.mask, err_msg=f"view {k}")
+
+
+def test_closed_outward_parts_are_found_with_a_cheap_volume():
+    """Back faces of closed, outward parts are culled; the volume sign that decides it comes
+    from the signed tetrahedra (trimesh's ``volume`` integrates the whole inertia tensor, 0.4 s
+    at 262k faces). Same answers and the same volume as trimesh, on solids of known volume."""
+    from render.materials import _is_closed_outward, _signed_volume
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    sphere = trimesh.creation.icosphere(4, radius=0.7)
+    assert _signed_volume(box) == pytest.approx(6.0, rel=1e-12)
+    assert _signed_volume(sphere) == pytest.approx(sphere.volume, rel=1e-12)
+    assert _signed_volume(sphere) == pytest.approx(4 / 3 * np.pi * 0.7 ** 3, rel=5e-3)
+    inverted = sphere.copy()
+    inverted.invert()
+    open_box = box.copy()
+    open_box.update_faces(np.arange(len(box.faces)) != 0)
+    flipped = sphere.copy()
+    flipped.faces[0] = flipped.faces[0][::-1]
+    moved = box.copy()
+    moved.apply_translation((5.0, -7.0, 3.0))  # the sign must not depend on the origin
+    cases = {"box": (box, True), "sphere": (sphere, True), "moved": (moved, True),
+             "inverted": (inverted, False), "open": (open_box, False),
+             "one flipped face": (flipped, False)}
+    for name, (mesh, want) in cases.items():
+        assert _is_closed_outward(mesh) is want, name
+        if mesh.is_watertight and mesh.is_winding_consistent:  # else no volume is defined
+            assert _signed_volume(mesh) == pytest.approx(mesh.volume, rel=1e-9, abs=1e-12), name
