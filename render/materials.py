@@ -250,11 +250,31 @@ def _signed_volume(part: trimesh.Trimesh) -> float:
     return float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
 
 
+def _closed_and_consistent(faces: np.ndarray) -> bool:
+    """trimesh's ``is_watertight and is_winding_consistent`` of a mesh with ``faces`` (m, 3):
+    every edge in exactly two faces, which walk it in opposite directions. One sort of int64
+    edge keys (trimesh groups hashed rows: ~2x slower, 0.12-0.19 s at 262k faces)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return False
+    a = f.ravel()  # the edges (f0, f1), (f1, f2), (f2, f0), as trimesh lists them
+    b = f[:, [1, 2, 0]].ravel()
+    n = int(f.max()) + 1
+    key = np.minimum(a, b) * n + np.maximum(a, b)
+    order = np.argsort(key)
+    s = key[order]
+    if len(s) % 2 or not np.array_equal(s[0::2], s[1::2]):
+        return False  # an edge in an odd number of faces
+    if np.any(s[2::2] == s[1:-1:2]):
+        return False  # an edge in four or more faces
+    # opposite directions: the second face starts the edge where the first one ends
+    return bool(np.array_equal(b[order[0::2]], a[order[1::2]]))
+
+
 def _is_closed_outward(part: trimesh.Trimesh) -> bool:
     """Watertight, consistently wound, positive volume (outward normals)."""
     try:
-        return bool(part.is_watertight and part.is_winding_consistent
-                    and _signed_volume(part) > 0)
+        return bool(_closed_and_consistent(part.faces) and _signed_volume(part) > 0)
     except Exception:  # degenerate geometry: render it two-sided
         return False
 

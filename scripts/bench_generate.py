@@ -67,6 +67,28 @@ def make_folder(files, root):
 
 
 # ---------------------------------------------------------------------------- thickgen
+class TimedRenderer:
+    """A renderer whose ``render`` calls are timed with ``clock`` into ``timings``:
+    ``rgb_clock`` (all views) and ``rgb_first`` (the first view of each model, which builds
+    and uploads its GPU meshes). make_sample's own stage timings are wall time; on a loaded
+    machine only a process-time split adds up to the process-time total."""
+
+    def __init__(self, renderer, timings, clock):
+        self.renderer, self.timings, self.clock = renderer, timings, clock
+        self.first = False
+
+    def render(self, *args, **kwargs):
+        t = self.clock()
+        try:
+            return self.renderer.render(*args, **kwargs)
+        finally:
+            dt = self.clock() - t
+            self.timings["rgb_clock"] = self.timings.get("rgb_clock", 0.0) + dt
+            if self.first:
+                self.timings["rgb_first"] = self.timings.get("rgb_first", 0.0) + dt
+                self.first = False
+
+
 def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_counter):
     """The worker's code path in this process; returns (samples, seconds, stage timings,
     warm-up seconds), timed with ``clock`` (the stage timings of make_sample are wall
@@ -89,6 +111,7 @@ def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_co
                sample_scene_options(np.random.default_rng(0)), renderer=renderer)
     warm = clock() - t
     timings = {}
+    timed = TimedRenderer(renderer, timings, clock)
     n = 0
     t0 = clock()
     with ShardWriter(os.path.join(out_dir, f"{label}-000000.tar")) as w:
@@ -103,9 +126,10 @@ def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_co
             tracer = Tracer(loaded.trace_mesh)
             tracer.trace_rays(np.zeros((1, 3)), np.ones((1, 3)))
             timings["setup"] = timings.get("setup", 0.0) + clock() - t1
+            timed.first = True
             for v in range(views):
                 seed = sample_seed(0, rec.id, v)
-                s = build_sample(loaded, tracer, pts, renderer, scfg, seed, view_index=v,
+                s = build_sample(loaded, tracer, pts, timed, scfg, seed, view_index=v,
                                  timings=timings)
                 tw = clock()
                 w.write(s)
@@ -209,17 +233,21 @@ def heavy(args, cfg, tmp):
     n, s, t, _ = run_pipeline(src, src.records(), args.views, cfg, out, "heavy-warm",
                               clock=time.process_time)
     rate = line("thickgen, heavy, warm cache", n, s, t)
-    setup = t.get("setup", 0.0)
+    setup, rgb, first = t.get("setup", 0.0), t["rgb_clock"], t["rgb_first"]
+    m = len(recs)
     print(f"heavy meshes (warm mesh cache, process CPU time): {rate:.2f} samples/s/core; "
-          f"tracer setup {setup / len(recs):.2f} s per model = {100 * setup / s:.0f} % of the "
-          f"time; RGB {100 * t.get('rgb', 0.0) / s:.0f} %; without RGB "
-          f"{n / (s - t.get('rgb', 0.0)):.2f} samples/s/core. Target >= 5 samples/s/core: "
+          f"tracer setup {setup / m:.2f} s per model = {100 * setup / s:.0f} % of the time; "
+          f"RGB {100 * rgb / s:.0f} % ({1e3 * (rgb - first) / max(n - m, 1):.0f} ms per view, "
+          f"first view of a model {1e3 * first / m:.0f} ms with its mesh build + upload); "
+          f"without RGB {n / (s - rgb):.2f} samples/s/core. Target >= 5 samples/s/core: "
           f"{'met' if rate >= 5 else 'NOT met'}")
     return rate
 
 
 # ---------------------------------------------------------------------------- report
 def line(label, n, secs, timings):
+    """One result line; RGB is the renderer's time on the run's clock when it was timed."""
+    timings = dict(timings, rgb=timings.get("rgb_clock", timings.get("rgb", 0.0)))
     parts = "  ".join(f"{k} {timings.get(k, 0.0) / n * 1e3:6.1f}ms"
                       for k in ("load", "setup", "thickness", "rgb", "encode", "write"))
     print(f"{label:28s} {n:4d} samples {secs:7.2f} s  {n / secs:6.2f} samples/s/core  | per "

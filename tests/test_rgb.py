@@ -673,3 +673,28 @@ def test_closed_outward_parts_are_found_with_a_cheap_volume():
         assert _is_closed_outward(mesh) is want, name
         if mesh.is_watertight and mesh.is_winding_consistent:  # else no volume is defined
             assert _signed_volume(mesh) == pytest.approx(mesh.volume, rel=1e-9, abs=1e-12), name
+
+
+def test_closed_and_consistent_agrees_with_trimesh():
+    """The cull test's topology check (one int64 sort) gives trimesh's ``is_watertight and
+    is_winding_consistent`` on real scans and on damaged copies of them."""
+    from render.materials import _closed_and_consistent
+
+    rng = np.random.default_rng(3)
+    names = sorted(f for f in os.listdir(YCB_DIR) if f.endswith(".stl"))[::6]
+    answers = []
+    for name in names + ["icosphere"]:
+        m = (trimesh.creation.icosphere(3) if name == "icosphere" else
+             trimesh.load(os.path.join(YCB_DIR, name), force="mesh"))
+        v, f = m.vertices, np.asarray(m.faces)
+        k = rng.integers(len(f), size=5)
+        flipped = f.copy()
+        flipped[k[0]] = flipped[k[0]][::-1]
+        degenerate = np.vstack([f, [[f[0, 0], f[0, 0], f[0, 1]], [f[0, 1], f[0, 0], f[0, 0]]]])
+        for faces in (f, flipped, f[1:], np.vstack([f, f[k]]), np.vstack([f, f[k][:, ::-1]]),
+                      np.vstack([f, f[k], f[k][:, ::-1]]), degenerate):
+            mesh = trimesh.Trimesh(v, faces, process=False)
+            want = bool(mesh.is_watertight and mesh.is_winding_consistent)
+            assert _closed_and_consistent(faces) is want, name
+            answers.append(want)
+    assert 5 < sum(answers) < len(answers) - 5  # both answers were tested
