@@ -23,9 +23,14 @@ Targets (issue 5): >= 10 samples/s per core at 256^2 RGB + 152^2 thickness on ~2
 meshes, and >= 3x the naive pipeline; (issue 10) >= 5 samples/s per core on the heavy
 meshes with 10 views per model.
 
+Every time is process CPU time (the machine may be shared), so "per core" holds under load;
+``--e2e-workers N`` also times whole ``generate`` runs (YCB and heavy, warm mesh cache) by
+the CPU seconds of all their processes, worker start-up and the renderer check included.
+
     python scripts/bench_generate.py                      # defaults: 6 models x 10 views
     python scripts/bench_generate.py --models 12 --views 10 --naive-samples 12
-    python scripts/bench_generate.py --e2e-workers 2      # also a full `generate` run
+    python scripts/bench_generate.py --e2e-workers 1      # also whole `generate` runs
+    python scripts/bench_generate.py --heavy-only --e2e-workers 1
 """
 
 from __future__ import annotations
@@ -89,7 +94,12 @@ class TimedRenderer:
                 self.first = False
 
 
-def run_pipeline(source, records, views, cfg, out_dir, label, clock=time.perf_counter):
+#: every figure is process CPU time (the machine is shared; every stage runs on this one
+#: thread, and llvmpipe's rasteriser thread counts too): per core, whatever the load
+CLOCK = time.process_time
+
+
+def run_pipeline(source, records, views, cfg, out_dir, label, clock=CLOCK):
     """The worker's code path in this process; returns (samples, seconds, stage timings,
     warm-up seconds), timed with ``clock`` (the stage timings of make_sample are wall
     time)."""
@@ -172,22 +182,22 @@ def run_naive(files, n_samples, cfg, out_dir):
     setup_headless_gl()
     scfg = cfg.sample
     timings = {"load": 0.0, "thickness": 0.0, "rgb": 0.0, "encode": 0.0, "write": 0.0}
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     with tarfile.open(os.path.join(out_dir, "naive.tar"), "w") as tf:
         for i in range(n_samples):
             f = files[i % len(files)]
-            ts = time.perf_counter()
+            ts = CLOCK()
             mesh = trimesh.load(f, force="mesh")
             mesh.apply_translation(-mesh.bounds.mean(axis=0))  # cheap normalisation
             mesh.apply_scale(1.0 / np.linalg.norm(mesh.vertices, axis=1).max())
-            timings["load"] += time.perf_counter() - ts
-            ts = time.perf_counter()
+            timings["load"] += CLOCK() - ts
+            ts = CLOCK()
             view = sample_view(object_points(mesh), np.random.default_rng(i), scfg.view,
                                width=scfg.rgb_size, height=scfg.rgb_size)
             tcam = view.camera.with_size(scfg.thickness_size, scfg.thickness_size)
             thick = naive_thickness(mesh, tcam) / tcam.image_width_at(view.target_depth)
-            timings["thickness"] += time.perf_counter() - ts
-            ts = time.perf_counter()
+            timings["thickness"] += CLOCK() - ts
+            ts = CLOCK()
             r = pyrender.OffscreenRenderer(scfg.rgb_size, scfg.rgb_size)
             scene = pyrender.Scene(ambient_light=(0.4, 0.4, 0.4))
             scene.add(pyrender.Mesh.from_trimesh(mesh))
@@ -196,20 +206,20 @@ def run_naive(files, n_samples, cfg, out_dir):
             scene.add(pyrender.DirectionalLight(intensity=3.0), pose=np.asarray(cam.pose))
             color, _ = r.render(scene, pyrender.RenderFlags.RGBA)
             r.delete()
-            timings["rgb"] += time.perf_counter() - ts
-            ts = time.perf_counter()
+            timings["rgb"] += CLOCK() - ts
+            ts = CLOCK()
             b1, b2 = io.BytesIO(), io.BytesIO()
             Image.fromarray(color[..., :3]).save(b1, format="PNG")
             np.save(b2, thick.astype(np.float16))
-            timings["encode"] += time.perf_counter() - ts
-            ts = time.perf_counter()
+            timings["encode"] += CLOCK() - ts
+            ts = CLOCK()
             for name, data in ((f"s{i:05d}.rgb.png", b1.getvalue()),
                                (f"s{i:05d}.thick.npy", b2.getvalue())):
                 ti = tarfile.TarInfo(name)
                 ti.size = len(data)
                 tf.addfile(ti, io.BytesIO(data))
-            timings["write"] += time.perf_counter() - ts
-    return n_samples, time.perf_counter() - t0, timings
+            timings["write"] += CLOCK() - ts
+    return n_samples, CLOCK() - t0, timings
 
 
 def heavy(args, cfg, tmp):
@@ -225,23 +235,49 @@ def heavy(args, cfg, tmp):
     os.makedirs(out)
     src = open_source(f"meshes:{folder}", cache=cache)
     recs = src.records()
-    # process CPU time: the machine may be shared (every stage runs on this one thread)
-    n, s, t, _ = run_pipeline(src, recs, args.views, cfg, out, "heavy-cold",
-                              clock=time.process_time)
+    n, s, t, _ = run_pipeline(src, recs, args.views, cfg, out, "heavy-cold")
     line("thickgen, heavy, cold cache", n, s, t)
     src = open_source(f"meshes:{folder}", cache=cache)
-    n, s, t, _ = run_pipeline(src, src.records(), args.views, cfg, out, "heavy-warm",
-                              clock=time.process_time)
+    n, s, t, _ = run_pipeline(src, src.records(), args.views, cfg, out, "heavy-warm")
     rate = line("thickgen, heavy, warm cache", n, s, t)
     setup, rgb, first = t.get("setup", 0.0), t["rgb_clock"], t["rgb_first"]
     m = len(recs)
-    print(f"heavy meshes (warm mesh cache, process CPU time): {rate:.2f} samples/s/core; "
+    print(f"heavy meshes (warm mesh cache): {rate:.2f} samples/s/core; "
           f"tracer setup {setup / m:.2f} s per model = {100 * setup / s:.0f} % of the time; "
           f"RGB {100 * rgb / s:.0f} % ({1e3 * (rgb - first) / max(n - m, 1):.0f} ms per view, "
           f"first view of a model {1e3 * first / m:.0f} ms with its mesh build + upload); "
           f"without RGB {n / (s - rgb):.2f} samples/s/core. Target >= 5 samples/s/core: "
           f"{'met' if rate >= 5 else 'NOT met'}")
-    return rate
+    return folder, cache
+
+
+def cpu_seconds():
+    """CPU seconds of this process and of its children that have been waited for (the
+    generate pool's workers are, when the pool shuts down)."""
+    import resource
+
+    own, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def e2e(label, folder, cache, args, tmp):
+    """A whole ``generate`` run on ``folder`` (warm mesh cache): what a user pays, worker
+    start-up, the per-worker renderer check and the per-model work included."""
+    from thickgen.generate import generate
+    from thickgen.plan import GenerateConfig
+
+    g = GenerateConfig.from_dict(dict(
+        source=f"meshes:{folder}", source_split=None, source_options={"cache": cache},
+        out=os.path.join(tmp, f"e2e-{label}"), views_per_model=args.views,
+        rgb_size=args.rgb_size, thickness_size=args.thickness_size,
+        samples_per_shard=max(1, args.views * 2)))
+    c0, w0 = cpu_seconds(), time.perf_counter()
+    summ = generate(g, workers=args.e2e_workers, progress=False)
+    cpu, wall = cpu_seconds() - c0, time.perf_counter() - w0
+    n = summ.written_samples
+    print(f"generate {label}, {args.e2e_workers} worker(s): {summ.line()}")
+    print(f"  -> {n / cpu:.2f} samples per CPU-second (all processes, start-up and renderer "
+          f"check included; {cpu:.1f} CPU-s), {n / wall:.2f} samples/s wall")
 
 
 # ---------------------------------------------------------------------------- report
@@ -294,9 +330,10 @@ def main(argv=None):
                                         grid=19))
     tmp = tempfile.mkdtemp(prefix="bench_generate_")
     try:
-        if args.heavy_models:
-            heavy(args, cfg, tmp)
+        heavy_run = heavy(args, cfg, tmp) if args.heavy_models else None
         if args.heavy_only:
+            if args.e2e_workers and heavy_run:
+                e2e("heavy", *heavy_run, args, tmp)
             return 0
         files = ycb_files(args.models)
         folder = make_folder(files, os.path.join(tmp, "meshes"))
@@ -331,17 +368,9 @@ def main(argv=None):
         print(f"target >= 10 samples/s/core (warm, real): {'met' if ok_speed else 'NOT met'} "
               f"({results['warm']:.2f}); target >= 3x naive: {'met' if ok_ratio else 'NOT met'}")
         if args.e2e_workers:
-            from thickgen.generate import generate
-
-            g = GenerateConfig.from_dict(dict(
-                source=f"meshes:{folder}", source_split=None, source_options={"cache": cache},
-                out=os.path.join(tmp, "e2e"), views_per_model=args.views,
-                rgb_size=args.rgb_size, thickness_size=args.thickness_size,
-                samples_per_shard=max(1, args.views * 2)))
-            summ = generate(g, workers=args.e2e_workers, progress=False)
-            print(f"generate, {args.e2e_workers} workers: {summ.line()} -> "
-                  f"{summ.samples_per_s / args.e2e_workers:.2f} samples/s per worker "
-                  f"(process start-up and renderer warm-up included)")
+            e2e("YCB", folder, cache, args, tmp)
+            if heavy_run:
+                e2e("heavy", *heavy_run, args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
