@@ -244,10 +244,12 @@ def _corner_normals(part: trimesh.Trimesh, shading: str, return_shared: bool = F
 
 def _signed_volume(part: trimesh.Trimesh) -> float:
     """Enclosed volume of a closed mesh, positive for outward normals: the sum of the signed
-    tetrahedra (origin, v0, v1, v2). trimesh's ``volume`` gives the same number through the
-    whole inertia integral (``mass_properties``), ~40x slower: 0.4 s at 262k faces."""
-    tri = np.asarray(part.vertices, dtype=np.float64)[np.asarray(part.faces)]
-    return float(np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6.0
+    tetrahedra (origin, v0, v1, v2), ``v0 . (v1 - v0) x (v2 - v1) / 6``. trimesh's ``volume``
+    gives the same number through the whole inertia integral (``mass_properties``), ~40x
+    slower: 0.4 s at 262k faces. The corners and cross products are trimesh's cached
+    ``triangles`` / ``triangles_cross``, which the face normals reuse."""
+    tri = np.asarray(part.triangles, dtype=np.float64)
+    return float(np.einsum("ij,ij->", tri[:, 0], np.asarray(part.triangles_cross))) / 6.0
 
 
 def _closed_and_consistent(faces: np.ndarray) -> bool:
