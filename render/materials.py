@@ -245,7 +245,7 @@ def _corner_normals(part: trimesh.Trimesh, shading: str, return_shared: bool = F
 def _signed_volume(part: trimesh.Trimesh) -> float:
     """Enclosed volume of a closed mesh, positive for outward normals: the sum of the signed
     tetrahedra (origin, v0, v1, v2), ``v0 . (v1 - v0) x (v2 - v1) / 6``. trimesh's ``volume``
-    gives the same number through the whole inertia integral (``mass_properties``), ~40x
+    gives the same number through the whole inertia integral (``mass_properties``), ~10x
     slower: 0.4 s at 262k faces. The corners and cross products are trimesh's cached
     ``triangles`` / ``triangles_cross``, which the face normals reuse."""
     tri = np.asarray(part.triangles, dtype=np.float64)
@@ -255,7 +255,7 @@ def _signed_volume(part: trimesh.Trimesh) -> float:
 def _closed_and_consistent(faces: np.ndarray) -> bool:
     """trimesh's ``is_watertight and is_winding_consistent`` of a mesh with ``faces`` (m, 3):
     every edge in exactly two faces, which walk it in opposite directions. One sort of int64
-    edge keys (trimesh groups hashed rows: ~2x slower, 0.12-0.19 s at 262k faces)."""
+    edge keys (trimesh groups hashed rows: 243 against 36 ms at 262k faces)."""
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return False
