@@ -177,8 +177,9 @@ def _patched_shader_dir() -> Optional[str]:
     white light shows its own value (pyrender decodes with the sRGB curve, which darkens
     dark texels by up to ~6/255); and the loops over point and spot lights are removed.
     :class:`RGBRenderer` adds directional lights only, so those loops run zero times and
-    removing them changes no output byte -- but on llvmpipe, which runs the fragment shader
-    once per sample under 4x MSAA, the two empty loops cost about half of the colour pass
+    removing them changes no output byte -- but on llvmpipe, whose shading cost grows ~3.6x
+    under 4x MSAA (as if it shaded every sample), the two empty loops cost about half of the
+    colour pass
     (measured: 188 -> 100 ms per 256^2 view of a 262k-face mesh, 19 -> 11 ms on 16k faces,
     the same bytes on every view compared).
 
