@@ -30,6 +30,10 @@ from typing import Dict
 
 import numpy as np
 
+from .cleaning import (components, duplicate_face_groups, edge_balance, merge_by_position,
+                       repeated_vertex_faces)
+# render._intervals imports these two under their former names
+from .cleaning import components as _components, directed_edges as _directed_edges  # noqa: F401
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
                       CappedWinding, judge_open_bodies)
 
@@ -109,98 +113,6 @@ def check_mesh(mesh):
     return vertices, faces
 
 
-_MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
-
-
-def _all_distinct(key) -> bool:
-    """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
-    s = np.sort(key)
-    return bool((s[1:] != s[:-1]).all())
-
-
-def _groups(key, stable=True):
-    """Group equal values of a 1-d integer ``key``: ``(order, new)`` with ``order`` a
-    sort permutation (stable by default) and ``new`` (n,) bool marking the first element
-    of each run of equal keys in sorted order (with a stable sort ``order[new]`` is the
-    first index of each group)."""
-    order = np.argsort(key, kind="stable" if stable else None)
-    srt = key[order]
-    new = np.empty(len(key), dtype=bool)
-    new[:1] = True
-    np.not_equal(srt[1:], srt[:-1], out=new[1:])
-    return order, new
-
-
-def _inverse(order, new):
-    """Group number (in sorted key order) of every element, from :func:`_groups`."""
-    inverse = np.empty(len(order), dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    return inverse
-
-
-def _row_key(a):
-    """One int64 key per row of a non-negative integer (n, k <= 3) array that orders the
-    rows lexicographically, or None when the values do not fit in 63 bits."""
-    n, k = a.shape
-    if not n or k > 3 or a.min() < 0:
-        return None
-    base = int(a.max()) + 1
-    if base ** k >= 2 ** 63:
-        return None
-    key = a[:, 0].astype(np.int64)
-    for j in range(1, k):
-        key = key * base + a[:, j]
-    return key
-
-
-def _unique_rows(a):
-    """Unique rows of an integer array: ``(first index of each group, inverse)``.
-
-    Groups are numbered in lexicographic order of the rows. Rows that fit one int64 key
-    (:func:`_row_key`) are grouped with a single sort of that key, the same result as a
-    lexsort of the columns, several times faster.
-    """
-    a = np.asarray(a)
-    key = _row_key(a)
-    if key is not None:
-        order, new = _groups(key)
-        return order[new], _inverse(order, new)
-    order = np.lexsort(a.T[::-1])
-    srt = a[order]
-    new = np.ones(len(a), dtype=bool)
-    new[1:] = (srt[1:] != srt[:-1]).any(axis=1)
-    return order[new], _inverse(order, new)
-
-
-def _merge_by_position(vertices, faces):
-    """Merge vertices with identical positions (to ~1e-9 of the scale).
-
-    Quantised positions are compared through a 64-bit hash: one sort of the hashes shows
-    whether any two vertices may coincide (usually not: the input comes back unchanged).
-    Otherwise they are grouped by hash, and if two different positions share a hash
-    (checked) by a lexsort of the three columns, so the result is exact either way.
-    Vertices keep the order of their first occurrence.
-    """
-    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
-    q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
-    u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
-    h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
-    if _all_distinct(h):
-        return vertices, faces  # distinct hashes: no two vertices share a position
-    order, new = _groups(h)
-    srt = np.take(q, order, axis=0)
-    same = ~new[1:]
-    if (srt[1:][same] != srt[:-1][same]).any():  # a hash collision: group exactly
-        first, inverse = _unique_rows(q)
-    else:
-        first, inverse = order[new], _inverse(order, new)
-    # keep the vertex order of first occurrence (stable, reproducible)
-    rank = np.argsort(first, kind="stable")
-    remap = np.empty(len(first), dtype=np.int64)
-    remap[rank] = np.arange(len(first))
-    return vertices[first[rank]], remap[inverse][faces]
-
-
 def _corners(vertices, faces):
     """Coordinates of the faces' corners, column by column: ``c[i][k]`` (m,) is
     coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
@@ -239,19 +151,14 @@ def _drop_bad_faces(vertices, faces, scale):
     n_repeated, n_duplicate : int
     """
     f = faces
-    f0, f1, f2 = np.ascontiguousarray(f.T)
-    repeated = (f0 == f1) | (f1 == f2) | (f0 == f2)
+    repeated = repeated_vertex_faces(f)
     if repeated.any():
         f = f[~repeated]
-        f0, f1, f2 = np.ascontiguousarray(f.T)
-    lo = np.minimum(np.minimum(f0, f1), f2)
-    hi = np.maximum(np.maximum(f0, f1), f2)
-    srt = np.stack([lo, f0 + f1 + f2 - lo - hi, hi], axis=1)  # the rows, sorted
-    key = _row_key(srt)
     n_dup = 0
     cancel = np.zeros(len(f), dtype=bool)
-    if key is None or not _all_distinct(key):
-        first, inverse = _unique_rows(srt)
+    groups = duplicate_face_groups(f)
+    if groups is not None:
+        first, inverse = groups
         n_dup = int(len(f) - len(first))
         # orientation of each face relative to its sorted vertices (+1 even, -1 odd)
         inversions = ((f[:, 0] > f[:, 1]).astype(np.int8) + (f[:, 0] > f[:, 2])
@@ -269,59 +176,6 @@ def _drop_bad_faces(vertices, faces, scale):
     area2 = _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
     flat = area2 <= (1e-12 * scale * scale)
     return f, flat, cancel, int(repeated.sum()), n_dup
-
-
-def _components(faces, nv):
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    # vertex-vertex adjacency through face edges (two edges per face connect all three)
-    g = coo_matrix((np.ones(2 * len(faces), dtype=np.int8),
-                    (faces[:, :2].ravel(), faces[:, 1:].ravel())), shape=(nv, nv))
-    n, labels = connected_components(g, directed=False)
-    body = labels[faces[:, 0]]
-    # number the bodies 0.. in label order (labels of unused vertices are skipped)
-    used = np.zeros(n, dtype=np.int64)
-    used[body] = 1
-    return (np.cumsum(used) - 1)[body]
-
-
-def _directed_edges(faces):
-    """Directed edges of the faces, 3 per face in order (0->1, 1->2, 2->0): (3m,) each."""
-    src = np.ascontiguousarray(faces).reshape(-1)
-    dst = np.empty((len(faces), 3), dtype=faces.dtype)
-    dst[:, :2] = faces[:, 1:]
-    dst[:, 2] = faces[:, 0]
-    return src, dst.reshape(-1)
-
-
-def _edge_balance(faces, nv):
-    """Per face: whether all its edges are balanced (as many uses u->v as v->u) and
-    whether all are manifold (used by at most two faces), and which edges are boundary
-    edges (used once).
-
-    A closed, consistently wound manifold surface (the usual case) is recognised with two
-    plain sorts: its directed edges are all distinct and equal, as a multiset, to their
-    reverses.
-    """
-    src, dst = _directed_edges(np.asarray(faces, dtype=np.int64))
-    fwd, rev = src * nv + dst, dst * nv + src
-    sf = np.sort(fwd)
-    if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
-        m = len(faces)
-        return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
-    key = np.minimum(fwd, rev)
-    sign = np.where(src < dst, 1, -1)
-    order, new = _groups(key, stable=False)
-    inv = _inverse(order, new)
-    nu = int(np.count_nonzero(new))
-    net = np.bincount(inv, weights=sign, minlength=nu)
-    use = np.bincount(inv, minlength=nu)
-    balanced_edge = net[inv] == 0
-    manifold_edge = use[inv] <= 2
-    boundary_edge = use[inv] == 1
-    return (balanced_edge.reshape(-1, 3).all(1), manifold_edge.reshape(-1, 3).all(1),
-            boundary_edge.reshape(-1, 3))
 
 
 def _fix_winding(vertices, faces):
@@ -477,91 +331,16 @@ def _signed_volumes(vertices, faces, body, nbodies):
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     """Check, merge, clean and classify ``mesh``; see the module docstring."""
     name = _name(mesh)
-    vertices, faces = check_mesh(mesh)
-    n_in = len(faces)
-    vertices, faces = _merge_by_position(vertices, faces)
-    bounds = np.array([vertices.min(0), vertices.max(0)])
-    scale = float(np.linalg.norm(bounds[1] - bounds[0]))
-    if not scale > 0:
-        raise ValueError(f"{name} has zero size (all vertices coincide)")
-    faces, flat, cancel, n_repeated, n_duplicate = _drop_bad_faces(vertices, faces, scale)
-    if len(faces) == 0 or flat.all():
-        raise ValueError(f"{name}: all {n_in} faces are degenerate (zero area)")
-    n_degenerate = n_repeated + int(flat.sum())
-    body = _components(faces, len(vertices))
+    vertices, faces, flat, cancel, bounds, scale, info = _clean(mesh, name)
+    body = components(faces, len(vertices))
     nb = int(body.max()) + 1
-    balanced, manifold, boundary = _edge_balance(faces, len(vertices))
+    balanced, manifold, boundary = edge_balance(faces, len(vertices))
     body_balanced = np.bincount(body, weights=~balanced, minlength=nb) == 0
     body_manifold = np.bincount(body, weights=~manifold, minlength=nb) == 0
-    info = dict(faces_in=n_in, degenerate_dropped=n_degenerate, duplicates_dropped=n_duplicate,
-                bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
-
-    # --- per-body repairs for the bodies that are not balanced
-    # balanced but non-manifold bodies (closed parts touching at an edge) may hold a
-    # closed part that is inside out: orient those too
-    todo = np.flatnonzero(~body_balanced | ~body_manifold)
-    if len(todo) > _MAX_REPAIR_BODIES:
-        log.warning("%s: %d unbalanced bodies; repairing the %d largest only", name, len(todo),
-                    _MAX_REPAIR_BODIES)
-        sizes = np.bincount(body, minlength=nb)[todo]
-        todo = todo[np.argsort(-sizes, kind="stable")[:_MAX_REPAIR_BODIES]]
-    extra_v = []
-    open_edges = {}  # boundary edges of the bodies left open
-    nv_total = len(vertices)
-    if len(todo):
-        order = np.argsort(body, kind="stable")
-        starts = np.searchsorted(body[order], np.arange(nb + 1))
-        faces = faces.copy()
-        new_faces, new_body = [], []
-        for b in todo:
-            fidx = order[starts[b]:starts[b + 1]]
-            f = faces[fidx]
-            c = cancel[fidx]
-            if c.any() and not c.all() and _edge_balance(f[~c], len(vertices))[0].all():
-                # the body is closed once its face/reverse-face fins are removed
-                flat[fidx[c]] = True
-                info["fins_dropped"] += int(c.sum())
-                body_balanced[b] = True
-                continue
-            # manifold: trimesh's breadth-first re-winding (faster); otherwise by patches
-            f2 = _fix_winding(vertices, f) if body_manifold[b] else _orient_patches(vertices, f)
-            if not np.array_equal(f2, f):
-                info["rewound"] += 1
-            f = f2
-            faces[fidx] = f
-            if body_balanced[b]:
-                continue
-            bal, _, bnd = _edge_balance(f, len(vertices))
-            open_edges[b] = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[bnd.reshape(-1)]
-            if bal.all() or fill_holes <= 0 or not bnd.any():
-                body_balanced[b] = bal.all()
-                continue
-            fv = vertices[np.unique(f)]
-            size = float(np.linalg.norm(fv.max(0) - fv.min(0)))
-            filled = _fill_small_holes(vertices, f, bnd, fill_holes * size)
-            if filled is None or filled[2] == 0:
-                continue
-            nv_new, nf_new, n_filled, n_left = filled
-            if n_left:
-                continue  # a big opening stays open: the winding number judges the body
-            nf_new = nf_new.copy()
-            nf_new[nf_new >= len(vertices)] += nv_total - len(vertices)
-            # accept the fill only if it makes the body a balanced closed surface
-            bal2, _, _ = _edge_balance(np.concatenate([f, nf_new]), nv_total + len(nv_new))
-            if not bal2.all():
-                continue
-            body_balanced[b] = True
-            extra_v.append(nv_new)
-            nv_total += len(nv_new)
-            new_faces.append(nf_new)
-            new_body.append(np.full(len(nf_new), b))
-            info["holes_filled"] += n_filled
-        if new_faces:
-            faces = np.concatenate([faces] + new_faces)
-            body = np.concatenate([body] + new_body)
-            vertices = np.concatenate([vertices] + extra_v)
-    if len(faces) > len(flat):
-        flat = np.concatenate([flat, np.zeros(len(faces) - len(flat), bool)])
+    info.update(bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
+    vertices, faces, body, flat, open_edges = _repair_bodies(
+        vertices, faces, body, flat, cancel, body_balanced, body_manifold, fill_holes, info,
+        name)
 
     # --- closed bodies with zero volume (a double-sided sheet) are not solids
     vol = _signed_volumes(vertices, faces, body, nb)
@@ -576,8 +355,154 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     # zero-area slivers took part in the topology; the scene does without them
     if flat.any():
         faces, body = faces[~flat], body[~flat]
-    solid_body = closed | wsolid
     kind = np.where(closed[body], SOLID, np.where(wsolid[body], WSOLID, SHELL)).astype(np.int8)
+    _count_kinds(info, closed, wsolid, verdict, kind)
+    info["faces"] = int(len(faces))
+    ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
+    openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
+    return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
+                    kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
+                    info=info, openings=openings)
+
+
+def _clean(mesh, name):
+    """Checked, position-merged vertices and the faces left after dropping repeated-vertex
+    and duplicated faces (:func:`_drop_bad_faces`); raises ValueError for a mesh with no
+    size or no face of non-zero area.
+
+    Returns
+    -------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    flat, cancel : (m,) bool
+    bounds : (2, 3) float64
+    scale : float
+    info : dict
+        ``faces_in``, ``degenerate_dropped``, ``duplicates_dropped``.
+    """
+    vertices, faces = check_mesh(mesh)
+    n_in = len(faces)
+    vertices, faces = merge_by_position(vertices, faces)
+    bounds = np.array([vertices.min(0), vertices.max(0)])
+    scale = float(np.linalg.norm(bounds[1] - bounds[0]))
+    if not scale > 0:
+        raise ValueError(f"{name} has zero size (all vertices coincide)")
+    faces, flat, cancel, n_repeated, n_duplicate = _drop_bad_faces(vertices, faces, scale)
+    if len(faces) == 0 or flat.all():
+        raise ValueError(f"{name}: all {n_in} faces are degenerate (zero area)")
+    info = dict(faces_in=n_in, degenerate_dropped=n_repeated + int(flat.sum()),
+                duplicates_dropped=n_duplicate)
+    return vertices, faces, flat, cancel, bounds, scale, info
+
+
+def _bodies_to_repair(body, nb, body_balanced, body_manifold, name):
+    """Bodies that get the per-body repairs: the unbalanced ones, and the balanced but
+    non-manifold ones (closed parts touching at an edge may hold a closed part that is
+    inside out); at most ``_MAX_REPAIR_BODIES``, the largest."""
+    todo = np.flatnonzero(~body_balanced | ~body_manifold)
+    if len(todo) > _MAX_REPAIR_BODIES:
+        log.warning("%s: %d unbalanced bodies; repairing the %d largest only", name, len(todo),
+                    _MAX_REPAIR_BODIES)
+        sizes = np.bincount(body, minlength=nb)[todo]
+        todo = todo[np.argsort(-sizes, kind="stable")[:_MAX_REPAIR_BODIES]]
+    return todo
+
+
+def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_manifold,
+                   fill_holes, info, name):
+    """Per-body repairs of the bodies that are not balanced (see the module docstring):
+    fins dropped (marked ``flat``) when that closes a body, bodies re-wound, small holes
+    filled. Updates ``flat``, ``body_balanced`` and ``info`` in place.
+
+    Returns
+    -------
+    vertices, faces, body, flat
+        With the fill vertices and faces appended.
+    open_edges : dict
+        Body -> (k, 2) boundary edges of the bodies left open.
+    """
+    nb = len(body_balanced)
+    todo = _bodies_to_repair(body, nb, body_balanced, body_manifold, name)
+    open_edges = {}
+    if not len(todo):
+        return vertices, faces, body, flat, open_edges
+    nv = len(vertices)
+    nv_total = nv
+    order = np.argsort(body, kind="stable")
+    starts = np.searchsorted(body[order], np.arange(nb + 1))
+    faces = faces.copy()
+    extra_v, new_faces, new_body = [], [], []
+    for b in todo:
+        fidx = order[starts[b]:starts[b + 1]]
+        f = faces[fidx]
+        c = cancel[fidx]
+        if c.any() and not c.all() and edge_balance(f[~c], nv)[0].all():
+            # the body is closed once its face/reverse-face fins are removed
+            flat[fidx[c]] = True
+            info["fins_dropped"] += int(c.sum())
+            body_balanced[b] = True
+            continue
+        # manifold: trimesh's breadth-first re-winding (faster); otherwise by patches
+        f2 = _fix_winding(vertices, f) if body_manifold[b] else _orient_patches(vertices, f)
+        if not np.array_equal(f2, f):
+            info["rewound"] += 1
+        f = f2
+        faces[fidx] = f
+        if body_balanced[b]:
+            continue
+        bal, _, bnd = edge_balance(f, nv)
+        open_edges[b] = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[bnd.reshape(-1)]
+        if bal.all() or fill_holes <= 0 or not bnd.any():
+            body_balanced[b] = bal.all()
+            continue
+        fill = _fill_body_holes(vertices, f, bnd, fill_holes, nv_total)
+        if fill is None:
+            continue
+        nv_new, nf_new, n_filled = fill
+        body_balanced[b] = True
+        extra_v.append(nv_new)
+        nv_total += len(nv_new)
+        new_faces.append(nf_new)
+        new_body.append(np.full(len(nf_new), b))
+        info["holes_filled"] += n_filled
+    if new_faces:
+        faces = np.concatenate([faces] + new_faces)
+        body = np.concatenate([body] + new_body)
+        vertices = np.concatenate([vertices] + extra_v)
+        flat = np.concatenate([flat, np.zeros(len(faces) - len(flat), bool)])
+    return vertices, faces, body, flat, open_edges
+
+
+def _fill_body_holes(vertices, f, boundary, fill_holes, nv_total):
+    """Fill the holes of one open body (faces ``f`` of ``vertices``, boundary edges
+    ``boundary`` (k, 3) bool) when all are shorter than ``fill_holes`` x the body's size
+    and the filled body is a balanced closed surface.
+
+    Returns ``(new vertices (j, 3), new faces with new vertices numbered from nv_total,
+    holes filled)``, or None when the body stays as found.
+    """
+    nv = len(vertices)
+    fv = vertices[np.unique(f)]
+    size = float(np.linalg.norm(fv.max(0) - fv.min(0)))
+    filled = _fill_small_holes(vertices, f, boundary, fill_holes * size)
+    if filled is None or filled[2] == 0:
+        return None
+    nv_new, nf_new, n_filled, n_left = filled
+    if n_left:
+        return None  # a big opening stays open: the winding number judges the body
+    nf_new = nf_new.copy()
+    nf_new[nf_new >= nv] += nv_total - nv
+    # accept the fill only if it makes the body a balanced closed surface
+    bal2, _, _ = edge_balance(np.concatenate([f, nf_new]), nv_total + len(nv_new))
+    if not bal2.all():
+        return None
+    return nv_new, nf_new, n_filled
+
+
+def _count_kinds(info, closed, wsolid, verdict, kind):
+    """Body and face counts per kind into ``info``."""
+    nb = len(closed)
+    solid_body = closed | wsolid
     info["solid_bodies"] = int(solid_body.sum())
     info["shell_bodies"] = int(nb - solid_body.sum())
     info["closed_bodies"] = int(closed.sum())
@@ -586,12 +511,6 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["winding_shell_bodies"] = int((verdict == SHELL_W).sum())
     info["untested_bodies"] = int(nb - closed.sum() - (verdict > 0).sum())
     info["shell_faces"] = int((kind == SHELL).sum())
-    info["faces"] = int(len(faces))
-    ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
-    openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
-    return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
-                    kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings)
 
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):

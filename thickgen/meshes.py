@@ -33,6 +33,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import trimesh
 
+from render.cleaning import (duplicate_faces, edge_uses, merge_by_position,
+                            repeated_vertex_faces)
+
 from .failures import MeshLoadError
 from .mesh_io import (MESH_EXTENSIONS, PrepareOptions, TextureResolver, _Timeout, axis_matrix,
                       build_part, canonical_part, read_parts, time_limit)
@@ -119,34 +122,8 @@ def _edge_analysis(faces: np.ndarray, nverts: int) -> Tuple[int, int, bool]:
     """
     if len(faces) == 0:
         return 0, 0, False
-    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
-    n = np.int64(nverts)
-    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
-    counts = _run_counts(lo * n + hi)
-    directed = _run_counts(d[:, 0] * n + d[:, 1])
-    return int(np.sum(counts == 1)), int(np.sum(counts > 2)), bool(directed.max() == 1)
-
-
-def _run_counts(codes: np.ndarray) -> np.ndarray:
-    """Multiplicity of each distinct value (sort-based; faster than np.unique here)."""
-    x = np.sort(codes, kind="stable")
-    starts = np.flatnonzero(np.r_[True, x[1:] != x[:-1]])
-    return np.diff(np.r_[starts, len(x)])
-
-
-def _face_codes(faces: np.ndarray) -> np.ndarray:
-    s = np.sort(faces, axis=1).astype(np.int64)
-    if len(s) and s.max() < 2 ** 21:
-        return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
-    return np.ascontiguousarray(s).view(np.dtype((np.void, 24))).ravel()
-
-
-def _duplicate_faces_mask(faces: np.ndarray) -> np.ndarray:
-    """True for faces whose vertex set repeats an earlier face."""
-    _, first = np.unique(_face_codes(faces), return_index=True)
-    keep = np.zeros(len(faces), dtype=bool)
-    keep[first] = True
-    return ~keep
+    uses, consistent = edge_uses(faces, nverts)
+    return int(np.sum(uses == 1)), int(np.sum(uses > 2)), consistent
 
 
 def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
@@ -177,7 +154,7 @@ def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
         "bodies": int(trace.body_count) if len(faces) else 0,
         "open_edges": open_edges,
         "nonmanifold_edges": nonmanifold,
-        "duplicate_faces": int(_duplicate_faces_mask(faces).sum()) if len(faces) else 0,
+        "duplicate_faces": int(duplicate_faces(faces).sum()) if len(faces) else 0,
         "area": area,
         "volume": volume,
         "volume_original": None if volume is None else float(volume * scale ** 3),
@@ -199,7 +176,7 @@ def _vertex_cluster(vertices, faces, max_faces):
         f = inv[faces]
         ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
         f = f[ok]
-        f = f[~_duplicate_faces_mask(f)] if len(f) else f
+        f = f[~duplicate_faces(f)] if len(f) else f
         if len(f) <= max_faces:
             return v, f
         h *= 1.2
@@ -218,19 +195,25 @@ def _simplify(vertices, faces, max_faces) -> Tuple[np.ndarray, np.ndarray, str]:
 
 
 def _merge_positions(vertices: np.ndarray, faces: np.ndarray, dedupe: bool):
-    t = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
-    t.merge_vertices(merge_tex=True, merge_norm=True)
-    f = np.asarray(t.faces, dtype=np.int64)
-    ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
-    removed = int((~ok).sum())
-    f = f[ok]
+    """The trace mesh: unused vertices dropped, vertices merged by position
+    (:func:`render.cleaning.merge_by_position`, the tracer's own merge, so the statistics
+    describe the topology it sees), faces with a repeated vertex dropped, with ``dedupe``
+    faces repeating another's vertex set too, unused vertices dropped again.
+
+    Returns ``(trimesh.Trimesh, faces with a repeated vertex, duplicate faces removed)``.
+    """
+    v, f, _ = _compact(np.asarray(vertices, dtype=np.float64), np.asarray(faces, np.int64), {})
+    v, f = merge_by_position(v, f)
+    repeated = repeated_vertex_faces(f)
+    f = f[~repeated]
     dup_removed = 0
     if dedupe and len(f):
-        dup = _duplicate_faces_mask(f)
+        dup = duplicate_faces(f)
         dup_removed = int(dup.sum())
         f = f[~dup]
-    v, f, _ = _compact(np.asarray(t.vertices, dtype=np.float64), f, {})
-    return trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False), removed, dup_removed
+    v, f, _ = _compact(v, f, {})
+    return (trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False),
+            int(repeated.sum()), dup_removed)
 
 
 def _relative_dependencies(path: str, files: Sequence[str]) -> List[str]:

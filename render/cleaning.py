@@ -1,0 +1,284 @@
+"""Mesh cleaning: one implementation of each job, for the tracer and the mesh loader.
+
+* :func:`merge_by_position` -- merge vertices with the same position (to ~1e-9 of the
+  bounding-box diagonal), whatever their UVs or normals;
+* :func:`repeated_vertex_faces` and :func:`duplicate_face_groups` /
+  :func:`duplicate_faces` -- faces with a repeated vertex, faces with the same three
+  vertices as another (in any order);
+* :func:`edge_uses` and :func:`edge_balance` -- how often each edge is used, in which
+  directions (open, non-manifold, consistently wound);
+* :func:`components` -- faces grouped into bodies connected through shared vertices.
+
+:mod:`render._prepare` cleans every mesh the tracer gets with these; ``thickgen.meshes``
+builds its trace mesh and its quality statistics with the same functions, so the
+statistics describe the topology the tracer sees. Everything is vectorised (sorts, no
+Python loops over faces) and deterministic.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+
+__all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
+           "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "components",
+           "unique_rows"]
+
+_MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+
+
+# --------------------------------------------------------------------------- grouping
+def _all_distinct(key) -> bool:
+    """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
+    s = np.sort(key)
+    return bool((s[1:] != s[:-1]).all())
+
+
+def _groups(key, stable=True):
+    """Group equal values of a 1-d integer ``key``: ``(order, new)`` with ``order`` a
+    sort permutation (stable by default) and ``new`` (n,) bool marking the first element
+    of each run of equal keys in sorted order (with a stable sort ``order[new]`` is the
+    first index of each group)."""
+    order = np.argsort(key, kind="stable" if stable else None)
+    srt = key[order]
+    new = np.empty(len(key), dtype=bool)
+    new[:1] = True
+    np.not_equal(srt[1:], srt[:-1], out=new[1:])
+    return order, new
+
+
+def _inverse(order, new):
+    """Group number (in sorted key order) of every element, from :func:`_groups`."""
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return inverse
+
+
+def _row_key(a):
+    """One int64 key per row of a non-negative integer (n, k <= 3) array that orders the
+    rows lexicographically, or None when the values do not fit in 63 bits."""
+    n, k = a.shape
+    if not n or k > 3 or a.min() < 0:
+        return None
+    base = int(a.max()) + 1
+    if base ** k >= 2 ** 63:
+        return None
+    key = a[:, 0].astype(np.int64)
+    for j in range(1, k):
+        key = key * base + a[:, j]
+    return key
+
+
+def unique_rows(a) -> Tuple[np.ndarray, np.ndarray]:
+    """Unique rows of an integer array.
+
+    Groups are numbered in lexicographic order of the rows. Rows that fit one int64 key
+    are grouped with a single sort of that key (the same result as a lexsort of the
+    columns, several times faster). Kept instead of ``trimesh.grouping.unique_rows``
+    (same groups): on face rows with vertex indices >= 2**21 trimesh falls back to a
+    void-dtype sort, about 3x slower on 1.3M rows.
+
+    Parameters
+    ----------
+    a : (n, k) int
+
+    Returns
+    -------
+    first : (g,) int64
+        Index of the first row of each group.
+    inverse : (n,) int64
+        Group of each row.
+    """
+    a = np.asarray(a)
+    key = _row_key(a)
+    if key is not None:
+        order, new = _groups(key)
+        return order[new], _inverse(order, new)
+    order = np.lexsort(a.T[::-1])
+    srt = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = (srt[1:] != srt[:-1]).any(axis=1)
+    return order[new], _inverse(order, new)
+
+
+# --------------------------------------------------------------------------- vertices
+def merge_by_position(vertices, faces):
+    """Merge vertices with identical positions (to ~1e-9 of the scale).
+
+    Quantised positions are compared through a 64-bit hash: one sort of the hashes shows
+    whether any two vertices may coincide (usually not: the input comes back unchanged).
+    Otherwise they are grouped by hash, and if two different positions share a hash
+    (checked) by a lexsort of the three columns, so the result is exact either way.
+    Vertices keep the order of their first occurrence; unreferenced vertices are kept.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    vertices : (k, 3) float64
+        The first vertex of each position (the input array itself when nothing merges).
+    faces : (m, 3) int64
+        Re-indexed (the input array itself when nothing merges).
+    """
+    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
+    q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
+    u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
+    h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
+    if _all_distinct(h):
+        return vertices, faces  # distinct hashes: no two vertices share a position
+    order, new = _groups(h)
+    srt = np.take(q, order, axis=0)
+    same = ~new[1:]
+    if (srt[1:][same] != srt[:-1][same]).any():  # a hash collision: group exactly
+        first, inverse = unique_rows(q)
+    else:
+        first, inverse = order[new], _inverse(order, new)
+    # keep the vertex order of first occurrence (stable, reproducible)
+    rank = np.argsort(first, kind="stable")
+    remap = np.empty(len(first), dtype=np.int64)
+    remap[rank] = np.arange(len(first))
+    return vertices[first[rank]], remap[inverse][faces]
+
+
+# --------------------------------------------------------------------------- faces
+def repeated_vertex_faces(faces) -> np.ndarray:
+    """(m,) bool: faces that use one vertex twice (index-degenerate)."""
+    f0, f1, f2 = np.ascontiguousarray(np.asarray(faces).T)
+    return (f0 == f1) | (f1 == f2) | (f0 == f2)
+
+
+def duplicate_face_groups(faces) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """Faces grouped by their vertex set (same three vertices in any order).
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    None when no two faces share their vertex set (the usual case, found with one sort),
+    else ``(first, inverse)`` as :func:`unique_rows` of the faces' sorted rows: ``first``
+    (g,) the first face of each group, ``inverse`` (m,) the group of each face.
+    """
+    f0, f1, f2 = np.ascontiguousarray(np.asarray(faces).T)
+    lo = np.minimum(np.minimum(f0, f1), f2)
+    hi = np.maximum(np.maximum(f0, f1), f2)
+    srt = np.stack([lo, f0 + f1 + f2 - lo - hi, hi], axis=1)  # the rows, sorted
+    key = _row_key(srt)
+    if key is not None and _all_distinct(key):
+        return None
+    return unique_rows(srt)
+
+
+def duplicate_faces(faces) -> np.ndarray:
+    """(m,) bool: faces whose vertex set repeats an earlier face's (either winding)."""
+    groups = duplicate_face_groups(faces)
+    dup = np.zeros(len(faces), dtype=bool)
+    if groups is not None:
+        dup[:] = True
+        dup[groups[0]] = False
+    return dup
+
+
+# --------------------------------------------------------------------------- edges
+def directed_edges(faces):
+    """Directed edges of the faces, 3 per face in order (0->1, 1->2, 2->0): (3m,) each."""
+    src = np.ascontiguousarray(faces).reshape(-1)
+    dst = np.empty((len(faces), 3), dtype=faces.dtype)
+    dst[:, :2] = faces[:, 1:]
+    dst[:, 2] = faces[:, 0]
+    return src, dst.reshape(-1)
+
+
+def _edge_keys(faces, nv):
+    """Directed edge codes ``src * nv + dst``, forward and reversed, and ``src``/``dst``."""
+    src, dst = directed_edges(np.asarray(faces, dtype=np.int64))
+    return src * nv + dst, dst * nv + src, src, dst
+
+
+def edge_uses(faces, nv: int) -> Tuple[np.ndarray, bool]:
+    """How often each undirected edge is used, and whether winding is consistent.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    nv : int
+        Number of vertices.
+
+    Returns
+    -------
+    uses : (e,) int64
+        Faces using each distinct undirected edge (1: open, > 2: non-manifold).
+    consistent : bool
+        No directed edge is used twice (every shared edge is traversed in opposite
+        directions by its faces).
+    """
+    fwd, rev, _, _ = _edge_keys(faces, nv)
+    order, new = _groups(np.minimum(fwd, rev), stable=False)
+    starts = np.flatnonzero(new)
+    return np.diff(np.r_[starts, len(fwd)]), _all_distinct(fwd)
+
+
+def edge_balance(faces, nv):
+    """Per face: whether all its edges are balanced (as many uses u->v as v->u) and
+    whether all are manifold (used by at most two faces), and which edges are boundary
+    edges (used once).
+
+    A closed, consistently wound manifold surface (the usual case) is recognised with two
+    plain sorts: its directed edges are all distinct and equal, as a multiset, to their
+    reverses.
+
+    Returns
+    -------
+    balanced, manifold : (m,) bool
+    boundary : (m, 3) bool
+        Per face edge (0->1, 1->2, 2->0).
+    """
+    fwd, rev, src, dst = _edge_keys(faces, nv)
+    sf = np.sort(fwd)
+    if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
+        m = len(faces)
+        return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
+    key = np.minimum(fwd, rev)
+    sign = np.where(src < dst, 1, -1)
+    order, new = _groups(key, stable=False)
+    inv = _inverse(order, new)
+    nu = int(np.count_nonzero(new))
+    net = np.bincount(inv, weights=sign, minlength=nu)
+    use = np.bincount(inv, minlength=nu)
+    balanced_edge = net[inv] == 0
+    manifold_edge = use[inv] <= 2
+    boundary_edge = use[inv] == 1
+    return (balanced_edge.reshape(-1, 3).all(1), manifold_edge.reshape(-1, 3).all(1),
+            boundary_edge.reshape(-1, 3))
+
+
+# --------------------------------------------------------------------------- bodies
+def components(faces, nv: int) -> np.ndarray:
+    """Connected body of each face (faces sharing a vertex are connected).
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    nv : int
+        Number of vertices.
+
+    Returns
+    -------
+    body : (m,) int64
+        Bodies numbered 0.. in order of their lowest vertex index.
+    """
+    from trimesh.graph import connected_component_labels
+
+    # vertex-vertex adjacency through face edges (two edges per face connect all three)
+    edges = np.stack([faces[:, :2].ravel(), faces[:, 1:].ravel()], axis=1)
+    labels = connected_component_labels(edges, node_count=nv)
+    body = labels[faces[:, 0]]
+    # number the bodies 0.. in label order (labels of unused vertices are skipped)
+    used = np.zeros(int(labels.max()) + 1, dtype=np.int64)
+    used[body] = 1
+    return (np.cumsum(used) - 1)[body]
