@@ -29,12 +29,14 @@ import trimesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["as_parts", "PartLook", "part_look", "build_pyrender_meshes", "srgb_to_shader_linear"]
+__all__ = ["as_parts", "PartLook", "part_look", "build_pyrender_meshes", "srgb_to_shader_linear",
+           "shrink_texture", "MAX_TEXTURE_SIZE"]
 
 #: trimesh's placeholder colour for meshes without colour information.
 TRIMESH_DEFAULT_COLOR = (102, 102, 102, 255)
 
-#: Largest texture side uploaded (bigger textures are downscaled, keeping memory bounded).
+#: Largest texture side uploaded (bigger textures are downscaled, keeping memory bounded):
+#: the one texture limit; ``thickgen`` shrinks with :func:`shrink_texture` at load.
 MAX_TEXTURE_SIZE = 2048
 
 SHADINGS = ("auto", "smooth", "flat")
@@ -175,13 +177,34 @@ def _prepare_image(image):
         return None
     if image.width == 0 or image.height == 0:
         return None
-    image = image.convert("RGB")
+    return shrink_texture(image.convert("RGB"))
+
+
+def shrink_texture(image, max_side: Optional[int] = None):
+    """A texture no larger than ``max_side`` (default and upper limit:
+    :data:`MAX_TEXTURE_SIZE`) on either side: the one place textures are shrunk.
+
+    Parameters
+    ----------
+    image : PIL.Image.Image
+
+    Returns
+    -------
+    PIL.Image.Image
+        ``image`` itself when it fits; else an RGB copy (alpha is dropped: materials are
+        opaque) resized bilinearly, keeping the aspect ratio.
+    """
+    from PIL import Image
+
+    limit = MAX_TEXTURE_SIZE if max_side is None else min(int(max_side), MAX_TEXTURE_SIZE)
+    if limit < 1:
+        raise ValueError(f"max_side must be >= 1, got {max_side}")
     side = max(image.width, image.height)
-    if side > MAX_TEXTURE_SIZE:
-        s = MAX_TEXTURE_SIZE / side
-        image = image.resize((max(1, round(image.width * s)), max(1, round(image.height * s))),
-                             Image.BILINEAR)
-    return image
+    if side <= limit:
+        return image
+    s = limit / side
+    return image.convert("RGB").resize(
+        (max(1, round(image.width * s)), max(1, round(image.height * s))), Image.BILINEAR)
 
 
 def part_look(part: trimesh.Trimesh, source_color, palette_color) -> PartLook:

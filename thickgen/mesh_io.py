@@ -27,6 +27,8 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from render.materials import shrink_texture
+
 from .failures import MeshLoadError
 
 __all__ = ["MESH_EXTENSIONS", "PrepareOptions", "TextureResolver", "axis_matrix", "build_part",
@@ -90,7 +92,10 @@ class PrepareOptions:
     nonfinite : {"error", "drop"}
         NaN/inf vertices: fail, or drop them with the faces that use them.
     max_texture_size : int or None
-        Textures larger than this (either side) are shrunk (Lanczos).
+        Textures larger than this (either side) are shrunk, once, at load
+        (:func:`render.materials.shrink_texture`: bilinear); ``None`` and larger
+        values mean the renderer's upload limit,
+        ``render.materials.MAX_TEXTURE_SIZE`` (2048).
     timeout_s : float or None
         Per-model load time limit (SIGALRM in a main thread, otherwise
         checked after loading).
@@ -103,7 +108,7 @@ class PrepareOptions:
     face_limit: str = "skip"
     missing_mtl: str = "color"
     nonfinite: str = "error"
-    max_texture_size: Optional[int] = 4096
+    max_texture_size: Optional[int] = None
     # how long loading may take does not change the arrays: not part of the cache key
     timeout_s: Optional[float] = field(default=120.0, metadata={"cache_key": False})
     remove_duplicate_faces: bool = False
@@ -118,6 +123,8 @@ class PrepareOptions:
             raise ValueError(f"missing_mtl must be 'error' or 'color', got {self.missing_mtl!r}")
         if self.nonfinite not in ("error", "drop"):
             raise ValueError(f"nonfinite must be 'error' or 'drop', got {self.nonfinite!r}")
+        if self.max_texture_size is not None and int(self.max_texture_size) < 1:
+            raise ValueError(f"max_texture_size must be >= 1 or None, got {self.max_texture_size}")
         if self.timeout_s is not None and not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be positive or None, got {self.timeout_s}")
 
@@ -401,7 +408,8 @@ def _rgba_u8(color) -> np.ndarray:
     return np.clip(np.round(c[:4]), 0, 255).astype(np.uint8)
 
 
-def _canonical_image(img, max_size, path, missing) -> Optional[Image.Image]:
+def _canonical_image(img, path, missing) -> Optional[Image.Image]:
+    """The texture decoded, as RGB or RGBA (not shrunk), or None (recorded in ``missing``)."""
     if img is None:
         return None
     try:
@@ -414,10 +422,6 @@ def _canonical_image(img, max_size, path, missing) -> Optional[Image.Image]:
     except Exception as exc:  # unreadable texture: fall back to the colour
         missing.append(f"unreadable texture ({type(exc).__name__}: {exc})")
         return None
-    if max_size and max(img.size) > max_size:
-        f = max_size / max(img.size)
-        img = img.resize((max(1, round(img.size[0] * f)), max(1, round(img.size[1] * f))),
-                         Image.LANCZOS)
     return img
 
 
@@ -440,8 +444,7 @@ def canonical_part(part: trimesh.Trimesh, options: PrepareOptions, path: str,
             pbr = trimesh.visual.material.PBRMaterial(
                 baseColorFactor=getattr(mat, "main_color", None))
         base = _rgba_u8(getattr(pbr, "baseColorFactor", None))
-        image = _canonical_image(getattr(pbr, "baseColorTexture", None), options.max_texture_size,
-                                 path, missing)
+        image = _canonical_image(getattr(pbr, "baseColorTexture", None), path, missing)
         metallic = getattr(pbr, "metallicFactor", None)
         rough = getattr(pbr, "roughnessFactor", None)
         material = {
@@ -459,11 +462,15 @@ def canonical_part(part: trimesh.Trimesh, options: PrepareOptions, path: str,
                 uv = None
         fallback = base
         if image is not None:
-            mean = np.asarray(image.convert("RGB"), dtype=np.float64).reshape(-1, 3).mean(axis=0)
+            # mean of the full-size texture (exact integer sums: no float64 copy of it)
+            rgb = np.asarray(image.convert("RGB")).reshape(-1, 3)
+            mean = rgb.sum(axis=0, dtype=np.int64) / len(rgb)
             fallback = _rgba_u8(np.append(mean * base[:3] / 255.0, base[3]))
             if uv is None:
                 image = None  # a texture without UVs cannot be used: its mean colour instead
                 material["baseColorFactor"] = fallback
+            else:
+                image = shrink_texture(image, options.max_texture_size)
         return "texture", {"uv": uv, "material": material, "image": image, "fallback": fallback}
     if kind == "vertex":
         vc = np.asarray(vis.vertex_colors, dtype=np.uint8)

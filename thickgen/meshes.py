@@ -12,7 +12,8 @@ an in-memory mesh into a :class:`LoadedMesh`:
   from each part's fallback colour; the same object as ``render_meshes[0]``
   when there is one part). ``face_part`` maps its faces to parts.
 * ``trace_mesh`` -- positions only, duplicate vertices merged by position,
-  index-degenerate faces removed: what Embree needs.
+  index-degenerate faces removed: what Embree needs (cleaned by
+  :mod:`render.cleaning`, the tracer's own functions).
 * ``scale`` -- original units per normalised unit; ``transform`` -- the 4x4
   matrix from file coordinates to normalised coordinates (axis conversion,
   centring on the bounding-box centre, scaling to a unit bounding sphere).

@@ -1,0 +1,126 @@
+"""render.cleaning: the one implementation of vertex merging, bad-face removal, edge
+analysis and bodies, checked against hand-counted ground truth and against trimesh."""
+import os
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_meshes import textured_obj  # noqa: E402
+
+from render.cleaning import (components, duplicate_face_groups, duplicate_faces, edge_balance,  # noqa: E402
+                             edge_uses, merge_by_position, repeated_vertex_faces, unique_rows)
+from render.materials import MAX_TEXTURE_SIZE, part_look, shrink_texture  # noqa: E402
+from thickgen.meshes import PrepareOptions, load_mesh_file, prepare_parts  # noqa: E402
+
+
+def _box():
+    b = trimesh.creation.box()
+    return np.asarray(b.vertices, np.float64), np.asarray(b.faces, np.int64)
+
+
+def test_merge_by_position_rejoins_a_soup():
+    v, f = _box()
+    soup_v, soup_f = v[f].reshape(-1, 3), np.arange(36).reshape(-1, 3)
+    mv, mf = merge_by_position(soup_v, soup_f)
+    assert len(mv) == 8
+    # same corner positions, vertices in order of first occurrence
+    assert np.array_equal(mv[mf], soup_v[soup_f])
+    firsts = [int(np.flatnonzero((soup_v == p).all(1))[0]) for p in mv]
+    assert firsts == sorted(firsts)
+    # nothing to merge: the very same arrays come back
+    assert merge_by_position(v, f)[0] is v
+
+
+def test_repeated_and_duplicate_faces():
+    f = np.array([[0, 1, 2], [2, 1, 0], [1, 2, 0], [0, 0, 3], [1, 2, 3], [3, 3, 3]])
+    assert repeated_vertex_faces(f).tolist() == [False, False, False, True, False, True]
+    good = f[~repeated_vertex_faces(f)]
+    assert duplicate_faces(good).tolist() == [False, True, True, False]
+    first, inverse = duplicate_face_groups(good)
+    assert sorted(first.tolist()) == [0, 3] and inverse.tolist() == [0, 0, 0, 1]
+    assert duplicate_face_groups(good[[0, 3]]) is None
+    assert not duplicate_faces(good[[0, 3]]).any()
+
+
+def test_edge_uses_and_balance_of_box_variants():
+    v, f = _box()
+    uses, consistent = edge_uses(f, len(v))
+    assert len(uses) == 18 and (uses == 2).all() and consistent
+    bal, man, bnd = edge_balance(f, len(v))
+    assert bal.all() and man.all() and not bnd.any()
+    # one face removed: a triangular hole (3 open edges)
+    uses, consistent = edge_uses(f[1:], len(v))
+    assert (uses == 1).sum() == 3 and (uses == 2).sum() == 15 and consistent
+    bal, man, bnd = edge_balance(f[1:], len(v))
+    assert bnd.sum() == 3 and not bal.all() and man.all()
+    # one face reversed: its three edges are used twice in one direction
+    g = f.copy()
+    g[0] = g[0][::-1]
+    assert not edge_uses(g, len(v))[1]
+    assert (~edge_balance(g, len(v))[0]).sum() >= 1
+    # a face doubled: three edges used by three faces (non-manifold)
+    uses, _ = edge_uses(np.vstack([f, f[:1]]), len(v))
+    assert (uses == 3).sum() == 3
+    open_uses = edge_uses(f[1:], len(v))[0]
+    tm = trimesh.Trimesh(v, f[1:], process=False)
+    assert open_uses.sum() == 33 and len(open_uses) == len(tm.edges_unique)
+
+
+def test_components_and_unique_rows_match_trimesh():
+    v, f = _box()
+    two = np.vstack([f, f + 8, f[:4] + 16])  # two boxes and a strip on its own vertices
+    body = components(two, 24 + 4)
+    assert body.tolist() == [0] * 12 + [1] * 12 + [2] * 4
+    rng = np.random.default_rng(0)
+    for rows in (rng.integers(0, 5, (500, 3)), rng.integers(-2**40, 2**40, (300, 3))):
+        rows = np.vstack([rows, rows[:50]])
+        first, inverse = unique_rows(rows)
+        tf, ti = trimesh.grouping.unique_rows(rows)
+        assert np.array_equal(np.sort(first), np.sort(tf))
+        assert np.array_equal(rows[first][inverse], rows)
+        assert np.array_equal(first[inverse], tf[ti])
+
+
+def test_trace_mesh_is_cleaned_by_the_tracers_functions():
+    v, f = _box()
+    soup = trimesh.Trimesh(v[f].reshape(-1, 3), np.vstack([np.arange(36).reshape(-1, 3),
+                                                           [[0, 1, 2], [3, 3, 4]]]),
+                           process=False)
+    loaded = prepare_parts([soup], options=PrepareOptions(remove_duplicate_faces=True))
+    s = loaded.stats
+    assert (s["vertices"], s["faces"], s["watertight"], s["winding_consistent"]) == (8, 12, True, True)
+    assert (s["degenerate_faces_removed"], s["duplicate_faces_removed"]) == (1, 1)
+    tv = np.asarray(loaded.trace_mesh.vertices)
+    assert merge_by_position(tv, np.asarray(loaded.trace_mesh.faces))[0] is tv
+
+
+def test_textures_are_shrunk_once_at_the_renderers_limit(tmp_path):
+    rng = np.random.default_rng(1)
+    w, h = MAX_TEXTURE_SIZE + 300, 700
+    rgba = rng.integers(0, 256, (h, w, 4), dtype=np.uint8)
+    big = Image.fromarray(rgba, "RGBA")
+    obj = textured_obj(str(tmp_path), image=big)
+    loaded = load_mesh_file(obj)
+    tex = loaded.render_meshes[0].visual.material.baseColorTexture
+    want = big.convert("RGB").resize((MAX_TEXTURE_SIZE, round(h * MAX_TEXTURE_SIZE / w)),
+                                     Image.BILINEAR)
+    assert tex.size == want.size and np.array_equal(np.asarray(tex), np.asarray(want))
+    # the renderer gets that very image: nothing is resized a second time
+    look = part_look(loaded.render_meshes[0], None, (0.5, 0.5, 0.5))
+    assert look.origin == "texture" and np.array_equal(np.asarray(look.image), np.asarray(want))
+    # the fallback colour is the mean of the full-size texture
+    mean = rgba[..., :3].reshape(-1, 3).mean(0)
+    base = np.array([0.8, 0.4, 0.2]) * 255
+    fb = np.asarray(loaded.render_meshes[0].metadata["fallback_color"][:3])
+    assert np.abs(fb - mean * np.round(base) / 255.0).max() <= 0.5 + 1e-9
+    # a smaller limit applies once too; larger ones are capped at the renderer's
+    small = load_mesh_file(obj, options=PrepareOptions(max_texture_size=100))
+    assert small.render_meshes[0].visual.material.baseColorTexture.size == (100, 30)
+    assert shrink_texture(big, 10 * MAX_TEXTURE_SIZE).size == want.size
+    assert shrink_texture(want) is want
+    with pytest.raises(ValueError, match="max_texture_size"):
+        PrepareOptions(max_texture_size=0)
