@@ -202,10 +202,43 @@ def _orient_patches(vertices, faces):
     -------
     faces : (m, 3) int64
     """
+    nv = len(vertices)
+    out, patch, orientable, uniq, cnt = _wind_patches(faces, nv)
+    multi = np.flatnonzero(cnt > 2)
+    if len(multi) == 0:
+        return out
+    out = _orient_closed_patches(vertices, out, patch, orientable, uniq)
+    return _balance_patches(out, patch, orientable, uniq, multi, nv)
+
+
+def _edge_index(faces, uniq, nv):
+    """Half-edges of ``faces`` (3m, 2) and the index of each in the sorted undirected edge
+    codes ``uniq``."""
+    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    return d, np.searchsorted(uniq, np.minimum(d[:, 0], d[:, 1]) * nv
+                              + np.maximum(d[:, 0], d[:, 1]))
+
+
+def _wind_patches(faces, nv):
+    """Consistent winding inside each patch (faces joined across edges used by exactly
+    two faces), the majority orientation of each patch kept.
+
+    Returns
+    -------
+    out : (m, 3) int64
+        The re-wound faces.
+    patch : (m,) int64
+        Patch label of each face.
+    orientable : (m,) bool
+    uniq : (e,) int64
+        Sorted undirected edge codes ``lo * nv + hi``.
+    cnt : (e,) int64
+        Faces using each edge.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    m, nv = len(faces), len(vertices)
+    m = len(faces)
     d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     lo = np.minimum(d[:, 0], d[:, 1])
     key = lo * nv + np.maximum(d[:, 0], d[:, 1])
@@ -231,12 +264,13 @@ def _orient_patches(vertices, faces):
     flip ^= orientable & (nflip > nall / 2)[patch]
     out = faces.copy()
     out[flip] = out[flip][:, ::-1]
-    multi = np.flatnonzero(cnt > 2)
-    if len(multi) == 0:
-        return out
-    # patches closed by themselves: positive volume
-    d = out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    inv = np.searchsorted(uniq, np.minimum(d[:, 0], d[:, 1]) * nv + np.maximum(d[:, 0], d[:, 1]))
+    return out, patch, orientable, uniq, cnt
+
+
+def _orient_closed_patches(vertices, out, patch, orientable, uniq):
+    """Patches closed by themselves get positive volume (when the body has several)."""
+    m, nv = len(out), len(vertices)
+    d, inv = _edge_index(out, uniq, nv)
     hpatch = patch[np.arange(3 * m) // 3]
     pe, pe_inv = np.unique(hpatch * len(uniq) + inv, return_inverse=True)
     pnet = np.bincount(pe_inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
@@ -249,9 +283,17 @@ def _orient_patches(vertices, faces):
     if len(closed_neg) and int(pidx.max()) > 0:
         sel = np.isin(pidx.reshape(-1), closed_neg) & orientable
         out[sel] = out[sel][:, ::-1]
-    # balance non-manifold edges patch by patch (greedy, largest patch first kept)
-    d = out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    inv = np.searchsorted(uniq, np.minimum(d[:, 0], d[:, 1]) * nv + np.maximum(d[:, 0], d[:, 1]))
+    return out
+
+
+def _balance_patches(out, patch, orientable, uniq, multi, nv):
+    """Balance the non-manifold edges (``multi``: indices into ``uniq``) patch by patch:
+    greedy, the largest patch kept, a patch flipped when that balances more of its
+    non-manifold edges."""
+    from scipy.sparse import coo_matrix
+
+    m = len(out)
+    d, inv = _edge_index(out, uniq, nv)
     sign = np.where(d[:, 0] < d[:, 1], 1, -1)
     on = np.isin(inv, multi) & orientable[np.arange(3 * m) // 3]
     hp = patch[np.arange(3 * m) // 3][on]

@@ -108,10 +108,13 @@ def test_cache_keys_derive_from_the_options_and_stay_stable(tmp_path):
     other = PrepareOptions(max_faces=100, face_limit="simplify", missing_mtl="error",
                            nonfinite="drop", max_texture_size=None, timeout_s=5,
                            remove_duplicate_faces=True, strict_materials=True)
+    # the default max_texture_size became None (textures are shrunk once, to the renderer's
+    # limit): entries made with the old default 4096 held textures over 4096 px shrunk
+    # another way, so the default keys changed on purpose; keys of explicit options did not
     assert cache.key(str(path), PrepareOptions().key()) == \
-        "85be8a98694656a5af87910a2d96e2da6466fc17b43723e3ae26f1cdeefd0d7f"
+        "952268022335dbb5f3de107380578f3f0b84221e4fb3e4e2d6b8e07f543ce01f"
     assert cache.key(str(path), PrepareOptions().key(), extra={"axes": "z_up"}) == \
-        "3ff322e7c7862f7b66aa47c1561820c9b577111d45eeeb8b638fdee72ee86133"
+        "12b37d4a245d4a6d13ba763147a1a047c79108cbab75e7a2578040da2336c650"
     assert cache.key(str(path), other.key()) == \
         "96bc3d334ff5d6a0d09557012bfd0ceabc1fb38059509b18b91a2921c1b0612a"
     assert PrepareOptions(timeout_s=1).key() == PrepareOptions().key()

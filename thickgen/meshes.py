@@ -268,38 +268,19 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
     info = dict(info or {})
     missing = list(info.get("missing_files", []))
     rot = axis_matrix(axes)
-    raw, nonfinite = [], 0
-    for p in parts:
-        part, dropped = _raw_part(p, options, path, missing)
-        nonfinite += dropped
-        if part is not None:
-            raw.append(part)
-    if not raw:
-        raise MeshLoadError(path, "zero vertices" if nonfinite == 0 else "no finite faces",
-                            stage="prepare")
-
+    raw, nonfinite = _raw_parts(parts, options, path, missing)
     total_faces = sum(len(r[1]) for r in raw)
     over_limit = options.max_faces is not None and total_faces > options.max_faces
     if over_limit and options.face_limit == "skip":
         raise MeshLoadError(path, f"{total_faces} faces > max_faces {options.max_faces}",
                             stage="prepare")
     allv = np.concatenate([r[0] for r in raw]) @ rot.T
-    lo, hi = allv.min(axis=0), allv.max(axis=0)
     centre, radius = _bounding_sphere(allv)
     if not np.isfinite(radius) or radius <= 0.0:
         raise MeshLoadError(path, "degenerate mesh: all vertices coincide", stage="prepare")
 
     stats: Dict[str, Any] = {}
-    render = []
-    for v, f, n, kind, data in raw:
-        vn = (v @ rot.T - centre) / radius
-        nn = None if n is None else n @ rot.T
-        part = build_part(vn, f, nn, kind, data)
-        if not data.get("per_face"):
-            # triangle soups (STL) and split OBJ vertices share positions: merge them
-            # (UVs and file normals kept apart) so that pyrender shades smoothly
-            part.merge_vertices()
-        render.append(part)
+    render = _render_parts(raw, rot, centre, radius)
     if over_limit:  # face_limit == "simplify"
         render, centre, radius, stats["simplified"] = _simplify_parts(
             render, options.max_faces, total_faces, centre, radius)
@@ -323,12 +304,43 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
         "missing_files": sorted(set(missing)),
         "scale": radius,
         "center_original": [float(x) for x in centre],
-        "extents_original": [float(x) for x in (hi - lo)],
+        "extents_original": [float(x) for x in (allv.max(axis=0) - allv.min(axis=0))],
         "format": info.get("format", "memory"),
         "dependencies": _relative_dependencies(path, info.get("found_files", [])),
     })
-    return LoadedMesh(record=record, mesh=mesh, render_meshes=tuple(render), trace_mesh=trace,
-                      scale=radius, transform=transform, stats=stats)
+    return LoadedMesh(record=record, mesh=mesh, render_meshes=tuple(render),
+                      trace_mesh=trace, scale=radius, transform=transform, stats=stats)
+
+
+def _raw_parts(parts, options: PrepareOptions, path: str, missing: List[str]):
+    """The parts with faces as :func:`_raw_part` tuples, and the non-finite vertices
+    dropped; a :class:`MeshLoadError` when no part has a face left."""
+    raw, nonfinite = [], 0
+    for p in parts:
+        part, dropped = _raw_part(p, options, path, missing)
+        nonfinite += dropped
+        if part is not None:
+            raw.append(part)
+    if not raw:
+        raise MeshLoadError(path, "zero vertices" if nonfinite == 0 else "no finite faces",
+                            stage="prepare")
+    return raw, nonfinite
+
+
+def _render_parts(raw, rot, centre, radius) -> List[trimesh.Trimesh]:
+    """One render part per raw part, in the normalised frame (rotated, centred, scaled to
+    the unit sphere) with its visuals."""
+    render = []
+    for v, f, n, kind, data in raw:
+        vn = (v @ rot.T - centre) / radius
+        nn = None if n is None else n @ rot.T
+        part = build_part(vn, f, nn, kind, data)
+        if not data.get("per_face"):
+            # triangle soups (STL) and split OBJ vertices share positions: merge them
+            # (UVs and file normals kept apart) so that pyrender shades smoothly
+            part.merge_vertices()
+        render.append(part)
+    return render
 
 
 def _raw_part(p: trimesh.Trimesh, options: PrepareOptions, path: str, missing: List[str]):
