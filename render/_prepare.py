@@ -20,6 +20,9 @@ for every face which inside rule applies:
   together (:mod:`render._inside`): closed in intent (``WSOLID``: they count as solids,
   inside out ones are flipped), or a **shell** (clearly, or uncertain): each crossing
   counts a nominal thickness.
+
+The cleaning steps (merge, repeated and duplicate faces, edge balance, bodies) are those of
+:mod:`render.cleaning`, shared with the mesh loader (``thickgen.meshes``).
 """
 
 from __future__ import annotations
