@@ -34,7 +34,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import trimesh
 
-from render.cleaning import (duplicate_faces, edge_uses, merge_by_position,
+from render.cleaning import (components, duplicate_faces, edge_uses, merge_by_position,
                             repeated_vertex_faces)
 
 from .failures import MeshLoadError
@@ -152,7 +152,7 @@ def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
         "vertices": int(len(v)),
         "watertight": watertight,
         "winding_consistent": consistent,
-        "bodies": int(trace.body_count) if len(faces) else 0,
+        "bodies": int(components(faces, len(v)).max()) + 1 if len(faces) else 0,
         "open_edges": open_edges,
         "nonmanifold_edges": nonmanifold,
         "duplicate_faces": int(duplicate_faces(faces).sum()) if len(faces) else 0,
@@ -175,8 +175,7 @@ def _vertex_cluster(vertices, faces, max_faces):
         np.add.at(sums, inv, vertices)
         v = sums / counts[:, None]
         f = inv[faces]
-        ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
-        f = f[ok]
+        f = f[~repeated_vertex_faces(f)]
         f = f[~duplicate_faces(f)] if len(f) else f
         if len(f) <= max_faces:
             return v, f
