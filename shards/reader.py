@@ -252,10 +252,10 @@ def read_shards(src, lengths: Optional[Dict[str, int]] = None, handler: Callable
                 return
             continue
         if want is not None and n != int(want):
-            exn = ShardError(url, f"{n} samples, the manifest lists {int(want)} (damaged tar: "
-                             "reading stopped early)" if n < int(want) else
-                             f"{n} samples, the manifest lists {int(want)}",
-                             lost=max(0, int(want) - n))
+            reason = f"{n} samples, the manifest lists {int(want)}"
+            if n < int(want):
+                reason += " (damaged tar: reading stopped early)"
+            exn = ShardError(url, reason, lost=max(0, int(want) - n))
             if not handler(exn):
                 return
 

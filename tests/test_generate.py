@@ -453,16 +453,18 @@ def test_model_timeout_is_recorded(reference, bad_run, tmp_path):
     _assert_same(_tar_bytes(str(tmp_path)), _tar_bytes(bad_run[2]))
 
 
-def test_model_timeout_on_a_loaded_node_is_retried_alone(reference, tmp_path):
+@pytest.mark.parametrize("backend", ["loky", "multiprocessing"])
+def test_model_timeout_on_a_loaded_node_is_retried_alone(reference, tmp_path, backend):
     """Item 1, timeouts: a model that times out once (a loaded node) and loads fine when its
     shard is rebuilt alone is no model failure: nothing in failures.jsonl, every planned
-    sample, the reference bytes."""
+    sample, the reference bytes -- on the loky driver and on a joblib backend alike (both
+    read "retry alone" from the same task result)."""
     cfg, _, ref_out = reference
     victim = _victim(cfg)
     c = cfg.with_(out=str(tmp_path / "o"), source=PLUGIN, model_timeout_s=5.0,
                   source_options={"n": 16, "crash_id": victim, "mode": "hang_once",
                                   "marker": str(tmp_path / "slow")})
-    s = generate(c, workers=2, progress=False)
+    s = generate(c, workers=2, backend=backend, progress=False)
     assert s.failed_models == 0 and s.retried_alone == 1
     assert os.path.exists(str(tmp_path / "slow") + f".{victim}")  # it did time out once
     assert not os.path.exists(tmp_path / "o" / "failures.jsonl")

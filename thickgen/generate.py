@@ -50,7 +50,7 @@ from thickgen.runstate import (current_model, done_records, failures_path,
                                load_exclusions, load_saved_config, read_progress,
                                remove_temporaries, save_config, save_exclusion, shard_status,
                                started_since, state_dir)
-from thickgen.worker import RetryAlone, ShardTask, build_shard, build_shard_or_retry, worker_init
+from thickgen.worker import ShardTask, build_shard_or_retry, worker_init
 
 __all__ = ["GenerateConfig", "GenerateSummary", "GenerateInterrupted", "GenerateFault", "generate",
            "prepare_run", "default_workers", "rebuild_manifest", "dry_run", "worker_pids"]
@@ -174,7 +174,6 @@ class _Run:
         self.credited: Dict[str, int] = {}
         self.hard_timeout = _hard_timeout(config)
         self.failed_ids = set()
-        self.isolated = False  # the round runs one shard alone (timeouts count)
 
     def credit(self, name: str, n: int) -> None:
         d = n - self.credited.get(name, 0)
@@ -194,6 +193,17 @@ class _Run:
         for f in rec.get("failures", []):  # already in failures.jsonl (the worker wrote them)
             self.fail(f["id"], f["stage"], f["error"], f.get("path", ""), f.get("source", ""),
                       log_it=False)
+
+    def settle(self, task: ShardTask, rec: Dict[str, Any]) -> bool:
+        """Take one result of :func:`thickgen.worker.build_shard_or_retry` (every backend's
+        task): a done record is counted; ``retry_alone`` (a model timed out in a shared pass)
+        is logged and returns True: the shard is to be rebuilt alone."""
+        if "retry_alone" in rec:
+            log.warning("%s", rec["retry_alone"])
+            self.summary.retried_alone += 1
+            return True
+        self.finished(task.plan, rec)
+        return False
 
     def fail(self, model_id, stage, error, path="", source="", log_it=True) -> None:
         if log_it:
@@ -242,7 +252,7 @@ HARD_TIMEOUT = "hard timeout"
 def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[ShardTask, str]]:
     cfg = run.config
     since = time.time()
-    futures = {executor.submit(build_shard, t): t for t in tasks}
+    futures = {executor.submit(build_shard_or_retry, t): t for t in tasks}
     broken: List[Tuple[ShardTask, str]] = []
     pending = set(futures)
     hard = run.hard_timeout
@@ -253,27 +263,25 @@ def _drive_loky(run: _Run, executor, tasks: List[ShardTask]) -> List[Tuple[Shard
             t = futures[fut]
             exc = fut.exception()
             if exc is None:
-                run.finished(t.plan, fut.result())
-            elif isinstance(exc, RetryAlone):
-                log.warning("%s", exc)
-                run.summary.retried_alone += 1
-                broken.append((t, RETRY_ALONE))
+                if run.settle(t, fut.result()):
+                    broken.append((t, RETRY_ALONE))
             elif _is_worker_death(exc):
                 broken.append((t, HARD_TIMEOUT if t.plan.name in killed else str(exc)))
             else:
                 raise exc
         # only progress files of attempts begun in this round (not stale ones of a killed run)
-        running = [futures[f].plan for f in pending
+        running = [futures[f] for f in pending
                    if started_since(cfg.out, futures[f].plan.name, since, inside=False)]
-        run.poll(running)
+        run.poll([t.plan for t in running])
         if hard:
             pids = worker_pids(executor)
-            for p in running:
+            for t in running:
+                p = t.plan
                 cur = current_model(cfg.out, p.name)
                 if (cur and cur[1] and int(cur[1]) in pids and p.name not in killed
                         and time.time() - cur[2] > hard):
                     killed[p.name] = cur[0]
-                    if run.isolated:  # alone on the node and still stuck: the model's fault
+                    if t.isolated:  # alone on the node and still stuck: the model's fault
                         log.warning("model %s in %s exceeded the hard timeout (%.0f s) running "
                                     "alone: killing worker %s", cur[0], p.name, hard, cur[1])
                         save_exclusion(cfg.out, p.name, cur[0], f"timed out after {hard:.0f} s")
@@ -332,34 +340,30 @@ def _isolate(run: _Run, tasks: List[Tuple[ShardTask, str]], max_attempts: int) -
     """Rerun shards one at a time, alone (a model's timeout now counts as its failure);
     exclude models that kill the worker again."""
     cfg = run.config
-    run.isolated = True
-    try:
-        for t, _ in tasks:
-            attempt = 0
-            while True:
-                attempt += 1
-                broken = _run_loky(run, [_task(cfg, t.plan, attempt, isolated=True)], 1)
-                if not broken:
-                    break
-                run.summary.crashes += 1
-                if broken[0][1] == HARD_TIMEOUT:  # excluded and recorded when it was killed
-                    continue
-                cur = current_model(cfg.out, t.plan.name)
-                if cur is None or attempt >= max_attempts:
-                    raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times "
-                                       f"outside any model (last error: "
-                                       f"{_death_reason(broken[0][1])})")
-                model_id = cur[0]
-                rec = next(r for r in (*(it.record for it in t.plan.items), *t.plan.reserve)
-                           if r.id == model_id)
-                reason = (f"worker process died while processing this model "
-                          f"({_death_reason(broken[0][1])})")
-                log.warning("model %s (%s) crashed its worker; rebuilding %s without it",
-                            model_id, rec.path, t.plan.name)
-                save_exclusion(cfg.out, t.plan.name, model_id, reason)
-                run.fail(model_id, "crash", reason, str(rec.path), rec.source)
-    finally:
-        run.isolated = False
+    for t, _ in tasks:
+        attempt = 0
+        while True:
+            attempt += 1
+            broken = _run_loky(run, [_task(cfg, t.plan, attempt, isolated=True)], 1)
+            if not broken:
+                break
+            run.summary.crashes += 1
+            if broken[0][1] == HARD_TIMEOUT:  # excluded and recorded when it was killed
+                continue
+            cur = current_model(cfg.out, t.plan.name)
+            if cur is None or attempt >= max_attempts:
+                raise RuntimeError(f"shard {t.plan.name}: worker died {attempt} times "
+                                   f"outside any model (last error: "
+                                   f"{_death_reason(broken[0][1])})")
+            model_id = cur[0]
+            rec = next(r for r in (*(it.record for it in t.plan.items), *t.plan.reserve)
+                       if r.id == model_id)
+            reason = (f"worker process died while processing this model "
+                      f"({_death_reason(broken[0][1])})")
+            log.warning("model %s (%s) crashed its worker; rebuilding %s without it",
+                        model_id, rec.path, t.plan.name)
+            save_exclusion(cfg.out, t.plan.name, model_id, reason)
+            run.fail(model_id, "crash", reason, str(rec.path), rec.source)
 
 
 def _death_reason(msg: str) -> str:
@@ -385,17 +389,18 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
     retry: List[Tuple[ShardTask, str]] = []
     try:
         with joblib.parallel_config(backend=backend, n_jobs=max(1, workers)):
-            gen = joblib.Parallel(return_as="generator_unordered")(
-                joblib.delayed(build_shard_or_retry)(t) for t in tasks)
+            # results as they come where the backend can (progress, early retries); the
+            # multiprocessing backend returns only the whole list
+            active, _ = joblib.parallel.get_active_backend()
+            as_ = ("generator_unordered" if getattr(active, "supports_return_generator", False)
+                   else "list")
             try:
+                gen = joblib.Parallel(return_as=as_)(
+                    joblib.delayed(build_shard_or_retry)(t) for t in tasks)
                 for rec in gen:
                     t = left.pop(rec["name"])
-                    if "retry_alone" in rec:
-                        log.warning("%s", rec["retry_alone"])
-                        run.summary.retried_alone += 1
+                    if run.settle(t, rec):
                         retry.append((t, RETRY_ALONE))
-                    else:
-                        run.finished(t.plan, rec)
             except Exception as exc:  # a worker died (or the cluster went away)
                 if not _is_worker_death(exc):
                     raise

@@ -345,8 +345,10 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
 
 
 def build_shard_or_retry(task: ShardTask) -> Dict[str, Any]:
-    """:func:`build_shard` for joblib backends: a :class:`RetryAlone` comes back as
-    ``{"name": shard, "retry_alone": message}`` instead of stopping the whole batch."""
+    """The task every driver submits (loky and the joblib backends alike): :func:`build_shard`,
+    with a :class:`RetryAlone` coming back as the result ``{"name": shard, "retry_alone":
+    message}`` instead of an exception (which would stop a joblib batch), so the driver
+    reads "retry alone" from one place (``thickgen.generate._Run.settle``)."""
     try:
         return build_shard(task)
     except RetryAlone as exc:
