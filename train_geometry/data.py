@@ -82,6 +82,7 @@ __all__ = [
     "SampleTransform",
     "collate",
     "make_train_loader",
+    "train_loader",
     "make_eval_loader",
     "normalize_images",
     "measure_framing",
@@ -577,7 +578,8 @@ def _loader(pipeline, cfg: LoaderConfig):
 
 def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int = 0,
                       world: int = 1, start_step: int = 0):
-    """Infinite training loader over ``split`` (batches as in the module docstring).
+    """Infinite training loader over ``split`` of one folder (batches as in the module
+    docstring): :func:`train_loader` of that folder alone.
 
     Parameters
     ----------
@@ -585,22 +587,76 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
     cfg : loader options; rank, world : DDP position; start_step : the optimizer step the stream
         starts at (seeds the stream, so a resumed run continues deterministically).
     """
-    info = split_info(data_dir, split)
+    return train_loader([data_dir], [split_info(data_dir, split)], None, cfg, rank=rank,
+                        world=world, start_step=start_step)
+
+
+def _source_seed(seed: int, index: int) -> int:
+    return zlib.crc32(f"mix-source:{int(seed)}:{int(index)}".encode())
+
+
+class _MixStream(IterableDataset):
+    """Raw samples, each from source ``i`` with probability ``p_i`` (one rank/worker's view)."""
+
+    def __init__(self, streams: Sequence[IterableDataset], probabilities: Sequence[float], *,
+                 seed: int, start: int, rank: int, infos: Sequence[SplitInfo], skips: Any):
+        self.streams = list(streams)
+        self.infos, self.skips = list(infos), skips
+        self.p = np.asarray(probabilities, dtype=np.float64)
+        self.seed, self.start, self.rank = seed, start, rank
+
+    def __iter__(self):
+        wid, _ = _worker()
+        rng = np.random.default_rng(_seed_of(self.seed, self.start, self.rank, wid, 13))
+        read = _read_stage(self.infos, self.skips)  # damaged shards go to the skip log
+        its = [iter(read(iter(s))) for s in self.streams]
+        while True:
+            for i in rng.choice(len(its), size=256, p=self.p):
+                yield next(its[i])
+
+
+def train_loader(folders: Sequence[str], infos: Sequence[SplitInfo],
+                 probabilities: Optional[Sequence[float]], cfg: LoaderConfig, *, rank: int = 0,
+                 world: int = 1, start_step: int = 0):
+    """The training loader (the one implementation behind :func:`make_train_loader` and
+    :func:`train_geometry.mixing.make_train_loader`): an infinite stream over the training
+    split of one or more folders.
+
+    Parameters
+    ----------
+    folders : (k,) shard folders (named in errors); infos : (k,) their :class:`SplitInfo`.
+    probabilities : (k,) per-draw probability of each folder (``None`` with one folder).
+        One folder reads its shard stream seeded by ``cfg.seed``; several draw the folder of
+        each sample with ``np.random.default_rng((seed, start_step, rank, worker))``, each
+        folder's shard stream seeded from ``(seed, folder index)``.
+    cfg, rank, world, start_step : as in :func:`make_train_loader`.
+    """
+    if len(folders) != len(infos) or not infos:
+        raise ValueError("train_loader: folders and infos must be non-empty and match")
     slots = world * max(1, cfg.num_workers)
-    if not cfg.resampled and len(info.files) < slots:
-        raise ValueError(f"{data_dir}: split {split!r} has {len(info.files)} shards, fewer than "
-                         f"the {world} ranks x {max(1, cfg.num_workers)} loader workers that "
-                         "would each own some: use resampled shards or fewer workers")
-    tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
-                         white_tol=cfg.white_tol)
+    for folder, info in zip(folders, infos):
+        if not cfg.resampled and len(info.files) < slots:
+            raise ValueError(f"{folder}: split {info.name!r} has {len(info.files)} shards, "
+                             f"fewer than the {world} ranks x {max(1, cfg.num_workers)} loader "
+                             "workers that would each own some: use resampled shards or fewer "
+                             "workers")
     skips = _reader.SkipLog()
-    stages = [
-        _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
-                     start=start_step, rank=rank, world=world, shuffle=True),
-        _read_stage(info, skips),
-    ]
+    if len(infos) == 1:
+        stages: List[Any] = [
+            _ShardStream(infos[0].files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
+                         start=start_step, rank=rank, world=world, shuffle=True),
+            _read_stage(infos[0], skips)]
+    else:
+        streams = [_ShardStream(info.files, infinite=True, resampled=cfg.resampled,
+                                seed=_source_seed(cfg.seed, i), start=start_step, rank=rank,
+                                world=world, shuffle=True)
+                   for i, info in enumerate(infos)]
+        stages = [_MixStream(streams, probabilities, seed=cfg.seed, start=start_step, rank=rank,
+                             infos=infos, skips=skips)]
     if cfg.shuffle_buffer > 0:
         stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
+    tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
+                         white_tol=cfg.white_tol)
     stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=skips),
                _make_batch_stage(cfg.batch_size, False, skips)]
     return _loader(wds.DataPipeline(*stages), cfg)

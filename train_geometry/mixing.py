@@ -21,10 +21,11 @@ i.e. as many draws as the sources have samples together; source ``i`` contribute
 ``p_i * sum(N)`` of them in expectation, ``p_i * sum(N) / N_i`` passes over its data
 (``passes_per_epoch`` in ``config.yaml``).
 
-Determinism: the source of each draw comes from ``np.random.default_rng`` seeded by
-``(seed, start_step, rank, worker)``, each source's shard stream from a seed derived from
-``(seed, source index)``; the same seed, start step and worker layout give the same batches.
-A single source uses exactly the single-folder stream (same batches as before).
+Determinism (the stream is :func:`train_geometry.data.train_loader`'s): the source of each
+draw comes from ``np.random.default_rng`` seeded by ``(seed, start_step, rank, worker)``, each
+source's shard stream from a seed derived from ``(seed, source index)``; the same seed, start
+step and worker layout give the same batches. A single source uses exactly the single-folder
+stream (same batches as before).
 """
 
 from __future__ import annotations
@@ -32,15 +33,10 @@ from __future__ import annotations
 import logging
 import math
 import os
-import zlib
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
-import webdataset as wds
-from torch.utils.data import IterableDataset
-
-from shards import reader as _reader
 
 from . import data as _data
 
@@ -190,59 +186,17 @@ def resolve_mix(data: DataSpec, split: str) -> Mix:
     return Mix(sources, infos, tuple(float(x) for x in p))
 
 
-def _source_seed(seed: int, index: int) -> int:
-    return zlib.crc32(f"mix-source:{int(seed)}:{int(index)}".encode())
-
-
-class _MixStream(IterableDataset):
-    """Raw samples, each from source ``i`` with probability ``p_i`` (one rank/worker's view)."""
-
-    def __init__(self, streams: Sequence[IterableDataset], probabilities: Sequence[float], *,
-                 seed: int, start: int, rank: int, infos: Sequence[Any], skips: Any):
-        self.streams = list(streams)
-        self.infos, self.skips = list(infos), skips
-        self.p = np.asarray(probabilities, dtype=np.float64)
-        self.seed, self.start, self.rank = seed, start, rank
-
-    def __iter__(self):
-        wid, _ = _data._worker()
-        rng = np.random.default_rng(_data._seed_of(self.seed, self.start, self.rank, wid, 13))
-        read = _data._read_stage(self.infos, self.skips)  # damaged shards go to the skip log
-        its = [iter(read(iter(s))) for s in self.streams]
-        while True:
-            for i in rng.choice(len(its), size=256, p=self.p):
-                yield next(its[i])
-
-
 def make_train_loader(mix: Mix, split: str, cfg: _data.LoaderConfig, *, rank: int = 0,
                       world: int = 1, start_step: int = 0):
-    """Infinite training loader over a :class:`Mix` (batches as in :mod:`train_geometry.data`).
-
-    A single source gives :func:`train_geometry.data.make_train_loader` itself.
-    """
-    if mix.single:
-        return _data.make_train_loader(mix.sources[0].path, split, cfg, rank=rank, world=world,
-                                       start_step=start_step)
-    slots = world * max(1, cfg.num_workers)
-    for s, info in zip(mix.sources, mix.infos):
-        if not cfg.resampled and len(info.files) < slots:
-            raise ValueError(f"{s.path}: split {split!r} has {len(info.files)} shards, fewer "
-                             f"than the {world} ranks x {max(1, cfg.num_workers)} loader workers "
-                             "that would each own some: use resampled shards or fewer workers")
-    streams = [_data._ShardStream(info.files, infinite=True, resampled=cfg.resampled,
-                                  seed=_source_seed(cfg.seed, i), start=start_step, rank=rank,
-                                  world=world, shuffle=True)
-               for i, info in enumerate(mix.infos)]
-    tf = _data.SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
-                               white_tol=cfg.white_tol)
-    skips = _reader.SkipLog()
-    stages: List[Any] = [_MixStream(streams, mix.probabilities, seed=cfg.seed,
-                                    start=start_step, rank=rank, infos=mix.infos, skips=skips)]
-    if cfg.shuffle_buffer > 0:
-        stages.append(_data._make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
-    stages += [_data._make_transform_stage(tf, cfg.seed, start_step, rank, handler=skips),
-               _data._make_batch_stage(cfg.batch_size, False, skips)]
-    return _data._loader(wds.DataPipeline(*stages), cfg)
+    """Infinite training loader over a :class:`Mix` (:func:`train_geometry.data.train_loader`
+    of its folders; batches as in :mod:`train_geometry.data`). A single source gives exactly
+    :func:`train_geometry.data.make_train_loader`'s stream. ``split`` names the split the
+    mix was resolved for."""
+    if any(info.name != split for info in mix.infos):
+        raise ValueError(f"make_train_loader: the mix was resolved for split "
+                         f"{mix.infos[0].name!r}, not {split!r}")
+    return _data.train_loader(mix.paths, mix.infos, None if mix.single else mix.probabilities,
+                              cfg, rank=rank, world=world, start_step=start_step)
 
 
 def measure_framing(mix: Mix, split: str = "train", max_samples: int = 256) -> Dict[str, Any]:
