@@ -199,6 +199,33 @@ def test_eval_refuses_a_damaged_split_unless_skip_bad(generated, checkpoint, tmp
     assert "skipped 3 damaged samples of the 8 the manifest lists" in capsys.readouterr().out
 
 
+def test_eval_categories_applies_the_skip_policy_to_broken_json(generated, checkpoint,
+                                                                 tmp_path, caplog):
+    """--categories reads each sample's JSON before the transform: a sample whose JSON is
+    garbled goes through the same error policy (refused without --skip-bad, skipped and
+    counted with it), never an uncaught error out of the loader."""
+    d = _copy(generated, tmp_path / "d")
+    lost, key = damage(d, "val-000000.tar", "flip-json")
+    cats = sorted({json.loads(r["json"])["category"]
+                   for shard in ("val-000000.tar", "val-000001.tar")
+                   for r in iter_raw_samples(os.path.join(generated, shard))})
+    args = ["eval", "--checkpoint", checkpoint, "--data", d, "--workers", "0",
+            "--categories", ",".join(cats)]
+    with caplog.at_level(logging.ERROR, logger="train_geometry"):
+        assert cli.main(args) == 2
+    msg = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(msg) == 1 and "--skip-bad" in msg[0] and f"sample {key}" in msg[0]
+    out = str(tmp_path / "eval.json")
+    assert cli.main(args + ["--skip-bad", "--out", out, "--worst-k", "0"]) == 0
+    with open(out) as f:
+        res = json.load(f)
+    assert res["skipped_samples"] == lost == 1
+    assert res["num_samples"] == 8 - 1
+    assert [(os.path.basename(r["shard"]), r["key"]) for r in res["skipped"]] == [
+        ("val-000000.tar", key)]
+    assert "not valid JSON" in res["skipped"][0]["reason"]
+
+
 # ------------------------------------------------------------------------ item 8: fit
 def test_budget_rule():
     b = BadSampleBudget(max_count=3, max_fraction=0.1)

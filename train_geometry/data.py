@@ -504,13 +504,33 @@ def _read_stage(infos: Union[SplitInfo, Sequence[SplitInfo]], handler):
     return functools.partial(_reader.read_shards, lengths=lengths, handler=handler)
 
 
-def _keep_categories(categories: Sequence[str]):
-    """Stage keeping the raw samples whose ``json["category"]`` is one of ``categories``."""
+def _bad_sample(sample: Dict[str, Any], exc: ValueError, handler) -> bool:
+    """Hand a sample that does not decode to ``handler`` as a :class:`shards.reader.ShardError`
+    naming shard and key (``lost=1``); True: skip it, False: end the stream; no handler:
+    raise ``exc``."""
+    if handler is None:
+        raise exc
+    url, key = sample.get("__url__", "?"), sample.get("__key__")
+    reason = str(exc)
+    if reason.startswith(f"{url}:{key}: "):   # the decoders' own prefix
+        reason = reason[len(f"{url}:{key}: "):]
+    return bool(handler(_reader.ShardError(url, reason, key=key, lost=1)))
+
+
+def _keep_categories(categories: Sequence[str], handler=None):
+    """Stage keeping the raw samples whose ``json["category"]`` is one of ``categories``; a
+    sample whose JSON does not parse goes to ``handler`` (see :func:`_bad_sample`)."""
     wanted = frozenset(str(c) for c in categories)
 
     def stage(src):
         for sample in src:
-            if str(sample_meta(sample).get("category")) in wanted:
+            try:
+                category = sample_meta(sample).get("category")
+            except ValueError as exc:
+                if not _bad_sample(sample, exc, handler):
+                    return
+                continue
+            if str(category) in wanted:
                 yield sample
     return stage
 
@@ -518,8 +538,7 @@ def _keep_categories(categories: Sequence[str]):
 def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int,
                           handler=None):
     """Stage applying ``transform``; a sample that does not decode (``ValueError``) goes to
-    ``handler`` as a :class:`shards.reader.ShardError` naming shard and key (True: skip it,
-    False: end the stream; no handler: raise)."""
+    ``handler`` (see :func:`_bad_sample`)."""
     def stage(src):
         wid, _ = _worker()
         rng = np.random.default_rng(_seed_of(seed, start, rank, wid, 11))
@@ -527,14 +546,7 @@ def _make_transform_stage(transform: SampleTransform, seed: int, start: int, ran
             try:
                 out = transform(sample, rng)
             except ValueError as exc:
-                if handler is None:
-                    raise
-                url, key = sample.get("__url__", "?"), sample.get("__key__")
-                reason = str(exc)
-                if reason.startswith(f"{url}:{key}: "):   # SampleTransform's own prefix
-                    reason = reason[len(f"{url}:{key}: "):]
-                err = _reader.ShardError(url, reason, key=key, lost=1)
-                if not handler(err):
+                if not _bad_sample(sample, exc, handler):
                     return
                 continue
             yield out
@@ -688,7 +700,7 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
                            rank=0, world=1, shuffle=False),
               _read_stage(infos, skips)]
     if categories is not None:
-        stages.append(_keep_categories(categories))
+        stages.append(_keep_categories(categories, handler=skips))
     stages += [_make_transform_stage(tf, cfg.seed, 0, 0, handler=skips),
                _make_batch_stage(cfg.batch_size, True, skips)]
     return _loader(wds.DataPipeline(*stages), dataclasses.replace(cfg, num_workers=nw))
