@@ -84,6 +84,7 @@ __all__ = [
     "make_train_loader",
     "train_loader",
     "make_eval_loader",
+    "eval_loader",
     "normalize_images",
     "measure_framing",
 ]
@@ -687,7 +688,18 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
     if not dirs:
         raise ValueError("make_eval_loader: no shard folder given")
-    infos = [split_info(d, split) for d in dirs]
+    return eval_loader([split_info(d, split) for d in dirs], cfg, rank=rank, world=world,
+                       with_silhouette=with_silhouette, categories=categories,
+                       with_meta=with_meta)
+
+
+def eval_loader(infos: Sequence[SplitInfo], cfg: LoaderConfig, *, rank: int = 0,
+                world: int = 1, with_silhouette: bool = True,
+                categories: Optional[Sequence[str]] = None, with_meta: bool = False):
+    """:func:`make_eval_loader` over splits already resolved (:func:`split_info`), so a
+    caller that validates again and again (the trainer) reads the manifests once."""
+    if not infos:
+        raise ValueError("eval_loader: no split given")
     all_files = tuple(f for info in infos for f in info.files)
     tf = SampleTransform(cfg.input_size, cfg.grid, None, with_silhouette=with_silhouette,
                          white_tol=cfg.white_tol, with_meta=with_meta)

@@ -46,7 +46,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.distributed as dist
@@ -56,7 +56,7 @@ from shards.atomic import DiskFullError, append_bytes, atomic_write, is_disk_ful
 from shards.cli import fingerprint, flat_names, flatten, load_config_file, opt, unflatten
 
 from . import mixing
-from .data import FOREGROUND, LoaderConfig, LoaderOptions, make_eval_loader
+from .data import FOREGROUND, LoaderConfig, LoaderOptions, eval_loader
 from .data import normalize_images, split_info
 from .evaluate import GridMetrics
 from .model import GeometryModel, ModelOptions, create_geometry_model, read_checkpoint
@@ -377,17 +377,23 @@ def _read_last(path: str) -> Dict[str, Any]:
 
 def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank: int,
              world: int, device, amp_dtype,
-             budget: Optional[BadSampleBudget] = None) -> Dict[str, float]:
+             budget: Optional[BadSampleBudget] = None,
+             val_infos: Optional[Sequence[Any]] = None) -> Dict[str, float]:
     """Validation metrics of ``model`` on ``config.val_split`` (all ranks take part); damaged
-    validation samples are skipped and counted in ``budget`` (when given)."""
+    validation samples are skipped and counted in ``budget`` (when given). ``val_infos``: the
+    validation splits as resolved once for the run (``_Plan.val_infos``; default: resolved
+    from ``config.data_dir`` now)."""
     model.eval()
     m = GridMetrics()
     loss_sum = torch.zeros(2, dtype=torch.float64)
     vcfg = dataclasses.replace(lcfg, batch_size=config.val_batch_size or lcfg.batch_size,
                                augment=False)
+    if val_infos is None:
+        val_infos = [split_info(p, config.val_split)
+                     for p in mixing.source_paths(config.data_dir)]
     with torch.no_grad():
-        for batch in make_eval_loader(mixing.source_paths(config.data_dir), config.val_split,
-                                      vcfg, rank=rank, world=world, with_silhouette=False):
+        for batch in eval_loader(val_infos, vcfg, rank=rank, world=world,
+                                 with_silhouette=False):
             if budget is not None:
                 budget.add(batch["skipped"], len(batch["key"]), "validation")
             if not batch["key"]:
@@ -441,22 +447,23 @@ class _Plan:
     steps_per_epoch: int
     total_steps: int
     sources: List[Dict[str, Any]]  # mixing's description of each source (config.yaml, ckpts)
+    val_infos: Tuple[Any, ...] = ()  # data.SplitInfo of the validation split of each source
 
 
 def _plan_run(config: TrainConfig, world: int) -> _Plan:
     """Resolve the training mix, check the validation split, derive the schedule."""
     mix = mixing.resolve_mix(config.data_dir, config.train_split)
+    val_infos: Tuple[Any, ...] = ()
     if config.val_split:
-        try:
-            for path in mix.paths:
-                split_info(path, config.val_split)  # fail early on a missing split
+        try:   # resolved once for the run; a missing split fails here, before training
+            val_infos = tuple(split_info(path, config.val_split) for path in mix.paths)
         except ValueError as exc:
             raise ValueError(f"{exc} (validation split; val_split=None / --val-split '' "
                              "trains without validation)") from exc
     steps_per_epoch = (config.steps_per_epoch
                        or max(1, mix.num_samples // (world * config.batch_size)))
     return _Plan(mix, steps_per_epoch, steps_per_epoch * config.epochs,
-                 mix.describe(steps_per_epoch * world * config.batch_size))
+                 mix.describe(steps_per_epoch * world * config.batch_size), val_infos)
 
 
 def _make_optimizer(config: TrainConfig, model: torch.nn.Module, total_steps: int):
@@ -687,7 +694,7 @@ class _Trainer:
         """Validate, log, and save best.pt when ``val_metric`` improved."""
         c = self.config
         vm = validate(self.eval_model(), c, self.lcfg, self.rank, self.world, self.device,
-                      self.amp_dtype, self.budget)
+                      self.amp_dtype, self.budget, self.plan.val_infos)
         self._log_row({"step": self.step, "epoch": self.epoch, "split": "val",
                        "time_s": time.perf_counter() - t0, **vm})
         v = vm[c.val_metric]
