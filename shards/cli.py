@@ -26,7 +26,11 @@ Three jobs, no knowledge of what the commands do:
 
 Field metadata understood here (all optional; :func:`opt` writes it): ``help``, ``choices``,
 ``flag`` (the option string, default ``--field-name``), ``flat``, ``runtime`` (options that may
-change between a run and its continuation, see :func:`fingerprint`), ``cli`` (``False``: no flag).
+change between a run and its continuation, see :func:`fingerprint`), ``cli`` (``False``: no flag),
+``comma`` (a tuple field takes one comma-separated value, ``--fov 30,40``, instead of several),
+``exclusive`` (fields naming the same group get mutually exclusive flags), ``default_text``
+(shown in ``--help`` instead of the default, e.g. ``"required"`` for a field the command needs
+although the dataclass has a default), ``argparse`` (extra ``add_argument`` keywords).
 
 This module sits in ``shards/``, the lowest layer both CLIs import, so neither CLI imports the
 other (docs/design.md, "Layers").
@@ -301,14 +305,16 @@ def _default_of(f: dataclasses.Field) -> Any:
 def _help(f: dataclasses.Field, optional_str: bool) -> str:
     """The field's help plus its default (``unset`` defaults are left to the help text)."""
     text, d = f.metadata.get("help", ""), _default_of(f)
-    if d is dataclasses.MISSING:
+    if "default_text" in f.metadata:
+        tail = f"({f.metadata['default_text']})" if f.metadata["default_text"] else ""
+    elif d is dataclasses.MISSING:
         tail = "(required)"
     elif d is None:
         tail = ""
     elif isinstance(d, bool):
         tail = f"(default: {'on' if d else 'off'})"
     elif isinstance(d, tuple):
-        tail = f"(default: {' '.join(str(x) for x in d)})"
+        tail = f"(default: {(',' if f.metadata.get('comma') else ' ').join(str(x) for x in d)})"
     else:
         tail = f"(default: {d}" + ("; '' for none)" if optional_str else ")")
     return " ".join(t for t in (text, tail) if t).replace("%", "%%")
@@ -320,6 +326,21 @@ def _scalar(tp, optional: bool) -> Callable[[str], Any]:
             return _EXPLICIT_NONE
         return tp(text)
     parse.__name__ = getattr(tp, "__name__", "value")  # argparse's "invalid int value"
+    return parse
+
+
+def _comma(tp, n: Optional[int], flag: str) -> Callable[[str], Any]:
+    """One comma-separated value as a tuple of ``tp`` (``n`` items, any number if None)."""
+    def parse(text: str):
+        try:
+            v = tuple(tp(x) for x in text.split(","))
+        except ValueError:
+            v = None
+        if v is None or (n is not None and len(v) != n):
+            want = ",".join(("LO", "HI") if n == 2 else ("X",) * (n or 2)) + ("" if n else ",...")
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}")
+        return v
+    parse.__name__ = flag
     return parse
 
 
@@ -336,10 +357,15 @@ def _add_field(group, f: dataclasses.Field, tp, prefix: str) -> None:
         kw["action"] = argparse.BooleanOptionalAction
     elif typing.get_origin(inner) is tuple:
         args = typing.get_args(inner)
-        kw["nargs"] = "+" if len(args) == 2 and args[1] is Ellipsis else len(args)
-        kw["type"] = _scalar(args[0], False)
-        if kw["nargs"] == 2:
-            kw["metavar"] = ("LO", "HI")
+        n = None if len(args) == 2 and args[1] is Ellipsis else len(args)
+        if f.metadata.get("comma"):
+            kw["type"] = _comma(args[0], n, flag)
+            kw["metavar"] = {2: "LO,HI", 3: "X,Y,Z"}.get(n, "A,B,...")
+        else:
+            kw["nargs"] = "+" if n is None else n
+            kw["type"] = _scalar(args[0], False)
+            if n == 2:
+                kw["metavar"] = ("LO", "HI")
     elif inner in (int, float, str):
         kw["type"] = _scalar(inner, optional)
     else:
@@ -364,26 +390,37 @@ def _cli_fields(cls, prefix: str, skip: Sequence[str]):
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, *, prefix: str = "",
-                            skip: Sequence[str] = (), titles: Optional[Mapping[str, str]] = None
-                            ) -> None:
+                            skip: Sequence[str] = (), titles: Optional[Mapping[str, str]] = None,
+                            title: Optional[str] = None):
     """One ``--flag`` per field of ``cls`` (every default ``None``; see the module docstring).
 
-    ``FLAT`` sub-configs get an argument group titled by the field name (or ``titles[name]``)
-    with unprefixed flags; other nested dataclasses get a group with flags prefixed by
-    ``--{field}-`` (``--aug-rotation``). Booleans get ``--x/--no-x``; ``Tuple[float, float]``
-    takes two values. Fields in ``skip`` or with ``cli=False`` get no flag.
+    The plain fields of ``cls`` go to the parser's options, or to a group titled ``title``.
+    A ``FLAT`` sub-config named in ``titles`` gets a group titled ``titles[name]`` (otherwise
+    its flags join its parent's), with unprefixed flags; other nested dataclasses get a group
+    titled ``titles[name]`` (default: the field name) with flags prefixed by ``--{field}-``
+    (``--aug-rotation``) unless a field sets its ``flag``. Booleans get ``--x/--no-x``;
+    ``Tuple[float, float]`` takes two values (one ``LO,HI`` with ``comma``). Fields in
+    ``skip`` or with ``cli=False`` get no flag. Returns the group of the plain fields (the
+    parser without ``title``), for the flags a command adds by hand beside them.
     """
-    _add_fields(parser, parser, cls, prefix, skip, titles or {})
+    where = parser.add_argument_group(title) if title else parser
+    _add_fields(parser, where, cls, prefix, skip, titles or {}, {})
+    return where
 
 
 def _add_fields(parser, where, cls, prefix: str, skip: Sequence[str],
-                titles: Mapping[str, str]) -> None:
+                titles: Mapping[str, str], exclusive: Dict[str, Any]) -> None:
     for f, tp, sub_prefix in _cli_fields(cls, prefix, skip):
         if sub_prefix is None:
-            _add_field(where, f, tp, prefix)
+            name = f.metadata.get("exclusive")
+            if name and name not in exclusive:
+                exclusive[name] = where.add_mutually_exclusive_group()
+            _add_field(exclusive[name] if name else where, f, tp, prefix)
+        elif f.metadata.get("flat") and f.name not in titles:
+            _add_fields(parser, where, tp, sub_prefix, skip, titles, exclusive)
         else:   # groups do not nest in argparse: each one hangs off the parser
             group = parser.add_argument_group(titles.get(f.name, f.name))
-            _add_fields(parser, group, tp, sub_prefix, skip, titles)
+            _add_fields(parser, group, tp, sub_prefix, skip, titles, exclusive)
 
 
 def dataclass_kwargs(args: argparse.Namespace, cls, *, prefix: str = "",

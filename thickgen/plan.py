@@ -83,19 +83,28 @@ class GenerateConfig:
         Dataset name in the manifest.
     """
 
-    source: str = "solids"
-    out: str = opt("shards", runtime=True)  # does not change the output bytes
-    split: str = "train"
-    source_split: Optional[str] = "auto"
-    source_options: Mapping[str, Any] = field(default_factory=dict)
-    num_samples: Optional[int] = None
-    views_per_model: Optional[int] = None
-    max_models: Optional[int] = None
-    seed: int = 0
+    # help and flags of ``thickgen generate`` (shards.cli's dataclass <-> argparse bridge);
+    # ``source`` (the positional SOURCE) and ``source_options`` (--source-option) by hand
+    source: str = opt("solids", cli=False)
+    out: str = opt("shards", "output folder (shards, _info.json, config, failures.jsonl)",
+                   runtime=True, default_text="required")  # does not change the output bytes
+    split: str = opt("train", "output split name; also selects the source's split when its "
+                     "models carry splits")
+    source_split: Optional[str] = opt("auto", "source split to draw from ('all' for every "
+                                      "model)", default_text="default: auto, the output split "
+                                      "when the models carry splits")
+    source_options: Mapping[str, Any] = opt(default_factory=dict, cli=False)
+    num_samples: Optional[int] = opt(None, "total samples (spread over the models)",
+                                     exclusive="count")
+    views_per_model: Optional[int] = opt(None, "views per model (default 10)",
+                                         exclusive="count")
+    max_models: Optional[int] = opt(None, "use only the first N models of the mix")
+    seed: int = opt(0, "run seed")
     sample: SampleConfig = field(default_factory=SampleConfig, metadata=FLAT)
-    samples_per_shard: int = 1000
-    model_timeout_s: float = 600.0
-    name: str = "thickgen"
+    samples_per_shard: int = opt(1000, "samples per shard")
+    model_timeout_s: float = opt(600.0, "seconds per model and shard before it is recorded as "
+                                 "failed (0: none)", flag="--model-timeout")
+    name: str = opt("thickgen", "dataset name in _info.json")
 
     def __post_init__(self):
         check_field_types(self)

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 from typing import Any, Dict, Optional
 
 import numpy as np
 
 from shards import schema
-from shards.cli import check_field_types
+from shards.cli import check_field_types, opt
 from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
@@ -45,13 +45,14 @@ class SampleConfig:
     view : ViewConfig
     """
 
-    rgb_size: int = 256
-    thickness_size: int = 152
-    grid: int = 19
-    image_format: str = "png"
-    jpeg_quality: int = 95
-    png_compression: int = 3
-    view: ViewConfig = field(default_factory=ViewConfig)
+    # help of ``thickgen generate``'s flags (shards.cli's dataclass <-> argparse bridge)
+    rgb_size: int = opt(256, "RGB side in pixels")
+    thickness_size: int = opt(152, "thickness side, a multiple of --grid")
+    grid: int = opt(19, "target grid side")
+    image_format: str = opt("png", "RGB encoding", choices=("png", "jpg"))
+    jpeg_quality: int = opt(95, "JPEG quality, 1..100 (--image-format jpg)")
+    png_compression: int = opt(3, "PNG compression level, 0..9")
+    view: ViewConfig = opt(default_factory=ViewConfig)
 
     def __post_init__(self):
         check_field_types(self)  # a ValueError naming the key (config files)

@@ -24,6 +24,7 @@ from typing import Any, Dict, Tuple
 import numpy as np
 
 from render.camera import Camera, look_at
+from shards.cli import opt
 
 __all__ = ["ViewConfig", "View", "sample_view", "fit_points"]
 
@@ -54,15 +55,25 @@ class ViewConfig:
         World up direction.
     """
 
-    distribution: str = "ranges"
-    azimuth_range: Tuple[float, float] = (0.0, 360.0)
-    elevation_range: Tuple[float, float] = (-10.0, 60.0)
-    roll_range: Tuple[float, float] = (-15.0, 15.0)
-    fov_range: Tuple[float, float] = (25.0, 55.0)
-    orthographic_prob: float = 0.0
-    fill_range: Tuple[float, float] = (0.6, 0.95)
-    allow_cutoff: bool = False
-    up: Tuple[float, float, float] = (0.0, 1.0, 0.0)
+    # help and flags of ``thickgen generate`` (shards.cli's dataclass <-> argparse bridge)
+    distribution: str = opt("ranges", "uniform on the sphere, or the azimuth/elevation ranges",
+                            choices=_DISTRIBUTIONS, flag="--view-distribution")
+    azimuth_range: Tuple[float, float] = opt((0.0, 360.0), "degrees (ranges mode)",
+                                             flag="--azimuth", comma=True)
+    elevation_range: Tuple[float, float] = opt((-10.0, 60.0), "degrees (ranges mode)",
+                                               flag="--elevation", comma=True)
+    roll_range: Tuple[float, float] = opt((-15.0, 15.0), "in-plane roll, degrees",
+                                          flag="--roll", comma=True)
+    fov_range: Tuple[float, float] = opt((25.0, 55.0), "vertical field of view, degrees",
+                                         flag="--fov", comma=True)
+    orthographic_prob: float = opt(0.0, "share of orthographic cameras",
+                                   flag="--orthographic-prob")
+    fill_range: Tuple[float, float] = opt((0.6, 0.95), "frame fill fraction (<= 1 unless "
+                                          "--allow-cutoff)", flag="--fill", comma=True)
+    allow_cutoff: bool = opt(False, "allow --fill above 1 (the object may extend past the "
+                             "frame)", flag="--allow-cutoff")
+    up: Tuple[float, float, float] = opt((0.0, 1.0, 0.0), "world up direction", flag="--up",
+                                         comma=True)
 
     def __post_init__(self):
         for name in ("azimuth_range", "elevation_range", "roll_range", "fov_range",

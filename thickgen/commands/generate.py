@@ -19,6 +19,7 @@ EXAMPLES = """\
   thickgen generate shapenet:/data/ShapeNetCore.v2 --out data/sn --split val --views-per-model 2
   thickgen generate solids --out data/s --num-samples 200 --dry-run
   thickgen generate --config gen.yaml --shard-range 0:50          # one SLURM array task
+  thickgen generate --config data/s/config-train.json             # the same run again (resumes)
   thickgen generate solids --out data/s --backend dask --dask-scheduler tcp://head:8786
 """
 
@@ -28,14 +29,6 @@ log = logging.getLogger(__name__)
 #: 75 (EX_TEMPFAIL) a fault of the node (GL, import, memory, disk): rerun elsewhere
 EXIT_NOTHING_WRITTEN = 1
 EXIT_NODE_FAULT = 75
-
-
-def _pair(text):
-    try:
-        a, b = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO,HI, got {text!r}") from None
-    return (a, b)
 
 
 def _kv(text):
@@ -50,42 +43,23 @@ def _kv(text):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from shards.cli import add_dataclass_arguments
+    from thickgen.plan import GenerateConfig
+
     p.add_argument("source", nargs="?", default=None,
                    help="solids[:N] | meshes:PATH | shapenet:PATH | python:MODULE:FACTORY")
-    p.add_argument("--out", help="output folder (shards, _info.json, config, failures.jsonl)")
-    p.add_argument("--config", help="JSON/YAML file with GenerateConfig fields (flags override)")
-    g = p.add_argument_group("what to generate")
-    n = g.add_mutually_exclusive_group()
-    n.add_argument("--num-samples", type=int, help="total samples (spread over the models)")
-    n.add_argument("--views-per-model", type=int, help="views per model (default 10)")
-    g.add_argument("--max-models", type=int, help="use only the first N models of the mix")
-    g.add_argument("--split", help="output split name (default train); also selects the "
-                   "source's split when its models carry splits")
-    g.add_argument("--source-split", help="source split to draw from ('all' for every model)")
+    p.add_argument("--config", help="JSON/YAML file with GenerateConfig fields in their flat "
+                   "form, or the config-{split}.json beside a run (flags override)")
+    # the GenerateConfig flags come from its fields (defaults and help live there)
+    g = add_dataclass_arguments(p, GenerateConfig, title="what to generate",
+                                titles={"view": "views"})
     g.add_argument("--source-option", type=_kv, action="append", default=[], metavar="KEY=VALUE",
                    help="source option (JSON value), e.g. n=500 or denylist=\"bad.txt\"")
     g.add_argument("--strict-materials", action="store_true",
                    help="fail a model whose MTL file is missing or whose material or texture "
                    "cannot be read (default: render its geometry with the default material, "
                    "log it and record it in the samples' JSON)")
-    g.add_argument("--seed", type=int, help="run seed (default 0)")
-    g.add_argument("--rgb-size", type=int, help="RGB side in pixels (default 256)")
-    g.add_argument("--thickness-size", type=int,
-                   help="thickness side, a multiple of --grid (default 152)")
-    g.add_argument("--grid", type=int, help="target grid side (default 19)")
-    g.add_argument("--image-format", choices=["png", "jpg"], help="RGB encoding (default png)")
-    g.add_argument("--jpeg-quality", type=int)
-    g.add_argument("--samples-per-shard", type=int, help="default 1000")
-    g.add_argument("--model-timeout", type=float, dest="model_timeout_s",
-                   help="seconds per model and shard before it is recorded as failed (0: none)")
-    v = p.add_argument_group("views")
-    v.add_argument("--view-distribution", choices=["sphere", "ranges"])
-    v.add_argument("--azimuth", type=_pair, metavar="LO,HI", help="degrees (ranges mode)")
-    v.add_argument("--elevation", type=_pair, metavar="LO,HI", help="degrees (ranges mode)")
-    v.add_argument("--roll", type=_pair, metavar="LO,HI", help="in-plane roll, degrees")
-    v.add_argument("--fov", type=_pair, metavar="LO,HI", help="vertical field of view, degrees")
-    v.add_argument("--orthographic-prob", type=float, help="share of orthographic cameras")
-    v.add_argument("--fill", type=_pair, metavar="LO,HI", help="frame fill fraction (<= 1)")
+    # how to run: generate()'s arguments, not the configuration
     r = p.add_argument_group("running")
     r.add_argument("--workers", type=int, default=None,
                    help="parallel workers (default: the CPUs this process may use, as "
@@ -102,47 +76,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-_VIEW_FLAGS = {"view_distribution": "distribution", "azimuth": "azimuth_range",
-               "elevation": "elevation_range", "roll": "roll_range", "fov": "fov_range",
-               "orthographic_prob": "orthographic_prob", "fill": "fill_range"}
-
-
 def config_from_args(args):
     """Defaults < --config file < explicit flags."""
-    from shards.cli import flat_names, load_config_file
+    from shards.cli import dataclass_kwargs, load_config_file, merge_flat
     from thickgen.plan import GenerateConfig
 
     d = load_config_file(args.config) if args.config else {}
-    view = dict(d.pop("view", {}) or {})
-    for name in set(flat_names(GenerateConfig)) - {"view", "source_options"}:
-        val = getattr(args, name, None)
-        if val is not None:
-            d[name] = val
+    d.pop("config_sha256", None)   # a run's own config-{split}.json is a config file too
+    flags = dataclass_kwargs(args, GenerateConfig)
     if args.source is not None:
-        d["source"] = args.source
-    if args.num_samples is not None:
-        d.pop("views_per_model", None)
-    if args.views_per_model is not None:
-        d.pop("num_samples", None)
-    if args.source_split == "all":
-        d["source_split"] = None
+        flags["source"] = args.source
+    if flags.get("source_split") == "all":
+        flags["source_split"] = None
+    for given, other in (("num_samples", "views_per_model"), ("views_per_model", "num_samples")):
+        if given in flags:   # one count replaces the file's other one
+            d.pop(other, None)
     opts = dict(d.get("source_options") or {})
     opts.update(dict(args.source_option))
-    if getattr(args, "strict_materials", False):
+    if args.strict_materials:
         opts["prepare"] = dict(opts.get("prepare") or {}, strict_materials=True)
-    d["source_options"] = opts
-    for flag, key in _VIEW_FLAGS.items():
-        val = getattr(args, flag, None)
-        if val is not None:
-            view[key] = val
-    if view:
-        d["view"] = view  # checked (naming a wrong key) by GenerateConfig
+    d = merge_flat(d, flags)
+    d["source_options"] = opts   # --source-option replaces a key of the file's whole
     if "out" not in d:
         raise ValueError("--out is required (or 'out' in --config)")
     if "source" not in d:
         raise ValueError("a SOURCE is required (or 'source' in --config)")
     try:
-        return GenerateConfig.from_dict(d)
+        return GenerateConfig.from_dict(d)  # a wrong view key is named by GenerateConfig
     except ValueError as exc:
         if args.config:  # name the file as well as the key
             raise ValueError(f"{args.config}: {exc}") from None
