@@ -44,14 +44,16 @@ def test_layers_import_only_downwards(package, above):
     assert not bad, bad
 
 
-def test_render_has_no_import_circle():
-    graph = {m: {n for n in names if n in _imports("render")} - {m}
-             for m, names in _imports("render").items()}
+def _assert_no_circle(mods: dict) -> None:
+    """No import circle among ``mods`` ({module: imported names}); a submodule importing its
+    own package (``from . import _geometry``) is no circle: the package is initialised first."""
+    graph = {m: {n for n in names if n in mods and not m.startswith(n + ".")} - {m}
+             for m, names in mods.items()}
     state = {}
 
     def visit(m, path):
         if state.get(m) == "open":
-            raise AssertionError("import circle: " + " -> ".join(path + [m]))
+            raise AssertionError("import circle: " + " -> ".join(path[path.index(m):] + [m]))
         if state.get(m) != "done":
             state[m] = "open"
             for n in sorted(graph[m]):
@@ -60,6 +62,46 @@ def test_render_has_no_import_circle():
 
     for m in sorted(graph):
         visit(m, [])
+
+
+def test_render_has_no_import_circle():
+    _assert_no_circle(_imports("render"))
+
+
+PACKAGES = ("render", "shards", "thickgen", "train_geometry")
+
+
+def test_no_import_circle_anywhere():
+    """No module of the packages imports, directly or through others, one that imports it
+    back -- also not through a function-local import."""
+    mods = {}
+    for package in PACKAGES:
+        mods.update(_imports(package))
+    _assert_no_circle(mods)
+
+
+def _code_lines(node) -> int:
+    """Lines of a function without its docstring."""
+    n = node.end_lineno - node.lineno + 1
+    first = node.body[0]
+    if (isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant)
+            and isinstance(first.value.value, str)):
+        n -= first.end_lineno - first.lineno + 1
+    return n
+
+
+@pytest.mark.parametrize("package", ["shards", "thickgen", "train_geometry"])
+def test_no_function_over_80_lines(package):
+    """Issue 13's aim: no function in these packages over ~80 lines (of code; the docstring
+    left out), each named for its one job."""
+    long = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if _code_lines(node) > 80:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} "
+                                f"{_code_lines(node)}")
+    assert not long, long
 
 
 @pytest.mark.parametrize("package", ["render", "shards", "thickgen", "train_geometry"])

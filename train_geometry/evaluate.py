@@ -34,12 +34,12 @@ import logging
 import os
 from typing import Any, Dict, List, Optional, Sequence, Union
 
-import numpy as np
 import torch
 
 from shards.atomic import atomic_write
 
 from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, split_info
+from .metrics import EvalReport, GridMetrics, WorstCases
 from .model import load_checkpoint, resolve_device
 from .skips import describe
 
@@ -48,60 +48,6 @@ __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "ME
 log = logging.getLogger(__name__)
 
 METRICS = ("mae", "fg_mae", "rmse", "iou", "iou_mean", "sum_rel_err", "sum_rel_bias", "max_err")
-
-# accumulator slots (sums; summed across DDP ranks with one all_reduce)
-_SLOTS = ("cells", "abs", "sq", "fg_cells", "fg_abs", "inter", "union", "samples",
-          "iou_sum", "rel_n", "rel_abs", "rel_signed", "max_abs")
-
-
-class GridMetrics:
-    """Streaming grid metrics (see the module docstring); ``state`` is a float64 vector that
-    can be summed across processes (``torch.distributed.all_reduce``) before :meth:`result`."""
-
-    def __init__(self, threshold: float = FOREGROUND):
-        self.threshold = float(threshold)
-        self.state = torch.zeros(len(_SLOTS), dtype=torch.float64)
-
-    def update(self, pred, target) -> torch.Tensor:
-        """Add a batch; ``pred``, ``target`` (B, G, G). Returns per-sample MAE (B,)."""
-        p = torch.as_tensor(pred).detach().double().cpu()
-        t = torch.as_tensor(target).detach().double().cpu()
-        if p.shape != t.shape or p.ndim != 3:
-            raise ValueError(f"pred and target must both be (B, G, G), got {tuple(p.shape)} "
-                             f"and {tuple(t.shape)}")
-        err = (p - t).abs()
-        pf, tf = p > self.threshold, t > self.threshold
-        inter = (pf & tf).sum(dim=(1, 2)).double()
-        union = (pf | tf).sum(dim=(1, 2)).double()
-        ps, ts = p.sum(dim=(1, 2)), t.sum(dim=(1, 2))
-        ok = ts > 0
-        rel = torch.where(ok, (ps - ts) / ts.clamp_min(1e-12), torch.zeros_like(ts))
-        iou = torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
-        add = torch.stack([
-            torch.tensor(float(err.numel())), err.sum(), (err ** 2).sum(),
-            tf.sum().double(), err[tf].sum(), inter.sum(), union.sum(),
-            torch.tensor(float(p.shape[0])), iou.sum(), ok.sum().double(), rel.abs()[ok].sum(),
-            rel[ok].sum(),
-            (p.amax(dim=(1, 2)) - t.amax(dim=(1, 2))).abs().sum(),
-        ]).double()
-        self.state += add
-        return err.mean(dim=(1, 2))
-
-    def result(self) -> Dict[str, float]:
-        s = dict(zip(_SLOTS, self.state.tolist()))
-        div = lambda a, b: float(a / b) if b > 0 else float("nan")  # noqa: E731
-        return {
-            "mae": div(s["abs"], s["cells"]),
-            "fg_mae": div(s["fg_abs"], s["fg_cells"]),
-            "rmse": float(np.sqrt(div(s["sq"], s["cells"]))),
-            "iou": div(s["inter"], s["union"]),
-            "iou_mean": div(s["iou_sum"], s["samples"]),
-            "sum_rel_err": div(s["rel_abs"], s["rel_n"]),
-            "sum_rel_bias": div(s["rel_signed"], s["rel_n"]),
-            "max_err": div(s["max_abs"], s["samples"]),
-            "samples": int(s["samples"]),
-        }
-
 
 @torch.no_grad()
 def predict_batches(model, batches, device, amp_dtype=None, channels_last=True):
@@ -144,8 +90,6 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     :meth:`train_geometry.metrics.EvalReport.result`'s ``masks``, ``volume``, ``categories``,
     ``hollow``, ``thin``.
     """
-    from .metrics import EvalReport, WorstCases
-
     if int(worst_k) < 0:
         raise ValueError(f"worst_k must be >= 0, got {worst_k}")
     if max_samples is not None and int(max_samples) < 1:

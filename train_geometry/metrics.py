@@ -5,9 +5,9 @@ Groups
 Every view belongs to its **category** (``json["category"]``; ``"unknown"`` without one) and
 possibly to **hollow** (the object is hollow, :func:`shards.objects.read_object`) and
 **thin** (the view's true maximum thickness, at full resolution, is below 1/32 image widths:
-its true grid mask is empty). Each group gets the grid metrics of
-:class:`train_geometry.evaluate.GridMetrics` for the model and both baselines, the mask
-shares below, and the volume metric on the views that have one.
+its true grid mask is empty). Each group gets the grid metrics of :class:`GridMetrics` (the
+pooled metrics, defined in :mod:`train_geometry.evaluate`) for the model and both baselines,
+the mask shares below, and the volume metric on the views that have one.
 
 Masks
 -----
@@ -51,10 +51,65 @@ from shards.objects import read_object
 from .data import FOREGROUND
 from .features import geometric_features
 
-__all__ = ["ESTIMATORS", "EvalReport", "WorstCases", "occupancy", "volume_errors"]
+__all__ = ["ESTIMATORS", "GridMetrics", "EvalReport", "WorstCases", "occupancy",
+           "volume_errors"]
 
 #: Volume estimators, in report order.
 ESTIMATORS = ("model", "true", "silhouette", "lwh")
+
+# accumulator slots (sums; summed across DDP ranks with one all_reduce)
+_SLOTS = ("cells", "abs", "sq", "fg_cells", "fg_abs", "inter", "union", "samples",
+          "iou_sum", "rel_n", "rel_abs", "rel_signed", "max_abs")
+
+
+class GridMetrics:
+    """Streaming grid metrics (defined in :mod:`train_geometry.evaluate`'s docstring); ``state``
+    is a float64 vector that can be summed across processes (``torch.distributed.all_reduce``)
+    before :meth:`result`."""
+
+    def __init__(self, threshold: float = FOREGROUND):
+        self.threshold = float(threshold)
+        self.state = torch.zeros(len(_SLOTS), dtype=torch.float64)
+
+    def update(self, pred, target) -> torch.Tensor:
+        """Add a batch; ``pred``, ``target`` (B, G, G). Returns per-sample MAE (B,)."""
+        p = torch.as_tensor(pred).detach().double().cpu()
+        t = torch.as_tensor(target).detach().double().cpu()
+        if p.shape != t.shape or p.ndim != 3:
+            raise ValueError(f"pred and target must both be (B, G, G), got {tuple(p.shape)} "
+                             f"and {tuple(t.shape)}")
+        err = (p - t).abs()
+        pf, tf = p > self.threshold, t > self.threshold
+        inter = (pf & tf).sum(dim=(1, 2)).double()
+        union = (pf | tf).sum(dim=(1, 2)).double()
+        ps, ts = p.sum(dim=(1, 2)), t.sum(dim=(1, 2))
+        ok = ts > 0
+        rel = torch.where(ok, (ps - ts) / ts.clamp_min(1e-12), torch.zeros_like(ts))
+        iou = torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
+        add = torch.stack([
+            torch.tensor(float(err.numel())), err.sum(), (err ** 2).sum(),
+            tf.sum().double(), err[tf].sum(), inter.sum(), union.sum(),
+            torch.tensor(float(p.shape[0])), iou.sum(), ok.sum().double(), rel.abs()[ok].sum(),
+            rel[ok].sum(),
+            (p.amax(dim=(1, 2)) - t.amax(dim=(1, 2))).abs().sum(),
+        ]).double()
+        self.state += add
+        return err.mean(dim=(1, 2))
+
+    def result(self) -> Dict[str, float]:
+        s = dict(zip(_SLOTS, self.state.tolist()))
+        div = lambda a, b: float(a / b) if b > 0 else float("nan")  # noqa: E731
+        return {
+            "mae": div(s["abs"], s["cells"]),
+            "fg_mae": div(s["fg_abs"], s["fg_cells"]),
+            "rmse": float(np.sqrt(div(s["sq"], s["cells"]))),
+            "iou": div(s["inter"], s["union"]),
+            "iou_mean": div(s["iou_sum"], s["samples"]),
+            "sum_rel_err": div(s["rel_abs"], s["rel_n"]),
+            "sum_rel_bias": div(s["rel_signed"], s["rel_n"]),
+            "max_err": div(s["max_abs"], s["samples"]),
+            "samples": int(s["samples"]),
+        }
 
 
 def occupancy(mask: np.ndarray) -> float:
@@ -106,8 +161,6 @@ class EvalReport:
     """
 
     def __init__(self, worst_k: int = 0):
-        from .evaluate import GridMetrics  # evaluate imports this module
-
         self._new = GridMetrics
         self.worst_k = int(worst_k)
         self.groups: Dict[str, Dict[str, Any]] = {}

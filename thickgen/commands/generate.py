@@ -116,9 +116,25 @@ def _size(n: float) -> str:
     return f"{n / 1e3:.1f} kB"
 
 
+def _print_plan(cfg, info) -> None:
+    """The ``--dry-run`` report of :func:`thickgen.generate.dry_run`'s ``info``."""
+    from shards.progress import format_duration
+
+    print(f"plan for {cfg.source} -> {cfg.out} (split {cfg.split}):")
+    print(f"  models      {info['models']}")
+    print(f"  shards      {info['selected_shards']} of {info['planned_shards']} "
+          f"({info['first_shard']} .. {info['last_shard']})")
+    print(f"  samples     {info['samples']} ({cfg.samples_per_shard} per shard)")
+    if "seconds_per_sample" in info:
+        print(f"  measured    {info['measured_samples']} samples: "
+              f"{info['seconds_per_sample']:.3f} s/sample/worker (median), "
+              f"{info['bytes_per_sample'] / 1e3:.1f} kB/sample")
+        print(f"  estimate    {_size(info['estimated_bytes'])} on disk, "
+              f"{format_duration(info['estimated_seconds'], 2)} with {info['workers']} workers")
+
+
 def run(args) -> int:
     from thickgen.generate import GenerateFault, GenerateInterrupted, dry_run, generate
-    from shards.progress import format_duration
 
     try:
         if args.workers is not None and args.workers < 1:
@@ -130,17 +146,7 @@ def run(args) -> int:
         print(f"thickgen generate: error: {exc}")
         return 2
     if args.dry_run:
-        print(f"plan for {cfg.source} -> {cfg.out} (split {cfg.split}):")
-        print(f"  models      {info['models']}")
-        print(f"  shards      {info['selected_shards']} of {info['planned_shards']} "
-              f"({info['first_shard']} .. {info['last_shard']})")
-        print(f"  samples     {info['samples']} ({cfg.samples_per_shard} per shard)")
-        if "seconds_per_sample" in info:
-            print(f"  measured    {info['measured_samples']} samples: "
-                  f"{info['seconds_per_sample']:.3f} s/sample/worker (median), "
-                  f"{info['bytes_per_sample'] / 1e3:.1f} kB/sample")
-            print(f"  estimate    {_size(info['estimated_bytes'])} on disk, "
-                  f"{format_duration(info['estimated_seconds'], 2)} with {info['workers']} workers")
+        _print_plan(cfg, info)
         return 0
     got = [signal.SIGINT]
 
