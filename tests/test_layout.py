@@ -35,7 +35,8 @@ def _imports(package: str) -> dict:
 
 
 @pytest.mark.parametrize("package,above", [("render", ("shards", "thickgen", "train_geometry")),
-                                           ("shards", ("render", "thickgen", "train_geometry"))])
+                                           ("shards", ("render", "thickgen", "train_geometry")),
+                                           ("thickgen", ("train_geometry",))])
 def test_layers_import_only_downwards(package, above):
     """render < shards < thickgen < train_geometry; shards needs no renderer either (the
     area average lives in shards.grid)."""
