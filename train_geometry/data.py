@@ -82,7 +82,9 @@ __all__ = [
     "SampleTransform",
     "collate",
     "make_train_loader",
+    "train_loader",
     "make_eval_loader",
+    "eval_loader",
     "normalize_images",
     "measure_framing",
 ]
@@ -503,13 +505,33 @@ def _read_stage(infos: Union[SplitInfo, Sequence[SplitInfo]], handler):
     return functools.partial(_reader.read_shards, lengths=lengths, handler=handler)
 
 
-def _keep_categories(categories: Sequence[str]):
-    """Stage keeping the raw samples whose ``json["category"]`` is one of ``categories``."""
+def _bad_sample(sample: Dict[str, Any], exc: ValueError, handler) -> bool:
+    """Hand a sample that does not decode to ``handler`` as a :class:`shards.reader.ShardError`
+    naming shard and key (``lost=1``); True: skip it, False: end the stream; no handler:
+    raise ``exc``."""
+    if handler is None:
+        raise exc
+    url, key = sample.get("__url__", "?"), sample.get("__key__")
+    reason = str(exc)
+    if reason.startswith(f"{url}:{key}: "):   # the decoders' own prefix
+        reason = reason[len(f"{url}:{key}: "):]
+    return bool(handler(_reader.ShardError(url, reason, key=key, lost=1)))
+
+
+def _keep_categories(categories: Sequence[str], handler=None):
+    """Stage keeping the raw samples whose ``json["category"]`` is one of ``categories``; a
+    sample whose JSON does not parse goes to ``handler`` (see :func:`_bad_sample`)."""
     wanted = frozenset(str(c) for c in categories)
 
     def stage(src):
         for sample in src:
-            if str(sample_meta(sample).get("category")) in wanted:
+            try:
+                category = sample_meta(sample).get("category")
+            except ValueError as exc:
+                if not _bad_sample(sample, exc, handler):
+                    return
+                continue
+            if str(category) in wanted:
                 yield sample
     return stage
 
@@ -517,8 +539,7 @@ def _keep_categories(categories: Sequence[str]):
 def _make_transform_stage(transform: SampleTransform, seed: int, start: int, rank: int,
                           handler=None):
     """Stage applying ``transform``; a sample that does not decode (``ValueError``) goes to
-    ``handler`` as a :class:`shards.reader.ShardError` naming shard and key (True: skip it,
-    False: end the stream; no handler: raise)."""
+    ``handler`` (see :func:`_bad_sample`)."""
     def stage(src):
         wid, _ = _worker()
         rng = np.random.default_rng(_seed_of(seed, start, rank, wid, 11))
@@ -526,14 +547,7 @@ def _make_transform_stage(transform: SampleTransform, seed: int, start: int, ran
             try:
                 out = transform(sample, rng)
             except ValueError as exc:
-                if handler is None:
-                    raise
-                url, key = sample.get("__url__", "?"), sample.get("__key__")
-                reason = str(exc)
-                if reason.startswith(f"{url}:{key}: "):   # SampleTransform's own prefix
-                    reason = reason[len(f"{url}:{key}: "):]
-                err = _reader.ShardError(url, reason, key=key, lost=1)
-                if not handler(err):
+                if not _bad_sample(sample, exc, handler):
                     return
                 continue
             yield out
@@ -577,7 +591,8 @@ def _loader(pipeline, cfg: LoaderConfig):
 
 def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int = 0,
                       world: int = 1, start_step: int = 0):
-    """Infinite training loader over ``split`` (batches as in the module docstring).
+    """Infinite training loader over ``split`` of one folder (batches as in the module
+    docstring): :func:`train_loader` of that folder alone.
 
     Parameters
     ----------
@@ -585,22 +600,76 @@ def make_train_loader(data_dir: str, split: str, cfg: LoaderConfig, *, rank: int
     cfg : loader options; rank, world : DDP position; start_step : the optimizer step the stream
         starts at (seeds the stream, so a resumed run continues deterministically).
     """
-    info = split_info(data_dir, split)
+    return train_loader([data_dir], [split_info(data_dir, split)], None, cfg, rank=rank,
+                        world=world, start_step=start_step)
+
+
+def _source_seed(seed: int, index: int) -> int:
+    return zlib.crc32(f"mix-source:{int(seed)}:{int(index)}".encode())
+
+
+class _MixStream(IterableDataset):
+    """Raw samples, each from source ``i`` with probability ``p_i`` (one rank/worker's view)."""
+
+    def __init__(self, streams: Sequence[IterableDataset], probabilities: Sequence[float], *,
+                 seed: int, start: int, rank: int, infos: Sequence[SplitInfo], skips: Any):
+        self.streams = list(streams)
+        self.infos, self.skips = list(infos), skips
+        self.p = np.asarray(probabilities, dtype=np.float64)
+        self.seed, self.start, self.rank = seed, start, rank
+
+    def __iter__(self):
+        wid, _ = _worker()
+        rng = np.random.default_rng(_seed_of(self.seed, self.start, self.rank, wid, 13))
+        read = _read_stage(self.infos, self.skips)  # damaged shards go to the skip log
+        its = [iter(read(iter(s))) for s in self.streams]
+        while True:
+            for i in rng.choice(len(its), size=256, p=self.p):
+                yield next(its[i])
+
+
+def train_loader(folders: Sequence[str], infos: Sequence[SplitInfo],
+                 probabilities: Optional[Sequence[float]], cfg: LoaderConfig, *, rank: int = 0,
+                 world: int = 1, start_step: int = 0):
+    """The training loader (the one implementation behind :func:`make_train_loader` and
+    :func:`train_geometry.mixing.make_train_loader`): an infinite stream over the training
+    split of one or more folders.
+
+    Parameters
+    ----------
+    folders : (k,) shard folders (named in errors); infos : (k,) their :class:`SplitInfo`.
+    probabilities : (k,) per-draw probability of each folder (``None`` with one folder).
+        One folder reads its shard stream seeded by ``cfg.seed``; several draw the folder of
+        each sample with ``np.random.default_rng((seed, start_step, rank, worker))``, each
+        folder's shard stream seeded from ``(seed, folder index)``.
+    cfg, rank, world, start_step : as in :func:`make_train_loader`.
+    """
+    if len(folders) != len(infos) or not infos:
+        raise ValueError("train_loader: folders and infos must be non-empty and match")
     slots = world * max(1, cfg.num_workers)
-    if not cfg.resampled and len(info.files) < slots:
-        raise ValueError(f"{data_dir}: split {split!r} has {len(info.files)} shards, fewer than "
-                         f"the {world} ranks x {max(1, cfg.num_workers)} loader workers that "
-                         "would each own some: use resampled shards or fewer workers")
-    tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
-                         white_tol=cfg.white_tol)
+    for folder, info in zip(folders, infos):
+        if not cfg.resampled and len(info.files) < slots:
+            raise ValueError(f"{folder}: split {info.name!r} has {len(info.files)} shards, "
+                             f"fewer than the {world} ranks x {max(1, cfg.num_workers)} loader "
+                             "workers that would each own some: use resampled shards or fewer "
+                             "workers")
     skips = _reader.SkipLog()
-    stages = [
-        _ShardStream(info.files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
-                     start=start_step, rank=rank, world=world, shuffle=True),
-        _read_stage(info, skips),
-    ]
+    if len(infos) == 1:
+        stages: List[Any] = [
+            _ShardStream(infos[0].files, infinite=True, resampled=cfg.resampled, seed=cfg.seed,
+                         start=start_step, rank=rank, world=world, shuffle=True),
+            _read_stage(infos[0], skips)]
+    else:
+        streams = [_ShardStream(info.files, infinite=True, resampled=cfg.resampled,
+                                seed=_source_seed(cfg.seed, i), start=start_step, rank=rank,
+                                world=world, shuffle=True)
+                   for i, info in enumerate(infos)]
+        stages = [_MixStream(streams, probabilities, seed=cfg.seed, start=start_step, rank=rank,
+                             infos=infos, skips=skips)]
     if cfg.shuffle_buffer > 0:
         stages.append(_make_shuffle_stage(cfg.shuffle_buffer, cfg.seed, start_step, rank))
+    tf = SampleTransform(cfg.input_size, cfg.grid, cfg.aug if cfg.augment else None,
+                         white_tol=cfg.white_tol)
     stages += [_make_transform_stage(tf, cfg.seed, start_step, rank, handler=skips),
                _make_batch_stage(cfg.batch_size, False, skips)]
     return _loader(wds.DataPipeline(*stages), cfg)
@@ -619,7 +688,18 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
     if not dirs:
         raise ValueError("make_eval_loader: no shard folder given")
-    infos = [split_info(d, split) for d in dirs]
+    return eval_loader([split_info(d, split) for d in dirs], cfg, rank=rank, world=world,
+                       with_silhouette=with_silhouette, categories=categories,
+                       with_meta=with_meta)
+
+
+def eval_loader(infos: Sequence[SplitInfo], cfg: LoaderConfig, *, rank: int = 0,
+                world: int = 1, with_silhouette: bool = True,
+                categories: Optional[Sequence[str]] = None, with_meta: bool = False):
+    """:func:`make_eval_loader` over splits already resolved (:func:`split_info`), so a
+    caller that validates again and again (the trainer) reads the manifests once."""
+    if not infos:
+        raise ValueError("eval_loader: no split given")
     all_files = tuple(f for info in infos for f in info.files)
     tf = SampleTransform(cfg.input_size, cfg.grid, None, with_silhouette=with_silhouette,
                          white_tol=cfg.white_tol, with_meta=with_meta)
@@ -632,7 +712,7 @@ def make_eval_loader(data_dir: Union[str, Sequence[str]], split: str, cfg: Loade
                            rank=0, world=1, shuffle=False),
               _read_stage(infos, skips)]
     if categories is not None:
-        stages.append(_keep_categories(categories))
+        stages.append(_keep_categories(categories, handler=skips))
     stages += [_make_transform_stage(tf, cfg.seed, 0, 0, handler=skips),
                _make_batch_stage(cfg.batch_size, True, skips)]
     return _loader(wds.DataPipeline(*stages), dataclasses.replace(cfg, num_workers=nw))
