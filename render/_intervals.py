@@ -232,10 +232,11 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     return out
 
 
-def _convexity(v, f):
+def _convexity(v, f, connected: bool = False):
     """trimesh's ``is_watertight and is_winding_consistent and is_convex`` of the mesh
     (v float64 (n, 3), f int64 (m, 3)), computed with sorts of integer edge keys; None
     when the answer is within rounding of trimesh's threshold (then ask trimesh).
+    ``connected``: the faces are known to form one connected set (not checked again).
 
     trimesh: closed (every edge in exactly two faces), consistently wound, one connected
     vertex set (unused vertices count as bodies), and for every pair of faces sharing an
@@ -246,7 +247,10 @@ def _convexity(v, f):
     from ._prepare import _components, _corners, _cross, _directed_edges, _norm
 
     nv = len(v)
-    scale = float(np.linalg.norm(v.max(0) - v.min(0)))  # trimesh's mesh.scale (all used)
+    vt = np.ascontiguousarray(v.T)  # columns: much faster reductions and gathers
+    # trimesh's mesh.scale (all vertices used)
+    lo, hi = np.array([x.min() for x in vt]), np.array([x.max() for x in vt])
+    scale = float(np.linalg.norm(hi - lo))
     # quick certificates of non-convexity first. (1) a vertex clearly above the plane of
     # one of 16 faces spread over the mesh: not convex (neither for trimesh, except a
     # finely tessellated dented mesh, which its local edge test can call convex although
@@ -257,7 +261,9 @@ def _convexity(v, f):
     keep = length > 2e-12
     if keep.any():
         n = n[keep] / length[keep, None]
-        height = v @ n.T - np.einsum("ij,ij->i", tri[keep, 0], n)
+        # max over vertices, then minus the offset: the same bits as the max of the
+        # differences (rounding is monotonic)
+        height = (v @ n.T).max(axis=0) - np.einsum("ij,ij->i", tri[keep, 0], n)
         if height.max() > 1e-3 * scale:
             return False
     if np.bincount(f.reshape(-1), minlength=nv).min() == 0:
@@ -270,7 +276,8 @@ def _convexity(v, f):
     unit = [x / np.maximum(2.0 * area, 1e-300) for x in nrm]
 
     def above(face, base, other):  # height of vertex `other` over the plane of `face`
-        return sum((v[other, k] - v[base, k]) * unit[k][face] for k in range(3))
+        return sum((vt[k].take(other) - vt[k].take(base)) * unit[k].take(face)
+                   for k in range(3))
 
     # (2) faces stored one after the other usually share an edge (strips, fans); one such
     # pair clearly concave both ways settles it (trimesh also answers False when the mesh
@@ -292,24 +299,36 @@ def _convexity(v, f):
                 > thr + margin).any():
             return False
     src, dst = _directed_edges(f)
-    fwd, rev = src * nv + dst, dst * nv + src
-    order = np.argsort(fwd)
-    sf = fwd[order]
-    if not ((sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev))):
-        return False  # not watertight or not consistently wound
-    if _components(f, nv).max() != 0:
+    if (src == dst).any():
+        return False  # a face with a repeated vertex (prepare drops them)
+    # closed and consistently wound: every undirected edge used exactly twice, once in
+    # each direction (the directed edges are distinct and their reverses are the same set)
+    und = np.minimum(src, dst) * nv + np.maximum(src, dst)
+    order = np.argsort(und)
+    su = und[order]
+    if len(su) % 2 or not (su[0::2] == su[1::2]).all() or \
+            not (su[1:-1:2] != su[2::2]).all():
+        return False  # not watertight
+    h1, h2 = order[0::2], order[1::2]
+    up = src[h1] < dst[h1]
+    if (up == (src[h2] < dst[h2])).any():
+        return False  # not consistently wound
+    if not connected and _components(f, nv).max() != 0:
         return False
-    e = np.flatnonzero(src < dst)  # one directed edge per undirected edge ...
-    r = order[np.searchsorted(sf, rev[e])]  # ... and its reverse
+    e = np.where(up, h1, h2)  # one directed edge per undirected edge ...
+    r = np.where(up, h2, h1)  # ... and its reverse
     fa, fb = e // 3, r // 3
     # the vertex of a face opposite its edge j (j -> j+1) is corner j+2
-    oa = f[fa, (e % 3 + 2) % 3]
-    ob = f[fb, (r % 3 + 2) % 3]
-    ok = (area[fa] > 1e-12) & (area[fb] > 1e-12)
+    flat = f.reshape(-1)
+    oa = flat.take(fa * 3 + (e % 3 + 2) % 3)
+    ob = flat.take(fb * 3 + (r % 3 + 2) % 3)
+    ok = (area.take(fa) > 1e-12) & (area.take(fb) > 1e-12)
     if not ok.any():
         return False
     e, fa, fb, oa, ob = e[ok], fa[ok], fb[ok], oa[ok], ob[ok]
-    p_ab, p_ba = above(fa, src[e], ob), above(fb, src[e], oa)
+    base = src.take(e)
+    p_ab, p_ba = above(fa, base, ob), above(fb, base, oa)
+    # (max and min over all pairs: the same verdict in any pair order)
     if np.maximum(p_ab, p_ba).max() < thr - margin:
         return True
     if np.minimum(p_ab, p_ba).max() > thr + margin:
@@ -326,7 +345,11 @@ def _is_convex_solid(p: Prepared) -> bool:
         return False  # e.g. a body solid by winding number: open, so not watertight
     v = p.vertices.astype(np.float64)
     f = p.faces.astype(np.int64)
-    verdict = _convexity(v, f)
+    # prepare found one body; with no face dropped or added since, these faces are it
+    info = p.info
+    same_faces = not (info.get("degenerate_dropped", 1) or info.get("fins_dropped", 1)
+                      or info.get("holes_filled", 1))
+    verdict = _convexity(v, f, connected=same_faces)
     if verdict is None:
         import trimesh
 
@@ -340,15 +363,14 @@ def _is_convex_solid(p: Prepared) -> bool:
 
 
 def _sphere_topology(f) -> bool:
-    """Whether a closed surface whose every edge is convex has the topology of a sphere
-    (V - E + F = 2 over the vertices used). Convex edges alone also hold for convex bodies
-    that touch at a vertex (V - E + F = 3 for two), where one backward cast would count the
-    gap between them as material. (Checking the convex hull's volume as well costs a qhull
-    run, over a second per 100k vertices: more than the shortcut saves.)"""
-    used = np.unique(f)
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    n_edges = len(np.unique(e[:, 0] * (int(used.max()) + 1) + e[:, 1]))
-    return len(used) - n_edges + len(f) == 2
+    """Whether a closed surface (every edge in exactly two faces) whose every edge is
+    convex has the topology of a sphere: V - E + F = 2 over the vertices used, with
+    E = 3F / 2. Convex edges alone also hold for convex bodies that touch at a vertex
+    (V - E + F = 3 for two), where one backward cast would count the gap between them as
+    material. (Checking the convex hull's volume as well costs a qhull run, over a second
+    per 100k vertices: more than the shortcut saves.)"""
+    used = int(np.count_nonzero(np.bincount(np.asarray(f).reshape(-1))))
+    return 2 * used - len(f) == 4
 
 
 def _cast_convex(scene, org, dirs, t0, step, length):
@@ -402,6 +424,11 @@ def _bad_code(w, flag, net, hit):
     return bad.astype(np.int8) | (flag & np.int8(CLAMPED | FIRST_EXIT))
 
 
+# multipliers of the int64 plane hash of :func:`contact_faces` (wrapping arithmetic)
+_PLANE_HASH = (np.int64(0x9E3779B97F4A7C15 - (1 << 64)), np.int64(0x7F4A7C159E3779B9),
+               np.int64(0x3C6EF372FE94F82B), np.int64(0x1B873593))
+
+
 def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
                   tol_offset: float = 1e-4):
     """Solid faces in a plane that holds solid faces of both orientations: where closed
@@ -411,6 +438,9 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
     and the offset to ``tol_offset`` x the mesh size, on two grids shifted by half a cell
     (a plane split by one grid's rounding is whole on the other). A false contact face
     only costs one short cast per crossing (:func:`_paired` checks the coincidence).
+
+    About 0.2 us per face: the normals column by column, and per grid one sort of the
+    plane keys of each orientation (a key in both is a contact plane).
 
     Parameters
     ----------
@@ -422,41 +452,52 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
     -------
     (nf,) int8 or None (no contact face)
         +1 / -1: a contact face and the sign of its normal's canonical orientation (the
-        first non-zero component of the rounded normal positive); 0 for the others.
+        first component of the normal that does not round to 0 positive); 0 for the
+        others.
     """
+    from ._prepare import _corners, _cross, _norm
+
     idx = np.flatnonzero(solid)
     if len(idx) < 2:
         return None
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces)[idx]
-    v0 = v[f[:, 0]]
-    nrm = np.cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
-    ln = np.linalg.norm(nrm, axis=1)
-    ok = ln > 0
-    nrm = nrm[ok] / ln[ok, None]
-    idx, v0 = idx[ok], v0[ok]
-    q = np.round(nrm / tol_normal).astype(np.int64)
-    lead = np.argmax(q != 0, axis=1)
-    sign = np.sign(q[np.arange(len(q)), lead])
-    sign[sign == 0] = 1
-    size = float(np.ptp(v, axis=0).max()) or 1.0
-    cn = nrm * sign[:, None] / tol_normal  # canonical normal, in cells
-    cd = np.einsum("ij,ij->i", nrm, v0) * sign / (tol_offset * size)
-    on = np.zeros(len(idx), bool)
+    v = np.asarray(vertices)
+    c0, c1, c2 = _corners(v.astype(np.float64), np.asarray(faces)[idx])
+    nrm = _cross([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])
+    length = _norm(nrm)
+    ok = length > 0
+    if not ok.all():
+        idx, length = idx[ok], length[ok]
+        nrm, c0 = [x[ok] for x in nrm], [x[ok] for x in c0]
+    nrm = [x / length for x in nrm]
+    # canonical orientation: the first component that does not round to 0 is positive
+    # (np.round(x) != 0 exactly when |x| > 0.5: halves round to even)
+    sign = np.ones(len(idx), np.int64)
+    for k in (2, 1, 0):
+        nz = np.abs(nrm[k] / tol_normal) > 0.5
+        sign[nz] = np.where(nrm[k][nz] > 0, 1, -1)
+    lo, hi = v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
+    size = float((hi - lo).max()) or 1.0
+    cn = [x * sign / tol_normal for x in nrm]  # canonical normal, in cells
+    # the offset n . v0, summed in np.einsum's order ((x0 + x2) + x1: the same bits)
+    dot = [nrm[k] * c0[k] for k in range(3)]
+    cd = ((dot[0] + dot[2]) + dot[1]) * sign / (tol_offset * size)
+    pos = sign > 0
+    on = None
     for shift in (0.0, 0.5):
-        qs = np.floor(cn + shift).astype(np.int64)
-        off = np.floor(cd + shift).astype(np.int64)
         # one int64 hash of the plane (wrapping; a collision only adds contact faces)
         with np.errstate(over="ignore"):
-            key = (qs[:, 0] * np.int64(0x9E3779B97F4A7C15 - (1 << 64)) +
-                   qs[:, 1] * np.int64(0x7F4A7C159E3779B9) +
-                   qs[:, 2] * np.int64(0x3C6EF372FE94F82B) + off * np.int64(0x1B873593))
-        _, inv = np.unique(key, return_inverse=True)
-        inv = inv.reshape(-1)
-        both = (np.bincount(inv, weights=sign > 0) > 0) & \
-            (np.bincount(inv, weights=sign < 0) > 0)
-        on |= both[inv]
-    if not on.any():
+            key = np.floor(cd + shift).astype(np.int64) * _PLANE_HASH[3]
+            for k in range(3):
+                key += np.floor(cn[k] + shift).astype(np.int64) * _PLANE_HASH[k]
+        kp, kn = np.sort(key[pos]), np.sort(key[~pos])
+        if not len(kp) or not len(kn):
+            return None  # one orientation only
+        at = np.minimum(np.searchsorted(kp, kn), len(kp) - 1)
+        both = kn[kp[at] == kn]  # planes with faces of both orientations
+        if len(both):
+            hit = np.isin(key, both)
+            on = hit if on is None else on | hit
+    if on is None:
         return None
     out = np.zeros(len(faces), np.int8)
     out[idx[on]] = sign[on]
@@ -493,6 +534,56 @@ def _paired(contact, cs, org, dirs, tf, e):
     return out
 
 
+class _Live:
+    """The live rays of :func:`_cast`: compact per-ray arrays (a ray leaves them when it
+    misses or leaves the convex hull) and the result arrays they are finished into.
+
+    ``idx`` maps live positions to result rows (None until the first cast: all rays, in
+    order). The counter state (``thick``, ``tlast``, ``w``, ``net``, ``flag``, ``nh``,
+    ``lastp``) exists from the first crossing on.
+    """
+
+    STATE = ("thick", "tlast", "w", "net", "flag", "nh", "lastp")
+
+    def __init__(self, org, dirs, t0):
+        n = len(org)
+        self.out = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
+                    np.zeros(n, np.int8), np.zeros(n, bool))
+        self.org, self.dirs = org, dirs
+        self.shared = dirs.shape[0] == 1
+        self.tb = np.broadcast_to(np.asarray(t0, dtype=np.float64), (n,))
+        self.idx = None
+        for name in self.STATE:
+            setattr(self, name, None)
+
+    def finish(self, sel, hit):
+        """Write the results of the live rays at positions ``sel`` (None: all of them);
+        ``hit``: they still hit something (cut at ``max_hits``: unresolved)."""
+        o_thick, _, o_last, o_hits, o_bad, o_in = self.out
+        if sel is None:
+            ids, thick, tlast, nh, w, flag, net = (self.idx, self.thick, self.tlast, self.nh,
+                                                   self.w, self.flag, self.net)
+        else:
+            ids = self.idx[sel]
+            thick, tlast, nh, w, flag, net = (self.thick[sel], self.tlast[sel], self.nh[sel],
+                                              self.w[sel], self.flag[sel], self.net[sel])
+        o_thick[ids], o_last[ids], o_hits[ids] = thick, tlast, nh
+        o_in[ids] = net < 0
+        o_bad[ids] = _bad_code(w, flag, net, hit)
+
+    def keep(self, keep):
+        """Keep only the live rays at positions ``keep`` (int, increasing)."""
+        self.idx = keep if self.idx is None else self.idx[keep]
+        # np.take: several times faster than fancy indexing on (n, 3) arrays
+        self.org = np.take(self.org, keep, axis=0)
+        self.tb = self.tb[keep]
+        if not self.shared:
+            self.dirs = np.take(self.dirs, keep, axis=0)
+        if self.thick is not None:
+            for name in self.STATE:
+                setattr(self, name, getattr(self, name)[keep])
+
+
 def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None,
           contact=None):
     """The re-cast loop over compact arrays of live rays.
@@ -526,152 +617,134 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
     unresolved : (n,) int8
         Ray code: bit 0 unresolved; bit 1 (``CLAMPED``, with bit 0) an exit of a solid was
         clamped (the counter was already 0: a missed entry, such as the coincident entry
-        of a second part touching the first face to face); bit 3 (``FIRST_EXIT``, with bit 0) its first crossing was
-        an exit of a solid.
+        of a second part touching the first face to face); bit 3 (``FIRST_EXIT``, with
+        bit 0) its first crossing was an exit of a solid.
     origin_inside : (n,) bool
     """
-    n = len(org)
-    shared = dirs.shape[0] == 1
-    o_thick = np.zeros(n)
-    o_first = np.zeros(n)
-    o_last = np.zeros(n)
-    o_hits = np.zeros(n, np.int32)
-    o_bad = np.zeros(n, np.int8)
-    o_in = np.zeros(n, bool)
+    live = _Live(org, dirs, t0)
     step32 = np.float32(step)
     d0 = dirs[0].astype(np.float64)
-    idx = None  # None = all rays, in order
-    tb = np.broadcast_to(np.asarray(t0, dtype=np.float64), (n,))
-    thick = tlast = w = net = flag = nh = lastp = None
     for it in range(max_hits + 1):
-        res = scene.run(org, dirs, output=1)
-        prim = res["primID"]
-        tf = res["tfar"]
-        ng = res["Ng"]
+        res = scene.run(live.org, live.dirs, output=1)
+        prim, tf, ng = res["primID"], res["tfar"], res["Ng"]
         hit = prim >= 0
-        nhit = int(np.count_nonzero(hit))
         if it == max_hits:
-            ids = idx
-            o_thick[ids], o_last[ids], o_hits[ids] = thick, tlast, nh
-            o_in[ids] = net < 0
-            o_bad[ids] = _bad_code(w, flag, net, hit)
+            live.finish(None, hit)
             break
+        nhit = int(np.count_nonzero(hit))
         if nhit < len(prim):
             if it > 0:
                 # integer positions: much faster gathers than a boolean mask
-                miss = np.flatnonzero(~hit)
-                ids = idx[miss]
-                nm = net[miss]
-                o_thick[ids], o_last[ids], o_hits[ids] = thick[miss], tlast[miss], nh[miss]
-                o_in[ids] = nm < 0
-                o_bad[ids] = _bad_code(w[miss], flag[miss], nm, False)
+                live.finish(np.flatnonzero(~hit), False)
             if nhit == 0:
                 break
             keep = np.flatnonzero(hit)
-            idx = keep if idx is None else idx[keep]
-            # np.take: several times faster than fancy indexing on (n, 3) arrays
-            org = np.take(org, keep, axis=0)
-            tb = tb[keep]
-            prim = prim[keep]
-            tf = tf[keep]
-            ng = np.take(ng, keep, axis=0)
-            if not shared:
-                dirs = np.take(dirs, keep, axis=0)
-            if it > 0:
-                thick, tlast, w, net, flag, nh, lastp = (
-                    thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
-                    lastp[keep])
-        elif idx is None:
-            idx = np.arange(n)
+            live.keep(keep)
+            prim, tf, ng = prim[keep], tf[keep], np.take(ng, keep, axis=0)
+        elif live.idx is None:
+            live.idx = np.arange(len(prim))
         t = tf.astype(np.float64)
-        t += tb
+        t += live.tb
         adv = tf + step32
+        dup = None
         if it > 0:
             # a line crosses a triangle once: the same triangle again is a grazing ray
             # stuck in float32 at its plane; skip it (no event) and step further
-            dup = prim == lastp
+            dup = prim == live.lastp
             if dup.any():
-                t_real = t
-                t = np.where(dup, tlast, t_real)
+                t = np.where(dup, live.tlast, t)
                 adv = adv + np.where(dup, np.float32(15 * step), np.float32(0))
-        if shared:
+            else:
+                dup = None
+        if live.shared:
             dot = ng @ d0  # float64 (ng is upcast); only its sign is used
         else:
-            dot = ng[:, 0] * dirs[:, 0] + ng[:, 1] * dirs[:, 1] + ng[:, 2] * dirs[:, 2]
-        enter = dot < 0
+            d = live.dirs
+            dot = ng[:, 0] * d[:, 0] + ng[:, 1] * d[:, 1] + ng[:, 2] * d[:, 2]
         if it == 0:
-            # first crossing: the ray was outside (counter 0) until here
-            o_first[idx] = t
-            thick = np.zeros(len(t))
-            nh = np.ones(len(t), np.int32)
-            if solid_face is None:
-                w = enter.astype(np.int32)
-                net = w * 2 - 1
-                flag = (~enter).astype(np.int8) * np.int8(FIRST_EXIT)
-            else:
-                solid = solid_face[prim]
-                w = (enter & solid).astype(np.int32)
-                net = np.where(solid, w * 2 - 1, 0).astype(np.int32)
-                flag = ((solid & ~enter).astype(np.int8) * np.int8(FIRST_EXIT)) | \
-                    (~solid).astype(np.int8)
-                thick[~solid] = shell
+            _first_crossing(live, prim, t, dot < 0, solid_face, shell)
         else:
-            inside = w > 0
-            np.add(thick, t - tlast, out=thick, where=inside)
-            if solid_face is None:
-                delta = enter.astype(np.int32) * 2 - 1
-            else:
-                solid = solid_face[prim]
-                delta = np.where(solid, enter.astype(np.int32) * 2 - 1, 0).astype(np.int32)
-                sh = ~solid
-                if dup.any():
-                    sh &= ~dup
-                    delta[dup] = 0
-                if sh.any():
-                    flag ^= sh.astype(np.int8)  # bit 0: odd number of shell crossings
-                    np.add(thick, shell, out=thick, where=sh & ~inside)
-            if solid_face is None and dup.any():
-                delta[dup] = 0
-            if contact is not None:
-                cs = contact[0][prim]
-                ci = np.flatnonzero(cs)
-                if len(ci):
-                    pair = _paired(contact, cs[ci], np.take(org, ci, axis=0),
-                                   dirs if shared else np.take(dirs, ci, axis=0), tf[ci],
-                                   8 * step)
-                    delta[ci[pair]] = 0
-            nh += 1 if not dup.any() else (~dup).astype(np.int32)
-            net += delta
-            w += delta
-            neg = w < 0
-            if neg.any():
-                flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
-                np.maximum(w, 0, out=w)
-        tlast = t
+            _next_crossing(live, prim, t, tf, dot < 0, dup, solid_face, shell, contact, step)
+        live.tlast = t
         tb_next = adv.astype(np.float64)
-        tb_next += tb
-        tb = tb_next
-        lastp = prim
-        _advance(org, dirs, adv)
-        if hull_sign is not None:
-            leave = (hull_sign[prim] * dot) > 0
-            if it > 0 and dup.any():
-                leave &= ~dup
-            if leave.any():
-                # left the convex hull through its boundary: nothing more can be hit
-                gone = np.flatnonzero(leave)
-                ids = idx[gone]
-                nl = net[gone]
-                o_thick[ids], o_last[ids], o_hits[ids] = thick[gone], tlast[gone], nh[gone]
-                o_in[ids] = nl < 0
-                o_bad[ids] = _bad_code(w[gone], flag[gone], nl, False)
-                keep = np.flatnonzero(~leave)
-                if not len(keep):
-                    break
-                idx, org, tb = idx[keep], np.take(org, keep, axis=0), tb[keep]
-                thick, tlast, w, net, flag, nh, lastp = (
-                    thick[keep], tlast[keep], w[keep], net[keep], flag[keep], nh[keep],
-                    lastp[keep])
-                if not shared:
-                    dirs = np.take(dirs, keep, axis=0)
-    return o_thick, o_first, o_last, o_hits, o_bad, o_in
+        tb_next += live.tb
+        live.tb = tb_next
+        live.lastp = prim
+        _advance(live.org, live.dirs, adv)
+        if hull_sign is not None and not _hull_exit(live, hull_sign, prim, dot, dup):
+            break
+    return live.out
+
+
+def _first_crossing(live, prim, t, enter, solid_face, shell):
+    """Counter state after each live ray's first crossing (at ``t``): the ray was outside
+    (counter 0) until there."""
+    live.out[1][live.idx] = t
+    live.thick = np.zeros(len(t))
+    live.nh = np.ones(len(t), np.int32)
+    if solid_face is None:
+        live.w = enter.astype(np.int32)
+        live.net = live.w * 2 - 1
+        live.flag = (~enter).astype(np.int8) * np.int8(FIRST_EXIT)
+    else:
+        solid = solid_face[prim]
+        live.w = (enter & solid).astype(np.int32)
+        live.net = np.where(solid, live.w * 2 - 1, 0).astype(np.int32)
+        live.flag = ((solid & ~enter).astype(np.int8) * np.int8(FIRST_EXIT)) | \
+            (~solid).astype(np.int8)
+        live.thick[~solid] = shell
+
+
+def _next_crossing(live, prim, t, tf, enter, dup, solid_face, shell, contact, step):
+    """Counter update at a later crossing: material since the last one while inside, +1
+    entering / -1 leaving a solid (clamped at 0, flagged), one shell thickness per shell
+    crossing outside solids, nothing for a skipped repeat (``dup``, or None) or a paired
+    contact crossing."""
+    thick, flag, w = live.thick, live.flag, live.w
+    inside = w > 0
+    np.add(thick, t - live.tlast, out=thick, where=inside)
+    if solid_face is None:
+        delta = enter.astype(np.int32) * 2 - 1
+        if dup is not None:
+            delta[dup] = 0
+    else:
+        solid = solid_face[prim]
+        delta = np.where(solid, enter.astype(np.int32) * 2 - 1, 0).astype(np.int32)
+        sh = ~solid
+        if dup is not None:
+            sh &= ~dup
+            delta[dup] = 0
+        if sh.any():
+            flag ^= sh.astype(np.int8)  # bit 0: odd number of shell crossings
+            np.add(thick, shell, out=thick, where=sh & ~inside)
+    if contact is not None:
+        cs = contact[0][prim]
+        ci = np.flatnonzero(cs)
+        if len(ci):
+            d = live.dirs if live.shared else np.take(live.dirs, ci, axis=0)
+            pair = _paired(contact, cs[ci], np.take(live.org, ci, axis=0), d, tf[ci],
+                           8 * step)
+            delta[ci[pair]] = 0
+    live.nh += 1 if dup is None else (~dup).astype(np.int32)
+    live.net += delta
+    w += delta
+    neg = w < 0
+    if neg.any():
+        flag |= neg.astype(np.int8) * 2  # bit 1: an exit was clamped
+        np.maximum(w, 0, out=w)
+
+
+def _hull_exit(live, hull_sign, prim, dot, dup) -> bool:
+    """Finish the live rays that just left the convex hull through one of its faces
+    (nothing more can be hit; not on a skipped repeat ``dup``). Returns whether any live
+    ray is left."""
+    leave = (hull_sign[prim] * dot) > 0
+    if dup is not None:
+        leave &= ~dup
+    if leave.any():
+        live.finish(np.flatnonzero(leave), False)
+        keep = np.flatnonzero(~leave)
+        if not len(keep):
+            return False
+        live.keep(keep)
+    return True

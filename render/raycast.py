@@ -265,8 +265,7 @@ class Tracer:
                 0 if csign is None else np.count_nonzero(csign))
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
-            radius = float(np.sqrt(((self._prepared.vertices - centre) ** 2).sum(1).max()))
-            self._sphere = (centre, radius)
+            self._sphere = (centre, _radius(self._prepared.vertices, centre))
         return self._prepared
 
     @property
@@ -523,6 +522,16 @@ class Tracer:
         return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
                       depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
                       unresolved=img_bad.reshape(h, w), camera=camera)
+
+
+def _radius(vertices, centre) -> float:
+    """Largest distance of the (n, 3) ``vertices`` from ``centre`` (3,), column by column
+    (the same float64 operations, in the same order, as on the rows)."""
+    d2 = None
+    for k in range(3):
+        d = vertices[:, k].astype(np.float64) - centre[k]
+        d2 = d * d if d2 is None else d2 + d * d
+    return float(np.sqrt(d2.max()))
 
 
 def _outside_box(camera: Camera, bounds, pad) -> bool:
