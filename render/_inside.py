@@ -31,6 +31,8 @@ from typing import Optional
 
 import numpy as np
 
+from ._embree import embree_scene  # noqa: F401 - one scene builder (re-exported)
+
 log = logging.getLogger(__name__)
 
 # decision thresholds (measured on the cases of tests/test_inside_rule.py)
@@ -446,14 +448,3 @@ class CappedWinding:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         k = len(points)
         return self.at_rays(points, d, np.arange(k), np.zeros(k))
-
-
-def embree_scene(vertices, faces, robust: bool = True):
-    """An embreex scene of one triangle mesh (float32 vertices, int32 faces)."""
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
-    scene = rtcore_scene.EmbreeScene(robust=robust)
-    TriangleMesh(scene, np.ascontiguousarray(vertices, dtype=np.float32),
-                 np.ascontiguousarray(faces, dtype=np.int32))
-    return scene
