@@ -104,21 +104,7 @@ def _camera_rays(camera: Camera, bounds, pad, sphere=None):
     xs = ((np.arange(c0, c1) + 0.5) * (2.0 / w) - 1.0) * hx
     ys = (1.0 - (np.arange(r0, r1) + 0.5) * (2.0 / h)) * hy
     if sphere is not None:
-        # camera-frame position of the centre; the ray of (x, y) misses the sphere when
-        # its distance to the centre exceeds the radius (conservative by `pad`)
-        cc = rot.T @ (np.asarray(sphere[0], dtype=np.float64) - pos)
-        r2 = (float(sphere[1]) + pad) ** 2
-        near = None
-        if camera.is_orthographic:
-            near = (xs[None, :] - cc[0]) ** 2 + (ys[:, None] - cc[1]) ** 2 <= r2
-        else:
-            # unit direction u = (x, y, -1) / |.|: distance^2 = |c|^2 - (c . u)^2 where
-            # the centre is in front (c . u > 0); a camera inside the sphere keeps all rays
-            c2 = float(cc @ cc)
-            if c2 > r2:
-                cu = (xs[None, :] * cc[0] - cc[2]) + ys[:, None] * cc[1]
-                near = (cu > 0) & (cu * cu >= (c2 - r2) * (
-                    (xs * xs)[None, :] + (ys * ys + 1.0)[:, None]))
+        near = _near_sphere(camera, xs, ys, sphere, pad)
         if near is not None and not near.all():
             sel = np.flatnonzero(near.ravel()[rows * (c1 - c0) + cols])
             if not len(sel):
@@ -145,6 +131,27 @@ def _camera_rays(camera: Camera, bounds, pad, sphere=None):
         dirs[:, k] = dk
         start[:, k] = dk * t0 + pos[k]
     return ids, start, dirs, t0, inv
+
+
+def _near_sphere(camera: Camera, xs, ys, sphere, pad):
+    """(len(ys), len(xs)) bool: whether the ray through image-plane point (x, y) passes
+    within radius + ``pad`` of the sphere's centre (``sphere`` = (centre (3,), radius));
+    None when every ray may hit (a perspective camera inside the sphere)."""
+    rot = np.asarray(camera.pose[:3, :3])
+    pos = np.asarray(camera.pose[:3, 3])
+    # camera-frame position of the centre; the ray of (x, y) misses the sphere when
+    # its distance to the centre exceeds the radius (conservative by `pad`)
+    cc = rot.T @ (np.asarray(sphere[0], dtype=np.float64) - pos)
+    r2 = (float(sphere[1]) + pad) ** 2
+    if camera.is_orthographic:
+        return (xs[None, :] - cc[0]) ** 2 + (ys[:, None] - cc[1]) ** 2 <= r2
+    # unit direction u = (x, y, -1) / |.|: distance^2 = |c|^2 - (c . u)^2 where
+    # the centre is in front (c . u > 0); a camera inside the sphere keeps all rays
+    c2 = float(cc @ cc)
+    if c2 <= r2:
+        return None
+    cu = (xs[None, :] * cc[0] - cc[2]) + ys[:, None] * cc[1]
+    return (cu > 0) & (cu * cu >= (c2 - r2) * ((xs * xs)[None, :] + (ys * ys + 1.0)[:, None]))
 
 
 def _csr(rows, values, n):
@@ -244,28 +251,16 @@ def _convexity(v, f, connected: bool = False):
     1e-5 x scale above the first's plane. Both orders of every pair are evaluated, so a
     clear answer here is trimesh's answer whichever order it takes.
     """
-    from ._prepare import _components, _corners, _cross, _directed_edges, _norm
+    from ._prepare import _corners, _cross, _norm
 
     nv = len(v)
     vt = np.ascontiguousarray(v.T)  # columns: much faster reductions and gathers
     # trimesh's mesh.scale (all vertices used)
     lo, hi = np.array([x.min() for x in vt]), np.array([x.max() for x in vt])
     scale = float(np.linalg.norm(hi - lo))
-    # quick certificates of non-convexity first. (1) a vertex clearly above the plane of
-    # one of 16 faces spread over the mesh: not convex (neither for trimesh, except a
-    # finely tessellated dented mesh, which its local edge test can call convex although
-    # it is not: the general loop is right for it too)
-    tri = v[f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1)
-    keep = length > 2e-12
-    if keep.any():
-        n = n[keep] / length[keep, None]
-        # max over vertices, then minus the offset: the same bits as the max of the
-        # differences (rounding is monotonic)
-        height = (v @ n.T).max(axis=0) - np.einsum("ij,ij->i", tri[keep, 0], n)
-        if height.max() > 1e-3 * scale:
-            return False
+    # quick certificates of non-convexity first
+    if _above_sampled_planes(v, f, 1e-3 * scale):
+        return False
     if np.bincount(f.reshape(-1), minlength=nv).min() == 0:
         return False  # an unused vertex is a body of its own for trimesh
     thr = 1e-5 * scale
@@ -279,25 +274,57 @@ def _convexity(v, f, connected: bool = False):
         return sum((vt[k].take(other) - vt[k].take(base)) * unit[k].take(face)
                    for k in range(3))
 
-    # (2) faces stored one after the other usually share an edge (strips, fans); one such
-    # pair clearly concave both ways settles it (trimesh also answers False when the mesh
-    # is not closed, so closedness need not be known for this)
+    if _concave_neighbours(f, area, above, thr + margin):
+        return False
+    return _edge_verdict(f, nv, area, above, thr, margin, connected)
+
+
+def _above_sampled_planes(v, f, height) -> bool:
+    """Certificate of non-convexity: a vertex more than ``height`` above the plane of one
+    of 16 faces spread over the mesh (neither convex for trimesh, except a finely
+    tessellated dented mesh, which its local edge test can call convex although it is
+    not: the general loop is right for it too)."""
+    tri = v[f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 2e-12
+    if not keep.any():
+        return False
+    n = n[keep] / length[keep, None]
+    # max over vertices, then minus the offset: the same bits as the max of the
+    # differences (rounding is monotonic)
+    return bool(((v @ n.T).max(axis=0) - np.einsum("ij,ij->i", tri[keep, 0], n)).max()
+                > height)
+
+
+def _concave_neighbours(f, area, above, limit) -> bool:
+    """Certificate of non-convexity: faces stored one after the other usually share an
+    edge (strips, fans); one such pair concave both ways by more than ``limit`` settles it
+    (trimesh also answers False when the mesh is not closed, so closedness need not be
+    known for this)."""
     a = np.ascontiguousarray(f[:-1].T)
     b = np.ascontiguousarray(f[1:].T)
     in_a = [(b[j] == a[0]) | (b[j] == a[1]) | (b[j] == a[2]) for j in range(3)]
     in_b = [(a[j] == b[0]) | (a[j] == b[1]) | (a[j] == b[2]) for j in range(3)]
     pair = np.flatnonzero((in_a[0].astype(np.int8) + in_a[1] + in_a[2] == 2)
                           & (area[:-1] > 1e-12) & (area[1:] > 1e-12))
-    if len(pair):
-        # the vertex of one face that the other lacks, and a shared one
-        ob = np.where(~in_a[0][pair], b[0][pair], np.where(~in_a[1][pair], b[1][pair],
-                                                           b[2][pair]))
-        oa = np.where(~in_b[0][pair], a[0][pair], np.where(~in_b[1][pair], a[1][pair],
-                                                           a[2][pair]))
-        shared = np.where(in_b[0][pair], a[0][pair], a[1][pair])
-        if (np.minimum(above(pair, shared, ob), above(pair + 1, shared, oa))
-                > thr + margin).any():
-            return False
+    if not len(pair):
+        return False
+    # the vertex of one face that the other lacks, and a shared one
+    ob = np.where(~in_a[0][pair], b[0][pair], np.where(~in_a[1][pair], b[1][pair],
+                                                       b[2][pair]))
+    oa = np.where(~in_b[0][pair], a[0][pair], np.where(~in_b[1][pair], a[1][pair],
+                                                       a[2][pair]))
+    shared = np.where(in_b[0][pair], a[0][pair], a[1][pair])
+    return bool((np.minimum(above(pair, shared, ob), above(pair + 1, shared, oa))
+                 > limit).any())
+
+
+def _edge_verdict(f, nv, area, above, thr, margin, connected):
+    """The edge test of :func:`_convexity` once the certificates are passed: closed,
+    consistently wound, connected, and every pair of faces across an edge convex."""
+    from ._prepare import _components, _directed_edges
+
     src, dst = _directed_edges(f)
     if (src == dst).any():
         return False  # a face with a repeated vertex (prepare drops them)
@@ -571,6 +598,33 @@ class _Live:
         o_in[ids] = net < 0
         o_bad[ids] = _bad_code(w, flag, net, hit)
 
+    def drop_misses(self, hit, first):
+        """Finish the rays that missed (after the first cast: before it, a miss has no
+        crossing and keeps zero results) and keep the others. Returns the positions kept
+        (int, increasing), or None when every ray hit."""
+        nhit = int(np.count_nonzero(hit))
+        if nhit == len(hit):
+            if self.idx is None:
+                self.idx = np.arange(len(hit))
+            return None
+        if not first:
+            # integer positions: much faster gathers than a boolean mask
+            self.finish(np.flatnonzero(~hit), False)
+        keep = np.flatnonzero(hit)
+        if nhit:
+            self.keep(keep)
+        return keep
+
+    def advance(self, t, adv, prim):
+        """Move the live rays ``adv`` (float32) past their crossing at ``t`` (of face
+        ``prim``)."""
+        self.tlast = t
+        tb = adv.astype(np.float64)
+        tb += self.tb
+        self.tb = tb
+        self.lastp = prim
+        _advance(self.org, self.dirs, adv)
+
     def keep(self, keep):
         """Keep only the live rays at positions ``keep`` (int, increasing)."""
         self.idx = keep if self.idx is None else self.idx[keep]
@@ -631,18 +685,11 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         if it == max_hits:
             live.finish(None, hit)
             break
-        nhit = int(np.count_nonzero(hit))
-        if nhit < len(prim):
-            if it > 0:
-                # integer positions: much faster gathers than a boolean mask
-                live.finish(np.flatnonzero(~hit), False)
-            if nhit == 0:
+        keep = live.drop_misses(hit, it == 0)
+        if keep is not None:
+            if not len(keep):
                 break
-            keep = np.flatnonzero(hit)
-            live.keep(keep)
             prim, tf, ng = prim[keep], tf[keep], np.take(ng, keep, axis=0)
-        elif live.idx is None:
-            live.idx = np.arange(len(prim))
         t = tf.astype(np.float64)
         t += live.tb
         adv = tf + step32
@@ -665,12 +712,7 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
             _first_crossing(live, prim, t, dot < 0, solid_face, shell)
         else:
             _next_crossing(live, prim, t, tf, dot < 0, dup, solid_face, shell, contact, step)
-        live.tlast = t
-        tb_next = adv.astype(np.float64)
-        tb_next += live.tb
-        live.tb = tb_next
-        live.lastp = prim
-        _advance(live.org, live.dirs, adv)
+        live.advance(t, adv, prim)
         if hull_sign is not None and not _hull_exit(live, hull_sign, prim, dot, dup):
             break
     return live.out

@@ -25,7 +25,7 @@ meshes. Both are timed interleaved in one process, best of ``--repeats``.
 Examples
 --------
     python scripts/bench_thickness.py --quick
-    python scripts/bench_thickness.py --models-only --repeats 3
+    python scripts/bench_thickness.py --models-only --repeats 3 --core 0
     python scripts/bench_thickness.py --sizes 256 512 --meshes sphere torus --repeats 5
     python scripts/bench_thickness.py --json bench.json
 """
@@ -289,7 +289,7 @@ def run_models(args):
     return rows
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      epilog=__doc__[__doc__.index("Examples"):],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -304,6 +304,8 @@ def main(argv=None) -> int:
     parser.add_argument("--clock", choices=sorted(CLOCK), default="cpu",
                         help="cpu: process CPU time (robust on a shared machine; every method "
                              "runs on one thread); wall: elapsed time (default cpu)")
+    parser.add_argument("--core", type=int, default=None,
+                        help="pin the process to this CPU core (Linux; like taskset -c)")
     parser.add_argument("--no-open3d", action="store_true")
     parser.add_argument("--json", help="also write the rows to this JSON file")
     parser.add_argument("--model-sizes", nargs="*", type=int,
@@ -316,13 +318,20 @@ def main(argv=None) -> int:
                        help="only the setup and per-model figures")
     group.add_argument("--no-models", action="store_true",
                        help="only the per-view figures")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     if args.quick:
         args.sizes, args.repeats = [256], 2
         args.model_sizes = [n for n in args.model_sizes if n <= 100000]
     global _clock
     _clock = CLOCK[args.clock]
-    print(f"clock: {args.clock}; best of {args.repeats}; one thread")
+    if args.core is not None:
+        os.sched_setaffinity(0, {args.core})
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
+    print(f"clock: {args.clock}; best of {args.repeats}; one thread; cores {cores}")
     model_rows = [] if args.no_models else run_models(args)
     if args.models_only:
         if args.json:
@@ -330,6 +339,15 @@ def main(argv=None) -> int:
                 json.dump({"models": model_rows}, f, indent=1)
         return 0
 
+    rows = run_views(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"views": rows, "models": model_rows}, f, indent=1)
+    return 0
+
+
+def run_views(args):
+    """The per-view figures: a long-lived tracer against trimesh (and Open3D) per image."""
     o3d = None
     if not args.no_open3d:
         try:
@@ -392,11 +410,7 @@ def main(argv=None) -> int:
     off = max(max(r["trimesh_share_off"], r.get("open3d_share_off", 0.0)) for r in rows)
     print(f"agreement: max abs difference {md:.2e} x scale; at most {off:.3%} of pixels "
           f"differ by more than 1e-4 x scale")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"views": rows, "models": model_rows}, f, indent=1)
-    return 0
-
+    return rows
 
 if __name__ == "__main__":
     sys.exit(main())
