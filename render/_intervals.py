@@ -482,40 +482,21 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
         first component of the normal that does not round to 0 positive); 0 for the
         others.
     """
-    from ._prepare import _corners, _cross, _norm
-
     idx = np.flatnonzero(solid)
     if len(idx) < 2:
         return None
-    v = np.asarray(vertices)
-    c0, c1, c2 = _corners(v.astype(np.float64), np.asarray(faces)[idx])
-    nrm = _cross([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])
-    length = _norm(nrm)
-    ok = length > 0
-    if not ok.all():
-        idx, length = idx[ok], length[ok]
-        nrm, c0 = [x[ok] for x in nrm], [x[ok] for x in c0]
-    nrm = [x / length for x in nrm]
-    # canonical orientation: the first component that does not round to 0 is positive
-    # (np.round(x) != 0 exactly when |x| > 0.5: halves round to even)
-    sign = np.ones(len(idx), np.int64)
-    for k in (2, 1, 0):
-        nz = np.abs(nrm[k] / tol_normal) > 0.5
-        sign[nz] = np.where(nrm[k][nz] > 0, 1, -1)
-    lo, hi = v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
-    size = float((hi - lo).max()) or 1.0
-    cn = [x * sign / tol_normal for x in nrm]  # canonical normal, in cells
-    # the offset n . v0, summed in np.einsum's order ((x0 + x2) + x1: the same bits)
-    dot = [nrm[k] * c0[k] for k in range(3)]
-    cd = ((dot[0] + dot[2]) + dot[1]) * sign / (tol_offset * size)
+    vt = np.ascontiguousarray(np.asarray(vertices).T, dtype=np.float64)
+    f = np.asarray(faces)
+    ft = np.ascontiguousarray((f if len(idx) == len(f) else f[idx]).T)
+    size = float(max(x.max() - x.min() for x in vt)) or 1.0
+    # face by face arithmetic in blocks that stay in the CPU cache (2x faster here)
+    parts = [_plane_keys(vt, ft[:, i:i + _BLOCK], tol_normal, tol_offset * size)
+             for i in range(0, len(idx), _BLOCK)]
+    ok, sign, *keys = (np.concatenate(x) for x in zip(*parts))
+    idx = idx[ok]
     pos = sign > 0
     on = None
-    for shift in (0.0, 0.5):
-        # one int64 hash of the plane (wrapping; a collision only adds contact faces)
-        with np.errstate(over="ignore"):
-            key = np.floor(cd + shift).astype(np.int64) * _PLANE_HASH[3]
-            for k in range(3):
-                key += np.floor(cn[k] + shift).astype(np.int64) * _PLANE_HASH[k]
+    for key in keys:
         kp, kn = np.sort(key[pos]), np.sort(key[~pos])
         if not len(kp) or not len(kn):
             return None  # one orientation only
@@ -529,6 +510,51 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
     out = np.zeros(len(faces), np.int8)
     out[idx[on]] = sign[on]
     return out
+
+
+_BLOCK = 16384  # faces per block of :func:`_plane_keys`
+
+
+def _plane_keys(vt, ft, tol_normal, tol_offset):
+    """Plane keys of the faces ``ft`` (3, m) of vertices ``vt`` (3, nv) float64 for
+    :func:`contact_faces`.
+
+    Returns ``(ok (m,) bool, sign (k,), key (k,), key (k,))`` for the k faces with a
+    normal (``ok``): the sign of the canonical orientation and one int64 hash of the
+    rounded plane (wrapping; a collision only adds contact faces) per grid (shifted by
+    0 and by half a cell)."""
+    from ._prepare import _cross, _norm
+
+    c0, c1, c2 = ([vt[k].take(ft[i]) for k in range(3)] for i in range(3))
+    nrm = _cross([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])
+    length = _norm(nrm)
+    ok = length > 0
+    if not ok.all():
+        length, nrm, c0 = length[ok], [x[ok] for x in nrm], [x[ok] for x in c0]
+    nrm = [x / length for x in nrm]
+    # canonical orientation: the first component that does not round to 0 is positive
+    # (np.round(x) != 0 exactly when |x| > 0.5: halves round to even); the first one
+    # nearly always
+    sign = np.where(nrm[0] > 0, 1, -1)
+    rest = np.flatnonzero(~(np.abs(nrm[0] / tol_normal) > 0.5))
+    for k in (1, 2):
+        x = nrm[k][rest]
+        nz = np.abs(x / tol_normal) > 0.5
+        sign[rest[nz]] = np.where(x[nz] > 0, 1, -1)
+        rest = rest[~nz]
+    sign[rest] = 1
+    cn = [x * sign / tol_normal for x in nrm]  # canonical normal, in cells
+    # the offset n . v0, summed in np.einsum's order ((x0 + x2) + x1: the same bits)
+    dot = [nrm[k] * c0[k] for k in range(3)]
+    cd = ((dot[0] + dot[2]) + dot[1]) * sign / tol_offset
+    keys = []
+    with np.errstate(over="ignore"):
+        for shift in (0.0, 0.5):
+            key = np.floor(cd + shift).astype(np.int64) * _PLANE_HASH[3]
+            for k in range(3):
+                key += np.floor(cn[k] + shift).astype(np.int64) * _PLANE_HASH[k]
+            keys.append(key)
+    return ok, sign, keys[0], keys[1]
 
 
 def contact_scenes(vertices, faces, csign, robust: bool = True):

@@ -100,8 +100,8 @@ def check_mesh(mesh):
         raise ValueError(f"{name}: faces must be (m, 3) triangles, got {faces.shape}")
     if not np.issubdtype(faces.dtype, np.integer):
         raise ValueError(f"{name}: faces must be integer indices, got {faces.dtype}")
-    bad = ~np.isfinite(vertices).all(axis=1)
-    if bad.any():
+    if not np.isfinite(vertices).all():
+        bad = ~np.isfinite(vertices).all(axis=1)
         raise ValueError(f"{name} has {int(bad.sum())} vertices with NaN or inf coordinates")
     faces = faces.astype(np.int64)
     if faces.min() < 0 or faces.max() >= len(vertices):
@@ -181,7 +181,8 @@ def _merge_by_position(vertices, faces):
     (checked) by a lexsort of the three columns, so the result is exact either way.
     Vertices keep the order of their first occurrence.
     """
-    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
+    lo, hi = _column_bounds(vertices)
+    scale = float(np.linalg.norm(hi - lo)) or 1.0
     q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
     u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
     h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
@@ -265,8 +266,7 @@ def _drop_bad_faces(vertices, faces, scale):
         # double-sided sheet): flagged, so that a body can drop them if that closes it
         cancel = ((net == 0) & (count > 1))[order]
         f = f[first]
-    a, b, c = _corners(vertices, f)
-    area2 = _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
+    area2 = _by_blocks(vertices, f, _double_area)
     flat = area2 <= (1e-12 * scale * scale)
     return f, flat, cancel, int(repeated.sum()), n_dup
 
@@ -468,10 +468,44 @@ def _fill_small_holes(vertices, faces, boundary, max_perimeter):
 
 
 def _signed_volumes(vertices, faces, body, nbodies):
-    a, b, c = _corners(vertices, faces)
-    # einsum sums the three products in its own order: kept for the same bits as before
-    vol6 = np.einsum("ij,ij->i", np.stack(a, axis=1), np.stack(_cross(b, c), axis=1))
+    vol6 = _by_blocks(vertices, faces, _volume6)
     return np.bincount(body, weights=vol6, minlength=nbodies) / 6.0
+
+
+def _volume6(a, b, c):
+    """6 x the signed volume of the tetrahedra (origin, a, b, c), from corner columns;
+    summed in the order of the np.einsum("ij,ij->i") this replaces, (0 + 2) + 1: the same
+    bits."""
+    x = _cross(b, c)
+    return (a[0] * x[0] + a[2] * x[2]) + a[1] * x[1]
+
+
+def _double_area(a, b, c):
+    """Twice the area of the triangles (a, b, c), from corner columns."""
+    return _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
+
+
+_BLOCK = 16384  # faces per block of _by_blocks
+
+
+def _by_blocks(vertices, faces, fn):
+    """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
+    value per face) block by block: the same values as on whole columns, with the
+    temporaries kept in the CPU cache (about twice as fast on large meshes)."""
+    vt = np.ascontiguousarray(vertices.T)
+    ft = np.ascontiguousarray(faces.T)
+    out = np.empty(len(faces))
+    for i in range(0, len(faces), _BLOCK):
+        fi = ft[:, i:i + _BLOCK]
+        out[i:i + _BLOCK] = fn(*([vt[k].take(fi[j]) for k in range(3)] for j in range(3)))
+    return out
+
+
+def _column_bounds(vertices):
+    """``(min (3,), max (3,))`` of (n, 3) ``vertices``, column by column (the same values
+    as ``min(0)`` / ``max(0)``, several times faster)."""
+    cols = [vertices[:, k] for k in range(3)]
+    return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
 
 
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
@@ -480,7 +514,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     vertices, faces = check_mesh(mesh)
     n_in = len(faces)
     vertices, faces = _merge_by_position(vertices, faces)
-    bounds = np.array([vertices.min(0), vertices.max(0)])
+    bounds = np.array(_column_bounds(vertices))
     scale = float(np.linalg.norm(bounds[1] - bounds[0]))
     if not scale > 0:
         raise ValueError(f"{name} has zero size (all vertices coincide)")
