@@ -12,7 +12,8 @@ than 1e-4 x scale).
 Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
 
 * **setup**: ``Tracer(mesh)`` plus a one-ray ``trace_rays`` (prepare, convexity test,
-  Embree scene and BVH: what the first image builds that later ones do not), against
+  contact planes, Embree scene and BVH: what the first image builds that later ones do
+  not), against
   trimesh's build: ``RayMeshIntersector(mesh)`` plus a one-ray multi-hit query, which
   builds its embreex BVH;
 * **per model**: setup + 10 perspective views at 256^2 (``--model-views``,
