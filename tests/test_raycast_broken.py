@@ -281,3 +281,66 @@ def test_convex_edges_alone_do_not_make_one_convex_solid():
     m.merge_vertices()
     assert m.is_convex  # what trimesh says
     assert _sphere_topology(np.asarray(a.faces)) and not _sphere_topology(np.asarray(m.faces))
+
+
+def _contact_by_definition(vertices, faces, tol_normal=1e-3, tol_offset=1e-4):
+    """Contact faces straight from their definition (render._intervals.contact_faces): per
+    grid (shift 0 and 1/2 cell), faces grouped by their exact rounded plane (canonical unit
+    normal in cells of ``tol_normal``, offset in cells of ``tol_offset`` x size, as tuples,
+    no hash); a face is a contact face when its group holds both orientations."""
+    v = np.asarray(vertices, np.float64)
+    size = float(np.ptp(v, axis=0).max())
+    out = np.zeros(len(faces), np.int8)
+    planes = []
+    for i, f in enumerate(np.asarray(faces)):
+        n = np.cross(v[f[1]] - v[f[0]], v[f[2]] - v[f[0]])
+        n = n / np.linalg.norm(n)
+        q = np.round(n / tol_normal)
+        s = 1 if q[np.flatnonzero(q)[0]] > 0 else -1
+        planes.append((i, s, n * s / tol_normal, float(n @ v[f[0]]) * s / (tol_offset * size)))
+    for shift in (0.0, 0.5):
+        groups = {}
+        for i, s, cn, cd in planes:
+            key = tuple(np.floor(cn + shift).astype(int)) + (int(np.floor(cd + shift)),)
+            groups.setdefault(key, []).append((i, s))
+        for members in groups.values():
+            if len({s for _, s in members}) == 2:
+                for i, s in members:
+                    out[i] = s
+    return out
+
+
+@pytest.mark.parametrize("case", ["two boxes", "three boxes, other triangulations",
+                                  "boxes apart", "sphere"])
+def test_contact_faces_match_their_definition(case):
+    from render._intervals import contact_faces
+
+    a = trimesh.creation.box([1.0, 1.0, 1.0])
+    if case == "sphere":
+        m = trimesh.creation.icosphere(3)
+    elif case == "boxes apart":
+        b = trimesh.creation.box([1.0, 1.0, 1.0])
+        b.apply_translation([1.5, 0.2, 0.0])
+        m = trimesh.util.concatenate([a, b])
+    else:
+        b = trimesh.creation.box([1.0, 1.0, 1.0])
+        b.apply_translation([1.0, 0.0, 0.0])
+        parts = [a, b]
+        if case.startswith("three"):
+            c = trimesh.creation.box([2.0, 1.0, 1.0]).subdivide()
+            c.apply_translation([0.5, 1.0, 0.0])
+            parts.append(c)
+        m = trimesh.util.concatenate(parts)
+    v = np.asarray(m.vertices, np.float32)
+    f = np.asarray(m.faces, np.int32)
+    want = _contact_by_definition(v, f)
+    got = contact_faces(v, f, np.ones(len(f), bool))
+    if not want.any():
+        assert got is None
+    else:
+        assert got is not None and got.dtype == np.int8
+        np.testing.assert_array_equal(got, want)
+        # touching boxes: the two (or four) coincident squares, each a contact face
+        assert np.count_nonzero(got) >= 4
+    # the solid mask restricts the candidates: no solid face, no contact
+    assert contact_faces(v, f, np.zeros(len(f), bool)) is None
