@@ -21,12 +21,15 @@ Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
   the same interval pairing;
 
 on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``) and the benchmark's
-meshes. Both are timed interleaved in one process, best of ``--repeats``.
+meshes; ``--open-sizes`` adds bumpy spheres with a cap cut off (open, judged solid by the
+winding number, so the inside rule's winding-number work is in their figures). Both are
+timed interleaved in one process, best of ``--repeats``.
 
 Examples
 --------
     python scripts/bench_thickness.py --quick
     python scripts/bench_thickness.py --models-only --repeats 3 --core 0
+    python scripts/bench_thickness.py --models-only --model-sizes --meshes cup --open-sizes 100000
     python scripts/bench_thickness.py --sizes 256 512 --meshes sphere torus --repeats 5
     python scripts/bench_thickness.py --json bench.json
 """
@@ -266,9 +269,20 @@ def bench_model(name, mesh, views, px, repeats):
                 hull=int(tracer._hull_sign is not None))
 
 
+def open_bumpy_sphere(faces: int) -> trimesh.Trimesh:
+    """:func:`bumpy_sphere` with a cap cut off (faces whose centre is above z = 0.93): an
+    open body that the winding number judges closed in intent (solid), as most ShapeNet
+    meshes."""
+    m = bumpy_sphere(faces)
+    return trimesh.Trimesh(m.vertices, m.faces[m.triangles_center[:, 2] < 0.93],
+                           process=False)
+
+
 def run_models(args):
     cases = [(f"bumpy{n // 1000}k", lambda n=n: bumpy_sphere(n)) for n in args.model_sizes]
     cases += [(name, lambda name=name: make_mesh(name)) for name in args.meshes]
+    cases += [(f"open{n // 1000}k", lambda n=n: open_bumpy_sphere(n))
+              for n in args.open_sizes]
     print(f"\nper model: fresh trimesh.Trimesh -> setup + {args.model_views} perspective views "
           f"at {args.model_px}^2 (defaults), vs trimesh's RayMeshIntersector build + the same "
           f"views; ms")
@@ -314,6 +328,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="bumpy-sphere face counts for the per-model figures")
     parser.add_argument("--model-views", type=int, default=10)
     parser.add_argument("--model-px", type=int, default=256)
+    parser.add_argument("--open-sizes", nargs="*", type=int, default=[],
+                        help="also bumpy spheres with a cap cut off (open, solid by winding "
+                             "number) of these face counts in the per-model figures")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--models-only", action="store_true",
                        help="only the setup and per-model figures")
