@@ -570,8 +570,9 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
             if bal.all() or fill_holes <= 0 or not bnd.any():
                 body_balanced[b] = bal.all()
                 continue
-            fv = vertices[np.unique(f)]
-            size = float(np.linalg.norm(fv.max(0) - fv.min(0)))
+            fv = vertices[np.flatnonzero(np.bincount(f.reshape(-1)))]  # = np.unique(f), faster
+            lo, hi = _column_bounds(fv)
+            size = float(np.linalg.norm(hi - lo))
             filled = _fill_small_holes(vertices, f, bnd, fill_holes * size)
             if filled is None or filled[2] == 0:
                 continue
