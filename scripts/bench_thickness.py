@@ -262,7 +262,8 @@ def bench_model(name, mesh, views, px, repeats):
             run_trimesh(inter, fresh, o, d)
         t["trimesh"] = min(t["trimesh"], _clock() - t0)
     setup = t["setup"]
-    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3, trimesh_build_ms=t["build"] * 1e3,
+    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3,
+                trimesh_build_ms=t["build"] * 1e3,
                 setup_x_build=setup / t["build"], model_ms=t["ours"] * 1e3,
                 trimesh_model_ms=t["trimesh"] * 1e3, model_speedup=t["trimesh"] / t["ours"],
                 setup_share=setup / t["ours"], convex=int(tracer._convex),
