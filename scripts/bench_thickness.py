@@ -284,6 +284,8 @@ def run_models(args):
     cases += [(name, lambda name=name: make_mesh(name)) for name in args.meshes]
     cases += [(f"open{n // 1000}k", lambda n=n: open_bumpy_sphere(n))
               for n in args.open_sizes]
+    # one-time costs (imports, the first Embree device, library lookups) out of the table
+    bench_model("warm-up", trimesh.creation.icosphere(1), 1, 8, 1)
     print(f"\nper model: fresh trimesh.Trimesh -> setup + {args.model_views} perspective views "
           f"at {args.model_px}^2 (defaults), vs trimesh's RayMeshIntersector build + the same "
           f"views; ms")
