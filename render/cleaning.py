@@ -32,6 +32,13 @@ _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dt
 
 
 # --------------------------------------------------------------------------- grouping
+def column_bounds(vertices):
+    """``(min (3,), max (3,))`` of (n, 3) ``vertices``, column by column (the same values
+    as ``min(0)`` / ``max(0)``, several times faster)."""
+    cols = [vertices[:, k] for k in range(3)]
+    return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
+
+
 def _all_distinct(key) -> bool:
     """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
     s = np.sort(key)
@@ -127,7 +134,8 @@ def merge_by_position(vertices, faces):
     faces : (m, 3) int64
         Re-indexed (the input array itself when nothing merges).
     """
-    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
+    lo, hi = column_bounds(vertices)
+    scale = float(np.linalg.norm(hi - lo)) or 1.0
     q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
     u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
     h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]

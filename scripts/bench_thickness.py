@@ -12,7 +12,8 @@ than 1e-4 x scale).
 Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
 
 * **setup**: ``Tracer(mesh)`` plus a one-ray ``trace_rays`` (prepare, convexity test,
-  Embree scene and BVH: what the first image builds that later ones do not), against
+  contact planes, Embree scene and BVH: what the first image builds that later ones do
+  not), against
   trimesh's build: ``RayMeshIntersector(mesh)`` plus a one-ray multi-hit query, which
   builds its embreex BVH;
 * **per model**: setup + 10 perspective views at 256^2 (``--model-views``,
@@ -20,12 +21,15 @@ Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
   the same interval pairing;
 
 on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``) and the benchmark's
-meshes. Both are timed interleaved in one process, best of ``--repeats``.
+meshes; ``--open-sizes`` adds bumpy spheres with a cap cut off (open, judged solid by the
+winding number, so the inside rule's winding-number work is in their figures). Both are
+timed interleaved in one process, best of ``--repeats``.
 
 Examples
 --------
     python scripts/bench_thickness.py --quick
-    python scripts/bench_thickness.py --models-only --repeats 3
+    python scripts/bench_thickness.py --models-only --repeats 3 --core 0
+    python scripts/bench_thickness.py --models-only --model-sizes --meshes cup --open-sizes 100000
     python scripts/bench_thickness.py --sizes 256 512 --meshes sphere torus --repeats 5
     python scripts/bench_thickness.py --json bench.json
 """
@@ -258,16 +262,30 @@ def bench_model(name, mesh, views, px, repeats):
             run_trimesh(inter, fresh, o, d)
         t["trimesh"] = min(t["trimesh"], _clock() - t0)
     setup = t["setup"]
-    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3, trimesh_build_ms=t["build"] * 1e3,
+    return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3,
+                trimesh_build_ms=t["build"] * 1e3,
                 setup_x_build=setup / t["build"], model_ms=t["ours"] * 1e3,
                 trimesh_model_ms=t["trimesh"] * 1e3, model_speedup=t["trimesh"] / t["ours"],
                 setup_share=setup / t["ours"], convex=int(tracer._convex),
                 hull=int(tracer._hull_sign is not None))
 
 
+def open_bumpy_sphere(faces: int) -> trimesh.Trimesh:
+    """:func:`bumpy_sphere` with a cap cut off (faces whose centre is above z = 0.93): an
+    open body that the winding number judges closed in intent (solid), as most ShapeNet
+    meshes."""
+    m = bumpy_sphere(faces)
+    return trimesh.Trimesh(m.vertices, m.faces[m.triangles_center[:, 2] < 0.93],
+                           process=False)
+
+
 def run_models(args):
     cases = [(f"bumpy{n // 1000}k", lambda n=n: bumpy_sphere(n)) for n in args.model_sizes]
     cases += [(name, lambda name=name: make_mesh(name)) for name in args.meshes]
+    cases += [(f"open{n // 1000}k", lambda n=n: open_bumpy_sphere(n))
+              for n in args.open_sizes]
+    # one-time costs (imports, the first Embree device, library lookups) out of the table
+    bench_model("warm-up", trimesh.creation.icosphere(1), 1, 8, 1)
     print(f"\nper model: fresh trimesh.Trimesh -> setup + {args.model_views} perspective views "
           f"at {args.model_px}^2 (defaults), vs trimesh's RayMeshIntersector build + the same "
           f"views; ms")
@@ -289,7 +307,7 @@ def run_models(args):
     return rows
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      epilog=__doc__[__doc__.index("Examples"):],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -304,6 +322,8 @@ def main(argv=None) -> int:
     parser.add_argument("--clock", choices=sorted(CLOCK), default="cpu",
                         help="cpu: process CPU time (robust on a shared machine; every method "
                              "runs on one thread); wall: elapsed time (default cpu)")
+    parser.add_argument("--core", type=int, default=None,
+                        help="pin the process to this CPU core (Linux; like taskset -c)")
     parser.add_argument("--no-open3d", action="store_true")
     parser.add_argument("--json", help="also write the rows to this JSON file")
     parser.add_argument("--model-sizes", nargs="*", type=int,
@@ -311,18 +331,28 @@ def main(argv=None) -> int:
                         help="bumpy-sphere face counts for the per-model figures")
     parser.add_argument("--model-views", type=int, default=10)
     parser.add_argument("--model-px", type=int, default=256)
+    parser.add_argument("--open-sizes", nargs="*", type=int, default=[],
+                        help="also bumpy spheres with a cap cut off (open, solid by winding "
+                             "number) of these face counts in the per-model figures")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--models-only", action="store_true",
                        help="only the setup and per-model figures")
     group.add_argument("--no-models", action="store_true",
                        help="only the per-view figures")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     if args.quick:
         args.sizes, args.repeats = [256], 2
         args.model_sizes = [n for n in args.model_sizes if n <= 100000]
     global _clock
     _clock = CLOCK[args.clock]
-    print(f"clock: {args.clock}; best of {args.repeats}; one thread")
+    if args.core is not None:
+        os.sched_setaffinity(0, {args.core})
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
+    print(f"clock: {args.clock}; best of {args.repeats}; one thread; cores {cores}")
     model_rows = [] if args.no_models else run_models(args)
     if args.models_only:
         if args.json:
@@ -330,6 +360,15 @@ def main(argv=None) -> int:
                 json.dump({"models": model_rows}, f, indent=1)
         return 0
 
+    rows = run_views(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"views": rows, "models": model_rows}, f, indent=1)
+    return 0
+
+
+def run_views(args):
+    """The per-view figures: a long-lived tracer against trimesh (and Open3D) per image."""
     o3d = None
     if not args.no_open3d:
         try:
@@ -392,11 +431,7 @@ def main(argv=None) -> int:
     off = max(max(r["trimesh_share_off"], r.get("open3d_share_off", 0.0)) for r in rows)
     print(f"agreement: max abs difference {md:.2e} x scale; at most {off:.3%} of pixels "
           f"differ by more than 1e-4 x scale")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"views": rows, "models": model_rows}, f, indent=1)
-    return 0
-
+    return rows
 
 if __name__ == "__main__":
     sys.exit(main())
