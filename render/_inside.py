@@ -299,52 +299,39 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     return thick
 
 
-def closing_caps(vertices, faces, dome: float = 0.01) -> np.ndarray:
-    """Triangles that close ``faces``: one fan triangle per unit of edge imbalance (an edge
-    used more often in one direction than in the other: a boundary edge, an inconsistently
-    wound non-manifold edge), to the centroid of the connected chain of such edges. The
-    faces together with their caps are balanced (a closed, consistently oriented surface),
-    so their winding number is an integer: the signed crossing count of any ray. Each apex
-    is raised by ``dome`` x its chain's mean radius along the fan's normal.
+def unbalanced_edges(faces, nv) -> np.ndarray:
+    """Half-edges ``u -> v`` (b, 2) that close ``faces``: one per unit of edge imbalance
+    (an undirected edge used more often in one direction than in the other: a boundary
+    edge, an inconsistently wound non-manifold edge), in the surplus direction. The edge
+    counts are those of :func:`render._prepare.edge_net`."""
+    from ._prepare import edge_net
 
-    Returns
-    -------
-    (c, 3, 3) float64
-    """
-
-    nv = len(vertices)
-    d = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
-    uniq, first, inv = np.unique(lo * nv + hi, return_index=True, return_inverse=True)
-    net = np.bincount(inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
-                      minlength=len(uniq)).astype(np.int64)
+    a, b, net = edge_net(faces, nv)
     bad = np.flatnonzero(net != 0)
-    if not len(bad):
-        return np.zeros((0, 3, 3))
-    a, b = lo[first[bad]], hi[first[bad]]
-    u = np.where(net[bad] > 0, a, b)  # the surplus direction u -> v
-    v = np.where(net[bad] > 0, b, a)
+    u = np.where(net[bad] > 0, a[bad], b[bad])  # the surplus direction u -> v
+    v = np.where(net[bad] > 0, b[bad], a[bad])
     rep = np.abs(net[bad])
-    return fans(vertices, np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1), dome)
+    return np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1)
 
 
-def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
-    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
-    being the centroid of the connected chain of edges it belongs to (non-simple
-    boundaries, such as two holes touching at a vertex, make one chain), raised by
-    ``dome`` x the chain's mean radius along the fan's normal (so that the fans of two
-    coplanar openings, the outer and inner rim of a cup, never coincide).
+def fan_chains(vertices, edges, dome: float = 0.01):
+    """The connected chains of half-edges ``edges`` (b, 2) (non-simple boundaries, such as
+    two holes touching at a vertex, make one chain) and the apex of each chain's fan: its
+    centroid, raised by ``dome`` x the chain's mean radius along the fan's normal (so that
+    the fans of two coplanar openings, the outer and inner rim of a cup, never coincide).
 
     Returns
     -------
-    (b, 3, 3) float64
+    chain : (b,) int64
+        Chain of each half-edge.
+    apex : (nc, 3) float64
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if not len(e):
-        return np.zeros((0, 3, 3))
+        return np.zeros(0, np.int64), np.zeros((0, 3))
     u, v = e[:, 0], e[:, 1]
     nv = len(vertices)
     g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
@@ -360,13 +347,29 @@ def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
     nrm = np.linalg.norm(vec, axis=1, keepdims=True)
     radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
     centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
-    return np.stack([centre[ci], pts[v], pts[u]], axis=1)
+    return ci, centre
+
+
+def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
+    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
+    being that of its chain (:func:`fan_chains`).
+
+    Returns
+    -------
+    (b, 3, 3) float64
+    """
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if not len(e):
+        return np.zeros((0, 3, 3))
+    ci, apex = fan_chains(vertices, e, dome)
+    pts = np.asarray(vertices, np.float64)
+    return np.stack([apex[ci], pts[e[:, 1]], pts[e[:, 0]]], axis=1)
 
 
 class CappedWinding:
     """Generalised winding number of a face set F from Embree rays.
 
-    With C = :func:`closing_caps` (F), F and C together are a closed, consistently oriented
+    With C the :func:`fans` closing the :func:`unbalanced_edges` of F, F and C together are a closed, consistently oriented
     surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the signed count of the crossings of
     F and C by one ray from ``p`` (an integer, from Embree casts), ``w_C`` the winding
     number of the few caps (libigl, on the caps only). No hierarchy is built over F: the
@@ -389,7 +392,8 @@ class CappedWinding:
     def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
-        self.caps = closing_caps(vertices, faces)
+        self.cap_edges = unbalanced_edges(faces, len(vertices))
+        self.caps = fans(vertices, self.cap_edges)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)
         self.counted = counted
         self.step = float(step)

@@ -295,6 +295,31 @@ def _directed_edges(faces):
     return src, dst.reshape(-1)
 
 
+def _edge_groups(src, dst, nv):
+    """Undirected edges of the directed edges ``src -> dst`` ((k,) each): the edge of
+    each directed edge (``inv``, edges numbered in order of ``min * nv + max``), and per
+    edge its balance (uses min -> max minus uses max -> min), its use count and one of
+    its directed edges."""
+    key = np.minimum(src * nv + dst, dst * nv + src)
+    sign = np.where(src < dst, 1, -1)
+    order, new = _groups(key, stable=False)
+    inv = _inverse(order, new)
+    nu = int(np.count_nonzero(new))
+    net = np.bincount(inv, weights=sign, minlength=nu)
+    use = np.bincount(inv, minlength=nu)
+    return inv, net, use, order[new]
+
+
+def edge_net(faces, nv):
+    """Undirected edges ``a < b`` of ``faces`` ((e,) each, ordered by ``a * nv + b``) and
+    their balance ``net`` (e,) int64: uses a -> b minus uses b -> a (0 on every edge of a
+    closed, consistently oriented surface)."""
+    src, dst = _directed_edges(np.asarray(faces, dtype=np.int64))
+    _, net, _, first = _edge_groups(src, dst, nv)
+    s, d = src[first], dst[first]
+    return np.minimum(s, d), np.maximum(s, d), net.astype(np.int64)
+
+
 def _edge_balance(faces, nv):
     """Per face: whether all its edges are balanced (as many uses u->v as v->u) and
     whether all are manifold (used by at most two faces), and which edges are boundary
@@ -310,13 +335,7 @@ def _edge_balance(faces, nv):
     if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
         m = len(faces)
         return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
-    key = np.minimum(fwd, rev)
-    sign = np.where(src < dst, 1, -1)
-    order, new = _groups(key, stable=False)
-    inv = _inverse(order, new)
-    nu = int(np.count_nonzero(new))
-    net = np.bincount(inv, weights=sign, minlength=nu)
-    use = np.bincount(inv, minlength=nu)
+    inv, net, use, _ = _edge_groups(src, dst, nv)
     balanced_edge = net[inv] == 0
     manifold_edge = use[inv] <= 2
     boundary_edge = use[inv] == 1
