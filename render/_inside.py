@@ -38,12 +38,13 @@ W_IN = 0.75          # |w| above: inside
 W_OUT = 0.25         # |w| below: outside
 SOLID_SURFACE = 0.9  # share of surface samples that must look like a closed surface
 SHELL_SURFACE = 0.6  # below: a shell for sure
-SOLID_AMBIGUOUS = 0.08  # share of ambiguous volume samples (of the non-outside ones)
-SHELL_AMBIGUOUS = 0.25
+SHELL_AMBIGUOUS = 0.25  # share of ambiguous volume samples (of the non-outside ones)
 N_SURFACE = 64       # surface samples per body (each gives two queries)
 N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
+MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
+NEAR_OPENING = 0.05  # a solid's boundary this close (x its size) to a non-solid's: uncertain
 
 
 class WindingField:
@@ -90,6 +91,8 @@ class Judgement:
         of all, when fewer are not outside).
     field : CappedWinding or None
         The winding number of the judged bodies (as found, before any flip).
+    opening : (k,) float64 or None
+        Depth of the openings (:func:`opening_depth`) / body size.
     """
 
     bodies: np.ndarray
@@ -98,6 +101,7 @@ class Judgement:
     surface: np.ndarray
     ambiguous: np.ndarray
     field: Optional["CappedWinding"] = None
+    opening: Optional[np.ndarray] = None
 
 
 SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
@@ -176,10 +180,114 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     # share of the ambiguous among the non-outside samples (at least a quarter of all:
     # the bounding box of a cavity's wall holds almost no material)
     ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
+    opening = opening_depth(field, vertices, vb, size, MAX_OPENING)
     verdict = np.full(k, UNCERTAIN, np.int8)
-    verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
+    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
-    return Judgement(candidates, verdict, flip, surface, ambiguous, field)
+    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
+    return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
+
+
+def _demote_beside_shells(verdict, edges, vertices, owner, size):
+    """Bodies judged solid whose boundary passes within ``NEAR_OPENING`` x their size of
+    the boundary of a body that is not (the outer wall of a cup open along its rim whose
+    inner wall is not solid) become ``UNCERTAIN`` in place: their winding number was
+    judged together with the other body's, and alone it would fill what the other
+    closes (never a flood)."""
+    from scipy.spatial import cKDTree
+
+    if not len(edges):
+        return
+    bv = np.unique(edges.reshape(-1))
+    ob = owner[bv]
+    solid = verdict[ob] == SOLID_W
+    if solid.all() or not solid.any():
+        return
+    pts = np.asarray(vertices, np.float64)
+    dist, idx = cKDTree(pts[bv[solid]]).query(pts[bv[~solid]])
+    near = ob[solid][idx]
+    hit = dist <= NEAR_OPENING * size[near]
+    verdict[np.unique(near[hit])] = UNCERTAIN
+
+
+def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
+    """How deep the openings of open bodies are: per body, the largest distance from the
+    body's boundary of a point of its closing fans where ``w`` is ambiguous
+    (1/4 < |w| < 3/4), / the body's size.
+
+    A hole of radius r in a closed-in-intent surface, or the wide opening of a single-
+    surface vase, leaves ``w`` about 1/2 across the whole opening: depth ~ r. Where two
+    openings face each other across a narrow gap (walls modelled with thickness but open
+    along their rim, a thin wall with a hole through both its sides, parts with gaps
+    between them) the fans span regions where ``w`` is 0 or 1 and only a band as wide as
+    the gap is ambiguous: depth ~ half the gap.
+
+    Parameters
+    ----------
+    field : CappedWinding
+        Winding number of the bodies (its fans close their unbalanced edges).
+    vertices : (nv, 3) float64
+    owner : (nv,) int64
+        Body (0..k-1) of each vertex, -1 for the others.
+    size : (k,) float64
+        Bounding-box diagonal of each body.
+    min_depth : float
+        Fraction of the size below which a depth need not be known: chains whose fan lies
+        within ``min_depth`` x size of their boundary are not sampled.
+    n_fan : int
+        Fan triangles sampled per chain (at the apex and 1/4, 1/2, 3/4 of the way to the
+        middle of the triangle's boundary edge).
+
+    Returns
+    -------
+    (k,) float64
+    """
+    from scipy.spatial import cKDTree
+
+    k = len(size)
+    out = np.zeros(k)
+    e = field.cap_edges
+    if not len(e):
+        return out
+    pts = np.asarray(vertices, np.float64)
+    ci, apex = fan_chains(pts, e)
+    body = owner[e[:, 0]]
+    reach = np.zeros(len(apex))
+    np.maximum.at(reach, ci, np.linalg.norm(pts[e[:, 0]] - apex[ci], axis=1))
+    cb = np.zeros(len(apex), np.int64)
+    cb[ci] = body
+    todo = np.flatnonzero(reach > min_depth * size[cb])
+    if not len(todo):
+        return out
+    # boundary polylines sampled at 1/100 of the smallest body size judged here
+    h = 0.01 * float(size[cb[todo]].min())
+    a, b = pts[e[:, 0]], pts[e[:, 1]]
+    m = np.clip(np.ceil(np.linalg.norm(b - a, axis=1) / h), 1, 64).astype(np.int64)
+    seg = np.repeat(np.arange(len(e)), m)
+    frac = (np.arange(len(seg)) - np.repeat(np.cumsum(m) - m, m)) / np.repeat(m, m)
+    tree = cKDTree(a[seg] + frac[:, None] * (b - a)[seg])
+    order = np.argsort(ci, kind="stable")
+    start = np.searchsorted(ci[order], np.arange(len(apex) + 1))
+    q, qc = [], []
+    for c in todo:
+        mine = order[start[c]:start[c + 1]]
+        pick = mine[np.linspace(0, len(mine) - 1, min(n_fan, len(mine))).astype(np.int64)]
+        mid = 0.5 * (a[pick] + b[pick])
+        s_ = np.array([0.25, 0.5, 0.75])
+        p = apex[c] + s_[None, :, None] * (mid - apex[c])[:, None, :]
+        # off the fans (where the ray count W is ambiguous) by 1e-3 x size
+        nrm = np.cross(b[pick] - apex[c], a[pick] - apex[c])
+        nrm *= 1e-3 * size[cb[c]] / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
+        p += nrm[:, None, :]
+        q.append(np.vstack([apex[c][None] + nrm[:1], p.reshape(-1, 3)]))
+        qc.append(np.full(1 + 3 * len(pick), c))
+    q, qc = np.vstack(q), np.concatenate(qc)
+    w = np.abs(field(q))
+    amb = (w > W_OUT) & (w < W_IN)
+    if amb.any():
+        depth, _ = tree.query(q[amb])
+        np.maximum.at(out, cb[qc[amb]], depth / size[cb[qc[amb]]])
+    return out
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
@@ -348,6 +456,44 @@ def fan_chains(vertices, edges, dome: float = 0.01):
     radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
     centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
     return ci, centre
+
+
+def coplanar_chains(vertices, chain, edges, tol):
+    """Which chains of half-edges (``chain`` (b,) from :func:`fan_chains`, ``edges``
+    (b, 2)) are plane loops lying in the plane of another such chain (to ``tol``, world
+    units): the outer and inner rim of a wall open along a flat rim. Fans closing both
+    would coincide (of opposite orientations).
+
+    Returns
+    -------
+    (nc,) bool
+    """
+    nc = int(chain.max()) + 1 if len(chain) else 0
+    out = np.zeros(nc, bool)
+    if nc < 2:
+        return out
+    pts = np.asarray(vertices, np.float64)
+    u = edges[:, 0]
+    cnt = np.bincount(chain, minlength=nc)
+    centre = np.stack([np.bincount(chain, weights=pts[u, k], minlength=nc)
+                       for k in range(3)], axis=1) / cnt[:, None]
+    vec = np.stack([np.bincount(chain, weights=x, minlength=nc)
+                    for x in np.cross(pts[edges[:, 1]] - centre[chain],
+                                      pts[u] - centre[chain]).T], axis=1)
+    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    off = np.abs(np.einsum("ij,ij->i", pts[u] - centre[chain], n[chain]))
+    flat = np.zeros(nc)
+    np.maximum.at(flat, chain, off)
+    plane = np.flatnonzero((flat <= tol) & (cnt >= 3))
+    if len(plane) < 2 or len(plane) > 4000:
+        return out
+    c, nn = centre[plane], n[plane]
+    parallel = np.abs(nn @ nn.T) >= 1.0 - 1e-6
+    dist = np.abs(np.einsum("jk,ik->ij", c, nn) - np.einsum("ik,ik->i", c, nn)[:, None])
+    same = parallel & (dist <= tol)
+    np.fill_diagonal(same, False)
+    out[plane[same.any(axis=1)]] = True
+    return out
 
 
 def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:

@@ -31,7 +31,8 @@ from typing import Dict
 import numpy as np
 
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, judge_open_bodies)
+                      CappedWinding, coplanar_chains, fan_chains, judge_open_bodies,
+                      unbalanced_edges)
 
 log = logging.getLogger(__name__)
 
@@ -587,11 +588,14 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
-    faces, verdict = _judge_open(vertices, faces, body, flat, closed, verdict, info)
-    wsolid = verdict == SOLID_W
+    vertices, faces, body, flat, verdict, filled = _judge_open(vertices, faces, body, flat,
+                                                               closed, verdict, info)
+    wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
-    faces = _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info)
+    # (the bodies closed by filling their openings were oriented by the winding number)
+    faces = _orient_closed(vertices, faces, body, closed, wsolid | filled, vol, scale, info)
+    closed = closed | filled
     # zero-area slivers took part in the topology; the scene does without them
     if flat.any():
         faces, body = faces[~flat], body[~flat]
@@ -599,11 +603,12 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     kind = np.where(closed[body], SOLID, np.where(wsolid[body], WSOLID, SHELL)).astype(np.int8)
     info["solid_bodies"] = int(solid_body.sum())
     info["shell_bodies"] = int(nb - solid_body.sum())
-    info["closed_bodies"] = int(closed.sum())
-    info["winding_solid_bodies"] = int(wsolid.sum())
+    info["closed_bodies"] = int((closed & ~filled).sum())
+    info["winding_solid_bodies"] = int((verdict == SOLID_W).sum())
+    info["winding_filled_bodies"] = int(filled.sum())
     info["uncertain_bodies"] = int((verdict == UNCERTAIN).sum())
     info["winding_shell_bodies"] = int((verdict == SHELL_W).sum())
-    info["untested_bodies"] = int(nb - closed.sum() - (verdict > 0).sum())
+    info["untested_bodies"] = int(nb - (closed & ~filled).sum() - (verdict > 0).sum())
     info["shell_faces"] = int((kind == SHELL).sum())
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
@@ -615,14 +620,17 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
-    bodies found inside out. Returns ``(faces, verdict (nb,) int8)``."""
+    bodies found inside out and closes the openings of those judged solid with fans where
+    no two of their openings are coplanar. Returns ``(vertices, faces, body, flat, verdict (nb,) int8, filled (nb,)
+    bool)``, the fans appended."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
     cand = np.flatnonzero(open_ & (nfaces >= MIN_FACES))
     info["winding_flipped"] = 0
+    filled = np.zeros(nb, bool)
     if not len(cand):
-        return faces, verdict
+        return vertices, faces, body, flat, verdict, filled
     if len(cand) > MAX_JUDGED:
         tri = vertices[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
@@ -638,7 +646,89 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
         info["winding_flipped"] = int(len(flip))
-    return faces, verdict
+    # openings of the solid bodies closed by fans to the centroid of each chain of
+    # unbalanced edges: the wall across a hole counts in full (the winding number is
+    # about 0 in a hole through a thin wall, both of whose sides are open); not where two
+    # fans would coincide (a wall open along a flat rim: its gap is decided by w)
+    solid = j.bodies[j.verdict == SOLID_W]
+    if len(solid):
+        nv = len(vertices)
+        he = unbalanced_edges(faces[np.isin(body, solid)], nv)
+        ci, apex = fan_chains(vertices, he, dome=0.0)
+        vbody = np.zeros(nv, np.int64)
+        vbody[faces.reshape(-1)] = np.repeat(body, 3)
+        cb = np.zeros(len(apex), np.int64)
+        cb[ci] = vbody[he[:, 0]]
+        scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale)]
+        fill = ~np.isin(cb, skip)
+        if fill.any():
+            idx = np.cumsum(fill) - 1 + nv
+            e = fill[ci]
+            ff = np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1)
+            apex = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
+            vertices = np.concatenate([vertices, apex[fill]])
+            faces = np.concatenate([faces, ff])
+            body = np.concatenate([body, cb[ci[e]]])
+            flat = np.concatenate([flat, np.zeros(len(ff), bool)])
+            filled[np.unique(cb[fill])] = True
+    return vertices, faces, body, flat, verdict, filled
+
+
+def _fill_apex(vertices, faces, edges, chain, centre):
+    """Apex of the fan closing each chain of boundary half-edges: the point nearest (in
+    least squares) to the planes of the faces along the chain, the faces' surface
+    continued across the opening (the tip of a cone, the corner of a box cut off by a
+    hole; above a hole in a sphere, the apex of its tangent cone), regularised towards
+    the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
+    face), kept within the chain's mean radius of it and inside the bounding sphere of
+    ``vertices``.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (m, 3) int64
+        Faces holding the half-edges.
+    edges : (b, 2) int64
+        Half-edges u -> v of ``faces`` that are unbalanced.
+    chain : (b,) int64
+    centre : (nc, 3) float64
+
+    Returns
+    -------
+    (nc, 3) float64
+    """
+    nv = len(vertices)
+    src, dst = _directed_edges(faces)
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
+                     len(key) - 1)
+    face = order[pos] // 3
+    a, b, c = (vertices[faces[face, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    d = np.einsum("ij,ij->i", n, a)
+    nc = len(centre)
+    cnt = np.bincount(chain, minlength=nc).astype(np.float64)
+    A = np.zeros((nc, 3, 3))
+    np.add.at(A, chain, n[:, :, None] * n[:, None, :])
+    rhs = np.zeros((nc, 3))
+    np.add.at(rhs, chain, n * d[:, None])
+    lam = 1e-3 * cnt
+    A += lam[:, None, None] * np.eye(3)
+    rhs += lam[:, None] * centre
+    x = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+    radius = np.bincount(chain, weights=np.linalg.norm(vertices[edges[:, 0]] - centre[chain],
+                                                       axis=1), minlength=nc) / cnt
+    off = x - centre
+    far = np.linalg.norm(off, axis=1)
+    x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
+    # inside the mesh's bounding sphere (no ray may find more material than its diameter)
+    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
+    r = np.linalg.norm(x - mid, axis=1)
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
