@@ -660,13 +660,13 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         cb = np.zeros(len(apex), np.int64)
         cb[ci] = vbody[he[:, 0]]
         scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale)]
+        apex, ok = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
+        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | ~ok]
         fill = ~np.isin(cb, skip)
         if fill.any():
             idx = np.cumsum(fill) - 1 + nv
             e = fill[ci]
             ff = np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1)
-            apex = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
             vertices = np.concatenate([vertices, apex[fill]])
             faces = np.concatenate([faces, ff])
             body = np.concatenate([body, cb[ci[e]]])
@@ -681,8 +681,11 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     continued across the opening (the tip of a cone, the corner of a box cut off by a
     hole; above a hole in a sphere, the apex of its tangent cone), regularised towards
     the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
-    face), kept within the chain's mean radius of it and inside the bounding sphere of
-    ``vertices``.
+    face); the centroid itself where the planes miss that point by more than 5 % of the
+    chain's mean radius (rms); kept within the chain's mean radius of it and inside the bounding sphere of
+    ``vertices``. A chain is ``ok`` to fill where its planes meet near one point or it
+    is a nearly plane loop (within 20 % of its mean radius); not a cut along two
+    half-planes (a wedge of a sphere), which the winding number decides better.
 
     Parameters
     ----------
@@ -696,7 +699,8 @@ def _fill_apex(vertices, faces, edges, chain, centre):
 
     Returns
     -------
-    (nc, 3) float64
+    apex : (nc, 3) float64
+    ok : (nc,) bool
     """
     nv = len(vertices)
     src, dst = _directed_edges(faces)
@@ -721,6 +725,20 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     x = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
     radius = np.bincount(chain, weights=np.linalg.norm(vertices[edges[:, 0]] - centre[chain],
                                                        axis=1), minlength=nc) / cnt
+    # planes that do not meet near one point (a cut along a great circle of a sphere):
+    # the centroid
+    res = np.bincount(chain, weights=(np.einsum("ij,ij->i", n, x[chain]) - d) ** 2,
+                      minlength=nc)
+    meet = np.sqrt(res / cnt) <= 0.05 * radius
+    x = np.where(meet[:, None], x, centre)
+    # a fan to the centroid fits a nearly plane loop (within 20 % of its radius)
+    p = vertices[edges[:, 0]] - centre[chain]
+    vec = np.zeros((nc, 3))
+    np.add.at(vec, chain, np.cross(vertices[edges[:, 1]] - centre[chain], p))
+    vec /= np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    flat = np.zeros(nc)
+    np.maximum.at(flat, chain, np.abs(np.einsum("ij,ij->i", p, vec[chain])))
+    ok = meet | (flat <= 0.2 * radius)
     off = x - centre
     far = np.linalg.norm(off, axis=1)
     x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
@@ -728,7 +746,7 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
     big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
     r = np.linalg.norm(x - mid, axis=1)
-    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None], ok
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):

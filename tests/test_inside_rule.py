@@ -156,9 +156,7 @@ def test_thick_walled_cup_open_along_its_rim():
     # outer and inner wall of a cup modelled with thickness; the rim faces are missing, so
     # the cup is two open bodies, each a single-surface container on its own
     sec = 64
-    outer = _open_cylinder(0.4, -0.5, 0.5, sec)
-    inner = _open_cylinder(0.34, -0.42, 0.5, sec, invert=True)
-    cup = trimesh.util.concatenate([outer, inner])
+    cup = _rim_open_cup(sec)
     volume = _polygon_area(0.4, sec) * 1.0 - _polygon_area(0.34, sec) * 0.92
     tracer = _assert_volume(cup, volume)
     assert tracer.info["winding_solid_bodies"] == 2 and tracer.info["shell_bodies"] == 0
@@ -327,8 +325,16 @@ def test_info_records_how_bodies_were_judged():
     assert info["untested_bodies"] == 1  # the one-triangle sheet
 
 
+def _rim_open_cup(sec=64):
+    """Outer and inner wall of a cup modelled with thickness, the flat rim missing: two
+    open bodies whose openings are coplanar (not closed by fans: decided by w)."""
+    outer = _open_cylinder(0.4, -0.5, 0.5, sec)
+    inner = _open_cylinder(0.34, -0.42, 0.5, sec, invert=True)
+    return trimesh.util.concatenate([outer, inner])
+
+
 def test_rays_decided_by_winding_number_do_not_depend_on_threads():
-    holed = _holed_sphere(0.1)
+    holed = _rim_open_cup()
     one, two = Tracer(holed), Tracer(holed, TraceOptions(threads=2))
     for rot in _rotations(2, 0):
         a, la = _ortho_volume(one, holed, rot)
