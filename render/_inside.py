@@ -7,20 +7,35 @@ all open bodies together (:func:`judge_open_bodies`):
 
 * **surface test**: at points just behind and just in front of area-sampled faces
   (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
-  ``w`` close to 1 behind and close to 0 in front (or 0 / -1: the body is inside out and
-  is flipped); a sheet or a single-surface lamp shade has about +-1/2 on either side;
-* **volume test**: at points spread over the body's bounding box, a solid has ``w`` close
-  to 0 or 1 almost everywhere; a big opening (a zero-thickness mug, a bowl) leaves a region
-  of ``1/4 < |w| < 3/4`` near it.
+  ``w`` close to an integer on both sides: 1 behind and 0 in front (2 and 1 on a face
+  inside another of overlapping parts; 0 / -1: the body is inside out and is flipped); a
+  sheet or a single-surface lamp shade has about +-1/2 on either side (samples with
+  integers on both sides but no jump of 1, where the offset crossed a thin part, are left
+  out);
+* **opening test** (:func:`opening_depth`): on the fans that close each chain of boundary
+  edges, the largest distance from the boundary at which ``w`` is still ambiguous
+  (``1/4 < |w| < 3/4``), / the body's size, must be at most ``MAX_OPENING`` (0.095). A
+  hole of radius r, or the opening of a vase, is ambiguous across its whole span (depth
+  ~ r); a narrow gap between openings that face each other (a wall open along its rim,
+  a hole through both sides of a thin wall, parts with gaps) only in a band as wide as the
+  gap;
+* **volume test**: at points spread over the body's bounding box, the share of ambiguous
+  ``w`` among the samples that are not outside; above ``SHELL_AMBIGUOUS`` (a zero-wall
+  mug, a bowl, a lamp shade) the body is a shell for sure.
 
-``w`` is computed exactly from Embree rays (:class:`CappedWinding`: the faces plus fans
-closing their unbalanced edges are a closed surface, whose winding number is an integer
-ray count, minus the fans' own winding number). A body passing both tests is **solid by
-winding number** (``WSOLID``): its faces drive the winding counter like a closed solid's,
-and the rays whose crossings do not match (through a hole) get their intervals decided by
-``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A
-body failing either test is a thin shell; one in between is **uncertain** and also kept as
-a shell (never a flood).
+A body passing the surface and opening tests is **solid by winding number** unless its
+boundary passes close to that of a body that is not (:func:`_demote_beside_shells`: its
+``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
+(:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
+surface, whose winding number is an integer ray count, minus the fans' own winding
+number). :func:`render._prepare._judge_open` then closes the openings of a solid body by
+fans where a fan fits them (the body becomes a closed solid: ``winding_filled_bodies``);
+the others (``WSOLID``: coplanar openings of a wall open along a flat rim, cuts along two
+half-planes) keep their faces driving the winding counter like a closed solid's, and the
+rays whose crossings do not match (through a hole) get their intervals decided by ``w``
+(:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A body
+failing the surface test or the volume test is a thin shell; one in between is
+**uncertain** and also kept as a shell (never a flood).
 """
 
 from __future__ import annotations
@@ -44,6 +59,7 @@ N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
 MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
+FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
 NEAR_OPENING = 0.05  # a solid's boundary this close (x its size) to a non-solid's: uncertain
 
 
@@ -170,8 +186,18 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
     behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
                           w[:, 2 * N_SURFACE:])
-    good_out = ((behind > W_IN) & (np.abs(front) < W_OUT)).mean(axis=1)
-    good_in = ((front < -W_IN) & (np.abs(behind) < W_OUT)).mean(axis=1)
+    # w near an integer on both sides (it jumps by 1 across a face): 1 behind and 0 in
+    # front on the outer surface, 2 and 1 on a face inside another part (overlapping
+    # closed parts, one of whose shared faces was dropped as a duplicate); 0 and -1 when
+    # inside out
+    # inside out. Where w is an integer on both sides without that jump the offset
+    # crossed another face (a part thinner than the offset): no information
+    rb, rf = np.round(behind), np.round(front)
+    whole = (np.abs(behind - rb) < W_OUT) & (np.abs(front - rf) < W_OUT)
+    near = whole & (rb == rf + 1)
+    told = np.maximum((near | ~whole).sum(axis=1), N_SURFACE // 2)
+    good_out = (near & (rf >= 0)).sum(axis=1) / told
+    good_in = (near & (rb <= 0)).sum(axis=1) / told
     flip = good_in > good_out
     surface = np.maximum(good_out, good_in)
     av = np.abs(vol)
@@ -266,28 +292,72 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     seg = np.repeat(np.arange(len(e)), m)
     frac = (np.arange(len(seg)) - np.repeat(np.cumsum(m) - m, m)) / np.repeat(m, m)
     tree = cKDTree(a[seg] + frac[:, None] * (b - a)[seg])
-    order = np.argsort(ci, kind="stable")
-    start = np.searchsorted(ci[order], np.arange(len(apex) + 1))
-    q, qc = [], []
-    for c in todo:
-        mine = order[start[c]:start[c + 1]]
-        pick = mine[np.linspace(0, len(mine) - 1, min(n_fan, len(mine))).astype(np.int64)]
-        mid = 0.5 * (a[pick] + b[pick])
-        s_ = np.array([0.25, 0.5, 0.75])
-        p = apex[c] + s_[None, :, None] * (mid - apex[c])[:, None, :]
-        # off the fans (where the ray count W is ambiguous) by 1e-3 x size
-        nrm = np.cross(b[pick] - apex[c], a[pick] - apex[c])
-        nrm *= 1e-3 * size[cb[c]] / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
-        p += nrm[:, None, :]
-        q.append(np.vstack([apex[c][None] + nrm[:1], p.reshape(-1, 3)]))
-        qc.append(np.full(1 + 3 * len(pick), c))
-    q, qc = np.vstack(q), np.concatenate(qc)
+    q, qc = fan_samples(pts, e, ci, apex, todo, size[cb], n_fan)
     w = np.abs(field(q))
     amb = (w > W_OUT) & (w < W_IN)
     if amb.any():
         depth, _ = tree.query(q[amb])
         np.maximum.at(out, cb[qc[amb]], depth / size[cb[qc[amb]]])
     return out
+
+
+def fan_samples(vertices, edges, chain, apex, chains, size, n_fan: int = 48):
+    """Points on the fans of ``chains``: at the apex and 1/4, 1/2, 3/4 of the way to the
+    middle of up to ``n_fan`` of each chain's edges, moved off the fan by 1e-3 x the
+    chain's ``size`` (where the ray count of :class:`CappedWinding` is ambiguous).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    edges : (b, 2) int64
+        Half-edges u -> v, closed by fan triangles (apex, v, u).
+    chain : (b,) int64
+    apex : (nc, 3) float64
+    chains : (j,) int64
+        Chains sampled.
+    size : (nc,) float64
+
+    Returns
+    -------
+    points : (p, 3) float64
+    owner : (p,) int64
+        Chain of each point.
+    """
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    order = np.argsort(chain, kind="stable")
+    start = np.searchsorted(chain[order], np.arange(len(apex) + 1))
+    s_ = np.array([0.25, 0.5, 0.75])
+    q, qc = [np.zeros((0, 3))], [np.zeros(0, np.int64)]
+    for c in chains:
+        mine = order[start[c]:start[c + 1]]
+        pick = mine[np.linspace(0, len(mine) - 1, min(n_fan, len(mine))).astype(np.int64)]
+        mid = 0.5 * (a[pick] + b[pick])
+        p = apex[c] + s_[None, :, None] * (mid - apex[c])[:, None, :]
+        nrm = np.cross(b[pick] - apex[c], a[pick] - apex[c])
+        nrm *= 1e-3 * size[c] / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
+        p += nrm[:, None, :]
+        q.append(np.vstack([apex[c][None] + nrm[:1], p.reshape(-1, 3)]))
+        qc.append(np.full(1 + 3 * len(pick), c))
+    return np.vstack(q), np.concatenate(qc)
+
+
+def fans_in_solid(field, vertices, edges, chain, apex, size, n_fan: int = 16):
+    """Share of the points of each chain's fan (:func:`fan_samples`) where ``|w|`` of
+    ``field`` exceeds 3/4: a fan that cuts through what the winding number calls material
+    (a piece of a sphere cut along two half-planes, closed by a fan to its centroid,
+    beside the other pieces) would lose it.
+
+    Returns
+    -------
+    (nc,) float64
+    """
+    nc = len(apex)
+    if not nc:
+        return np.zeros(0)
+    q, qc = fan_samples(np.asarray(vertices, np.float64), edges, chain, apex,
+                        np.arange(nc), size, n_fan)
+    w = np.abs(field(q))
+    return np.bincount(qc, weights=w > W_IN, minlength=nc) / np.bincount(qc, minlength=nc)
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,

@@ -31,8 +31,8 @@ from typing import Dict
 import numpy as np
 
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, coplanar_chains, fan_chains, judge_open_bodies,
-                      unbalanced_edges)
+                      FAN_IN_SOLID, CappedWinding, coplanar_chains, fan_chains,
+                      fans_in_solid, judge_open_bodies, unbalanced_edges)
 
 log = logging.getLogger(__name__)
 
@@ -649,7 +649,8 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
     # openings of the solid bodies closed by fans to the centroid of each chain of
     # unbalanced edges: the wall across a hole counts in full (the winding number is
     # about 0 in a hole through a thin wall, both of whose sides are open); not where two
-    # fans would coincide (a wall open along a flat rim: its gap is decided by w)
+    # fans would coincide (a wall open along a flat rim) or a fan would cut through what
+    # w calls material (parts with gaps between them): those are decided by w
     solid = j.bodies[j.verdict == SOLID_W]
     if len(solid):
         nv = len(vertices)
@@ -660,8 +661,14 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         cb = np.zeros(len(apex), np.int64)
         cb[ci] = vbody[he[:, 0]]
         scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-        apex, ok = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
-        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | ~ok]
+        apex = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
+        # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
+        reach = np.zeros(len(apex))
+        np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
+        cut = fans_in_solid(j.field, vertices, he, ci, apex, np.minimum(scale, 10 * reach))
+        # (fans within 1 % of the mesh size of their boundary cannot cut much)
+        cut[reach <= 0.01 * scale] = 0.0
+        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | (cut > FAN_IN_SOLID)]
         fill = ~np.isin(cb, skip)
         if fill.any():
             idx = np.cumsum(fill) - 1 + nv
@@ -683,9 +690,7 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
     face); the centroid itself where the planes miss that point by more than 5 % of the
     chain's mean radius (rms); kept within the chain's mean radius of it and inside the bounding sphere of
-    ``vertices``. A chain is ``ok`` to fill where its planes meet near one point or it
-    is a nearly plane loop (within 20 % of its mean radius); not a cut along two
-    half-planes (a wedge of a sphere), which the winding number decides better.
+    ``vertices``.
 
     Parameters
     ----------
@@ -699,8 +704,7 @@ def _fill_apex(vertices, faces, edges, chain, centre):
 
     Returns
     -------
-    apex : (nc, 3) float64
-    ok : (nc,) bool
+    (nc, 3) float64
     """
     nv = len(vertices)
     src, dst = _directed_edges(faces)
@@ -729,16 +733,9 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     # the centroid
     res = np.bincount(chain, weights=(np.einsum("ij,ij->i", n, x[chain]) - d) ** 2,
                       minlength=nc)
-    meet = np.sqrt(res / cnt) <= 0.05 * radius
+    # (not for a single missing triangle: it is closed by itself)
+    meet = (np.sqrt(res / cnt) <= 0.05 * radius) & (cnt > 3)
     x = np.where(meet[:, None], x, centre)
-    # a fan to the centroid fits a nearly plane loop (within 20 % of its radius)
-    p = vertices[edges[:, 0]] - centre[chain]
-    vec = np.zeros((nc, 3))
-    np.add.at(vec, chain, np.cross(vertices[edges[:, 1]] - centre[chain], p))
-    vec /= np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
-    flat = np.zeros(nc)
-    np.maximum.at(flat, chain, np.abs(np.einsum("ij,ij->i", p, vec[chain])))
-    ok = meet | (flat <= 0.2 * radius)
     off = x - centre
     far = np.linalg.norm(off, axis=1)
     x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
@@ -746,7 +743,7 @@ def _fill_apex(vertices, faces, edges, chain, centre):
     mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
     big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
     r = np.linalg.norm(x - mid, axis=1)
-    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None], ok
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
