@@ -555,7 +555,7 @@ def coplanar_chains(vertices, chain, edges, tol):
     flat = np.zeros(nc)
     np.maximum.at(flat, chain, off)
     plane = np.flatnonzero((flat <= tol) & (cnt >= 3))
-    if len(plane) < 2 or len(plane) > 4000:
+    if len(plane) < 2 or len(plane) > 1500:
         return out
     c, nn = centre[plane], n[plane]
     parallel = np.abs(nn @ nn.T) >= 1.0 - 1e-6

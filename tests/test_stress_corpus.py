@@ -36,9 +36,17 @@ def _run(cls, limit, px, seed=0):
 # classes the inside rule does not get right yet (docs/thickness.md, "Stress corpus"): strict,
 # so a fix must remove its entry
 KNOWN_FAILING = {
-    "holes_r10": "holes of radius 10 % of the diagonal: beyond the rule's limit (5 %), some "
-                 "bodies are judged shells or uncertain (-7 ... -94 %)",
+    "holes_r10": "holes of radius 10 % of the diagonal as wide as the object is thick (a "
+                 "slice of a thin cone, drill handle or channel is cut away): no fan across "
+                 "the boundary restores it (-5 ... -16 %)",
 }
+
+# meshes of the full corpus (seed 0) that the inside rule got wrong before openings were
+# judged by their depth and closed by fans (docs/thickness.md, "Stress corpus"): walls open
+# along the rim (-84 ... -93 %, one bowl +142 %), a vase that flooded, V-HACD hulls sharing
+# a face (-13.9 %), holes through both sides of thin walls (-2 ... -7 %)
+FORMER_FAILURES = {"rim_open": (7, 8, 9, 11), "open_container": (4,), "decomp_vhacd": (10,),
+                   "holes_r10": (2, 5, 7, 11)}
 
 
 @pytest.mark.slow
@@ -50,6 +58,22 @@ def test_stress_subset(cls):
     assert results, f"class {cls} built no mesh"
     failures = [f"{r.name}: {f}" for r in results for f in r.failures]
     assert not failures, "\n".join(failures)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", sorted(FORMER_FAILURES))
+def test_former_failures_of_the_full_corpus(cls):
+    picks = FORMER_FAILURES[cls]
+    cases = list(corpus(0, [cls], max(picks) + 1))
+    for i in picks:
+        case = cases[i]
+        r = check_case(case, view_rng(1, case.name), px=128, n_ortho=4, n_persp=1)
+        assert r.ok, (r.name, r.failures, r.info)
+        if case.expect == SOLID:
+            assert r.info["solid_bodies"] >= 1 and r.info["uncertain_bodies"] == 0, r.info
+            assert r.max_error < 0.02
+        else:
+            assert r.info["solid_bodies"] == 0, r.info  # the vase stays a shell
 
 
 @pytest.mark.skipif(os.environ.get("THICKGEN_STRESS_FULL") != "1",
