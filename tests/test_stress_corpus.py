@@ -22,6 +22,9 @@ pytest.importorskip("manifold3d")
 # meshes per class in the slow subset; the >= 1M-face class is left to the full run
 SUBSET = {name: 3 for name in CLASSES}
 SUBSET.update(real_pybullet_closed=4, real_pybullet_open=3, million=0, decomp_coacd=2)
+# the first 3 holes_r10 meshes pass; 5 include two that fail in the full corpus (a known
+# failure below, strict: the subset shows the class's state)
+SUBSET.update(holes_r10=5)
 
 
 def _run(cls, limit, px, seed=0):
