@@ -59,8 +59,10 @@ N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
 MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
+MAX_SLIT = 0.2      # mean radius (x size) up to which a lone chain may be a hole
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
-NEAR_OPENING = 0.05  # a solid's boundary this close (x its size) to a non-solid's: uncertain
+NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
+# non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
 
 
 class WindingField:
@@ -206,7 +208,12 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     # share of the ambiguous among the non-outside samples (at least a quarter of all:
     # the bounding box of a cavity's wall holds almost no material)
     ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
-    opening = opening_depth(field, vertices, vb, size, MAX_OPENING)
+    # openings measured against the largest judged body whose box holds the body's (the
+    # inner wall of a hollow ball with holes through both walls: the ball's size)
+    inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
+        (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
+    outer = np.where(inside, size[None, :], 0.0).max(axis=1)
+    opening = opening_depth(field, vertices, vb, outer, MAX_OPENING)
     verdict = np.full(k, UNCERTAIN, np.int8)
     verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
@@ -246,7 +253,10 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     openings face each other across a narrow gap (walls modelled with thickness but open
     along their rim, a thin wall with a hole through both its sides, parts with gaps
     between them) the fans span regions where ``w`` is 0 or 1 and only a band as wide as
-    the gap is ambiguous: depth ~ half the gap.
+    the gap is ambiguous: depth ~ half the gap. A chain with ambiguous points that no other
+    chain's boundary bounds within ``2 * MAX_OPENING`` x size (a slit, the narrow mouth of
+    a squashed cap) also counts its mean radius scaled by ``MAX_OPENING / MAX_SLIT``: it is
+    solid only while that radius is at most ``MAX_SLIT`` (0.2) x size.
 
     Parameters
     ----------
@@ -296,8 +306,26 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     w = np.abs(field(q))
     amb = (w > W_OUT) & (w < W_IN)
     if amb.any():
-        depth, _ = tree.query(q[amb])
-        np.maximum.at(out, cb[qc[amb]], depth / size[cb[qc[amb]]])
+        # a band bounded by another chain within a plausible gap (2 x MAX_OPENING x size)
+        # is a gap; a band that only its own chain bounds (a slit, the mouth of a squashed
+        # cap) may be narrow along the whole chain
+        qa, own = q[amb], qc[amb]
+        sz = size[cb[own]]
+        k = min(64, len(seg))
+        dist, idx = tree.query(qa, k=k)
+        dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
+        other = ci[seg[idx]] != own[:, None]
+        d_other = np.where(other.any(axis=1), dist[np.arange(len(qa)), other.argmax(axis=1)],
+                           np.inf)
+        gap = d_other <= 2 * MAX_OPENING * sz
+        np.maximum.at(out, cb[own], dist[:, 0] / sz)
+        lone = np.unique(own[~gap])
+        if len(lone):
+            # a chain only its own boundary bounds is an opening of its mean radius,
+            # allowed up to MAX_SLIT x size
+            radius = np.bincount(ci, weights=np.linalg.norm(a - apex[ci], axis=1)) / \
+                np.bincount(ci)
+            np.maximum.at(out, cb[lone], radius[lone] / size[cb[lone]] * MAX_OPENING / MAX_SLIT)
     return out
 
 
