@@ -59,7 +59,8 @@ N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
 MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
-MAX_SLIT = 0.2      # mean radius (x size) up to which a lone chain may be a hole
+MAX_SLIT = 0.2      # mean radius (x size) above which a lone narrow chain is a slit
+SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit is solid
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
 # non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
@@ -213,9 +214,11 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
         (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
     outer = np.where(inside, size[None, :], 0.0).max(axis=1)
-    opening = opening_depth(field, vertices, vb, outer, MAX_OPENING)
+    opening, slit = opening_depth(field, vertices, vb, outer, MAX_OPENING)
     verdict = np.full(k, UNCERTAIN, np.int8)
-    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)] = SOLID_W
+    # a slit is judged by the share of ambiguous volume samples it leaves, as a whole
+    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)
+            & (~slit | (ambiguous <= SLIT_AMBIGUOUS))] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
     _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
     return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
@@ -253,10 +256,9 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     openings face each other across a narrow gap (walls modelled with thickness but open
     along their rim, a thin wall with a hole through both its sides, parts with gaps
     between them) the fans span regions where ``w`` is 0 or 1 and only a band as wide as
-    the gap is ambiguous: depth ~ half the gap. A chain with ambiguous points that no other
-    chain's boundary bounds within ``2 * MAX_OPENING`` x size (a slit, the narrow mouth of
-    a squashed cap) also counts its mean radius scaled by ``MAX_OPENING / MAX_SLIT``: it is
-    solid only while that radius is at most ``MAX_SLIT`` (0.2) x size.
+    the gap is ambiguous: depth ~ half the gap. A long chain with ambiguous points that no
+    other chain's boundary bounds (a slit along a shaft, the narrow mouth of a squashed
+    cap) is narrow along its length: its depth does not show its extent, it is flagged.
 
     Parameters
     ----------
@@ -276,15 +278,19 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
 
     Returns
     -------
-    (k,) float64
+    depth : (k,) float64
+    slit : (k,) bool
+        Bodies with a slit: a chain with ambiguous points that no other chain bounds within
+        ``2 * MAX_OPENING`` x size, of mean radius above ``MAX_SLIT`` x size.
     """
     from scipy.spatial import cKDTree
 
     k = len(size)
     out = np.zeros(k)
+    slit = np.zeros(k, bool)
     e = field.cap_edges
     if not len(e):
-        return out
+        return out, slit
     pts = np.asarray(vertices, np.float64)
     ci, apex = fan_chains(pts, e)
     body = owner[e[:, 0]]
@@ -294,7 +300,7 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     cb[ci] = body
     todo = np.flatnonzero(reach > min_depth * size[cb])
     if not len(todo):
-        return out
+        return out, slit
     # boundary polylines sampled at 1/100 of the smallest body size judged here
     h = 0.01 * float(size[cb[todo]].min())
     a, b = pts[e[:, 0]], pts[e[:, 1]]
@@ -321,12 +327,13 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
         np.maximum.at(out, cb[own], dist[:, 0] / sz)
         lone = np.unique(own[~gap])
         if len(lone):
-            # a chain only its own boundary bounds is an opening of its mean radius,
-            # allowed up to MAX_SLIT x size
+            # a chain only its own boundary bounds, of mean radius above MAX_SLIT x size:
+            # a slit, whose extent the depth does not show
             radius = np.bincount(ci, weights=np.linalg.norm(a - apex[ci], axis=1)) / \
                 np.bincount(ci)
-            np.maximum.at(out, cb[lone], radius[lone] / size[cb[lone]] * MAX_OPENING / MAX_SLIT)
-    return out
+            long_ = lone[radius[lone] > MAX_SLIT * size[cb[lone]]]
+            slit[cb[long_]] = True
+    return out, slit
 
 
 def fan_samples(vertices, edges, chain, apex, chains, size, n_fan: int = 48):
