@@ -395,6 +395,128 @@ def fans_in_solid(field, vertices, edges, chain, apex, size, n_fan: int = 16):
     return np.bincount(qc, weights=w > W_IN, minlength=nc) / np.bincount(qc, minlength=nc)
 
 
+def closing_fans(vertices, faces, body, solid, field):
+    """Fans that close the openings of the bodies ``solid`` (judged solid by winding
+    number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
+    :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
+    about 0 in a hole through a thin wall, both of whose sides are open). A body is left
+    open (decided by ``w`` at trace time) when one of its fans would coincide with another
+    (:func:`coplanar_chains`: a wall open along a flat rim) or cut through what ``w`` calls
+    material (:func:`fans_in_solid` above ``FAN_IN_SOLID``: parts with gaps between them).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (nf, 3) int64
+        Every face (zero-area ones included: they take part in the topology).
+    body : (nf,) int64
+    solid : (s,) int64
+        Bodies to close.
+    field : CappedWinding
+        The winding number they were judged by.
+
+    Returns
+    -------
+    apex : (c, 3) float64
+        New vertices, numbered from ``nv`` on.
+    fan_faces : (t, 3) int64
+    fan_body : (t,) int64
+    """
+    nv = len(vertices)
+    none = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64))
+    if not len(solid):
+        return none
+    mine = np.isin(body, solid)
+    he = unbalanced_edges(faces[mine], nv)
+    if not len(he):
+        return none
+    ci, apex = fan_chains(vertices, he, dome=0.0)
+    vbody = np.zeros(nv, np.int64)
+    vbody[faces.reshape(-1)] = np.repeat(body, 3)
+    cb = np.zeros(len(apex), np.int64)
+    cb[ci] = vbody[he[:, 0]]
+    scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    apex = fill_apex(vertices, faces[mine], he, ci, apex)
+    # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
+    reach = np.zeros(len(apex))
+    np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
+    cut = fans_in_solid(field, vertices, he, ci, apex, np.minimum(scale, 10 * reach))
+    cut[reach <= 0.01 * scale] = 0.0  # fans this close to their boundary cut little
+    skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | (cut > FAN_IN_SOLID)]
+    fill = ~np.isin(cb, skip)
+    if not fill.any():
+        return none
+    idx = np.cumsum(fill) - 1 + nv
+    e = fill[ci]
+    return (apex[fill], np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1), cb[ci[e]])
+
+
+def fill_apex(vertices, faces, edges, chain, centre):
+    """Apex of the fan closing each chain of boundary half-edges: the point nearest (in
+    least squares) to the planes of the faces along the chain, the faces' surface
+    continued across the opening (the tip of a cone, the corner of a box cut off by a
+    hole; above a hole in a sphere, the apex of its tangent cone), regularised towards
+    the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
+    face); the centroid itself where the planes miss that point by more than 5 % of the
+    chain's mean radius (rms); kept within the chain's mean radius of it and inside the
+    bounding sphere of ``vertices``.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (m, 3) int64
+        Faces holding the half-edges.
+    edges : (b, 2) int64
+        Half-edges u -> v of ``faces`` that are unbalanced.
+    chain : (b,) int64
+    centre : (nc, 3) float64
+
+    Returns
+    -------
+    (nc, 3) float64
+    """
+    from ._prepare import _directed_edges
+
+    nv = len(vertices)
+    src, dst = _directed_edges(faces)
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
+                     len(key) - 1)
+    face = order[pos] // 3
+    a, b, c = (vertices[faces[face, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    d = np.einsum("ij,ij->i", n, a)
+    nc = len(centre)
+    cnt = np.bincount(chain, minlength=nc).astype(np.float64)
+    A = np.zeros((nc, 3, 3))
+    np.add.at(A, chain, n[:, :, None] * n[:, None, :])
+    rhs = np.zeros((nc, 3))
+    np.add.at(rhs, chain, n * d[:, None])
+    lam = 1e-3 * cnt
+    A += lam[:, None, None] * np.eye(3)
+    rhs += lam[:, None] * centre
+    x = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+    radius = np.bincount(chain, weights=np.linalg.norm(vertices[edges[:, 0]] - centre[chain],
+                                                       axis=1), minlength=nc) / cnt
+    # planes that do not meet near one point (a cut along a great circle of a sphere):
+    # the centroid
+    res = np.bincount(chain, weights=(np.einsum("ij,ij->i", n, x[chain]) - d) ** 2,
+                      minlength=nc)
+    # (not for a single missing triangle: it is closed by itself)
+    meet = (np.sqrt(res / cnt) <= 0.05 * radius) & (cnt > 3)
+    x = np.where(meet[:, None], x, centre)
+    off = x - centre
+    far = np.linalg.norm(off, axis=1)
+    x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
+    # inside the mesh's bounding sphere (no ray may find more material than its diameter)
+    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
+    r = np.linalg.norm(x - mid, axis=1)
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
+
+
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
                  rounds: int = 6):
     """Thickness of rays whose crossings do not match, decided by the winding number.

@@ -31,8 +31,7 @@ from typing import Dict
 import numpy as np
 
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      FAN_IN_SOLID, CappedWinding, coplanar_chains, fan_chains,
-                      fans_in_solid, judge_open_bodies, unbalanced_edges)
+                      CappedWinding, closing_fans, judge_open_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -646,104 +645,15 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
         info["winding_flipped"] = int(len(flip))
-    # openings of the solid bodies closed by fans to the centroid of each chain of
-    # unbalanced edges: the wall across a hole counts in full (the winding number is
-    # about 0 in a hole through a thin wall, both of whose sides are open); not where two
-    # fans would coincide (a wall open along a flat rim) or a fan would cut through what
-    # w calls material (parts with gaps between them): those are decided by w
-    solid = j.bodies[j.verdict == SOLID_W]
-    if len(solid):
-        nv = len(vertices)
-        he = unbalanced_edges(faces[np.isin(body, solid)], nv)
-        ci, apex = fan_chains(vertices, he, dome=0.0)
-        vbody = np.zeros(nv, np.int64)
-        vbody[faces.reshape(-1)] = np.repeat(body, 3)
-        cb = np.zeros(len(apex), np.int64)
-        cb[ci] = vbody[he[:, 0]]
-        scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-        apex = _fill_apex(vertices, faces[np.isin(body, solid)], he, ci, apex)
-        # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
-        reach = np.zeros(len(apex))
-        np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
-        cut = fans_in_solid(j.field, vertices, he, ci, apex, np.minimum(scale, 10 * reach))
-        # (fans within 1 % of the mesh size of their boundary cannot cut much)
-        cut[reach <= 0.01 * scale] = 0.0
-        skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | (cut > FAN_IN_SOLID)]
-        fill = ~np.isin(cb, skip)
-        if fill.any():
-            idx = np.cumsum(fill) - 1 + nv
-            e = fill[ci]
-            ff = np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1)
-            vertices = np.concatenate([vertices, apex[fill]])
-            faces = np.concatenate([faces, ff])
-            body = np.concatenate([body, cb[ci[e]]])
-            flat = np.concatenate([flat, np.zeros(len(ff), bool)])
-            filled[np.unique(cb[fill])] = True
+    # openings of the solid bodies closed by fans (render._inside.closing_fans)
+    apex, ff, fb = closing_fans(vertices, faces, body, j.bodies[j.verdict == SOLID_W], j.field)
+    if len(ff):
+        vertices = np.concatenate([vertices, apex])
+        faces = np.concatenate([faces, ff])
+        body = np.concatenate([body, fb])
+        flat = np.concatenate([flat, np.zeros(len(ff), bool)])
+        filled[np.unique(fb)] = True
     return vertices, faces, body, flat, verdict, filled
-
-
-def _fill_apex(vertices, faces, edges, chain, centre):
-    """Apex of the fan closing each chain of boundary half-edges: the point nearest (in
-    least squares) to the planes of the faces along the chain, the faces' surface
-    continued across the opening (the tip of a cone, the corner of a box cut off by a
-    hole; above a hole in a sphere, the apex of its tangent cone), regularised towards
-    the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
-    face); the centroid itself where the planes miss that point by more than 5 % of the
-    chain's mean radius (rms); kept within the chain's mean radius of it and inside the bounding sphere of
-    ``vertices``.
-
-    Parameters
-    ----------
-    vertices : (nv, 3) float64
-    faces : (m, 3) int64
-        Faces holding the half-edges.
-    edges : (b, 2) int64
-        Half-edges u -> v of ``faces`` that are unbalanced.
-    chain : (b,) int64
-    centre : (nc, 3) float64
-
-    Returns
-    -------
-    (nc, 3) float64
-    """
-    nv = len(vertices)
-    src, dst = _directed_edges(faces)
-    key = src * nv + dst
-    order = np.argsort(key, kind="stable")
-    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
-                     len(key) - 1)
-    face = order[pos] // 3
-    a, b, c = (vertices[faces[face, k]] for k in range(3))
-    n = np.cross(b - a, c - a)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    d = np.einsum("ij,ij->i", n, a)
-    nc = len(centre)
-    cnt = np.bincount(chain, minlength=nc).astype(np.float64)
-    A = np.zeros((nc, 3, 3))
-    np.add.at(A, chain, n[:, :, None] * n[:, None, :])
-    rhs = np.zeros((nc, 3))
-    np.add.at(rhs, chain, n * d[:, None])
-    lam = 1e-3 * cnt
-    A += lam[:, None, None] * np.eye(3)
-    rhs += lam[:, None] * centre
-    x = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
-    radius = np.bincount(chain, weights=np.linalg.norm(vertices[edges[:, 0]] - centre[chain],
-                                                       axis=1), minlength=nc) / cnt
-    # planes that do not meet near one point (a cut along a great circle of a sphere):
-    # the centroid
-    res = np.bincount(chain, weights=(np.einsum("ij,ij->i", n, x[chain]) - d) ** 2,
-                      minlength=nc)
-    # (not for a single missing triangle: it is closed by itself)
-    meet = (np.sqrt(res / cnt) <= 0.05 * radius) & (cnt > 3)
-    x = np.where(meet[:, None], x, centre)
-    off = x - centre
-    far = np.linalg.norm(off, axis=1)
-    x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
-    # inside the mesh's bounding sphere (no ray may find more material than its diameter)
-    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
-    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
-    r = np.linalg.norm(x - mid, axis=1)
-    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
