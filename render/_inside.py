@@ -28,7 +28,7 @@ boundary passes close to that of a body that is not (:func:`_demote_beside_shell
 ``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
 (:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
 surface, whose winding number is an integer ray count, minus the fans' own winding
-number). :func:`render._prepare._judge_open` then closes the openings of a solid body by
+number). :func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid body by
 fans where a fan fits them (the body becomes a closed solid: ``winding_filled_bodies``);
 the others (``WSOLID``: coplanar openings of a wall open along a flat rim, cuts along two
 half-planes) keep their faces driving the winding counter like a closed solid's, and the
