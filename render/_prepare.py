@@ -620,8 +620,8 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
     bodies found inside out and closes the openings of those judged solid with fans where
-    no two of their openings are coplanar. Returns ``(vertices, faces, body, flat, verdict (nb,) int8, filled (nb,)
-    bool)``, the fans appended."""
+    a fan fits (:func:`render._inside.closing_fans`). Returns ``(vertices, faces, body,
+    flat, verdict (nb,) int8, filled (nb,) bool)``, the fans appended."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
