@@ -27,15 +27,15 @@ A body passing the surface and opening tests is **solid by winding number** unle
 boundary passes close to that of a body that is not (:func:`_demote_beside_shells`: its
 ``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
 (:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
-surface, whose winding number is an integer ray count, minus the fans' own winding
-number). :func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings
-of a solid body by fans where a fan fits them (the body becomes a closed solid:
-``winding_filled_bodies``); the others (``WSOLID``: coplanar openings of a wall open
-along a flat rim, cuts along two half-planes) keep their faces driving the winding counter like a closed solid's, and the
-rays whose crossings do not match (through a hole) get their intervals decided by ``w``
-(:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A body
-failing the surface test or the volume test is a thin shell; one in between is
-**uncertain** and also kept as a shell (never a flood).
+surface, whose winding number is an integer ray count, minus the fans' own winding number).
+:func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid
+body by fans where a fan fits them (the body becomes a closed solid:
+``winding_filled_bodies``); the others (``WSOLID``: coplanar openings of a wall open along a
+flat rim, cuts along two half-planes) keep their faces driving the winding counter like a
+closed solid's, and the rays whose crossings do not match (through a hole) get their
+intervals decided by ``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill
+et al. 2018). A body failing the surface test or the volume test is a thin shell; one in
+between is **uncertain** and also kept as a shell (never a flood).
 """
 
 from __future__ import annotations
@@ -745,8 +745,9 @@ class CappedWinding:
     With C the :func:`fans` closing the :func:`unbalanced_edges` of F, F and C together are
     a closed, consistently oriented surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the
     signed count of the crossings of F and C by one ray from ``p`` (an integer, from Embree
-    casts), ``w_C`` the winding number of the few caps (libigl, on the caps only). No hierarchy is built over F: the
-    cost is an Embree scene (shared with the tracer when given) and a few casts per point.
+    casts), ``w_C`` the winding number of the few caps (libigl, on the caps only). No
+    hierarchy is built over F: the cost is an Embree scene (shared with the tracer when
+    given) and a few casts per point.
 
     Parameters
     ----------
