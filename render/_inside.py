@@ -7,20 +7,35 @@ all open bodies together (:func:`judge_open_bodies`):
 
 * **surface test**: at points just behind and just in front of area-sampled faces
   (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
-  ``w`` close to 1 behind and close to 0 in front (or 0 / -1: the body is inside out and
-  is flipped); a sheet or a single-surface lamp shade has about +-1/2 on either side;
-* **volume test**: at points spread over the body's bounding box, a solid has ``w`` close
-  to 0 or 1 almost everywhere; a big opening (a zero-thickness mug, a bowl) leaves a region
-  of ``1/4 < |w| < 3/4`` near it.
+  ``w`` close to an integer on both sides: 1 behind and 0 in front (2 and 1 on a face
+  inside another of overlapping parts; 0 / -1: the body is inside out and is flipped); a
+  sheet or a single-surface lamp shade has about +-1/2 on either side (samples with
+  integers on both sides but no jump of 1, where the offset crossed a thin part, are left
+  out);
+* **opening test** (:func:`opening_depth`): on the fans that close each chain of boundary
+  edges, the largest distance from the boundary at which ``w`` is still ambiguous
+  (``1/4 < |w| < 3/4``), / the body's size, must be at most ``MAX_OPENING`` (0.095). A
+  hole of radius r, or the opening of a vase, is ambiguous across its whole span (depth
+  ~ r); a narrow gap between openings that face each other (a wall open along its rim,
+  a hole through both sides of a thin wall, parts with gaps) only in a band as wide as the
+  gap;
+* **volume test**: at points spread over the body's bounding box, the share of ambiguous
+  ``w`` among the samples that are not outside; above ``SHELL_AMBIGUOUS`` (a zero-wall
+  mug, a bowl, a lamp shade) the body is a shell for sure.
 
-``w`` is computed exactly from Embree rays (:class:`CappedWinding`: the faces plus fans
-closing their unbalanced edges are a closed surface, whose winding number is an integer
-ray count, minus the fans' own winding number). A body passing both tests is **solid by
-winding number** (``WSOLID``): its faces drive the winding counter like a closed solid's,
-and the rays whose crossings do not match (through a hole) get their intervals decided by
-``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill et al. 2018). A
-body failing either test is a thin shell; one in between is **uncertain** and also kept as
-a shell (never a flood).
+A body passing the surface and opening tests is **solid by winding number** unless its
+boundary passes close to that of a body that is not (:func:`_demote_beside_shells`: its
+``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
+(:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
+surface, whose winding number is an integer ray count, minus the fans' own winding number).
+:func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid
+body by fans where a fan fits them (the body becomes a closed solid:
+``winding_filled_bodies``); the others (``WSOLID``: coplanar openings of a wall open along a
+flat rim, cuts along two half-planes) keep their faces driving the winding counter like a
+closed solid's, and the rays whose crossings do not match (through a hole) get their
+intervals decided by ``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill
+et al. 2018). A body failing the surface test or the volume test is a thin shell; one in
+between is **uncertain** and also kept as a shell (never a flood).
 """
 
 from __future__ import annotations
@@ -40,12 +55,17 @@ W_IN = 0.75          # |w| above: inside
 W_OUT = 0.25         # |w| below: outside
 SOLID_SURFACE = 0.9  # share of surface samples that must look like a closed surface
 SHELL_SURFACE = 0.6  # below: a shell for sure
-SOLID_AMBIGUOUS = 0.08  # share of ambiguous volume samples (of the non-outside ones)
-SHELL_AMBIGUOUS = 0.25
+SHELL_AMBIGUOUS = 0.25  # share of ambiguous volume samples (of the non-outside ones)
 N_SURFACE = 64       # surface samples per body (each gives two queries)
 N_VOLUME = 256       # volume samples per body
 MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the rest: shells
 MIN_FACES = 4        # smaller bodies are shells without a test
+MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
+MAX_SLIT = 0.2      # mean radius (x size) above which a lone narrow chain is a slit
+SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit is solid
+FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
+NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
+# non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
 
 
 class WindingField:
@@ -92,6 +112,8 @@ class Judgement:
         of all, when fewer are not outside).
     field : CappedWinding or None
         The winding number of the judged bodies (as found, before any flip).
+    opening : (k,) float64 or None
+        Depth of the openings (:func:`opening_depth`) / body size.
     """
 
     bodies: np.ndarray
@@ -100,6 +122,7 @@ class Judgement:
     surface: np.ndarray
     ambiguous: np.ndarray
     field: Optional["CappedWinding"] = None
+    opening: Optional[np.ndarray] = None
 
 
 SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
@@ -168,8 +191,18 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
     behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
                           w[:, 2 * N_SURFACE:])
-    good_out = ((behind > W_IN) & (np.abs(front) < W_OUT)).mean(axis=1)
-    good_in = ((front < -W_IN) & (np.abs(behind) < W_OUT)).mean(axis=1)
+    # w near an integer on both sides (it jumps by 1 across a face): 1 behind and 0 in
+    # front on the outer surface, 2 and 1 on a face inside another part (overlapping
+    # closed parts, one of whose shared faces was dropped as a duplicate); 0 and -1 when
+    # inside out
+    # inside out. Where w is an integer on both sides without that jump the offset
+    # crossed another face (a part thinner than the offset): no information
+    rb, rf = np.round(behind), np.round(front)
+    whole = (np.abs(behind - rb) < W_OUT) & (np.abs(front - rf) < W_OUT)
+    near = whole & (rb == rf + 1)
+    told = np.maximum((near | ~whole).sum(axis=1), N_SURFACE // 2)
+    good_out = (near & (rf >= 0)).sum(axis=1) / told
+    good_in = (near & (rb <= 0)).sum(axis=1) / told
     flip = good_in > good_out
     surface = np.maximum(good_out, good_in)
     av = np.abs(vol)
@@ -178,10 +211,312 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     # share of the ambiguous among the non-outside samples (at least a quarter of all:
     # the bounding box of a cavity's wall holds almost no material)
     ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
+    # openings measured against the largest judged body whose box holds the body's (the
+    # inner wall of a hollow ball with holes through both walls: the ball's size)
+    inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
+        (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
+    outer = np.where(inside, size[None, :], 0.0).max(axis=1)
+    opening, slit = opening_depth(field, vertices, vb, outer, MAX_OPENING)
     verdict = np.full(k, UNCERTAIN, np.int8)
-    verdict[(surface >= SOLID_SURFACE) & (ambiguous <= SOLID_AMBIGUOUS)] = SOLID_W
+    # a slit is judged by the share of ambiguous volume samples it leaves, as a whole
+    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)
+            & (~slit | (ambiguous <= SLIT_AMBIGUOUS))] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
-    return Judgement(candidates, verdict, flip, surface, ambiguous, field)
+    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
+    return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
+
+
+def _demote_beside_shells(verdict, edges, vertices, owner, size):
+    """Bodies judged solid whose boundary passes within ``NEAR_OPENING`` x their size of
+    the boundary of a body that is not (the outer wall of a cup open along its rim whose
+    inner wall is not solid) become ``UNCERTAIN`` in place: their winding number was
+    judged together with the other body's, and alone it would fill what the other
+    closes (never a flood)."""
+    from scipy.spatial import cKDTree
+
+    if not len(edges):
+        return
+    bv = np.unique(edges.reshape(-1))
+    ob = owner[bv]
+    solid = verdict[ob] == SOLID_W
+    if solid.all() or not solid.any():
+        return
+    pts = np.asarray(vertices, np.float64)
+    dist, idx = cKDTree(pts[bv[solid]]).query(pts[bv[~solid]])
+    near = ob[solid][idx]
+    hit = dist <= NEAR_OPENING * size[near]
+    verdict[np.unique(near[hit])] = UNCERTAIN
+
+
+def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
+    """How deep the openings of open bodies are: per body, the largest distance from the
+    body's boundary of a point of its closing fans where ``w`` is ambiguous
+    (1/4 < |w| < 3/4), / the body's size.
+
+    A hole of radius r in a closed-in-intent surface, or the wide opening of a single-
+    surface vase, leaves ``w`` about 1/2 across the whole opening: depth ~ r. Where two
+    openings face each other across a narrow gap (walls modelled with thickness but open
+    along their rim, a thin wall with a hole through both its sides, parts with gaps
+    between them) the fans span regions where ``w`` is 0 or 1 and only a band as wide as
+    the gap is ambiguous: depth ~ half the gap. A long chain with ambiguous points that no
+    other chain's boundary bounds (a slit along a shaft, the narrow mouth of a squashed
+    cap) is narrow along its length: its depth does not show its extent, it is flagged.
+
+    Parameters
+    ----------
+    field : CappedWinding
+        Winding number of the bodies (its fans close their unbalanced edges).
+    vertices : (nv, 3) float64
+    owner : (nv,) int64
+        Body (0..k-1) of each vertex, -1 for the others.
+    size : (k,) float64
+        Bounding-box diagonal of each body.
+    min_depth : float
+        Fraction of the size below which a depth need not be known: chains whose fan lies
+        within ``min_depth`` x size of their boundary are not sampled.
+    n_fan : int
+        Fan triangles sampled per chain (at the apex and 1/4, 1/2, 3/4 of the way to the
+        middle of the triangle's boundary edge).
+
+    Returns
+    -------
+    depth : (k,) float64
+    slit : (k,) bool
+        Bodies with a slit: a chain with ambiguous points that no other chain bounds within
+        ``2 * MAX_OPENING`` x size, of mean radius above ``MAX_SLIT`` x size.
+    """
+    from scipy.spatial import cKDTree
+
+    k = len(size)
+    out = np.zeros(k)
+    slit = np.zeros(k, bool)
+    e = field.cap_edges
+    if not len(e):
+        return out, slit
+    pts = np.asarray(vertices, np.float64)
+    ci, apex = fan_chains(pts, e)
+    body = owner[e[:, 0]]
+    reach = np.zeros(len(apex))
+    np.maximum.at(reach, ci, np.linalg.norm(pts[e[:, 0]] - apex[ci], axis=1))
+    cb = np.zeros(len(apex), np.int64)
+    cb[ci] = body
+    todo = np.flatnonzero(reach > min_depth * size[cb])
+    if not len(todo):
+        return out, slit
+    # boundary polylines sampled at 1/100 of the smallest body size judged here
+    h = 0.01 * float(size[cb[todo]].min())
+    a, b = pts[e[:, 0]], pts[e[:, 1]]
+    m = np.clip(np.ceil(np.linalg.norm(b - a, axis=1) / h), 1, 64).astype(np.int64)
+    seg = np.repeat(np.arange(len(e)), m)
+    frac = (np.arange(len(seg)) - np.repeat(np.cumsum(m) - m, m)) / np.repeat(m, m)
+    tree = cKDTree(a[seg] + frac[:, None] * (b - a)[seg])
+    q, qc = fan_samples(pts, e, ci, apex, todo, size[cb], n_fan)
+    w = np.abs(field(q))
+    amb = (w > W_OUT) & (w < W_IN)
+    if amb.any():
+        # a band bounded by another chain within a plausible gap (2 x MAX_OPENING x size)
+        # is a gap; a band that only its own chain bounds (a slit, the mouth of a squashed
+        # cap) may be narrow along the whole chain
+        qa, own = q[amb], qc[amb]
+        sz = size[cb[own]]
+        k = min(64, len(seg))
+        dist, idx = tree.query(qa, k=k)
+        dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
+        other = ci[seg[idx]] != own[:, None]
+        d_other = np.where(other.any(axis=1), dist[np.arange(len(qa)), other.argmax(axis=1)],
+                           np.inf)
+        gap = d_other <= 2 * MAX_OPENING * sz
+        np.maximum.at(out, cb[own], dist[:, 0] / sz)
+        lone = np.unique(own[~gap])
+        if len(lone):
+            # a chain only its own boundary bounds, of mean radius above MAX_SLIT x size:
+            # a slit, whose extent the depth does not show
+            radius = np.bincount(ci, weights=np.linalg.norm(a - apex[ci], axis=1)) / \
+                np.bincount(ci)
+            long_ = lone[radius[lone] > MAX_SLIT * size[cb[lone]]]
+            slit[cb[long_]] = True
+    return out, slit
+
+
+def fan_samples(vertices, edges, chain, apex, chains, size, n_fan: int = 48):
+    """Points on the fans of ``chains``: at the apex and 1/4, 1/2, 3/4 of the way to the
+    middle of up to ``n_fan`` of each chain's edges, moved off the fan by 1e-3 x the
+    chain's ``size`` (where the ray count of :class:`CappedWinding` is ambiguous).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    edges : (b, 2) int64
+        Half-edges u -> v, closed by fan triangles (apex, v, u).
+    chain : (b,) int64
+    apex : (nc, 3) float64
+    chains : (j,) int64
+        Chains sampled.
+    size : (nc,) float64
+
+    Returns
+    -------
+    points : (p, 3) float64
+    owner : (p,) int64
+        Chain of each point.
+    """
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    order = np.argsort(chain, kind="stable")
+    start = np.searchsorted(chain[order], np.arange(len(apex) + 1))
+    s_ = np.array([0.25, 0.5, 0.75])
+    q, qc = [np.zeros((0, 3))], [np.zeros(0, np.int64)]
+    for c in chains:
+        mine = order[start[c]:start[c + 1]]
+        pick = mine[np.linspace(0, len(mine) - 1, min(n_fan, len(mine))).astype(np.int64)]
+        mid = 0.5 * (a[pick] + b[pick])
+        p = apex[c] + s_[None, :, None] * (mid - apex[c])[:, None, :]
+        nrm = np.cross(b[pick] - apex[c], a[pick] - apex[c])
+        nrm *= 1e-3 * size[c] / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
+        p += nrm[:, None, :]
+        q.append(np.vstack([apex[c][None] + nrm[:1], p.reshape(-1, 3)]))
+        qc.append(np.full(1 + 3 * len(pick), c))
+    return np.vstack(q), np.concatenate(qc)
+
+
+def fans_in_solid(field, vertices, edges, chain, apex, size, n_fan: int = 16):
+    """Share of the points of each chain's fan (:func:`fan_samples`) where ``|w|`` of
+    ``field`` exceeds 3/4: a fan that cuts through what the winding number calls material
+    (a piece of a sphere cut along two half-planes, closed by a fan to its centroid,
+    beside the other pieces) would lose it.
+
+    Returns
+    -------
+    (nc,) float64
+    """
+    nc = len(apex)
+    if not nc:
+        return np.zeros(0)
+    q, qc = fan_samples(np.asarray(vertices, np.float64), edges, chain, apex,
+                        np.arange(nc), size, n_fan)
+    w = np.abs(field(q))
+    return np.bincount(qc, weights=w > W_IN, minlength=nc) / np.bincount(qc, minlength=nc)
+
+
+def closing_fans(vertices, faces, body, solid, field):
+    """Fans that close the openings of the bodies ``solid`` (judged solid by winding
+    number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
+    :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
+    about 0 in a hole through a thin wall, both of whose sides are open). A body is left
+    open (decided by ``w`` at trace time) when one of its fans would coincide with another
+    (:func:`coplanar_chains`: a wall open along a flat rim) or cut through what ``w`` calls
+    material (:func:`fans_in_solid` above ``FAN_IN_SOLID``: parts with gaps between them).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (nf, 3) int64
+        Every face (zero-area ones included: they take part in the topology).
+    body : (nf,) int64
+    solid : (s,) int64
+        Bodies to close.
+    field : CappedWinding
+        The winding number they were judged by.
+
+    Returns
+    -------
+    apex : (c, 3) float64
+        New vertices, numbered from ``nv`` on.
+    fan_faces : (t, 3) int64
+    fan_body : (t,) int64
+    """
+    nv = len(vertices)
+    none = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64))
+    if not len(solid):
+        return none
+    mine = np.isin(body, solid)
+    he = unbalanced_edges(faces[mine], nv)
+    if not len(he):
+        return none
+    ci, apex = fan_chains(vertices, he, dome=0.0)
+    vbody = np.zeros(nv, np.int64)
+    vbody[faces.reshape(-1)] = np.repeat(body, 3)
+    cb = np.zeros(len(apex), np.int64)
+    cb[ci] = vbody[he[:, 0]]
+    scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    apex = fill_apex(vertices, faces[mine], he, ci, apex)
+    # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
+    reach = np.zeros(len(apex))
+    np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
+    cut = fans_in_solid(field, vertices, he, ci, apex, np.minimum(scale, 10 * reach))
+    cut[reach <= 0.01 * scale] = 0.0  # fans this close to their boundary cut little
+    skip = cb[coplanar_chains(vertices, ci, he, 1e-5 * scale) | (cut > FAN_IN_SOLID)]
+    fill = ~np.isin(cb, skip)
+    if not fill.any():
+        return none
+    idx = np.cumsum(fill) - 1 + nv
+    e = fill[ci]
+    return (apex[fill], np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1), cb[ci[e]])
+
+
+def fill_apex(vertices, faces, edges, chain, centre):
+    """Apex of the fan closing each chain of boundary half-edges: the point nearest (in
+    least squares) to the planes of the faces along the chain, the faces' surface
+    continued across the opening (the tip of a cone, the corner of a box cut off by a
+    hole; above a hole in a sphere, the apex of its tangent cone), regularised towards
+    the chain's centroid ``centre`` (where the planes are parallel: a hole in a flat
+    face); the centroid itself where the planes miss that point by more than 5 % of the
+    chain's mean radius (rms); kept within the chain's mean radius of it and inside the
+    bounding sphere of ``vertices``.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (m, 3) int64
+        Faces holding the half-edges.
+    edges : (b, 2) int64
+        Half-edges u -> v of ``faces`` that are unbalanced.
+    chain : (b,) int64
+    centre : (nc, 3) float64
+
+    Returns
+    -------
+    (nc, 3) float64
+    """
+    from .cleaning import directed_edges as _directed_edges
+
+    nv = len(vertices)
+    src, dst = _directed_edges(faces)
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
+                     len(key) - 1)
+    face = order[pos] // 3
+    a, b, c = (vertices[faces[face, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    d = np.einsum("ij,ij->i", n, a)
+    nc = len(centre)
+    cnt = np.bincount(chain, minlength=nc).astype(np.float64)
+    A = np.zeros((nc, 3, 3))
+    np.add.at(A, chain, n[:, :, None] * n[:, None, :])
+    rhs = np.zeros((nc, 3))
+    np.add.at(rhs, chain, n * d[:, None])
+    lam = 1e-3 * cnt
+    A += lam[:, None, None] * np.eye(3)
+    rhs += lam[:, None] * centre
+    x = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+    radius = np.bincount(chain, weights=np.linalg.norm(vertices[edges[:, 0]] - centre[chain],
+                                                       axis=1), minlength=nc) / cnt
+    # planes that do not meet near one point (a cut along a great circle of a sphere):
+    # the centroid
+    res = np.bincount(chain, weights=(np.einsum("ij,ij->i", n, x[chain]) - d) ** 2,
+                      minlength=nc)
+    # (not for a single missing triangle: it is closed by itself)
+    meet = (np.sqrt(res / cnt) <= 0.05 * radius) & (cnt > 3)
+    x = np.where(meet[:, None], x, centre)
+    off = x - centre
+    far = np.linalg.norm(off, axis=1)
+    x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
+    # inside the mesh's bounding sphere (no ray may find more material than its diameter)
+    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
+    r = np.linalg.norm(x - mid, axis=1)
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
@@ -301,52 +636,39 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     return thick
 
 
-def closing_caps(vertices, faces, dome: float = 0.01) -> np.ndarray:
-    """Triangles that close ``faces``: one fan triangle per unit of edge imbalance (an edge
-    used more often in one direction than in the other: a boundary edge, an inconsistently
-    wound non-manifold edge), to the centroid of the connected chain of such edges. The
-    faces together with their caps are balanced (a closed, consistently oriented surface),
-    so their winding number is an integer: the signed crossing count of any ray. Each apex
-    is raised by ``dome`` x its chain's mean radius along the fan's normal.
+def unbalanced_edges(faces, nv) -> np.ndarray:
+    """Half-edges ``u -> v`` (b, 2) that close ``faces``: one per unit of edge imbalance
+    (an undirected edge used more often in one direction than in the other: a boundary
+    edge, an inconsistently wound non-manifold edge), in the surplus direction. The edge
+    counts are those of :func:`render.cleaning.edge_net`."""
+    from .cleaning import edge_net
 
-    Returns
-    -------
-    (c, 3, 3) float64
-    """
-
-    nv = len(vertices)
-    d = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    lo, hi = np.minimum(d[:, 0], d[:, 1]), np.maximum(d[:, 0], d[:, 1])
-    uniq, first, inv = np.unique(lo * nv + hi, return_index=True, return_inverse=True)
-    net = np.bincount(inv.reshape(-1), weights=np.where(d[:, 0] < d[:, 1], 1, -1),
-                      minlength=len(uniq)).astype(np.int64)
+    a, b, net = edge_net(faces, nv)
     bad = np.flatnonzero(net != 0)
-    if not len(bad):
-        return np.zeros((0, 3, 3))
-    a, b = lo[first[bad]], hi[first[bad]]
-    u = np.where(net[bad] > 0, a, b)  # the surplus direction u -> v
-    v = np.where(net[bad] > 0, b, a)
+    u = np.where(net[bad] > 0, a[bad], b[bad])  # the surplus direction u -> v
+    v = np.where(net[bad] > 0, b[bad], a[bad])
     rep = np.abs(net[bad])
-    return fans(vertices, np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1), dome)
+    return np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1)
 
 
-def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
-    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
-    being the centroid of the connected chain of edges it belongs to (non-simple
-    boundaries, such as two holes touching at a vertex, make one chain), raised by
-    ``dome`` x the chain's mean radius along the fan's normal (so that the fans of two
-    coplanar openings, the outer and inner rim of a cup, never coincide).
+def fan_chains(vertices, edges, dome: float = 0.01):
+    """The connected chains of half-edges ``edges`` (b, 2) (non-simple boundaries, such as
+    two holes touching at a vertex, make one chain) and the apex of each chain's fan: its
+    centroid, raised by ``dome`` x the chain's mean radius along the fan's normal (so that
+    the fans of two coplanar openings, the outer and inner rim of a cup, never coincide).
 
     Returns
     -------
-    (b, 3, 3) float64
+    chain : (b,) int64
+        Chain of each half-edge.
+    apex : (nc, 3) float64
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if not len(e):
-        return np.zeros((0, 3, 3))
+        return np.zeros(0, np.int64), np.zeros((0, 3))
     u, v = e[:, 0], e[:, 1]
     nv = len(vertices)
     g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
@@ -362,17 +684,72 @@ def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
     nrm = np.linalg.norm(vec, axis=1, keepdims=True)
     radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
     centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
-    return np.stack([centre[ci], pts[v], pts[u]], axis=1)
+    return ci, centre
+
+
+def coplanar_chains(vertices, chain, edges, tol):
+    """Which chains of half-edges (``chain`` (b,) from :func:`fan_chains`, ``edges``
+    (b, 2)) are plane loops lying in the plane of another such chain (to ``tol``, world
+    units): the outer and inner rim of a wall open along a flat rim. Fans closing both
+    would coincide (of opposite orientations).
+
+    Returns
+    -------
+    (nc,) bool
+    """
+    nc = int(chain.max()) + 1 if len(chain) else 0
+    out = np.zeros(nc, bool)
+    if nc < 2:
+        return out
+    pts = np.asarray(vertices, np.float64)
+    u = edges[:, 0]
+    cnt = np.bincount(chain, minlength=nc)
+    centre = np.stack([np.bincount(chain, weights=pts[u, k], minlength=nc)
+                       for k in range(3)], axis=1) / cnt[:, None]
+    vec = np.stack([np.bincount(chain, weights=x, minlength=nc)
+                    for x in np.cross(pts[edges[:, 1]] - centre[chain],
+                                      pts[u] - centre[chain]).T], axis=1)
+    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    off = np.abs(np.einsum("ij,ij->i", pts[u] - centre[chain], n[chain]))
+    flat = np.zeros(nc)
+    np.maximum.at(flat, chain, off)
+    plane = np.flatnonzero((flat <= tol) & (cnt >= 3))
+    if len(plane) < 2 or len(plane) > 1500:
+        return out
+    c, nn = centre[plane], n[plane]
+    parallel = np.abs(nn @ nn.T) >= 1.0 - 1e-6
+    dist = np.abs(np.einsum("jk,ik->ij", c, nn) - np.einsum("ik,ik->i", c, nn)[:, None])
+    same = parallel & (dist <= tol)
+    np.fill_diagonal(same, False)
+    out[plane[same.any(axis=1)]] = True
+    return out
+
+
+def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
+    """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
+    being that of its chain (:func:`fan_chains`).
+
+    Returns
+    -------
+    (b, 3, 3) float64
+    """
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if not len(e):
+        return np.zeros((0, 3, 3))
+    ci, apex = fan_chains(vertices, e, dome)
+    pts = np.asarray(vertices, np.float64)
+    return np.stack([apex[ci], pts[e[:, 1]], pts[e[:, 0]]], axis=1)
 
 
 class CappedWinding:
     """Generalised winding number of a face set F from Embree rays.
 
-    With C = :func:`closing_caps` (F), F and C together are a closed, consistently oriented
-    surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the signed count of the crossings of
-    F and C by one ray from ``p`` (an integer, from Embree casts), ``w_C`` the winding
-    number of the few caps (libigl, on the caps only). No hierarchy is built over F: the
-    cost is an Embree scene (shared with the tracer when given) and a few casts per point.
+    With C the :func:`fans` closing the :func:`unbalanced_edges` of F, F and C together are
+    a closed, consistently oriented surface, so ``w_F(p) = W(p) - w_C(p)``: ``W`` is the
+    signed count of the crossings of F and C by one ray from ``p`` (an integer, from Embree
+    casts), ``w_C`` the winding number of the few caps (libigl, on the caps only). No
+    hierarchy is built over F: the cost is an Embree scene (shared with the tracer when
+    given) and a few casts per point.
 
     Parameters
     ----------
@@ -391,7 +768,8 @@ class CappedWinding:
     def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
-        self.caps = closing_caps(vertices, faces)
+        self.cap_edges = unbalanced_edges(faces, len(vertices))
+        self.caps = fans(vertices, self.cap_edges)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)
         self.counted = counted
         self.step = float(step)

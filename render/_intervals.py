@@ -323,7 +323,7 @@ def _concave_neighbours(f, area, above, limit) -> bool:
 def _edge_verdict(f, nv, area, above, thr, margin, connected):
     """The edge test of :func:`_convexity` once the certificates are passed: closed,
     consistently wound, connected, and every pair of faces across an edge convex."""
-    from ._prepare import _components, _directed_edges
+    from .cleaning import components as _components, directed_edges as _directed_edges
 
     src, dst = _directed_edges(f)
     if (src == dst).any():

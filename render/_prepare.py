@@ -35,10 +35,8 @@ import numpy as np
 
 from .cleaning import (column_bounds, components, duplicate_face_groups, edge_balance,
                        merge_by_position, repeated_vertex_faces)
-# render._intervals imports these two under their former names
-from .cleaning import components as _components, directed_edges as _directed_edges  # noqa: F401
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, judge_open_bodies)
+                      CappedWinding, closing_fans, judge_open_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -418,16 +416,19 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
-    faces, verdict = _judge_open(vertices, faces, body, flat, closed, verdict, info)
-    wsolid = verdict == SOLID_W
+    vertices, faces, body, flat, verdict, filled = _judge_open(vertices, faces, body, flat,
+                                                               closed, verdict, info)
+    wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
-    faces = _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info)
+    # (the bodies closed by filling their openings were oriented by the winding number)
+    faces = _orient_closed(vertices, faces, body, closed, wsolid | filled, vol, scale, info)
+    closed = closed | filled
     # zero-area slivers took part in the topology; the scene does without them
     if flat.any():
         faces, body = faces[~flat], body[~flat]
     kind = np.where(closed[body], SOLID, np.where(wsolid[body], WSOLID, SHELL)).astype(np.int8)
-    _count_kinds(info, closed, wsolid, verdict, kind)
+    _count_kinds(info, closed, wsolid, filled, verdict, kind)
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
@@ -571,30 +572,35 @@ def _fill_body_holes(vertices, f, boundary, fill_holes, nv_total):
     return nv_new, nf_new, n_filled
 
 
-def _count_kinds(info, closed, wsolid, verdict, kind):
-    """Body and face counts per kind into ``info``."""
+def _count_kinds(info, closed, wsolid, filled, verdict, kind):
+    """Body and face counts per kind into ``info`` (``filled``: bodies closed by fans,
+    counted as winding-number solids, not as closed)."""
     nb = len(closed)
     solid_body = closed | wsolid
     info["solid_bodies"] = int(solid_body.sum())
     info["shell_bodies"] = int(nb - solid_body.sum())
-    info["closed_bodies"] = int(closed.sum())
-    info["winding_solid_bodies"] = int(wsolid.sum())
+    info["closed_bodies"] = int((closed & ~filled).sum())
+    info["winding_solid_bodies"] = int((verdict == SOLID_W).sum())
+    info["winding_filled_bodies"] = int(filled.sum())
     info["uncertain_bodies"] = int((verdict == UNCERTAIN).sum())
     info["winding_shell_bodies"] = int((verdict == SHELL_W).sum())
-    info["untested_bodies"] = int(nb - closed.sum() - (verdict > 0).sum())
+    info["untested_bodies"] = int(nb - (closed & ~filled).sum() - (verdict > 0).sum())
     info["shell_faces"] = int((kind == SHELL).sum())
 
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
-    bodies found inside out. Returns ``(faces, verdict (nb,) int8)``."""
+    bodies found inside out and closes the openings of those judged solid with fans where
+    a fan fits (:func:`render._inside.closing_fans`). Returns ``(vertices, faces, body,
+    flat, verdict (nb,) int8, filled (nb,) bool)``, the fans appended."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
     cand = np.flatnonzero(open_ & (nfaces >= MIN_FACES))
     info["winding_flipped"] = 0
+    filled = np.zeros(nb, bool)
     if not len(cand):
-        return faces, verdict
+        return vertices, faces, body, flat, verdict, filled
     if len(cand) > MAX_JUDGED:
         tri = vertices[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
@@ -610,7 +616,15 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
         info["winding_flipped"] = int(len(flip))
-    return faces, verdict
+    # openings of the solid bodies closed by fans (render._inside.closing_fans)
+    apex, ff, fb = closing_fans(vertices, faces, body, j.bodies[j.verdict == SOLID_W], j.field)
+    if len(ff):
+        vertices = np.concatenate([vertices, apex])
+        faces = np.concatenate([faces, ff])
+        body = np.concatenate([body, fb])
+        flat = np.concatenate([flat, np.zeros(len(ff), bool)])
+        filled[np.unique(fb)] = True
+    return vertices, faces, body, flat, verdict, filled
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):

@@ -211,6 +211,30 @@ def _edge_keys(faces, nv):
     return src * nv + dst, dst * nv + src, src, dst
 
 
+def _edge_groups(fwd, rev, src, dst):
+    """Undirected edges of the directed edges (:func:`_edge_keys`): the edge of each
+    directed edge (``inv``, edges numbered in order of ``min * nv + max``), and per edge its
+    balance ``net`` (uses min -> max minus uses max -> min), its use count and one of its
+    directed edges."""
+    sign = np.where(src < dst, 1, -1)
+    order, new = _groups(np.minimum(fwd, rev), stable=False)
+    inv = _inverse(order, new)
+    nu = int(np.count_nonzero(new))
+    net = np.bincount(inv, weights=sign, minlength=nu)
+    use = np.bincount(inv, minlength=nu)
+    return inv, net, use, order[new]
+
+
+def edge_net(faces, nv):
+    """Undirected edges ``a < b`` of ``faces`` ((e,) each, ordered by ``a * nv + b``) and
+    their balance ``net`` (e,) int64: uses a -> b minus uses b -> a (0 on every edge of a
+    closed, consistently oriented surface)."""
+    fwd, rev, src, dst = _edge_keys(faces, nv)
+    _, net, _, first = _edge_groups(fwd, rev, src, dst)
+    s, d = src[first], dst[first]
+    return np.minimum(s, d), np.maximum(s, d), net.astype(np.int64)
+
+
 def edge_uses(faces, nv: int) -> Tuple[np.ndarray, bool]:
     """How often each undirected edge is used, and whether winding is consistent.
 
@@ -254,13 +278,7 @@ def edge_balance(faces, nv):
     if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
         m = len(faces)
         return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
-    key = np.minimum(fwd, rev)
-    sign = np.where(src < dst, 1, -1)
-    order, new = _groups(key, stable=False)
-    inv = _inverse(order, new)
-    nu = int(np.count_nonzero(new))
-    net = np.bincount(inv, weights=sign, minlength=nu)
-    use = np.bincount(inv, minlength=nu)
+    inv, net, use, _ = _edge_groups(fwd, rev, src, dst)
     balanced_edge = net[inv] == 0
     manifold_edge = use[inv] <= 2
     boundary_edge = use[inv] == 1
