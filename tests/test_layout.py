@@ -91,18 +91,37 @@ def _code_lines(node) -> int:
     return n
 
 
-@pytest.mark.parametrize("package", ["shards", "thickgen", "train_geometry"])
+#: files whose functions are being split by other branches right now; the lead empties this
+#: set when their splits are merged (then every file of the packages is held to the rule)
+NOT_YET_SPLIT = {"render/_prepare.py", "render/_inside.py", "render/cleaning.py",
+                 "render/materials.py"}
+
+
+def _long_functions(path: pathlib.Path, limit: int = 80) -> list:
+    """``"path:line name lines"`` for each function (nested ones too) in ``path`` with more
+    than ``limit`` lines of code."""
+    return [f"{path.relative_to(ROOT)}:{node.lineno} {node.name} {_code_lines(node)}"
+            for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and _code_lines(node) > limit]
+
+
+@pytest.mark.parametrize("package", PACKAGES)
 def test_no_function_over_80_lines(package):
-    """Issue 13's aim: no function in these packages over ~80 lines (of code; the docstring
-    left out), each named for its one job."""
-    long = []
-    for path in sorted((ROOT / package).rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                if _code_lines(node) > 80:
-                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} "
-                                f"{_code_lines(node)}")
+    """Issue 13's aim: no function in the packages over ~80 lines (of code; the docstring
+    left out), each named for its one job (files in ``NOT_YET_SPLIT`` excepted)."""
+    long = [entry for path in sorted((ROOT / package).rglob("*.py"))
+            if path.relative_to(ROOT).as_posix() not in NOT_YET_SPLIT
+            for entry in _long_functions(path)]
     assert not long, long
+
+
+def test_function_length_rule_can_fail():
+    """The rule sees a long function: the counter on a 90-line function with a docstring."""
+    body = "\n".join(f"    x{i} = {i}" for i in range(90))
+    tree = ast.parse(f'def f():\n    """doc\n    more doc"""\n{body}\n')
+    assert _code_lines(tree.body[0]) == 91
+    assert all((ROOT / name).is_file() for name in NOT_YET_SPLIT)
 
 
 @pytest.mark.parametrize("package", ["render", "shards", "thickgen", "train_geometry"])
