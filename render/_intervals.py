@@ -16,6 +16,7 @@ import logging
 import numpy as np
 
 from ._crossings import _advance, _dot
+from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
 from .camera import Camera
 
@@ -560,8 +561,6 @@ def _plane_keys(vt, ft, tol_normal, tol_offset):
 def contact_scenes(vertices, faces, csign, robust: bool = True):
     """``(csign, scene of the +1 contact faces, scene of the -1 ones)`` for :func:`_cast`
     (a scene is None when it has no face; primitive ids are not used)."""
-    from ._inside import embree_scene
-
     out = [csign]
     for s in (1, -1):
         f = np.asarray(faces)[csign == s]

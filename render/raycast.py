@@ -46,7 +46,8 @@ import numpy as np
 from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
                          _cast_convex, _is_convex_solid, _ray_box, contact_faces, contact_scenes,
                          hull_signs)
-from ._inside import WindingField, embree_scene, fans, resolve_rays
+from ._embree import embree_scene
+from ._inside import WindingField, fans, resolve_rays
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
