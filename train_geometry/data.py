@@ -110,6 +110,9 @@ class AugmentConfig:
     brightness, contrast, saturation : maximum relative change (uniform in ``1 +- x``).
     color_cast : maximum per-channel gain change (white balance shift).
     color_prob : probability that colour shifts are applied at all.
+    whiten : probability that the image is faded toward white, ``255 - k (255 - x)`` with ``k``
+        uniform in :data:`WHITEN_RANGE`: the white background stays white and the object turns
+        pale, as a white object on the white background looks (docs/train.md, item 4 ablations).
     """
 
     rotation: float = opt(360.0, "maximum rotation in degrees (uniform in [-r/2, r/2])")
@@ -121,13 +124,15 @@ class AugmentConfig:
     saturation: float = opt(0.3, "maximum relative saturation change")
     color_cast: float = opt(0.05, "maximum per-channel gain change (white balance)")
     color_prob: float = opt(0.8, "probability that colour shifts are applied at all")
+    whiten: float = opt(0.0, "probability of fading the image toward white (pale objects on "
+                             "the white background)")
 
     def __post_init__(self):
         lo, hi = self.scale
         if not 0 < lo <= hi:
             raise ValueError(f"scale range must satisfy 0 < lo <= hi, got {self.scale}")
-        if not 0 <= self.mirror <= 1 or not 0 <= self.color_prob <= 1:
-            raise ValueError("mirror and color_prob are probabilities in [0, 1]")
+        if not all(0 <= p <= 1 for p in (self.mirror, self.color_prob, self.whiten)):
+            raise ValueError("mirror, color_prob and whiten are probabilities in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -284,8 +289,26 @@ def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom:
     return img, t
 
 
+#: range of the share of contrast to white that ``AugmentConfig.whiten`` keeps
+WHITEN_RANGE = (0.1, 0.5)
+
+
+def whiten(rgb: np.ndarray, k: float) -> np.ndarray:
+    """(H, W, 3) uint8 faded toward white: ``255 - k (255 - x)`` (white stays white)."""
+    v = np.arange(256, dtype=np.float32)
+    lut = np.clip(255.0 - k * (255.0 - v) + 0.5, 0, 255).astype(np.uint8)
+    return cv2.LUT(rgb, lut)
+
+
 def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """Brightness, contrast, per-channel gain (one LUT pass) and saturation on (H, W, 3) uint8."""
+    """Brightness, contrast, per-channel gain (one LUT pass) and saturation on (H, W, 3) uint8,
+    then, with probability ``cfg.whiten``, :func:`whiten` (no draw when ``cfg.whiten`` is 0)."""
+    if cfg.whiten > 0 and rng.random() < cfg.whiten:
+        return whiten(_jitter(rgb, rng, cfg), rng.uniform(*WHITEN_RANGE))
+    return _jitter(rgb, rng, cfg)
+
+
+def _jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     if rng.random() >= cfg.color_prob:
         return rgb
     b = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)

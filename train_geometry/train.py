@@ -63,7 +63,7 @@ from .model import GeometryModel, ModelOptions, create_geometry_model, read_chec
 from .model import resolve_device, save_checkpoint
 from .skips import BadSampleBudget
 
-__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "lr_lambda", "RUN_FILES"]
+__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "log_l1", "lr_lambda", "RUN_FILES"]
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,9 @@ _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "f
                "sum_rel_err", "max_err", "time_s")
 
 OPTIMIZERS = ("adamw", "adadelta")
-LOSSES = ("l1", "mse", "smooth_l1")
+LOSSES = ("l1", "mse", "smooth_l1", "log_l1")
+#: scale of the ``log_l1`` loss (image widths): below it errors count as in L1, above it relatively
+LOG_L1_SCALE = FOREGROUND
 AMP_MODES = ("auto", "bf16", "off")
 VAL_METRICS = ("mae", "fg_mae", "sum_rel_err", "max_err", "loss")
 
@@ -230,6 +232,8 @@ def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
     """Loss on (B, G, G) grids (see the module docstring)."""
     if kind == "l1":
         e = (pred - target).abs()
+    elif kind == "log_l1":
+        e = log_l1(pred, target)
     elif kind == "mse":
         e = (pred - target) ** 2
     else:
@@ -239,6 +243,21 @@ def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
         fg = target > FOREGROUND
         loss = loss + fg_weight * (e * fg).sum() / fg.sum().clamp_min(1)
     return loss
+
+
+def log_l1(pred: torch.Tensor, target: torch.Tensor, scale: float = LOG_L1_SCALE) -> torch.Tensor:
+    """Per-cell ``scale * |log(1 + pred/scale) - log(1 + target/scale)|`` (same shape as the
+    inputs, both ``>= 0``).
+
+    About ``|pred - target|`` for cells thinner than ``scale`` (the background and thin walls)
+    and about ``scale * |log(pred / target)|`` for thick ones: an error of 0.1 costs as much on
+    a cell of 1/32 as an error of 50 % on a cell of 0.5. Its per-cell minimiser is the median,
+    as for L1 (the transform is monotone), but the gradient falls as ``scale / (scale + pred)``
+    where L1's stays 1: thick cells are scored by their relative error, so the thin background,
+    walls and boards weigh more against the thick middle of a solid.
+    """
+    s = float(scale)
+    return s * (torch.log1p(pred / s) - torch.log1p(target.clamp_min(0) / s)).abs()
 
 
 def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
