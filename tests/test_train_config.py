@@ -63,17 +63,22 @@ def test_old_config_yaml_and_checkpoint_load_to_the_same_flat_form():
                                      head_channels=4)
     assert cfg.loader == LoaderOptions(aug=AugmentConfig(rotation=90.0, scale=(0.9, 1.0)),
                                        shuffle_buffer=8, num_workers=0)
-    assert cfg.to_dict() == d and list(cfg.to_dict()) == list(d)     # same keys, same order
+    # same keys, same order; options added since (aug.whiten) follow at their defaults
+    d = dict(d, aug=dict(d["aug"], whiten=0.0))
+    assert cfg.to_dict() == d and list(cfg.to_dict()) == list(d)
+    assert list(cfg.to_dict()["aug"]) == list(d["aug"])
     assert (yaml.safe_dump({"train": cfg.to_dict()}, sort_keys=False)
             == yaml.safe_dump({"train": d}, sort_keys=False))
     ck = torch.load(os.path.join(LEGACY, "last.pt"), map_location="cpu", weights_only=True)
     saved = ck["extra"]["train_config"]
-    assert TrainConfig.from_dict(saved).to_dict() == saved
+    assert TrainConfig.from_dict(saved).to_dict() == dict(saved,
+                                                          aug=dict(saved["aug"], whiten=0.0))
     # the options --resume compares: everything but the 13 runtime fields of the old code
     runtime = {"resume", "stop_after", "progress", "tensorboard", "threads", "log_every",
                "num_workers", "device", "out_dir", "data_dir", "overwrite", "max_bad_samples",
                "max_bad_fraction"}
-    assert cfg.fingerprint() == {k: v for k, v in saved.items() if k not in runtime}
+    assert cfg.fingerprint() == {k: (dict(v, whiten=0.0) if k == "aug" else v)
+                                 for k, v in saved.items() if k not in runtime}
 
 
 def test_old_run_resumes_with_the_same_numbers(legacy_shards, tmp_path, caplog):

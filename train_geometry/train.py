@@ -525,7 +525,8 @@ def _check_resumable(config: TrainConfig, ck: Dict[str, Any], path: str, model_c
                          f"this run asks for {config.optimizer!r}: resume with the same "
                          "optimizer or train into a new --out")
     fp = config.fingerprint()
-    changed = sorted(k for k in saved_tc if k in fp and saved_tc[k] != fp[k])
+    saved_fp = _saved_fingerprint(saved_tc, config)
+    changed = sorted(k for k in saved_fp if k in fp and saved_fp[k] != fp[k])
     saved_p = [round(s["probability"], 9) for s in ex.get("data_sources") or []]
     if saved_p and saved_p != [round(s["probability"], 9) for s in plan.sources] and warn:
         log.warning("%s: resuming with another data mix: probabilities %s -> %s",
@@ -534,6 +535,18 @@ def _check_resumable(config: TrainConfig, ck: Dict[str, Any], path: str, model_c
         log.warning("%s: resuming with changed options %s (the schedule, lr and weight "
                     "decay follow this run's values)", path,
                     ", ".join(f"{k}: {saved_tc[k]!r} -> {fp[k]!r}" for k in changed))
+
+
+def _saved_fingerprint(saved_tc: Dict[str, Any], config: TrainConfig) -> Dict[str, Any]:
+    """The fingerprint of a saved run's flat config, options added since it was saved at their
+    defaults (a run saved before ``aug.whiten`` existed trained without it: not a change); the
+    saved mapping itself when it does not load (e.g. written by a newer version)."""
+    try:
+        return TrainConfig.from_dict(dict(saved_tc, data_dir=config.data_dir,
+                                          out_dir=config.out_dir, resume=False,
+                                          overwrite=False)).fingerprint()
+    except (ValueError, TypeError):
+        return saved_tc
 
 
 class _Trainer:
