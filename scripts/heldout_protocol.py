@@ -603,7 +603,13 @@ def main(argv=None) -> int:
     meta.update({"recipe": recipe_name, "recipe_sizes": recipe.__dict__ | {"fit": list(recipe.fit)},
                  "train_note": f"solids:{recipe.solid_models} ({recipe.solid_views} view(s) "
                                f"each) + YCB scans ({recipe.ycb_views} views each)"})
-    if a.arm:
+    if a.arm:   # what the collect step found, from the protocol folder's own meta
+        parent = os.path.join(out, "heldout_meta.json")
+        if os.path.exists(parent):
+            with open(parent) as f:
+                pm = json.load(f)
+            meta.update({k: pm[k] for k in ("heldout_models", "ycb_models", "categories")
+                         if k in pm})
         meta.update({"arm": a.arm, "fit_args": a.fit_args})
     meta.setdefault("times_s", {})
     checkpoint = a.checkpoint or os.path.join(work, "run", "best.pt")

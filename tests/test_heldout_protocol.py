@@ -93,13 +93,14 @@ def test_arm_reports_into_its_own_folder(tmp_path, capsys):
                         "zeros": {"mae": 0.063, "fg_mae": 0.25, "iou": 0.0}},
           "volume": {"gap_closed": 0.2, "error": {"model": 0.5, "true": 0.4, "lwh": 0.6}}}
     (arm / "heldout_eval.json").write_text(json.dumps(ev))
+    (tmp_path / "heldout_meta.json").write_text(json.dumps({"heldout_models": 46, "times_s": {}}))
     assert hp.main(["--out", str(tmp_path), "--arm", "lossA", "--steps", "report",
                     "--fit-args", "--epochs 2 --loss log_l1"]) == 0
     res = json.loads((arm / "heldout_results.json").read_text())
     assert res["rows"]["model"]["grid_mae"] == 0.05
     assert res["rows"]["silhouette"]["grid_mae"] == 0.06
     assert res["volume"]["gap_closed"] == 0.2
-    assert res["meta"]["arm"] == "lossA"
+    assert res["meta"]["arm"] == "lossA" and res["meta"]["heldout_models"] == 46
     assert res["meta"]["recipe_sizes"]["fit"][-4:] == ["--epochs", "2", "--loss", "log_l1"]
     assert not (tmp_path / "heldout_results.json").exists()
     assert "| model | 0.0500 | 0.150 | 0.700 |" in capsys.readouterr().out
