@@ -157,7 +157,7 @@ class Mix:
         """The generators' grid, when the manifests record one (they must agree)."""
         grids = {i.grid for i in self.infos if i.grid}
         if len(grids) > 1:
-            raise ValueError(f"data sources record different grids: "
+            raise ValueError("data sources record different grids: "
                              + ", ".join(f"{s.path}: {i.grid}" for s, i in zip(self.sources,
                                                                               self.infos)))
         return grids.pop() if grids else None
