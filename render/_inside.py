@@ -128,7 +128,8 @@ class Judgement:
 SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
 
 
-def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judgement:
+def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
+                      cap_edges=None) -> Judgement:
     """Judge open bodies by the winding number of all of them together.
 
     Parameters
@@ -141,6 +142,8 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
         Open bodies to judge, sorted (already capped and filtered by size).
     seed : int
         Seed of the sample points (fixed: same mesh, same decision).
+    cap_edges : (b, 2) int64, optional
+        :func:`unbalanced_edges` of the candidates' faces, when already known.
 
     Returns
     -------
@@ -155,7 +158,8 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0) -> Judge
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
     f = faces[fidx]
-    field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))))
+    field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
+                          cap_edges=cap_edges)
     rng = np.random.default_rng(seed)
     v0 = vertices[f[:, 0]]
     cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
@@ -397,7 +401,7 @@ def fans_in_solid(field, vertices, edges, chain, apex, size, n_fan: int = 16):
     return np.bincount(qc, weights=w > W_IN, minlength=nc) / np.bincount(qc, minlength=nc)
 
 
-def closing_fans(vertices, faces, body, solid, field):
+def closing_fans(vertices, faces, body, solid, field, edges=None):
     """Fans that close the openings of the bodies ``solid`` (judged solid by winding
     number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
     :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
@@ -416,6 +420,9 @@ def closing_fans(vertices, faces, body, solid, field):
         Bodies to close.
     field : CappedWinding
         The winding number they were judged by.
+    edges : (b, 2) int64, optional
+        :func:`unbalanced_edges` of the faces of ``solid``, when known (the field's
+        ``cap_edges`` when it was built on exactly these faces).
 
     Returns
     -------
@@ -429,7 +436,7 @@ def closing_fans(vertices, faces, body, solid, field):
     if not len(solid):
         return none
     mine = np.isin(body, solid)
-    he = unbalanced_edges(faces[mine], nv)
+    he = unbalanced_edges(faces[mine], nv) if edges is None else edges
     if not len(he):
         return none
     ci, apex = fan_chains(vertices, he, dome=0.0)
@@ -643,7 +650,12 @@ def unbalanced_edges(faces, nv) -> np.ndarray:
     counts are those of :func:`render.cleaning.edge_net`."""
     from .cleaning import edge_net
 
-    a, b, net = edge_net(faces, nv)
+    return half_edges(*edge_net(faces, nv))
+
+
+def half_edges(a, b, net) -> np.ndarray:
+    """:func:`unbalanced_edges` from edge counts (:func:`render.cleaning.edge_net`'s
+    ``(a, b, net)``, or a subset of them in the same order)."""
     bad = np.flatnonzero(net != 0)
     u = np.where(net[bad] > 0, a[bad], b[bad])  # the surplus direction u -> v
     v = np.where(net[bad] > 0, b[bad], a[bad])
@@ -763,12 +775,16 @@ class CappedWinding:
     step : float
         Re-cast offset (world units).
     max_hits : int
+    cap_edges : (b, 2) int64, optional
+        :func:`unbalanced_edges` of F, when already known.
     """
 
-    def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256):
+    def __init__(self, vertices, faces, scene=None, counted=None, step=1e-6, max_hits=256,
+                 cap_edges=None):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
-        self.cap_edges = unbalanced_edges(faces, len(vertices))
+        self.cap_edges = unbalanced_edges(faces, len(vertices)) if cap_edges is None \
+            else cap_edges
         self.caps = fans(vertices, self.cap_edges)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)
         self.counted = counted

@@ -34,9 +34,9 @@ from typing import Dict
 import numpy as np
 
 from .cleaning import (column_bounds, components, duplicate_face_groups, edge_balance,
-                       merge_by_position, repeated_vertex_faces)
+                       edge_state, merge_by_position, repeated_vertex_faces)
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, closing_fans, judge_open_bodies)
+                      CappedWinding, closing_fans, half_edges, judge_open_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +176,19 @@ def _drop_bad_faces(vertices, faces, scale):
     area2 = _by_blocks(vertices, f, _double_area)
     flat = area2 <= (1e-12 * scale * scale)
     return f, flat, cancel, int(repeated.sum()), n_dup
+
+
+def _rewind(vertices, faces, manifold, conflict):
+    """Consistently wound faces of one body: ``faces`` itself when nothing changes.
+
+    A manifold body goes to trimesh's breadth-first re-winding (:func:`_fix_winding`),
+    except when no edge is used twice in one direction (``conflict`` False): trimesh
+    leaves such a body as it is (``is_winding_consistent``), so it is not asked. Other
+    bodies are re-wound by patches (:func:`_orient_patches`)."""
+    if manifold and not conflict:
+        return faces
+    f2 = _fix_winding(vertices, faces) if manifold else _orient_patches(vertices, faces)
+    return faces if np.array_equal(f2, faces) else f2
 
 
 def _fix_winding(vertices, faces):
@@ -403,13 +416,14 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     vertices, faces, flat, cancel, bounds, scale, info = _clean(mesh, name)
     body = components(faces, len(vertices))
     nb = int(body.max()) + 1
-    balanced, manifold, boundary = edge_balance(faces, len(vertices))
+    balanced, manifold, boundary, conflict, net0 = edge_state(faces, len(vertices))
+    found = (faces, net0)  # the faces and edge counts as found
     body_balanced = np.bincount(body, weights=~balanced, minlength=nb) == 0
     body_manifold = np.bincount(body, weights=~manifold, minlength=nb) == 0
     info.update(bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
     vertices, faces, body, flat, open_edges = _repair_bodies(
-        vertices, faces, body, flat, cancel, body_balanced, body_manifold, fill_holes, info,
-        name)
+        vertices, faces, body, flat, cancel, body_balanced, body_manifold,
+        (balanced, boundary, conflict), fill_holes, info, name)
 
     # --- closed bodies with zero volume (a double-sided sheet) are not solids
     vol = _signed_volumes(vertices, faces, body, nb)
@@ -417,7 +431,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
     vertices, faces, body, flat, verdict, filled = _judge_open(vertices, faces, body, flat,
-                                                               closed, verdict, info)
+                                                               closed, verdict, info, found)
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
@@ -480,11 +494,13 @@ def _bodies_to_repair(body, nb, body_balanced, body_manifold, name):
     return todo
 
 
-def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_manifold,
+def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_manifold, state,
                    fill_holes, info, name):
     """Per-body repairs of the bodies that are not balanced (see the module docstring):
     fins dropped (marked ``flat``) when that closes a body, bodies re-wound, small holes
-    filled. Updates ``flat``, ``body_balanced`` and ``info`` in place.
+    filled. Updates ``flat``, ``body_balanced`` and ``info`` in place. ``state`` is
+    ``(balanced, boundary, conflict)`` of :func:`render.cleaning.edge_state` on ``faces``
+    (an edge belongs to one body: a body left as it is keeps its rows).
 
     Returns
     -------
@@ -514,15 +530,18 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
             info["fins_dropped"] += int(c.sum())
             body_balanced[b] = True
             continue
-        # manifold: trimesh's breadth-first re-winding (faster); otherwise by patches
-        f2 = _fix_winding(vertices, f) if body_manifold[b] else _orient_patches(vertices, f)
-        if not np.array_equal(f2, f):
+        f2 = _rewind(vertices, f, body_manifold[b], state[2][fidx].any())
+        if f2 is f:  # as found: the rows of the whole mesh hold
+            if body_balanced[b]:
+                continue
+            bal, bnd = state[0][fidx], state[1][fidx]
+        else:
             info["rewound"] += 1
-        f = f2
-        faces[fidx] = f
-        if body_balanced[b]:
-            continue
-        bal, _, bnd = edge_balance(f, nv)
+            f = f2
+            faces[fidx] = f
+            if body_balanced[b]:
+                continue
+            bal, _, bnd = edge_balance(f, nv)
         open_edges[b] = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[bnd.reshape(-1)]
         if bal.all() or fill_holes <= 0 or not bnd.any():
             body_balanced[b] = bal.all()
@@ -588,11 +607,39 @@ def _count_kinds(info, closed, wsolid, filled, verdict, kind):
     info["shell_faces"] = int((kind == SHELL).sum())
 
 
-def _judge_open(vertices, faces, body, flat, closed, verdict, info):
+def _known_cap_edges(faces, body, flat, cand, found):
+    """:func:`render._inside.unbalanced_edges` of the faces of the bodies ``cand`` from the
+    edge counts of the whole mesh as found (``found``: its faces and
+    :func:`render.cleaning.edge_state`'s counts), when those faces are still as found
+    (not re-wound, no zero-area face, nothing appended); else None. An edge belongs to
+    the body of its vertices, and the counts are ordered by ``(a, b)`` whatever the
+    number of vertices, so the subset is what ``unbalanced_edges`` returns."""
+    faces0, net0 = found
+    if net0 is None:
+        return None
+    n0 = len(faces0)
+    member = np.isin(body, cand)
+    if member[n0:].any() or flat[member].any():
+        return None
+    a, b, net = net0
+    if member.all():  # one judged body, the usual case: no subsets to take
+        return half_edges(a, b, net) if np.array_equal(faces, faces0) else None
+    mine = member[:n0]
+    f0 = faces0[mine]
+    if not np.array_equal(faces[:n0][mine], f0):
+        return None
+    in_cand = np.zeros(int(faces0.max()) + 1, bool)
+    in_cand[f0.reshape(-1)] = True
+    sel = in_cand[a]
+    return half_edges(a[sel], b[sel], net[sel])
+
+
+def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
     bodies found inside out and closes the openings of those judged solid with fans where
-    a fan fits (:func:`render._inside.closing_fans`). Returns ``(vertices, faces, body,
-    flat, verdict (nb,) int8, filled (nb,) bool)``, the fans appended."""
+    a fan fits (:func:`render._inside.closing_fans`). ``found``: see
+    :func:`_known_cap_edges`. Returns ``(vertices, faces, body, flat, verdict (nb,) int8,
+    filled (nb,) bool)``, the fans appended."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
@@ -608,7 +655,8 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         barea = np.bincount(body, weights=area, minlength=nb)[cand]
         cand = np.sort(cand[np.argsort(-barea, kind="stable")[:MAX_JUDGED]])
     keep = ~flat
-    j = judge_open_bodies(vertices, faces[keep], body[keep], cand)
+    j = judge_open_bodies(vertices, faces[keep], body[keep], cand,
+                          cap_edges=_known_cap_edges(faces, body, flat, cand, found))
     verdict[j.bodies] = j.verdict
     flip = j.bodies[j.flip & (j.verdict == SOLID_W)]
     if len(flip):
@@ -616,8 +664,13 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info):
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
         info["winding_flipped"] = int(len(flip))
-    # openings of the solid bodies closed by fans (render._inside.closing_fans)
-    apex, ff, fb = closing_fans(vertices, faces, body, j.bodies[j.verdict == SOLID_W], j.field)
+    # openings of the solid bodies closed by fans (render._inside.closing_fans); their
+    # boundary is the field's when the field was built on exactly their faces
+    solid = j.bodies[j.verdict == SOLID_W]
+    same = (j.field is not None and len(solid) == len(j.bodies) and not len(flip)
+            and not flat[np.isin(body, solid)].any())
+    apex, ff, fb = closing_fans(vertices, faces, body, solid, j.field,
+                                j.field.cap_edges if same else None)
     if len(ff):
         vertices = np.concatenate([vertices, apex])
         faces = np.concatenate([faces, ff])

@@ -5,8 +5,8 @@
 * :func:`repeated_vertex_faces` and :func:`duplicate_face_groups` /
   :func:`duplicate_faces` -- faces with a repeated vertex, faces with the same three
   vertices as another (in any order);
-* :func:`edge_uses` and :func:`edge_balance` -- how often each edge is used, in which
-  directions (open, non-manifold, consistently wound);
+* :func:`edge_uses`, :func:`edge_balance` and :func:`edge_state` -- how often each edge is
+  used, in which directions (open, non-manifold, consistently wound);
 * :func:`components` -- faces grouped into bodies connected through shared vertices.
 
 Kept hand-written where trimesh's helpers are slower on 1M-face meshes (same results;
@@ -25,8 +25,8 @@ from typing import Optional, Tuple
 import numpy as np
 
 __all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
-           "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "components",
-           "unique_rows"]
+           "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "edge_state",
+           "components", "unique_rows"]
 
 _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
@@ -231,8 +231,7 @@ def edge_net(faces, nv):
     closed, consistently oriented surface)."""
     fwd, rev, src, dst = _edge_keys(faces, nv)
     _, net, _, first = _edge_groups(fwd, rev, src, dst)
-    s, d = src[first], dst[first]
-    return np.minimum(s, d), np.maximum(s, d), net.astype(np.int64)
+    return _net_edges(src, dst, net, first)
 
 
 def edge_uses(faces, nv: int) -> Tuple[np.ndarray, bool]:
@@ -273,17 +272,32 @@ def edge_balance(faces, nv):
     boundary : (m, 3) bool
         Per face edge (0->1, 1->2, 2->0).
     """
+    return edge_state(faces, nv)[:3]
+
+
+def edge_state(faces, nv):
+    """:func:`edge_balance` and, per face, whether one of its edges is used by exactly two
+    faces in the same direction (``conflict`` (m,) bool): a body without such a face is
+    consistently wound in trimesh's sense (``Trimesh.is_winding_consistent``, which looks
+    at the edges used exactly twice only), and :func:`edge_net`'s ``(a, b, net)`` (None when
+    every edge is balanced: the two-sort case)."""
     fwd, rev, src, dst = _edge_keys(faces, nv)
     sf = np.sort(fwd)
+    m = len(faces)
     if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
-        m = len(faces)
-        return np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool)
-    inv, net, use, _ = _edge_groups(fwd, rev, src, dst)
-    balanced_edge = net[inv] == 0
-    manifold_edge = use[inv] <= 2
-    boundary_edge = use[inv] == 1
-    return (balanced_edge.reshape(-1, 3).all(1), manifold_edge.reshape(-1, 3).all(1),
-            boundary_edge.reshape(-1, 3))
+        return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool), np.zeros(m, bool),
+                None)
+    inv, net, use, first = _edge_groups(fwd, rev, src, dst)
+    net_e, use_e = net[inv].reshape(-1, 3), use[inv].reshape(-1, 3)
+    balanced_edge = net_e == 0
+    return (balanced_edge.all(1), (use_e <= 2).all(1), use_e == 1,
+            ((use_e == 2) & ~balanced_edge).any(1), _net_edges(src, dst, net, first))
+
+
+def _net_edges(src, dst, net, first):
+    """:func:`edge_net`'s ``(a, b, net)`` from :func:`_edge_groups`."""
+    s, d = src[first], dst[first]
+    return np.minimum(s, d), np.maximum(s, d), net.astype(np.int64)
 
 
 # --------------------------------------------------------------------------- bodies

@@ -12,7 +12,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from test_meshes import textured_obj  # noqa: E402
 
 from render.cleaning import (components, duplicate_face_groups, duplicate_faces, edge_balance,  # noqa: E402
-                             edge_uses, merge_by_position, repeated_vertex_faces, unique_rows)
+                             edge_net, edge_state, edge_uses, merge_by_position,
+                             repeated_vertex_faces, unique_rows)
 from render.materials import MAX_TEXTURE_SIZE, part_look, shrink_texture  # noqa: E402
 from thickgen.meshes import PrepareOptions, load_mesh_file, prepare_parts  # noqa: E402
 
@@ -44,6 +45,37 @@ def test_repeated_and_duplicate_faces():
     assert sorted(first.tolist()) == [0, 3] and inverse.tolist() == [0, 0, 0, 1]
     assert duplicate_face_groups(good[[0, 3]]) is None
     assert not duplicate_faces(good[[0, 3]]).any()
+
+
+def test_edge_state_conflicts_match_trimesh_winding_and_counts_match_edge_net():
+    """edge_state's per-face ``conflict`` is trimesh's is_winding_consistent (edges used
+    exactly twice, in one direction), and its edge counts are edge_net's, on open and
+    closed spheres with random shares of faces reversed (render._prepare skips trimesh's
+    re-winding and re-uses these counts on that ground)."""
+    rng = np.random.default_rng(3)
+    s = trimesh.creation.icosphere(3)
+    v = np.asarray(s.vertices, np.float64)
+    for open_ in (False, True):
+        f0 = np.asarray(s.faces, np.int64)
+        if open_:
+            f0 = f0[s.triangles_center[:, 2] < 0.8]
+        for share in (0.0, 0.0, 0.01, 0.2):
+            f = f0.copy()
+            flip = rng.random(len(f)) < share
+            f[flip] = f[flip][:, ::-1]
+            bal, man, bnd, conflict, net = edge_state(f, len(v))
+            assert [x.tolist() for x in (bal, man, bnd)] == \
+                [x.tolist() for x in edge_balance(f, len(v))]
+            tm = trimesh.Trimesh(v, f, process=False)
+            assert (not conflict.any()) == tm.is_winding_consistent == (not flip.any())
+            if net is None:  # the two-sort case: closed and consistently wound
+                assert not open_ and not flip.any()
+                continue
+            assert all(np.array_equal(x, y) for x, y in zip(net, edge_net(f, len(v))))
+            # the faces with a same-direction edge: a neighbour reversed and the other not
+            adj = tm.face_adjacency
+            cut = adj[flip[adj[:, 0]] != flip[adj[:, 1]]].reshape(-1)
+            assert np.flatnonzero(conflict).tolist() == np.unique(cut).tolist()
 
 
 def test_edge_uses_and_balance_of_box_variants():
