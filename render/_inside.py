@@ -160,55 +160,14 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     f = faces[fidx]
     field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
                           cap_edges=cap_edges)
-    rng = np.random.default_rng(seed)
-    v0 = vertices[f[:, 0]]
-    cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
-    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
     fb = body[fidx]
-    order = np.argsort(fb, kind="stable")
-    starts = np.searchsorted(fb[order], candidates)
-    ends = np.searchsorted(fb[order], candidates, side="right")
-    # bounding box of each body from its vertices
-    vb = np.full(len(vertices), -1, np.int64)
-    vb[f.reshape(-1)] = np.repeat(np.searchsorted(candidates, fb), 3)
-    vo = np.argsort(vb, kind="stable")
-    vo = vo[vb[vo] >= 0]
-    cut = np.searchsorted(vb[vo], np.arange(k))
-    lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
-    hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
-    size = np.linalg.norm(hi - lo, axis=1)
-    sel = np.empty((k, N_SURFACE), np.int64)
-    for j in range(k):
-        loc = order[starts[j]:ends[j]]
-        a = area[loc]
-        pick = rng.integers(0, len(loc), N_SURFACE) if a.sum() <= 0 else \
-            rng.choice(len(loc), N_SURFACE, p=a / a.sum())
-        sel[j] = loc[pick]
-    sel = sel.reshape(-1)
-    tri = vertices[f[sel]]
-    normal = cross[sel] / np.maximum(area[sel], 1e-300)[:, None]
-    off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
-    c = tri.mean(axis=1)
-    vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
-    queries = np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
-                              (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+    vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
+    queries = _judge_queries(vertices, f, fb, candidates, lo, hi, size,
+                             np.random.default_rng(seed))
     w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
     behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
                           w[:, 2 * N_SURFACE:])
-    # w near an integer on both sides (it jumps by 1 across a face): 1 behind and 0 in
-    # front on the outer surface, 2 and 1 on a face inside another part (overlapping
-    # closed parts, one of whose shared faces was dropped as a duplicate); 0 and -1 when
-    # inside out
-    # inside out. Where w is an integer on both sides without that jump the offset
-    # crossed another face (a part thinner than the offset): no information
-    rb, rf = np.round(behind), np.round(front)
-    whole = (np.abs(behind - rb) < W_OUT) & (np.abs(front - rf) < W_OUT)
-    near = whole & (rb == rf + 1)
-    told = np.maximum((near | ~whole).sum(axis=1), N_SURFACE // 2)
-    good_out = (near & (rf >= 0)).sum(axis=1) / told
-    good_in = (near & (rb <= 0)).sum(axis=1) / told
-    flip = good_in > good_out
-    surface = np.maximum(good_out, good_in)
+    flip, surface = _surface_shares(behind, front)
     av = np.abs(vol)
     amb = ((av > W_OUT) & (av < W_IN)).sum(axis=1)
     inn = (av >= W_IN).sum(axis=1)
@@ -228,6 +187,66 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
     _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
     return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
+
+
+def _body_boxes(vertices, f, fb, candidates):
+    """Bounding box of each candidate body from its vertices: ``(vb (nv,) int64, the
+    candidate (0..k-1) of each vertex or -1, lo (k, 3), hi (k, 3), size (k,))``."""
+    k = len(candidates)
+    vb = np.full(len(vertices), -1, np.int64)
+    vb[f.reshape(-1)] = np.repeat(np.searchsorted(candidates, fb), 3)
+    vo = np.argsort(vb, kind="stable")
+    vo = vo[vb[vo] >= 0]
+    cut = np.searchsorted(vb[vo], np.arange(k))
+    lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
+    hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
+    return vb, lo, hi, np.linalg.norm(hi - lo, axis=1)
+
+
+def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
+    """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
+    per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
+    the same in front, and N_VOLUME points uniform in its bounding box."""
+    k = len(candidates)
+    v0 = vertices[f[:, 0]]
+    cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
+    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
+    order = np.argsort(fb, kind="stable")
+    starts = np.searchsorted(fb[order], candidates)
+    ends = np.searchsorted(fb[order], candidates, side="right")
+    sel = np.empty((k, N_SURFACE), np.int64)
+    for j in range(k):
+        loc = order[starts[j]:ends[j]]
+        a = area[loc]
+        pick = rng.integers(0, len(loc), N_SURFACE) if a.sum() <= 0 else \
+            rng.choice(len(loc), N_SURFACE, p=a / a.sum())
+        sel[j] = loc[pick]
+    sel = sel.reshape(-1)
+    tri = vertices[f[sel]]
+    normal = cross[sel] / np.maximum(area[sel], 1e-300)[:, None]
+    off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
+    c = tri.mean(axis=1)
+    vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
+    return np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
+                           (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+
+
+def _surface_shares(behind, front):
+    """The surface test of :func:`judge_open_bodies` from w just behind and just in front
+    of the sampled faces ((k, N_SURFACE) each): ``(flip (k,) bool, surface (k,))``.
+
+    w near an integer on both sides (it jumps by 1 across a face): 1 behind and 0 in front
+    on the outer surface, 2 and 1 on a face inside another part (overlapping closed parts,
+    one of whose shared faces was dropped as a duplicate); 0 and -1 when inside out. Where
+    w is an integer on both sides without that jump the offset crossed another face (a
+    part thinner than the offset): no information."""
+    rb, rf = np.round(behind), np.round(front)
+    whole = (np.abs(behind - rb) < W_OUT) & (np.abs(front - rf) < W_OUT)
+    near = whole & (rb == rf + 1)
+    told = np.maximum((near | ~whole).sum(axis=1), N_SURFACE // 2)
+    good_out = (near & (rf >= 0)).sum(axis=1) / told
+    good_in = (near & (rb <= 0)).sum(axis=1) / told
+    return good_in > good_out, np.maximum(good_out, good_in)
 
 
 def _demote_beside_shells(verdict, edges, vertices, owner, size):
@@ -318,28 +337,37 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     w = np.abs(field(q))
     amb = (w > W_OUT) & (w < W_IN)
     if amb.any():
-        # a band bounded by another chain within a plausible gap (2 x MAX_OPENING x size)
-        # is a gap; a band that only its own chain bounds (a slit, the mouth of a squashed
-        # cap) may be narrow along the whole chain
-        qa, own = q[amb], qc[amb]
-        sz = size[cb[own]]
-        k = min(64, len(seg))
-        dist, idx = tree.query(qa, k=k)
-        dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
-        other = ci[seg[idx]] != own[:, None]
-        d_other = np.where(other.any(axis=1), dist[np.arange(len(qa)), other.argmax(axis=1)],
-                           np.inf)
-        gap = d_other <= 2 * MAX_OPENING * sz
-        np.maximum.at(out, cb[own], dist[:, 0] / sz)
-        lone = np.unique(own[~gap])
-        if len(lone):
-            # a chain only its own boundary bounds, of mean radius above MAX_SLIT x size:
-            # a slit, whose extent the depth does not show
-            radius = np.bincount(ci, weights=np.linalg.norm(a - apex[ci], axis=1)) / \
-                np.bincount(ci)
-            long_ = lone[radius[lone] > MAX_SLIT * size[cb[lone]]]
-            slit[cb[long_]] = True
+        _ambiguous_reach(tree, seg, ci, cb, a, apex, q[amb], qc[amb], size, out, slit)
     return out, slit
+
+
+def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
+    """:func:`opening_depth` from its ambiguous samples ``qa`` (of chains ``own``): per
+    body (``out``, in place) the largest distance / size of one from the boundary polyline
+    points in ``tree`` (of edges ``seg``, chains ``ci``, bodies ``cb`` per chain, edge
+    starts ``a``); ``slit`` (in place) where a chain of mean radius above ``MAX_SLIT`` x
+    size has samples that no other chain bounds within ``2 * MAX_OPENING`` x size.
+
+    A band bounded by another chain within a plausible gap is a gap; a band that only its
+    own chain bounds (a slit, the mouth of a squashed cap) may be narrow along the whole
+    chain."""
+    sz = size[cb[own]]
+    k = min(64, len(seg))
+    dist, idx = tree.query(qa, k=k)
+    dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
+    other = ci[seg[idx]] != own[:, None]
+    d_other = np.where(other.any(axis=1), dist[np.arange(len(qa)), other.argmax(axis=1)],
+                       np.inf)
+    gap = d_other <= 2 * MAX_OPENING * sz
+    np.maximum.at(out, cb[own], dist[:, 0] / sz)
+    lone = np.unique(own[~gap])
+    if len(lone):
+        # a chain only its own boundary bounds, of mean radius above MAX_SLIT x size:
+        # a slit, whose extent the depth does not show
+        radius = np.bincount(ci, weights=np.linalg.norm(a - apex[ci], axis=1)) / \
+            np.bincount(ci)
+        long_ = lone[radius[lone] > MAX_SLIT * size[cb[lone]]]
+        slit[cb[long_]] = True
 
 
 def fan_samples(vertices, edges, chain, apex, chains, size, n_fan: int = 48):
@@ -563,31 +591,8 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
 
     n = len(org)
     ray, t, prim, enter = collect_crossings(scene, org, dirs, step, max_hits)
-    counts = np.bincount(ray, minlength=n)
-    nseg = counts + 1
-    off = np.concatenate([[0], np.cumsum(nseg)])
-    pos = np.arange(len(ray)) - np.repeat(np.cumsum(counts) - counts, counts)
-    a = np.zeros(off[-1])
-    b = np.empty(off[-1])
-    b[off[1:] - 1] = np.maximum(t_end, 0.0)
-    b[off[ray] + pos] = t
-    a[off[ray] + pos + 1] = t
-    seg_ray = np.repeat(np.arange(n), nseg)
-    # clamped winding counter of the closed solids: S_i - min(0, min_{j<=i} S_j) per ray
     fk = kind[prim]
-    delta = np.where(fk == 0, np.where(enter, 1, -1), 0)
-    state = np.zeros(off[-1], np.int64)
-    if len(ray):
-        mm = int(counts.max())
-        run = np.zeros(n, np.int64)
-        low = np.zeros(n, np.int64)
-        dm = np.zeros((n, mm), np.int64)
-        dm[ray, pos] = delta
-        for i in range(mm):
-            run += dm[:, i]
-            np.minimum(low, run, out=low)
-            has = counts > i
-            state[off[:-1][has] + i + 1] = (run - low)[has]
+    counts, off, pos, a, b, seg_ray, state = _segments(ray, t, enter, fk, n, t_end)
     d = np.asarray(dirs, dtype=np.float64)
     o = np.asarray(org, dtype=np.float64)
 
@@ -601,38 +606,8 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
     ia = np.zeros(len(a), bool)
     ib = np.zeros(len(a), bool)
     if len(test):
-        ta, tb_ = a[test], b[test]
-        e = np.minimum(50 * step, 0.25 * (tb_ - ta))
-        pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
-        r = seg_ray[test]
-        wv = wat(np.concatenate([r, r, r]), np.concatenate([pa, pm, pb]))
-        w = wv > 0.5
-        sa, sb = w[:len(test)], w[2 * len(test):]
-        ia[test], ib[test] = sa, sb
-        # the bits [a, pa] and [pb, b] follow their end's state
-        total = e * sa + e * sb
-        x0 = np.concatenate([pa, pm])
-        x1 = np.concatenate([pm, pb])
-        w0 = np.concatenate([wv[:len(test)], wv[len(test):2 * len(test)]])
-        w1 = np.concatenate([wv[len(test):2 * len(test)], wv[2 * len(test):]])
-        s0 = w0 > 0.5
-        rr = np.concatenate([r, r])
-        half = np.where(s0, x1 - x0, 0.0)
-        mix = np.flatnonzero(s0 != (w1 > 0.5))
-        if len(mix):
-            # bisection, then linear interpolation of w - 1/2 inside the last bracket
-            lo, hi, wl, wh, sl = x0[mix], x1[mix], w0[mix], w1[mix], s0[mix]
-            for _ in range(rounds):
-                mid = 0.5 * (lo + hi)
-                wm = wat(rr[mix], mid)
-                same = (wm > 0.5) == sl
-                lo, wl = np.where(same, mid, lo), np.where(same, wm, wl)
-                hi, wh = np.where(same, hi, mid), np.where(same, wh, wm)
-            frac = np.clip((0.5 - wl) / np.where(wh != wl, wh - wl, 1.0), 0.0, 1.0)
-            xs = lo + frac * (hi - lo)
-            half[mix] = np.where(sl, xs - x0[mix], x1[mix] - xs)
-        total += half[:len(test)] + half[len(test):]
-        inside_len[test] = total
+        inside_len[test], ia[test], ib[test] = _inside_by_w(wat, a[test], b[test],
+                                                            seg_ray[test], step, rounds)
     thick = np.bincount(seg_ray, weights=inside_len, minlength=n)
     if len(ray):
         before = off[ray] + pos  # the segment ending at each crossing
@@ -641,6 +616,78 @@ def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,
         sh = (fk == 1) & outside
         thick += shell * np.bincount(ray, weights=sh, minlength=n)
     return thick
+
+
+def _segments(ray, t, enter, fk, n, t_end):
+    """The segments between the crossings (``ray``, ``t``, ``enter`` sorted along each
+    ray; ``fk`` their face kinds) of ``n`` rays, ``[0, t_end]`` split, and the clamped
+    winding counter of the closed solids on each: ``S_i - min(0, min_{j<=i} S_j)``.
+
+    Returns ``(counts (n,), off (n+1,), pos, a, b, seg_ray, state)``: crossings per ray,
+    the first segment of each ray, each crossing's index on its ray, segment starts and
+    ends, the ray of each segment and its counter."""
+    counts = np.bincount(ray, minlength=n)
+    nseg = counts + 1
+    off = np.concatenate([[0], np.cumsum(nseg)])
+    pos = np.arange(len(ray)) - np.repeat(np.cumsum(counts) - counts, counts)
+    a = np.zeros(off[-1])
+    b = np.empty(off[-1])
+    b[off[1:] - 1] = np.maximum(t_end, 0.0)
+    b[off[ray] + pos] = t
+    a[off[ray] + pos + 1] = t
+    seg_ray = np.repeat(np.arange(n), nseg)
+    delta = np.where(fk == 0, np.where(enter, 1, -1), 0)
+    state = np.zeros(off[-1], np.int64)
+    if len(ray):
+        mm = int(counts.max())
+        run = np.zeros(n, np.int64)
+        low = np.zeros(n, np.int64)
+        dm = np.zeros((n, mm), np.int64)
+        dm[ray, pos] = delta
+        for i in range(mm):
+            run += dm[:, i]
+            np.minimum(low, run, out=low)
+            has = counts > i
+            state[off[:-1][has] + i + 1] = (run - low)[has]
+    return counts, off, pos, a, b, seg_ray, state
+
+
+def _inside_by_w(wat, ta, tb_, r, step, rounds):
+    """Length inside the material of the segments ``[ta, tb_]`` of rays ``r`` outside the
+    closed solids, by ``wat(r, x)`` (w at parameter ``x`` of ray ``r``): tested just
+    after the start, at the middle and just before the end, the transitions between them
+    found by bisection (``rounds`` halvings) and linear interpolation of w - 1/2.
+
+    Returns ``(length, inside at the start, inside at the end)``, (s,) each."""
+    e = np.minimum(50 * step, 0.25 * (tb_ - ta))
+    pa, pm, pb = ta + e, 0.5 * (ta + tb_), tb_ - e
+    k = len(ta)
+    wv = wat(np.concatenate([r, r, r]), np.concatenate([pa, pm, pb]))
+    w = wv > 0.5
+    sa, sb = w[:k], w[2 * k:]
+    # the bits [a, pa] and [pb, b] follow their end's state
+    total = e * sa + e * sb
+    x0 = np.concatenate([pa, pm])
+    x1 = np.concatenate([pm, pb])
+    w0 = np.concatenate([wv[:k], wv[k:2 * k]])
+    w1 = np.concatenate([wv[k:2 * k], wv[2 * k:]])
+    s0 = w0 > 0.5
+    rr = np.concatenate([r, r])
+    half = np.where(s0, x1 - x0, 0.0)
+    mix = np.flatnonzero(s0 != (w1 > 0.5))
+    if len(mix):
+        # bisection, then linear interpolation of w - 1/2 inside the last bracket
+        lo, hi, wl, wh, sl = x0[mix], x1[mix], w0[mix], w1[mix], s0[mix]
+        for _ in range(rounds):
+            mid = 0.5 * (lo + hi)
+            wm = wat(rr[mix], mid)
+            same = (wm > 0.5) == sl
+            lo, wl = np.where(same, mid, lo), np.where(same, wm, wl)
+            hi, wh = np.where(same, hi, mid), np.where(same, wh, wm)
+        frac = np.clip((0.5 - wl) / np.where(wh != wl, wh - wl, 1.0), 0.0, 1.0)
+        xs = lo + frac * (hi - lo)
+        half[mix] = np.where(sl, xs - x0[mix], x1[mix] - xs)
+    return total + (half[:k] + half[k:]), sa, sb
 
 
 def unbalanced_edges(faces, nv) -> np.ndarray:
