@@ -91,10 +91,8 @@ def _code_lines(node) -> int:
     return n
 
 
-#: files whose functions are being split by other branches right now; the lead empties this
-#: set when their splits are merged (then every file of the packages is held to the rule)
-NOT_YET_SPLIT = {"render/_prepare.py", "render/_inside.py", "render/cleaning.py",
-                 "render/materials.py"}
+#: files excepted from the rule (none: every file of the packages is held to it)
+NOT_YET_SPLIT: set = set()
 
 
 def _long_functions(path: pathlib.Path, limit: int = 80) -> list:
