@@ -30,7 +30,8 @@ import trimesh
 log = logging.getLogger(__name__)
 
 __all__ = ["as_parts", "PartLook", "part_look", "build_pyrender_meshes", "srgb_to_shader_linear",
-           "shrink_texture", "MAX_TEXTURE_SIZE"]
+           "shrink_texture", "MAX_TEXTURE_SIZE", "is_closed_outward", "share_vertices",
+           "CLOSED_OUTWARD_KEY"]
 
 #: trimesh's placeholder colour for meshes without colour information.
 TRIMESH_DEFAULT_COLOR = (102, 102, 102, 255)
@@ -249,20 +250,67 @@ def _corner_normals(part: trimesh.Trimesh, shading: str, return_shared: bool = F
     shared : (n_faces * 3,) bool, only with ``return_shared``
         Corners that use their vertex's smooth normal (and may share one GPU vertex).
     """
+    shared = _shared_corners(part, shading)
     fn = np.asarray(part.face_normals, dtype=np.float64)
     flat = np.repeat(fn, 3, axis=0)
-    if shading == "flat":
-        shared = np.zeros(len(flat), bool)
-        out = flat
-    else:
+    if shading != "flat":
         vn = np.asarray(part.vertex_normals, dtype=np.float64)[part.faces].reshape(-1, 3)
-        if shading == "smooth":
-            shared = np.ones(len(flat), bool)
-        else:
-            shared = np.einsum("ij,ij->i", vn, flat) >= np.cos(np.radians(AUTO_CREASE_DEG))
-        out = np.where(shared[:, None], vn, flat)
-    out = out.astype(np.float32)
+        flat = np.where(shared[:, None], vn, flat)
+    out = flat.astype(np.float32)
     return (out, shared) if return_shared else out
+
+
+def _shared_corners(part: trimesh.Trimesh, shading: str) -> np.ndarray:
+    """(n_faces * 3,) bool: the corners shaded with their vertex's smooth normal -- none
+    when flat, all when smooth, with ``'auto'`` those whose smooth normal is within
+    :data:`AUTO_CREASE_DEG` of the face normal."""
+    n = 3 * len(part.faces)
+    if shading == "flat":
+        return np.zeros(n, bool)
+    if shading == "smooth":
+        return np.ones(n, bool)
+    vn = np.asarray(part.vertex_normals, dtype=np.float64)[part.faces].reshape(-1, 3)
+    flat = np.repeat(np.asarray(part.face_normals, dtype=np.float64), 3, axis=0)
+    return np.einsum("ij,ij->i", vn, flat) >= np.cos(np.radians(AUTO_CREASE_DEG))
+
+
+def share_vertices(corner_vertex: np.ndarray, shared: np.ndarray, n_vertices: int):
+    """GPU vertices of a part: one per mesh vertex used by a shared corner, one per other
+    corner -- ``np.unique`` of the keys ``vertex if shared else n_vertices + corner``
+    without its sort (the same arrays: vertices ascending, then the other corners in order).
+
+    Parameters
+    ----------
+    corner_vertex : (n_corners,) int
+        The vertex of each triangle corner (``faces.ravel()``).
+    shared : (n_corners,) bool
+    n_vertices : int
+
+    Returns
+    -------
+    first : (n_gpu,) int64
+        The first corner of each GPU vertex.
+    inverse : (n_corners,) int64
+        The GPU vertex of each corner.
+    """
+    corner_vertex = np.asarray(corner_vertex, dtype=np.int64)
+    shared = np.asarray(shared, dtype=bool)
+    n = len(corner_vertex)
+    corners = np.arange(n, dtype=np.int64)
+    first_of = np.full(int(n_vertices), n, dtype=np.int64)
+    np.minimum.at(first_of, corner_vertex[shared], corners[shared])
+    used = first_of < n
+    rank = np.cumsum(used) - 1
+    crease = corners[~shared]
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[shared] = rank[corner_vertex[shared]]
+    inverse[crease] = int(used.sum()) + np.arange(len(crease), dtype=np.int64)
+    return np.concatenate([first_of[used], crease]), inverse
+
+
+#: Key of the cull test's answer in a part's trimesh cache, which trimesh clears whenever
+#: the vertices or faces change (``thickgen``'s mesh cache stores it with the part).
+CLOSED_OUTWARD_KEY = "thickgen_closed_outward"
 
 
 def _signed_volume(part: trimesh.Trimesh) -> float:
@@ -277,23 +325,27 @@ def _signed_volume(part: trimesh.Trimesh) -> float:
 
 def _closed_and_consistent(faces: np.ndarray) -> bool:
     """trimesh's ``is_watertight and is_winding_consistent`` of a mesh with ``faces`` (m, 3):
-    every edge in exactly two faces, which walk it in opposite directions. One sort of int64
-    edge keys (trimesh groups hashed rows: 243 against 36 ms at 262k faces)."""
+    every edge in exactly two faces, which walk it in opposite directions. One plain sort of
+    int64 keys ``2 * edge + (walked from the larger vertex)``: a pair of one edge must be
+    ``2e, 2e + 1``, or ``2e, 2e`` for an edge from a vertex to itself (trimesh groups hashed
+    rows: 243 against ~15 ms at 262k faces)."""
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return False
     a = f.ravel()  # the edges (f0, f1), (f1, f2), (f2, f0), as trimesh lists them
     b = f[:, [1, 2, 0]].ravel()
     n = int(f.max()) + 1
-    key = np.minimum(a, b) * n + np.maximum(a, b)
-    order = np.argsort(key)
-    s = key[order]
-    if len(s) % 2 or not np.array_equal(s[0::2], s[1::2]):
+    edge = np.minimum(a, b) * n + np.maximum(a, b)
+    s = np.sort(2 * edge + (a > b))
+    if len(s) % 2:
+        return False
+    lo, hi = s[0::2], s[1::2]
+    if not np.array_equal(lo >> 1, hi >> 1):
         return False  # an edge in an odd number of faces
-    if np.any(s[2::2] == s[1:-1:2]):
+    if np.any((s[2::2] >> 1) == (s[1:-1:2] >> 1)):
         return False  # an edge in four or more faces
-    # opposite directions: the second face starts the edge where the first one ends
-    return bool(np.array_equal(b[order[0::2]], a[order[1::2]]))
+    # opposite directions: (2e, 2e + 1); an edge (v, v) is the same both ways
+    return not bool(np.any((hi == lo) & ((lo >> 1) % (n + 1) != 0)))
 
 
 def _is_closed_outward(part: trimesh.Trimesh) -> bool:
@@ -302,6 +354,93 @@ def _is_closed_outward(part: trimesh.Trimesh) -> bool:
         return bool(_closed_and_consistent(part.faces) and _signed_volume(part) > 0)
     except Exception:  # degenerate geometry: render it two-sided
         return False
+
+
+def is_closed_outward(part: trimesh.Trimesh) -> bool:
+    """Watertight, consistently wound, positive volume: its back faces are never seen from
+    outside. Kept in the part's trimesh cache under :data:`CLOSED_OUTWARD_KEY` (like
+    trimesh's own properties: dropped when the geometry changes)."""
+    cache = getattr(part, "_cache", None)
+    known = cache[CLOSED_OUTWARD_KEY] if cache is not None else None
+    if known is not None:
+        return bool(known)
+    answer = _is_closed_outward(part)
+    if cache is not None:
+        cache[CLOSED_OUTWARD_KEY] = answer
+    return answer
+
+
+def _gpu_geometry(part: trimesh.Trimesh, look: PartLook, shading: str):
+    """Indexed GPU arrays of a part: ``(src, first, positions (k, 3) float32, normals (k, 3)
+    float32, indices (m, 3) uint32)``; ``src`` is the mesh vertex and ``first`` the first
+    corner of each GPU vertex. Vertices are shared where the normal is smooth and split at
+    creases (and per face for face colours)."""
+    corner_vertex = np.asarray(part.faces).ravel()
+    smooth = _shared_corners(part, shading)
+    # face colours: one GPU vertex per corner (each face has its own colour), still smooth
+    shared = np.zeros_like(smooth) if look.origin == "face" else smooth
+    first, inverse = share_vertices(corner_vertex, shared, len(part.vertices))
+    src = corner_vertex[first]
+    positions = np.asarray(part.vertices, dtype=np.float64)[src].astype(np.float32)
+    normals = np.empty((len(first), 3), dtype=np.float32)
+    sm = smooth[first]
+    if sm.any():
+        normals[sm] = np.asarray(part.vertex_normals, dtype=np.float64)[src[sm]]
+    normals[~sm] = np.asarray(part.face_normals, dtype=np.float64)[first[~sm] // 3]
+    return src, first, positions, normals, inverse.reshape(-1, 3).astype(np.uint32)
+
+
+def _with_alpha(srgb: np.ndarray) -> np.ndarray:
+    """(k, 4) float32 shader colours of (k, 3) sRGB ones, alpha 1."""
+    return np.hstack([srgb_to_shader_linear(srgb), np.ones((len(srgb), 1))]).astype(np.float32)
+
+
+def _color_primitive(part, look: PartLook, shading: str, cull: bool, roughness: float,
+                     metallic: float):
+    """The pyrender primitive of one part: its GPU geometry, colours and material."""
+    import pyrender
+
+    src, first, positions, normals, indices = _gpu_geometry(part, look, shading)
+    texcoords = color_0 = texture = None
+    factor = np.ones(3)
+    if look.origin == "texture":
+        texcoords = look.uv[src].astype(np.float32)
+        texture = look.image
+        factor = look.factor
+    elif look.origin == "vertex":
+        color_0 = _with_alpha(look.vertex_colors[src])
+    elif look.origin == "face":
+        color_0 = _with_alpha(look.face_colors[first // 3])
+    else:
+        factor = look.factor
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=np.append(srgb_to_shader_linear(factor), 1.0),
+        baseColorTexture=texture,
+        metallicFactor=float(metallic),
+        roughnessFactor=float(roughness),
+        alphaMode="OPAQUE",
+        doubleSided=not cull,
+    )
+    return pyrender.Primitive(positions=positions, normals=normals, texcoord_0=texcoords,
+                              color_0=color_0, indices=indices, material=material)
+
+
+def _depth_mesh(parts: Sequence[trimesh.Trimesh], culled: Sequence[bool]):
+    """Positions only, all parts in one primitive; parts that are not culled get both
+    windings (the depth pass culls back faces)."""
+    import pyrender
+
+    all_v, all_f, offset = [], [], 0
+    for part, cull in zip(parts, culled):
+        faces = np.asarray(part.faces)
+        all_v.append(np.asarray(part.vertices, dtype=np.float64))
+        all_f.append(faces + offset)
+        if not cull:
+            all_f.append(faces[:, ::-1] + offset)
+        offset += len(part.vertices)
+    v = np.concatenate(all_v).astype(np.float32)
+    f = np.concatenate(all_f)
+    return pyrender.Mesh([pyrender.Primitive(positions=v, indices=f.astype(np.uint32))])
 
 
 def build_pyrender_meshes(parts: Sequence[trimesh.Trimesh], source_color, palette_color,
@@ -336,59 +475,10 @@ def build_pyrender_meshes(parts: Sequence[trimesh.Trimesh], source_color, palett
 
     if shading not in SHADINGS:
         raise ValueError(f"shading must be one of {SHADINGS}, got {shading!r}")
-    primitives, looks = [], []
-    all_v, all_f, offset = [], [], 0
-    for part in parts:
-        # back faces of a closed, outward-oriented part are never seen from outside: cull
-        # them (halves the shading work) even when rendering two-sided
-        cull = (not two_sided) or _is_closed_outward(part)
-        look = part_look(part, source_color, palette_color)
-        looks.append(look)
-        faces = np.asarray(part.faces)
-        verts = np.asarray(part.vertices, dtype=np.float64)
-        corner_vertex = faces.ravel()
-        normals, shared = _corner_normals(part, shading, return_shared=True)
-        if look.origin == "face":
-            shared = np.zeros_like(shared)  # each face has its own colour
-        # one GPU vertex per (vertex, smooth normal); crease corners get their own
-        key = np.where(shared, corner_vertex, len(verts) + np.arange(len(corner_vertex)))
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-        src = corner_vertex[first]
-        positions = verts[src].astype(np.float32)
-        normals = normals[first]
-        indices = inverse.reshape(-1, 3).astype(np.uint32)
-        texcoords = color_0 = None
-        texture = None
-        factor = np.ones(3)
-        if look.origin == "texture":
-            texcoords = look.uv[src].astype(np.float32)
-            texture = look.image
-            factor = look.factor
-        elif look.origin == "vertex":
-            c = look.vertex_colors[src]
-            color_0 = np.hstack([srgb_to_shader_linear(c), np.ones((len(c), 1))]).astype(np.float32)
-        elif look.origin == "face":
-            c = look.face_colors[first // 3]
-            color_0 = np.hstack([srgb_to_shader_linear(c), np.ones((len(c), 1))]).astype(np.float32)
-        else:
-            factor = look.factor
-        material = pyrender.MetallicRoughnessMaterial(
-            baseColorFactor=np.append(srgb_to_shader_linear(factor), 1.0),
-            baseColorTexture=texture,
-            metallicFactor=float(metallic),
-            roughnessFactor=float(roughness),
-            alphaMode="OPAQUE",
-            doubleSided=not cull,
-        )
-        primitives.append(pyrender.Primitive(positions=positions, normals=normals,
-                                             texcoord_0=texcoords, color_0=color_0,
-                                             indices=indices, material=material))
-        all_v.append(verts)
-        all_f.append(faces + offset)
-        if not cull:  # the depth pass culls back faces: give it both windings
-            all_f.append(faces[:, ::-1] + offset)
-        offset += len(verts)
-    v = np.concatenate(all_v).astype(np.float32)
-    f = np.concatenate(all_f)
-    depth_mesh = pyrender.Mesh([pyrender.Primitive(positions=v, indices=f.astype(np.uint32))])
-    return pyrender.Mesh(primitives), depth_mesh, looks
+    looks = [part_look(part, source_color, palette_color) for part in parts]
+    # back faces of a closed, outward-oriented part are never seen from outside: cull
+    # them (halves the shading work) even when rendering two-sided
+    culled = [(not two_sided) or is_closed_outward(part) for part in parts]
+    primitives = [_color_primitive(part, look, shading, cull, roughness, metallic)
+                  for part, look, cull in zip(parts, looks, culled)]
+    return pyrender.Mesh(primitives), _depth_mesh(parts, culled), looks

@@ -31,6 +31,13 @@ the CPU seconds of all their processes, worker start-up and the renderer check i
     python scripts/bench_generate.py --models 12 --views 10 --naive-samples 12
     python scripts/bench_generate.py --e2e-workers 1      # also whole `generate` runs
     python scripts/bench_generate.py --heavy-only --e2e-workers 1
+    git worktree add /tmp/base HEAD~3                     # the code to compare against
+    python scripts/bench_generate.py --heavy-only --baseline /tmp/base --rounds 4
+
+``--baseline TREE`` interleaves rounds of the heavy case (cold, then warm mesh cache) run with
+the code of another checkout and with this one, in this process (each version's modules are
+swapped into ``sys.modules`` for its round; each has its own mesh cache), alternating which
+goes first, and prints every round, the medians and the per-round ratios with the load average.
 """
 
 from __future__ import annotations
@@ -251,6 +258,97 @@ def heavy(args, cfg, tmp):
     return folder, cache
 
 
+#: top-level packages of this project, swapped as a whole between code versions
+PROJECT_PACKAGES = ("render", "shards", "thickgen")
+#: modules the pipeline imports lazily, imported up front for each version
+PIPELINE_MODULES = ("render.raycast", "render.rgb", "render.renderers", "render.scene_options",
+                    "shards.writer", "thickgen.sample", "thickgen.sources", "thickgen.plan",
+                    "thickgen.cache", "thickgen.solids")
+
+
+class CodeVersions:
+    """This checkout's and a baseline checkout's project modules in one process.
+
+    ``use(label)`` puts one version's modules into ``sys.modules`` (and its tree first on
+    ``sys.path``), so that the code run next, lazy imports included, is that version's.
+    Third-party modules (pyrender, trimesh, embreex) are shared."""
+
+    def __init__(self, baseline: str):
+        import importlib
+
+        self.trees = {"this": ROOT, "baseline": os.path.abspath(baseline)}
+        self.modules = {}
+        for label in ("baseline", "this"):
+            self._drop()
+            sys.path.insert(0, self.trees[label])
+            for name in PIPELINE_MODULES:
+                importlib.import_module(name)
+            sys.path.remove(self.trees[label])
+            self.modules[label] = {k: m for k, m in sys.modules.items()
+                                   if k.split(".")[0] in PROJECT_PACKAGES}
+            where = os.path.dirname(os.path.dirname(self.modules[label]["render"].__file__))
+            assert os.path.samefile(where, self.trees[label]), (label, where)
+        self.current = "this"
+
+    @staticmethod
+    def _drop():
+        for k in [k for k in sys.modules if k.split(".")[0] in PROJECT_PACKAGES]:
+            del sys.modules[k]
+
+    def use(self, label: str) -> None:
+        self._drop()
+        sys.modules.update(self.modules[label])
+        for tree in self.trees.values():
+            while tree in sys.path:
+                sys.path.remove(tree)
+        sys.path.insert(0, self.trees[label])
+        self.current = label
+
+
+def interleaved(args, cfg_dict, tmp):
+    """Rounds of the heavy case with the baseline code and this code, alternating the order:
+    samples/s per core (process CPU time) with a cold and a warm mesh cache, per round."""
+    files = ycb_files(max(args.heavy_models * 4, 8))[1::4][: args.heavy_models]
+    folder, counts = make_heavy(files, args.heavy_faces, os.path.join(tmp, "heavy"))
+    versions = CodeVersions(args.baseline)
+    print(f"heavy meshes: {len(files)} YCB scans subdivided to {min(counts)}-{max(counts)} "
+          f"faces; {args.views} views each, a cold tracer per model; baseline code: "
+          f"{versions.trees['baseline']}")
+    rates = {(v, c): [] for v in ("baseline", "this") for c in ("cold", "warm")}
+    for r in range(args.rounds):
+        order = ("baseline", "this") if r % 2 == 0 else ("this", "baseline")
+        for label in order:
+            versions.use(label)
+            from thickgen.plan import GenerateConfig
+            from thickgen.sources import open_source
+
+            cfg = GenerateConfig.from_dict(cfg_dict)
+
+            cache = os.path.join(tmp, f"cache-{label}-{r}")
+            out = os.path.join(tmp, f"out-{label}-{r}")
+            os.makedirs(out)
+            load0 = os.getloadavg()[0]
+            for kind in ("cold", "warm"):
+                src = open_source(f"meshes:{folder}", cache=cache)
+                n, secs, t, _ = run_pipeline(src, src.records(), args.views, cfg, out,
+                                             f"{label}-{kind}")
+                rates[(label, kind)].append(n / secs)
+                line(f"round {r} {label:8s} {kind}", n, secs, t)
+            print(f"  (load average {load0:.1f} -> {os.getloadavg()[0]:.1f})")
+    versions.use("this")
+    for kind in ("cold", "warm"):
+        b, t = np.array(rates[("baseline", kind)]), np.array(rates[("this", kind)])
+        ratio = t / b
+        print(f"heavy, {kind} mesh cache, samples/s/core over {args.rounds} rounds: baseline "
+              f"median {np.median(b):.2f} ({b.min():.2f}-{b.max():.2f}), this code median "
+              f"{np.median(t):.2f} ({t.min():.2f}-{t.max():.2f}); per-round ratio median "
+              f"{np.median(ratio):.2f}x ({ratio.min():.2f}-{ratio.max():.2f}x)")
+    warm = np.array(rates[("this", "warm")])
+    print(f"target >= 5 samples/s/core (heavy, warm cache): "
+          f"{'met' if np.median(warm) >= 5 else 'NOT met'} (median {np.median(warm):.2f}, "
+          f"{int((warm >= 5).sum())} of {len(warm)} rounds)")
+
+
 def cpu_seconds():
     """CPU seconds of this process and of its children that have been waited for (the
     generate pool's workers are, when the pool shuts down)."""
@@ -321,15 +419,21 @@ def main(argv=None):
     p.add_argument("--heavy-only", action="store_true", help="only the heavy-mesh case")
     p.add_argument("--e2e-workers", type=int, default=0,
                    help="also time a full `generate` run on the real meshes with N workers")
+    p.add_argument("--baseline", metavar="TREE",
+                   help="another checkout: interleave heavy-case rounds with its code (only)")
+    p.add_argument("--rounds", type=int, default=4, help="rounds per version with --baseline")
     args = p.parse_args(argv)
 
     from thickgen.plan import GenerateConfig
     from thickgen.sources import open_source
 
-    cfg = GenerateConfig.from_dict(dict(rgb_size=args.rgb_size, thickness_size=args.thickness_size,
-                                        grid=19))
+    cfg_dict = dict(rgb_size=args.rgb_size, thickness_size=args.thickness_size, grid=19)
+    cfg = GenerateConfig.from_dict(cfg_dict)
     tmp = tempfile.mkdtemp(prefix="bench_generate_")
     try:
+        if args.baseline:
+            interleaved(args, cfg_dict, tmp)
+            return 0
         heavy_run = heavy(args, cfg, tmp) if args.heavy_models else None
         if args.heavy_only:
             if args.e2e_workers and heavy_run:

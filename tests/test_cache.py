@@ -188,3 +188,39 @@ def test_report_and_clear(tmp_path):
     rep = cache.report()
     assert rep.entries == 2 and rep.bytes > 2 * 16384 * 3 * 8 and "2 entries" in str(rep)
     assert cache.clear() == 2 and cache.report().entries == 0
+
+
+def test_cache_keeps_what_a_first_render_would_derive(tmp_path):
+    """A cached model comes back with its render parts' face normals and cull test and the
+    convex hull already in the trimesh caches (a model's first view recomputed them: ~0.2 s
+    at 262k faces), equal to those of the uncached load; an entry written without them
+    still loads, and they are then computed as before."""
+    import zipfile
+
+    from render.materials import CLOSED_OUTWARD_KEY, is_closed_outward
+
+    path = two_material_obj(str(tmp_path / "m"))
+    opts = PrepareOptions()
+    plain = load_mesh_file(path, options=opts)
+    cache = MeshCache(tmp_path / "cache")
+    cache.get_or_create(path, opts.key(), lambda: load_mesh_file(path, options=opts))
+    again = MeshCache(tmp_path / "cache").get_or_create(path, opts.key(), None)
+    assert len(again.render_meshes) == 2
+    for p, q in zip(plain.render_meshes, again.render_meshes):
+        assert "face_normals" in q._cache.cache and CLOSED_OUTWARD_KEY in q._cache.cache
+        assert np.array_equal(p.face_normals, q.face_normals)
+        assert q._cache[CLOSED_OUTWARD_KEY] == is_closed_outward(p.copy())
+    assert "convex_hull" in again.mesh._cache.cache
+    assert np.array_equal(again.mesh.convex_hull.vertices, plain.mesh.convex_hull.vertices)
+    # an entry without the derived arrays (as written before): loads, derives them anew
+    entry = cache.entry_path(cache.key(path, opts.key()))
+    with np.load(entry) as z:
+        old = {k: z[k] for k in z.files if "face_normals" not in k and "hull" not in k}
+    np.savez(entry, **old)
+    with zipfile.ZipFile(entry) as zf:
+        assert not any("hull" in n for n in zf.namelist())
+    old_load = MeshCache(tmp_path / "cache").get_or_create(path, opts.key(), None)
+    assert "convex_hull" not in old_load.mesh._cache.cache
+    assert np.array_equal(old_load.mesh.convex_hull.vertices, plain.mesh.convex_hull.vertices)
+    for p, q in zip(plain.render_meshes, old_load.render_meshes):
+        assert np.array_equal(p.face_normals, q.face_normals)

@@ -698,3 +698,70 @@ def test_closed_and_consistent_agrees_with_trimesh():
             assert _closed_and_consistent(faces) is want, name
             answers.append(want)
     assert 5 < sum(answers) < len(answers) - 5  # both answers were tested
+
+
+def _unique_reference(part, look, shading):
+    """A model's GPU arrays the way they were built before: ``np.unique`` of the corner keys
+    and the normals of every corner (``_corner_normals``), then picked per GPU vertex."""
+    from render.materials import _corner_normals
+
+    corner_vertex = np.asarray(part.faces).ravel()
+    normals, shared = _corner_normals(part, shading, return_shared=True)
+    if look.origin == "face":
+        shared = np.zeros_like(shared)
+    key = np.where(shared, corner_vertex, len(part.vertices) + np.arange(len(corner_vertex)))
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    src = corner_vertex[first]
+    return (src, first, np.asarray(part.vertices)[src].astype(np.float32), normals[first],
+            inverse.reshape(-1, 3).astype(np.uint32))
+
+
+def test_gpu_vertices_are_those_of_numpy_unique():
+    """The GPU vertices of a part (shared where the normal is smooth, split at creases and per
+    face for face colours) are built without np.unique's sort (~50 ms of a model's first view
+    at 262k faces) and are the very same arrays, so the same bytes: scans (auto, smooth,
+    flat), face- and vertex-coloured, textured and open parts; and ``share_vertices`` equals
+    ``np.unique`` on random keys."""
+    from render.materials import _gpu_geometry, part_look, share_vertices
+
+    rng = np.random.default_rng(7)
+    for n_vertices, n in ((5, 40), (1000, 3000), (50, 9)):
+        cv = rng.integers(n_vertices, size=n)
+        shared = rng.random(n) < rng.random()
+        key = np.where(shared, cv, n_vertices + np.arange(n))
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        got = share_vertices(cv, shared, n_vertices)
+        np.testing.assert_array_equal(got[0], first)
+        np.testing.assert_array_equal(got[1], inverse.ravel())
+    scan = _ycb("025_mug.stl") if os.path.exists(os.path.join(YCB_DIR, "025_mug.stl")) else \
+        _ycb(sorted(f for f in os.listdir(YCB_DIR) if f.endswith(".stl"))[0])
+    faced = trimesh.creation.icosphere(2)
+    faced.visual.face_colors = rng.integers(0, 256, (len(faced.faces), 4), dtype=np.uint8)
+    coloured = trimesh.creation.box()
+    coloured.visual.vertex_colors = rng.integers(0, 256, (8, 4), dtype=np.uint8)
+    sheet = trimesh.creation.cylinder(0.3, 1.0, sections=24)
+    sheet.update_faces(np.abs(sheet.face_normals[:, 2]) < 0.5)
+    cases = [(scan, s) for s in ("auto", "smooth", "flat")] + [
+        (faced, "auto"), (coloured, "auto"), (textured_cube(), "auto"), (sheet, "auto")]
+    for part, shading in cases:
+        look = part_look(part, None, (0.5, 0.5, 0.5))
+        got = _gpu_geometry(part, look, shading)
+        for a, b in zip(got, _unique_reference(part, look, shading)):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+
+
+def test_cull_test_is_kept_on_the_part_until_its_geometry_changes():
+    """``is_closed_outward`` answers once per part (trimesh's cache, like its own properties)
+    and again after the geometry changes: an inverted sphere is no longer culled."""
+    from render.materials import CLOSED_OUTWARD_KEY, is_closed_outward
+
+    sphere = trimesh.creation.icosphere(3)
+    assert is_closed_outward(sphere) is True
+    assert sphere._cache[CLOSED_OUTWARD_KEY] is True
+    sphere.invert()
+    assert sphere._cache[CLOSED_OUTWARD_KEY] is None
+    assert is_closed_outward(sphere) is False
+    sheet = trimesh.creation.box()
+    sheet.update_faces(np.arange(12) != 0)
+    assert is_closed_outward(sheet) is False

@@ -4,7 +4,12 @@ Parsing a 500k-face OBJ takes most of a second; reloading its arrays from an
 uncompressed ``.npz`` takes milliseconds. :class:`MeshCache` stores each
 prepared :class:`~thickgen.meshes.LoadedMesh` (trace arrays, render parts
 with UVs, colours, normals, materials and textures as PNG) as **one
-uncompressed .npz file** per entry::
+uncompressed .npz file** per entry, with what a model's first render would
+derive from it again (face normals, the cull test of
+:func:`render.materials.is_closed_outward`, the convex hull that
+:func:`thickgen.sample.object_points` reads; ~0.2 s at 262k faces), restored
+into the meshes' trimesh caches, which trimesh clears when the geometry
+changes::
 
     ROOT/ab/abcdef....npz      # key = sha256 of the source fingerprint + options
 
@@ -39,12 +44,16 @@ from PIL import Image
 
 from shards.atomic import atomic_write
 
+from render.materials import CLOSED_OUTWARD_KEY, is_closed_outward
+
 from .meshes import LoadedMesh, build_part, combine_parts
 
 __all__ = ["MeshCache", "CacheReport", "default_cache_dir", "file_fingerprint"]
 
 log = logging.getLogger(__name__)
 
+#: Entries also hold the render parts' face normals and cull test and the convex hull
+#: (optional arrays, so entries written before them stay valid and are used without them)
 FORMAT_VERSION = 1
 
 
@@ -102,19 +111,48 @@ def _small_int(faces) -> np.ndarray:
     return f.astype(np.int32) if (f.size == 0 or f.max() < 2 ** 31) else f
 
 
+def _hull_arrays(mesh) -> Dict[str, np.ndarray]:
+    """The convex hull of ``mesh`` as arrays (what :func:`thickgen.sample.object_points`
+    reads; 60 ms at 262k faces), or nothing where qhull fails."""
+    try:
+        hull = mesh.convex_hull
+    except Exception:  # qhull raises assorted errors on flat input: object_points falls back
+        return {}
+    return {"hull_vertices": np.asarray(hull.vertices, dtype=np.float64),
+            "hull_faces": _small_int(hull.faces),
+            "hull_normals": np.asarray(hull.face_normals, dtype=np.float64)}
+
+
+def _restore_hull(mesh, z) -> None:
+    """Put the stored hull into ``mesh``'s trimesh cache, where ``mesh.convex_hull`` looks
+    first (trimesh clears it when the geometry changes)."""
+    import trimesh
+
+    if "hull_vertices" not in z.files:
+        return
+    hull = trimesh.Trimesh(vertices=z["hull_vertices"], faces=z["hull_faces"].astype(np.int64),
+                           face_normals=z["hull_normals"], process=False, validate=False)
+    mesh._cache["convex_hull"] = hull
+
+
 def _encode(loaded: LoadedMesh, deps: Dict[str, str]) -> Dict[str, np.ndarray]:
     arrays: Dict[str, np.ndarray] = {
         "trace_vertices": np.asarray(loaded.trace_mesh.vertices, dtype=np.float64),
         "trace_faces": _small_int(loaded.trace_mesh.faces),
         "transform": np.asarray(loaded.transform, dtype=np.float64),
+        **_hull_arrays(loaded.mesh),
     }
     parts = []
     for i, r in enumerate(loaded.render_meshes):
         arrays[f"p{i}_vertices"] = np.asarray(r.vertices, dtype=np.float64)
         arrays[f"p{i}_faces"] = _small_int(r.faces)
         arrays[f"p{i}_normals"] = np.asarray(r.vertex_normals, dtype=np.float64)
+        # what the renderer derives from the geometry on a model's first view, kept so that
+        # a cached model skips it (trimesh's exact values: the same bytes)
+        arrays[f"p{i}_face_normals"] = np.asarray(r.face_normals, dtype=np.float64)
         kind = r.metadata.get("visual_kind", "none")
-        desc: Dict[str, Any] = {"kind": kind, "fallback": list(r.metadata["fallback_color"])}
+        desc: Dict[str, Any] = {"kind": kind, "fallback": list(r.metadata["fallback_color"]),
+                                "closed_outward": is_closed_outward(r)}
         if kind == "texture":
             m = r.visual.material
             desc["material"] = {
@@ -155,13 +193,19 @@ def _decode(z, record=None) -> LoadedMesh:
             data["image"] = image
         elif kind == "vertex":
             data["vertex_colors"] = z[f"p{i}_colors"]
-        render.append(build_part(z[f"p{i}_vertices"], z[f"p{i}_faces"].astype(np.int64),
-                                 z[f"p{i}_normals"],
-                                 kind, data))
+        part = build_part(z[f"p{i}_vertices"], z[f"p{i}_faces"].astype(np.int64),
+                          z[f"p{i}_normals"], kind, data)
+        if f"p{i}_face_normals" in z.files:
+            part.face_normals = z[f"p{i}_face_normals"]  # trimesh keeps them in its cache
+        if "closed_outward" in desc:
+            part._cache[CLOSED_OUTWARD_KEY] = bool(desc["closed_outward"])
+        render.append(part)
     trace = trimesh.Trimesh(vertices=z["trace_vertices"],
                             faces=z["trace_faces"].astype(np.int64), process=False,
                             validate=False)
-    return LoadedMesh(record=record, mesh=combine_parts(render), render_meshes=tuple(render),
+    mesh = combine_parts(render)
+    _restore_hull(mesh, z)
+    return LoadedMesh(record=record, mesh=mesh, render_meshes=tuple(render),
                       trace_mesh=trace, scale=float(meta["scale"]), transform=z["transform"],
                       stats=meta["stats"])
 
