@@ -24,8 +24,9 @@ meshes, and >= 3x the naive pipeline; (issue 10) >= 5 samples/s per core on the 
 meshes with 10 views per model.
 
 Every time is process CPU time (the machine may be shared), so "per core" holds under load;
-``--e2e-workers N`` also times whole ``generate`` runs (YCB and heavy, warm mesh cache) by
-the CPU seconds of all their processes, worker start-up and the renderer check included.
+``--e2e-workers N`` also times whole ``generate`` runs (YCB on a warm mesh cache; heavy on a
+cold one, then on the warm one) by the CPU seconds of all their processes, worker start-up and
+the renderer check included.
 
     python scripts/bench_generate.py                      # defaults: 6 models x 10 views
     python scripts/bench_generate.py --models 12 --views 10 --naive-samples 12
@@ -359,14 +360,15 @@ def cpu_seconds():
 
 
 def e2e(label, folder, cache, args, tmp):
-    """A whole ``generate`` run on ``folder`` (warm mesh cache): what a user pays, worker
-    start-up, the per-worker renderer check and the per-model work included."""
+    """A whole ``generate`` run on ``folder`` with the mesh cache ``cache`` (cold when the
+    folder is new): what a user pays, worker start-up, the per-worker renderer check and the
+    per-model work included."""
     from thickgen.generate import generate
     from thickgen.plan import GenerateConfig
 
     g = GenerateConfig.from_dict(dict(
         source=f"meshes:{folder}", source_split=None, source_options={"cache": cache},
-        out=os.path.join(tmp, f"e2e-{label}"), views_per_model=args.views,
+        out=tempfile.mkdtemp(prefix="e2e-", dir=tmp), views_per_model=args.views,
         rgb_size=args.rgb_size, thickness_size=args.thickness_size,
         samples_per_shard=max(1, args.views * 2)))
     c0, w0 = cpu_seconds(), time.perf_counter()
@@ -376,6 +378,14 @@ def e2e(label, folder, cache, args, tmp):
     print(f"generate {label}, {args.e2e_workers} worker(s): {summ.line()}")
     print(f"  -> {n / cpu:.2f} samples per CPU-second (all processes, start-up and renderer "
           f"check included; {cpu:.1f} CPU-s), {n / wall:.2f} samples/s wall")
+
+
+def e2e_heavy(heavy_run, args, tmp):
+    """Whole ``generate`` runs on the heavy meshes: a first run (cold mesh cache: parsing and
+    preparing every model) and a rerun on the cache the benchmark filled."""
+    folder, cache = heavy_run
+    e2e("heavy, cold mesh cache", folder, os.path.join(tmp, "e2e-heavy-cache"), args, tmp)
+    e2e("heavy, warm mesh cache", folder, cache, args, tmp)
 
 
 # ---------------------------------------------------------------------------- report
@@ -437,7 +447,7 @@ def main(argv=None):
         heavy_run = heavy(args, cfg, tmp) if args.heavy_models else None
         if args.heavy_only:
             if args.e2e_workers and heavy_run:
-                e2e("heavy", *heavy_run, args, tmp)
+                e2e_heavy(heavy_run, args, tmp)
             return 0
         files = ycb_files(args.models)
         folder = make_folder(files, os.path.join(tmp, "meshes"))
@@ -474,7 +484,7 @@ def main(argv=None):
         if args.e2e_workers:
             e2e("YCB", folder, cache, args, tmp)
             if heavy_run:
-                e2e("heavy", *heavy_run, args, tmp)
+                e2e_heavy(heavy_run, args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
