@@ -15,6 +15,14 @@ through the public ``is_committed`` field, the scene's reference to its device, 
 ``rtcGetSceneDevice``); when a check fails, or the library is not found (it is looked up
 among the files this process has mapped, so only on Linux), the scene is built with
 ``TriangleMesh`` as before.
+
+:class:`ExtendableScene` is a scene to which triangle geometries can be added after it has
+been used: Embree's two-level build (a dynamic scene of low build quality), where each
+geometry keeps its own BVH and a commit after an addition builds only the new geometry's
+BVH and the small top level. Its hits are those of one scene of all its faces in order
+(checked bit for bit in tests/test_embree_scene.py): the inside judgement casts into the
+open bodies' scene, and the tracer adds the closing fans to it instead of building a
+second BVH over the same triangles (see docs/thickness.md, "Per-model cost now").
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["embree_scene"]
+__all__ = ["embree_scene", "ExtendableScene", "extendable_scene"]
 
 # Embree 4 API constants (rtcore_common.h, rtcore_geometry.h, rtcore_buffer.h)
 _GEOMETRY_TRIANGLE = 0
@@ -38,6 +46,8 @@ _FORMAT_UINT3 = 0x5003
 _FORMAT_FLOAT3 = 0x9003
 _VERTEX_STRIDE = 16  # four floats per vertex, as embreex's TriangleMesh
 _MARKER = 0x5A17C0DE
+_SCENE_FLAG_DYNAMIC = 1
+_BUILD_QUALITY_LOW = 0  # of the scene: the two-level build (each geometry its own BVH)
 
 # "lib": the ctypes library (None: the direct path is unavailable); "device":
 # (pid, EmbreeDevice)
@@ -63,13 +73,7 @@ def embree_scene(vertices, faces, robust: bool = True):
     """
     from embreex import rtcore, rtcore_scene
 
-    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
-    faces = np.ascontiguousarray(faces, dtype=np.int32)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"expected (n, 3) vertices and (m, 3) faces, got {vertices.shape} "
-                         f"and {faces.shape}")
-    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"face indices out of range [0, {len(vertices)})")
+    vertices, faces = _checked(vertices, faces)
     lib = _library()
     if lib is not None and len(vertices) and len(faces):
         device = _device(rtcore)
@@ -82,6 +86,84 @@ def embree_scene(vertices, faces, robust: bool = True):
     scene = rtcore_scene.EmbreeScene(robust=robust)
     TriangleMesh(scene, vertices, faces)
     return scene
+
+
+class ExtendableScene:
+    """An Embree scene of several triangle geometries, whose primitive ids run on from one
+    geometry to the next (the ids of one scene of all their faces in order).
+
+    Made by :func:`extendable_scene`. ``run`` takes embreex's ``EmbreeScene.run``
+    arguments and returns the same arrays, the primitive ids renumbered.
+
+    Attributes
+    ----------
+    scene : embreex.rtcore_scene.EmbreeScene
+    robust : bool
+    num_faces : int
+        Faces of all geometries so far.
+    """
+
+    def __init__(self, scene, handles, robust: bool, num_faces: int):
+        self.scene, self._handles, self.robust = scene, handles, robust
+        self._offsets = np.zeros(1, np.int32)
+        self.num_faces = int(num_faces)
+
+    def extend(self, vertices, faces) -> bool:
+        """Add one triangle geometry (``faces`` index ``vertices``; its primitive ids follow
+        the faces already there); False (the scene unchanged) if Embree reports an error."""
+        vertices, faces = _checked(vertices, faces)
+        if not len(faces):
+            return True
+        used, inv = np.unique(faces.reshape(-1), return_inverse=True)
+        if not _fill(_library(), *self._handles, np.ascontiguousarray(vertices[used]),
+                     inv.reshape(-1, 3).astype(np.int32)):
+            return False
+        self._offsets = np.append(self._offsets, np.int32(self.num_faces))
+        self.num_faces += len(faces)
+        self.scene.is_committed = 0  # embreex commits again on the next run
+        return True
+
+    def run(self, origins, directions, output=None, **kwargs):
+        if len(self._offsets) == 1:
+            return self.scene.run(origins, directions, output=output, **kwargs)
+        res = self.scene.run(origins, directions, output=1, **kwargs)
+        prim = res["primID"]
+        hit = prim >= 0
+        prim[hit] += self._offsets[res["geomID"][hit]]
+        return res if output else prim
+
+
+def extendable_scene(vertices, faces, robust: bool = True):
+    """An :class:`ExtendableScene` of one triangle mesh (arguments as :func:`embree_scene`),
+    or None where scenes cannot be filled directly (see the module docstring)."""
+    from embreex import rtcore, rtcore_scene
+
+    vertices, faces = _checked(vertices, faces)
+    lib = _library()
+    if lib is None or not len(vertices) or not len(faces):
+        return None
+    device = _device(rtcore)
+    scene = rtcore_scene.EmbreeScene(device, robust=robust)
+    handles = _handles(lib, scene, device)
+    if handles is None:
+        return None
+    lib.rtcSetSceneFlags(handles[1], lib.rtcGetSceneFlags(handles[1]) | _SCENE_FLAG_DYNAMIC)
+    lib.rtcSetSceneBuildQuality(handles[1], _BUILD_QUALITY_LOW)
+    if lib.rtcGetDeviceError(handles[0]) != 0 or not _fill(lib, *handles, vertices, faces):
+        return None
+    return ExtendableScene(scene, handles, robust, len(faces))
+
+
+def _checked(vertices, faces):
+    """``vertices`` (nv, 3) float32 and ``faces`` (nf, 3) int32, contiguous and checked."""
+    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+    faces = np.ascontiguousarray(faces, dtype=np.int32)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"expected (n, 3) vertices and (m, 3) faces, got {vertices.shape} "
+                         f"and {faces.shape}")
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"face indices out of range [0, {len(vertices)})")
+    return vertices, faces
 
 
 def _device(rtcore):
@@ -129,6 +211,9 @@ def _load_library():
                 ("rtcAttachGeometry", c_uint, [vp, vp]),
                 ("rtcReleaseGeometry", None, [vp]),
                 ("rtcGetSceneDevice", vp, [vp]),
+                ("rtcGetSceneFlags", c_int, [vp]),
+                ("rtcSetSceneFlags", None, [vp, c_int]),
+                ("rtcSetSceneBuildQuality", None, [vp, c_int]),
                 ("rtcGetDeviceError", c_int, [vp])):
             fn = getattr(lib, name)
             fn.restype, fn.argtypes = res, args

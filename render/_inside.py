@@ -46,7 +46,7 @@ from typing import Optional
 
 import numpy as np
 
-from ._embree import embree_scene  # noqa: F401 - one scene builder (re-exported)
+from ._embree import embree_scene, extendable_scene  # noqa: F401 - (embree_scene re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,9 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
     f = faces[fidx]
-    field = CappedWinding(vertices, f, step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
+    # a scene the tracer can extend by the closing fans (render._prepare: Prepared.judged)
+    field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
+                          step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
                           cap_edges=cap_edges)
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)

@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
+from ._embree import ExtendableScene
 from .cleaning import (column_bounds, components, duplicate_face_groups, edge_balance,
                        edge_state, merge_by_position, repeated_vertex_faces)
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
@@ -68,6 +69,10 @@ class Prepared:
         Counts describing what was found and repaired.
     openings : (b, 2) int64
         Boundary edges of the bodies solid by winding number (their holes).
+    judged : render._embree.ExtendableScene or None
+        The Embree scene the inside judgement cast into, when it holds exactly ``faces``
+        (open bodies not closed by fans): the tracer casts into it rather than building
+        a second BVH of the same triangles (taken once; not pickled).
     """
 
     vertices: np.ndarray
@@ -78,6 +83,10 @@ class Prepared:
     bounds: np.ndarray
     info: Dict[str, int] = field(default_factory=dict)
     openings: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    judged: Optional[object] = field(default=None, repr=False, compare=False)
+
+    def __getstate__(self):
+        return {**self.__dict__, "judged": None}
 
 
 def _name(mesh) -> str:
@@ -430,8 +439,8 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
-    vertices, faces, body, flat, verdict, filled = _judge_open(vertices, faces, body, flat,
-                                                               closed, verdict, info, found)
+    vertices, faces, body, flat, verdict, filled, judged = _judge_open(
+        vertices, faces, body, flat, closed, verdict, info, found)
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
@@ -446,9 +455,11 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
+    if judged is not None and not np.array_equal(faces, judged[1]):
+        judged = None  # faces added (closing fans) or re-wound since: freed now
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings)
+                    info=info, openings=openings, judged=None if judged is None else judged[0])
 
 
 def _clean(mesh, name):
@@ -639,7 +650,9 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
     bodies found inside out and closes the openings of those judged solid with fans where
     a fan fits (:func:`render._inside.closing_fans`). ``found``: see
     :func:`_known_cap_edges`. Returns ``(vertices, faces, body, flat, verdict (nb,) int8,
-    filled (nb,) bool)``, the fans appended."""
+    filled (nb,) bool, judged)``, the fans appended; ``judged``: ``(scene, faces)``, the
+    judgement's :class:`render._embree.ExtendableScene` and the faces it holds when those
+    are all the faces left once the zero-area ones are dropped, else None."""
     nb = len(verdict)
     open_ = ~closed
     nfaces = np.bincount(body, weights=~flat, minlength=nb)
@@ -647,7 +660,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
     info["winding_flipped"] = 0
     filled = np.zeros(nb, bool)
     if not len(cand):
-        return vertices, faces, body, flat, verdict, filled
+        return vertices, faces, body, flat, verdict, filled, None
     if len(cand) > MAX_JUDGED:
         tri = vertices[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
@@ -658,6 +671,9 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
     j = judge_open_bodies(vertices, faces[keep], body[keep], cand,
                           cap_edges=_known_cap_edges(faces, body, flat, cand, found))
     verdict[j.bodies] = j.verdict
+    scene = None if j.field is None else j.field.scene
+    judged = (scene, faces[keep]) if isinstance(scene, ExtendableScene) and \
+        np.isin(body[keep], cand).all() else None
     flip = j.bodies[j.flip & (j.verdict == SOLID_W)]
     if len(flip):
         faces = faces.copy()
@@ -677,7 +693,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
         body = np.concatenate([body, fb])
         flat = np.concatenate([flat, np.zeros(len(ff), bool)])
         filled[np.unique(fb)] = True
-    return vertices, faces, body, flat, verdict, filled
+    return vertices, faces, body, flat, verdict, filled, judged
 
 
 def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):

@@ -283,7 +283,9 @@ class Tracer:
         with self._lock:
             if self._scene is None:
                 p = self._prepare()
-                self._scene = embree_scene(p.vertices, p.faces, self.options.robust)
+                self._scene = _shared_scene(p, self.options.robust)
+                if self._scene is None:
+                    self._scene = embree_scene(p.vertices, p.faces, self.options.robust)
             return self._scene
 
     def _hull(self, n_rays: int):
@@ -523,6 +525,22 @@ class Tracer:
         return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
                       depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
                       unresolved=img_bad.reshape(h, w), camera=camera)
+
+
+def _shared_scene(p: Prepared, robust: bool):
+    """The inside judgement's scene (``p.judged``, taken from ``p`` once) when it holds all
+    the faces of ``p``, else None.
+
+    Where closing fans were added after the judgement (``p.judged`` is None then), the
+    judgement's scene extended by the fans (``ExtendableScene.extend``) would give the
+    hits of one scene of all the faces except at ties (a ray through an edge shared by a
+    fan and a wall may report the other face in a two-level BVH: 5 rays of 99 meshes x 5
+    views changed, docs/thickness.md, "Per-model cost now"), so that scene is built anew
+    and the traced values stay those of one scene of all the faces."""
+    scene, p.judged = p.judged, None
+    if scene is None or scene.robust != robust or scene.num_faces != len(p.faces):
+        return None
+    return scene
 
 
 def _radius(vertices, centre) -> float:

@@ -71,3 +71,70 @@ def test_bad_input_is_refused_with_a_clear_error():
         embree_scene(v, np.array([[0, -1, 2]]))
     with pytest.raises(ValueError, match=r"\(n, 3\)"):
         embree_scene(v[:, :2], np.array([[0, 1, 2]]))
+
+
+def _rays(centre, n, seed):
+    rng = np.random.default_rng(seed)
+    org = (centre + rng.normal(size=(n, 3)) * 3).astype(np.float32)
+    target = centre + rng.normal(size=(n, 3)) * 0.5
+    d = (target - org) / np.linalg.norm(target - org, axis=1, keepdims=True)
+    return org, d.astype(np.float32)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"),
+                    reason="the direct path finds Embree among the mapped files (Linux)")
+def test_an_extended_scene_hits_as_one_scene_of_all_faces():
+    """The inside judgement's scene of an open sphere, the closing fan added after it was
+    used (render.Tracer's shared scene): the hits of one scene of all the faces, bit for
+    bit, primitive ids numbered on."""
+    sphere = trimesh.creation.icosphere(4)
+    keep = sphere.triangles_center[:, 2] < 0.9
+    v, f = sphere.vertices, sphere.faces[keep]
+    # a fan to the cap's centre closing the opening (its faces follow the sphere's)
+    from render._inside import unbalanced_edges
+    edges = unbalanced_edges(f, len(v))
+    apex = np.vstack([v, [[0.0, 0.0, 0.95]]])
+    fan = np.column_stack([np.full(len(edges), len(v)), edges[:, 1], edges[:, 0]])
+    org, d = _rays(np.zeros(3), 6000, 3)
+    scene = _embree.extendable_scene(apex, f)
+    first = scene.run(org, d, output=1)  # used (committed) before the fan is added
+    one = embree_scene(apex, f).run(org, d, output=1)
+    for key in ("primID", "tfar", "u", "v", "Ng"):
+        np.testing.assert_array_equal(first[key], one[key], err_msg=key)
+    assert scene.extend(apex, fan) and scene.num_faces == len(f) + len(fan)
+    got = scene.run(org, d, output=1)
+    ref = embree_scene(apex, np.vstack([f, fan])).run(org, d, output=1)
+    on_fan = ref["primID"] >= len(f)
+    assert on_fan.sum() > 100 and (ref["primID"] < 0).sum() > 100
+    for key in ("primID", "tfar", "u", "v", "Ng"):
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    np.testing.assert_array_equal(scene.run(org, d), ref["primID"])
+
+
+def test_a_tracer_casts_into_the_judgements_scene_with_the_same_layers():
+    """An open sphere judged not solid (no faces added after the judgement): the tracer
+    casts into the inside judgement's scene (one BVH, not two) and traces what a scene
+    built anew traces; with closing fans added (a smaller cap cut off) it builds its own."""
+    from render import Tracer
+    from render._embree import ExtendableScene
+    from render.camera import Camera, look_at
+
+    sphere = trimesh.creation.icosphere(4)
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] < 0.9])
+    shared, fresh = Tracer(mesh), Tracer(mesh)
+    assert shared._prepared.judged is not None
+    fresh._prepared.judged = None  # builds a scene of all the faces, as before
+    cam = Camera.orthographic(64, 64, 1.1, 1.1, look_at([0.3, -0.2, 3.0], [0, 0, 0]))
+    a, b = shared.trace(cam), fresh.trace(cam)
+    assert isinstance(shared._scene, ExtendableScene) and shared._prepared.judged is None
+    assert not isinstance(fresh._scene, ExtendableScene)
+    assert shared._scene.num_faces == len(shared._prepared.faces)
+    for key in ("thickness", "extent", "depth", "hits", "unresolved"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+    assert a.hits.max() == 2 and (a.hits > 0).sum() > 1000  # the shell's two walls
+    closed = Tracer(trimesh.Trimesh(sphere.vertices,
+                                    sphere.faces[sphere.triangles_center[:, 2] < 0.97]))
+    assert closed.info["winding_filled_bodies"] == 1 and closed._prepared.judged is None
+    closed.trace(cam)
+    assert not isinstance(closed._scene, ExtendableScene)
+    assert abs(float(closed.trace(cam).thickness.max()) - 2.0) < 0.02  # the solid ball
