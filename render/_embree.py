@@ -20,9 +20,11 @@ among the files this process has mapped, so only on Linux), the scene is built w
 been used: Embree's two-level build (a dynamic scene of low build quality), where each
 geometry keeps its own BVH and a commit after an addition builds only the new geometry's
 BVH and the small top level. Its hits are those of one scene of all its faces in order
-(checked bit for bit in tests/test_embree_scene.py): the inside judgement casts into the
-open bodies' scene, and the tracer adds the closing fans to it instead of building a
-second BVH over the same triangles (see docs/thickness.md, "Per-model cost now").
+(checked bit for bit in tests/test_embree_scene.py) except, rarely, at ties between
+geometries (a ray through an edge shared by two of them). The inside judgement casts
+into an extendable scene of the open bodies, and the tracer casts into that very scene
+where its faces are the same (see docs/thickness.md, "One scene for the judgement and the
+tracer"; it does not extend it, so ties cannot change a traced value).
 """
 
 from __future__ import annotations

@@ -158,7 +158,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
     f = faces[fidx]
-    # a scene the tracer can extend by the closing fans (render._prepare: Prepared.judged)
+    # a scene the tracer casts into when no fan is added (render._prepare: Prepared.judged)
     field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
                           step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
                           cap_edges=cap_edges)
