@@ -105,15 +105,27 @@ class AtomicFile:
         except OSError as exc:
             _reraise(exc, self.path)
 
-    def commit(self) -> str:
-        """Flush, fsync, close and move the file into place; returns ``path``.
+    def seal(self) -> None:
+        """Flush, fsync and close the temporary file (its bytes are final; nothing is
+        visible at ``path`` yet). :meth:`commit` seals first if this was not called.
 
         Raises :class:`DiskFullError` on a full disk (then call :meth:`abort`)."""
+        if self.file.closed:
+            return
         try:
             self.file.flush()
             if self.fsync:
                 os.fsync(self.file.fileno())
             self.file.close()
+        except OSError as exc:
+            _reraise(exc, self.path)
+
+    def commit(self) -> str:
+        """Seal the file (:meth:`seal`) and move it into place; returns ``path``.
+
+        Raises :class:`DiskFullError` on a full disk (then call :meth:`abort`)."""
+        self.seal()
+        try:
             os.replace(self.tmp, self.path)
         except OSError as exc:
             _reraise(exc, self.path)

@@ -19,7 +19,7 @@ import logging
 import os
 import tarfile
 from dataclasses import dataclass
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, Mapping, Optional
 
 from .atomic import AtomicFile, temp_path
 
@@ -86,6 +86,9 @@ class ShardWriter:
     ----------
     path : str
         Final shard path (``.../train-000000.tar``); its folder must exist.
+    before_rename : callable, optional
+        Called with the :class:`ShardInfo` once the shard's bytes are final and synced,
+        before it becomes visible at ``path`` (the generator writes its done record there).
 
     Examples
     --------
@@ -98,7 +101,8 @@ class ShardWriter:
     and removes the temporary file.
     """
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, before_rename: Optional[Callable[[ShardInfo], None]] = None):
+        self.before_rename = before_rename
         self.path = os.path.abspath(os.fspath(path))
         if not os.path.isdir(os.path.dirname(self.path)):
             raise ValueError(f"{self.path}: output folder does not exist")
@@ -140,10 +144,16 @@ class ShardWriter:
         self.count += 1
 
     def commit(self) -> ShardInfo:
-        """Finish the tar, fsync and rename it into place."""
+        """Finish the tar and fsync it; call ``before_rename(info)`` (e.g. to write the
+        record that marks the shard done, so that a process killed between the two leaves a
+        record without its shard, never a visible shard without its record); rename it
+        into place."""
         self._tar.close()
-        self._af.commit()
+        self._af.seal()
         self.info = ShardInfo(self.path, self.count, self._hf.size, self._hf.hash.hexdigest())
+        if self.before_rename is not None:
+            self.before_rename(self.info)
+        self._af.commit()
         return self.info
 
     def abort(self) -> None:

@@ -1005,3 +1005,51 @@ def test_runstate_is_one_api_for_driver_and_workers(tmp_path):
     open(tmp, "w").close()
     rs.remove_temporaries(out, plan.name)
     assert not os.path.exists(tmp)
+
+
+_KILL_AT_COMMIT = '''
+import os, signal
+if os.environ.get("THICKGEN_TEST_KILL_AT_COMMIT"):
+    _real_replace = os.replace
+    _steps = [0]
+
+    def _replace(src, dst, *args, **kwargs):
+        # the second of a shard's two commit steps (its done record, its tar): kill the run
+        if os.fspath(dst).endswith((".tar", ".done.json")):
+            _steps[0] += 1
+            if _steps[0] == 2:
+                os.killpg(os.getpgid(0), signal.SIGKILL)
+        return _real_replace(src, dst, *args, **kwargs)
+
+    os.replace = _replace
+'''
+
+
+def test_a_kill_between_a_shards_record_and_its_tar_leaves_no_unlisted_shard(reference,
+                                                                              tmp_path):
+    """kill -9 of the whole run between the two steps of a shard's commit (its done record
+    and the rename of its tar): no tar is left visible without the record that makes it
+    done (the record comes first: a record without its tar is not done), and the resumed
+    run is byte-identical to an uninterrupted one."""
+    cfg, _, ref_out = reference
+    out = tmp_path / "k"
+    inject = tmp_path / "inject"
+    inject.mkdir()
+    (inject / "sitecustomize.py").write_text(_KILL_AT_COMMIT)
+    cfg_path = tmp_path / "gen.json"
+    cfg_path.write_text(json.dumps(cfg.with_(out=str(out)).to_dict()))
+    env = dict(os.environ, THICKGEN_TEST_KILL_AT_COMMIT="1",
+               PYTHONPATH=os.pathsep.join([str(inject), ROOT]))
+    proc = subprocess.run([sys.executable, "-m", "thickgen.cli", "generate", "--config",
+                           str(cfg_path), "--workers", "1", "--no-progress"], cwd=ROOT, env=env,
+                          start_new_session=True, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
+    visible = sorted(glob.glob(str(out / "*.tar")))
+    records = sorted(glob.glob(str(out / "_state" / "*.done.json")))
+    assert records or visible, "the run was killed before its first commit step"
+    for tar in visible:  # every visible shard is one that its record calls done
+        rec_path = out / "_state" / (os.path.basename(tar) + ".done.json")
+        assert rec_path.is_file(), f"{tar} is visible but has no done record"
+        assert json.loads(rec_path.read_text())["size"] == os.path.getsize(tar)
+    generate(cfg.with_(out=str(out)), workers=1, progress=False)
+    _assert_same(_tree_bytes(out), _tree_bytes(ref_out))

@@ -575,7 +575,8 @@ def _claim_shards(prep: PreparedRun, check: str, summary: GenerateSummary,
     # one run per shard: a second run on these shards refuses (disjoint ranges run on)
     locks.acquire([(p.index, p.name) for p in todo])
     for p in todo:
-        remove_temporaries(out, p.name)  # left by a killed writer of this shard
+        # a killed writer's temporaries, and what is left of an older build of the shard
+        remove_temporaries(out, p.name, stale=True)
     return todo
 
 

@@ -211,13 +211,18 @@ def save_exclusion(out: str, name: str, model_id: str, reason: str) -> None:
 
 
 # ---------------------------------------------------------------------------- cleaning
-def remove_temporaries(out: str, name: str) -> None:
+def remove_temporaries(out: str, name: str, stale: bool = False) -> None:
     """Remove the hidden temporaries of one shard (the tar and its state files) left by a
-    killed writer; only call it holding the shard's lock."""
-    for pattern in (os.path.join(out, f".{name}.*.tmp"),
-                    os.path.join(state_dir(out), f".{name}.*.tmp")):
-        for tmp in glob.glob(pattern):
-            try:
-                os.remove(tmp)
-            except FileNotFoundError:
-                pass
+    killed writer; with ``stale`` also its done record and tar (a shard about to be rebuilt:
+    neither is valid for its plan, and a record written just before a kill must never
+    stand beside an older tar of the same name). Only call it holding the shard's lock."""
+    paths = [p for pattern in (os.path.join(out, f".{name}.*.tmp"),
+                               os.path.join(state_dir(out), f".{name}.*.tmp"))
+             for p in glob.glob(pattern)]
+    if stale:
+        paths += [done_path(out, name), os.path.join(out, name)]
+    for path in paths:
+        try:
+            os.remove(path)
+        except FileNotFoundError:
+            pass

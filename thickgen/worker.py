@@ -13,9 +13,11 @@ Per process (per thread under threaded backends) the worker keeps
 While it works the task appends JSON lines to ``_state/{shard}.progress``
 (:class:`thickgen.runstate.ProgressLog`: ``start``/``done`` per model, with the pid and
 time), so the driver can tell which model was being processed when a worker died or hung.
-When the tar is in place it writes ``_state/{shard}.done.json``
-(:func:`thickgen.runstate.write_done`: count, size, sha256, plan fingerprint, failures): the
-shard's commit record.
+When the tar's bytes are final (synced, still under its temporary name) it writes
+``_state/{shard}.done.json`` (:func:`thickgen.runstate.write_done`: count, size, sha256, plan
+fingerprint, failures), then renames the tar into place: a shard is done when both are
+there, and a worker killed between the two leaves a record without its tar (not done; the
+driver removes stale records and tars of the shards it is about to build).
 """
 
 from __future__ import annotations
@@ -317,22 +319,26 @@ def build_shard(task: ShardTask) -> Dict[str, Any]:
         t_w = time.perf_counter()
         path = os.path.join(out, plan.name)
         refill = iter(fill)
-        with ShardWriter(path) as w:
+        record: Dict[str, Any] = {}
+
+        def mark_done(info) -> None:
+            # the record first, then the rename: a worker killed in between leaves a record
+            # whose shard is missing (not done, rebuilt on resume), never a visible shard
+            # that no record lists
+            record.update(
+                split=plan.split, index=plan.index, name=plan.name, count=info.count,
+                size=info.size, sha256=info.sha256, fingerprint=plan.fingerprint,
+                planned=len(plan.items), excluded=sorted(task.exclude), redrawn=len(fill),
+                failures=sh.failures)
+            write_done(out, plan.name, record)
+
+        with ShardWriter(path, before_rename=mark_done) as w:
             for it in plan.items:  # a failed model's views are replaced in write order
                 s = samples.get(it.key) or next(refill, None)
                 if s is not None:
                     w.write(s)
         timings["write"] = time.perf_counter() - t_w
-        info = w.info
-        record = {
-            "split": plan.split, "index": plan.index, "name": plan.name,
-            "count": info.count, "size": info.size, "sha256": info.sha256,
-            "fingerprint": plan.fingerprint, "planned": len(plan.items),
-            "excluded": sorted(task.exclude), "redrawn": len(fill),
-            "failures": sh.failures,
-        }
-        write_done(out, plan.name, record)
-        prog.event(event="commit", samples=info.count)
+        prog.event(event="commit", samples=w.info.count)
         timings["total"] = time.perf_counter() - t_start
         return dict(record, timings=timings)
     except OSError as exc:  # the output folder: a full disk, a vanished mount
