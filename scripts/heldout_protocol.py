@@ -37,6 +37,8 @@ Examples::
     make heldout                                                 # = the CPU recipe into heldout/
     python scripts/heldout_protocol.py --out heldout --arm log_l1 \
         --fit-args "--epochs 2 --warmup-steps 30 --threads 1 --loss log_l1"  # one ablation arm
+    python scripts/heldout_protocol.py --out heldout --arm thin --solids-option 'walls="thin"' \
+        --fit-args "--epochs 2 --warmup-steps 30 --threads 1"   # an arm with its own solids
 """
 
 from __future__ import annotations
@@ -379,11 +381,26 @@ def run(cmd: Sequence[str], log: str) -> None:
         raise SystemExit(f"command failed (exit {r.returncode}); log {log}:\n{tail}")
 
 
-def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
-    """Step 2: train/val shards of the solids and the YCB scans, test shards of the held-out."""
+def _solids_jobs(recipe: Recipe, solids_options: Sequence[str] = ()) -> List[Tuple]:
+    """The solids' generate jobs (train, val); ``solids_options`` are ``KEY=JSON`` source
+    options (``walls="thin"``, ``pale=0.25``, ``kinds=[...]``: docs/sources.md)."""
+    extra = [x for o in solids_options for x in ("--source-option", o)]
+    return [(f"solids:{recipe.solid_models}", "solids", split, recipe.solid_views, extra)
+            for split in ("train", "val")]
+
+
+def _run_generate(sh: str, jobs: Sequence[Tuple], recipe: Recipe, workers: int,
+                  log: str) -> None:
     tg = venv_bin("thickgen")
     common = ["--rgb-size", str(recipe.rgb_size), "--workers", str(workers), "--no-progress",
               "--seed", "0"]
+    for source, name, split, views, extra in jobs:
+        run([tg, "generate", source, "--out", os.path.join(sh, name), "--split", split,
+             "--views-per-model", str(views), *common, *extra], log)
+
+
+def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
+    """Step 2: train/val shards of the solids and the YCB scans, test shards of the held-out."""
     sh = os.path.join(out, "shards")
     if os.path.isdir(sh):  # the plan depends on the collected meshes: start afresh
         shutil.rmtree(sh)
@@ -391,15 +408,25 @@ def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
     split_file = os.path.join(out, "train_meshes", "ycb_splits.csv")
     ycb_opts = ["--source-option", 'axes="z_up"', "--source-option",
                 f"split_file={json.dumps(split_file)}"]
-    jobs = [(f"solids:{recipe.solid_models}", "solids", "train", recipe.solid_views, []),
-            (f"solids:{recipe.solid_models}", "solids", "val", recipe.solid_views, []),
-            (ycb, "ycb", "train", recipe.ycb_views, ycb_opts),
-            (ycb, "ycb", "val", recipe.ycb_views, ycb_opts),
-            ("meshes:" + os.path.join(out, "heldout_meshes"), "heldout", "test",
-             recipe.test_views, ["--source-split", "all"])]
-    for source, name, split, views, extra in jobs:
-        run([tg, "generate", source, "--out", os.path.join(sh, name), "--split", split,
-             "--views-per-model", str(views), *common, *extra], log)
+    jobs = _solids_jobs(recipe) + [
+        (ycb, "ycb", "train", recipe.ycb_views, ycb_opts),
+        (ycb, "ycb", "val", recipe.ycb_views, ycb_opts),
+        ("meshes:" + os.path.join(out, "heldout_meshes"), "heldout", "test",
+         recipe.test_views, ["--source-split", "all"])]
+    _run_generate(sh, jobs, recipe, workers, log)
+
+
+def generate_arm_solids(work: str, recipe: Recipe, workers: int, log: str,
+                        solids_options: Sequence[str]) -> str:
+    """An arm's own solids shards (``--solids-option``) in ``WORK/shards/solids``; the YCB
+    and held-out shards stay the protocol folder's. Returns the folder."""
+    sh = os.path.join(work, "shards")
+    if os.path.isdir(sh):
+        shutil.rmtree(sh)
+    _run_generate(sh, _solids_jobs(recipe, solids_options), recipe, workers, log)
+    with open(os.path.join(sh, "solids", "heldout_solids_done"), "w") as f:
+        f.write(json.dumps(list(solids_options)) + "\n")
+    return os.path.join(sh, "solids")
 
 
 def generated(out: str) -> bool:
@@ -411,17 +438,18 @@ def generated(out: str) -> bool:
         return bool(_get(json.load(f), "splits", "test", "thickgen", "complete"))
 
 
-def fit(out: str, recipe: Recipe, log: str, resume: bool, work: Optional[str] = None) -> str:
+def fit(out: str, recipe: Recipe, log: str, resume: bool, work: Optional[str] = None,
+        solids: Optional[str] = None) -> str:
     """Step 3: ``train-geometry fit`` on the solids + YCB mix of ``OUT/shards`` into
     ``WORK/run`` (``work`` defaults to ``out``; an ablation arm's is ``OUT/abl/ARM``); returns
-    best.pt."""
+    best.pt. ``solids`` replaces ``OUT/shards/solids`` (an arm's own solids shards)."""
     sh = os.path.join(out, "shards")
     work = work or out
     run_dir = os.path.join(work, "run")
     # an interrupted fit (last.pt without the done marker) continues; a finished one restarts
     again = "--resume" if (resume and os.path.exists(os.path.join(run_dir, "last.pt"))
                            and not os.path.exists(fit_marker(work))) else "--overwrite"
-    run([venv_bin("train-geometry"), "fit", "--data", os.path.join(sh, "solids"),
+    run([venv_bin("train-geometry"), "fit", "--data", solids or os.path.join(sh, "solids"),
          "--data", os.path.join(sh, "ycb"), "--out", run_dir, again, *recipe.fit], log)
     with open(fit_marker(work), "w") as f:
         f.write("done\n")
@@ -571,7 +599,14 @@ def main(argv=None) -> int:
     p.add_argument("--fit-args", default="", metavar="ARGS",
                    help="extra train-geometry fit options appended to the recipe's (later "
                         "options win), e.g. \"--epochs 2 --loss log_l1\"")
+    p.add_argument("--solids-option", action="append", default=[], metavar="KEY=JSON",
+                   help="with --arm: generate the arm's own solids shards into "
+                        "OUT/abl/NAME/shards/solids with this solids source option (repeat "
+                        "it), e.g. 'walls=\"thin\"' or pale=0.25; YCB and held-out shards "
+                        "are OUT's")
     a = p.parse_args(argv)
+    if a.solids_option and not a.arm:
+        p.error("--solids-option needs --arm (the protocol's own solids use the defaults)")
     steps = [s for s in a.steps.split(",") if s]
     bad = [s for s in steps if s not in STEPS]
     if bad:
@@ -610,7 +645,7 @@ def main(argv=None) -> int:
                 pm = json.load(f)
             meta.update({k: pm[k] for k in ("heldout_models", "ycb_models", "categories")
                          if k in pm})
-        meta.update({"arm": a.arm, "fit_args": a.fit_args})
+        meta.update({"arm": a.arm, "fit_args": a.fit_args, "solids_options": a.solids_option})
     meta.setdefault("times_s", {})
     checkpoint = a.checkpoint or os.path.join(work, "run", "best.pt")
     eval_json = os.path.join(work, "heldout_eval.json")
@@ -634,8 +669,18 @@ def main(argv=None) -> int:
         elif step == "generate":
             generate(out, recipe, a.workers, log)
         elif step == "fit":
+            solids = None
+            if a.solids_option:
+                solids = os.path.join(work, "shards", "solids")
+                marker = os.path.join(solids, "heldout_solids_done")
+                if a.force or not os.path.exists(marker) or \
+                        json.load(open(marker)) != list(a.solids_option):
+                    t1 = time.perf_counter()
+                    generate_arm_solids(work, recipe, a.workers, log, a.solids_option)
+                    meta["times_s"]["generate_solids"] = time.perf_counter() - t1
+                    ran.add("generate")
             checkpoint = fit(out, recipe, log, resume=not (a.force or "generate" in ran),
-                             work=work)
+                             work=work, solids=solids)
         elif step == "eval":
             evaluate(out, checkpoint, log, work=work)
         else:

@@ -115,3 +115,14 @@ def test_arm_needs_generated_shards_and_a_plain_name(tmp_path, capsys):
         hp.main(["--out", str(tmp_path), "--arm", "../x"])
     assert e.value.code == 2 and "--arm" in capsys.readouterr().err
     assert not (tmp_path / "abl").exists()
+
+
+def test_arm_solids_options_go_to_the_solids_jobs_only(tmp_path, capsys):
+    jobs = hp._solids_jobs(hp.RECIPES["cpu"], ['walls="thin"', "pale=0.25"])
+    assert [(j[0], j[1], j[2], j[3]) for j in jobs] == [("solids:1000", "solids", "train", 2),
+                                                        ("solids:1000", "solids", "val", 2)]
+    assert jobs[0][4] == ["--source-option", 'walls="thin"', "--source-option", "pale=0.25"]
+    assert hp._solids_jobs(hp.RECIPES["cpu"])[1][4] == []
+    with pytest.raises(SystemExit) as e:  # the protocol's own solids keep the defaults
+        hp.main(["--out", str(tmp_path), "--solids-option", "pale=0.25"])
+    assert e.value.code == 2 and "--solids-option needs --arm" in capsys.readouterr().err

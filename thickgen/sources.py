@@ -62,13 +62,21 @@ _SPECS = "'solids', 'solids:N', 'meshes:PATH' or 'shapenet:PATH'"
 # --------------------------------------------------------------------------- solids
 
 class SolidsSource(Source):
-    """``n`` built-in solids; model ``i`` is ``KINDS[i % len(kinds)]`` drawn from
-    ``np.random.default_rng([seed, i])`` (independent of every other model)."""
+    """``n`` built-in solids; model ``i`` is ``kinds[i % len(kinds)]`` drawn from
+    ``np.random.default_rng([seed, i])`` (independent of every other model).
+
+    ``kinds`` may repeat a kind to weight the mix (``["cup", "cup", "box"]``: two cups per
+    box). ``walls`` is the hollow kinds' wall range (see :func:`thickgen.solids.make_solid`:
+    ``"thin"`` or ``[lo, hi]`` fractions of the radius; default the per-kind ranges).
+    ``pale`` is the share of solids given a pale, plain colour (white, off-white, a faint
+    tint), decided and drawn from ``default_rng([seed, i, 1])`` so that shapes and the other
+    solids' colours are the same as with ``pale=0`` (the default)."""
 
     kind = "solids"
 
     def __init__(self, n: int = DEFAULT_SOLIDS, *, seed: int = 0,
-                 kinds: Optional[Sequence[str]] = None, **opts):
+                 kinds: Optional[Sequence[str]] = None, walls=None, pale: float = 0.0,
+                 **opts):
         from . import solids
 
         try:
@@ -82,7 +90,15 @@ class SolidsSource(Source):
         if unknown or not kinds:
             raise ValueError(f"solids: unknown kinds {unknown}; "
                              f"expected some of {tuple(solids.KINDS)}")
+        walls = solids.resolve_walls(walls)
+        try:
+            pale = float(pale)
+        except (TypeError, ValueError):
+            pale = float("nan")
+        if not 0.0 <= pale <= 1.0:
+            raise ValueError(f"solids: pale must be a share in [0, 1], got {pale!r}")
         self.n, self.seed, self.kinds = int(n), int(seed), kinds
+        self.walls, self.pale = walls, pale
         opts.pop("cache", None)  # solids are cheaper to build than to read back
         super().__init__(**opts)
 
@@ -100,8 +116,14 @@ class SolidsSource(Source):
     def _load(self, record: MeshRecord) -> LoadedMesh:
         from . import solids
 
-        rng = np.random.default_rng([self.seed, int(record.meta["index"])])
-        solid = solids.make_solid(record.meta["kind"], rng)
+        index = int(record.meta["index"])
+        rng = np.random.default_rng([self.seed, index])
+        look = {}
+        if self.pale > 0:
+            prng = np.random.default_rng([self.seed, index, 1])
+            if prng.uniform() < self.pale:
+                look = {"color": solids.pale_color(prng), "texture": "plain"}
+        solid = solids.make_solid(record.meta["kind"], rng, walls=self.walls, **look)
         loaded = prepare_parts([solid.mesh], axes="y_up", options=self.prepare,
                                path=record.id, record=record)
         s = loaded.scale
@@ -482,7 +504,7 @@ class _Kind(NamedTuple):
 
 #: Source kind -> its options and opener (trimesh's loader-dict pattern: no if-chain).
 _KINDS: Dict[str, _Kind] = {
-    "solids": _Kind(frozenset({"n", "seed", "kinds"}), False, _open_solids),
+    "solids": _Kind(frozenset({"n", "seed", "kinds", "walls", "pale"}), False, _open_solids),
     "meshes": _Kind(frozenset({"manifest", "category_from", "axes"}), True,
                     _folder_opener(MeshFolderSource)),
     "shapenet": _Kind(frozenset({"synsets", "version"}), True, _folder_opener(ShapeNetSource)),
@@ -506,7 +528,7 @@ def open_source(spec: Union[str, Source], **opts) -> Source:
     """Open a source from its SPEC string (see the module docstring).
 
     Keyword options: ``split_seed``, ``split_fractions``, ``split_file``,
-    ``denylist``, ``prepare``, ``cache``; ``seed``, ``kinds``, ``n`` (solids);
+    ``denylist``, ``prepare``, ``cache``; ``seed``, ``kinds``, ``n``, ``walls``, ``pale`` (solids);
     ``manifest``, ``category_from``, ``axes`` (meshes); ``synsets``,
     ``version`` (shapenet). ``None`` values are ignored.
     """

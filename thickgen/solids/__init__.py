@@ -14,8 +14,8 @@ for testing the ray caster (``thickgen validate``).
 """
 
 from ._core import KINDS, MIN_COS, RESOLUTIONS, Solid, make_solid, random_pose, random_solid
-from ._geometry import PARAMS
-from ._mesh import TEXTURES
+from ._geometry import PARAMS, WALL_PRESETS, WALLS, resolve_walls
+from ._mesh import TEXTURES, pale_color
 
-__all__ = ["KINDS", "PARAMS", "TEXTURES", "RESOLUTIONS", "MIN_COS", "Solid", "make_solid",
-           "random_solid", "random_pose"]
+__all__ = ["KINDS", "PARAMS", "TEXTURES", "RESOLUTIONS", "MIN_COS", "WALLS", "WALL_PRESETS",
+           "Solid", "make_solid", "random_solid", "random_pose", "pale_color", "resolve_walls"]

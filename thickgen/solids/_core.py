@@ -340,7 +340,7 @@ def _rebuild(kind, params, mesh, volume, closed, color, texture, resolution, dev
 
 
 def make_solid(kind: str, rng, resolution: Union[int, str] = "data", color=None,
-               texture: Optional[str] = None, **params) -> Solid:
+               texture: Optional[str] = None, walls=None, **params) -> Solid:
     """Build one built-in solid.
 
     Parameters
@@ -353,6 +353,12 @@ def make_solid(kind: str, rng, resolution: Union[int, str] = "data", color=None,
         Vertices per ring around the axis (arcs use the same angular step).
     color : (4,) or (3,) uint8, optional
     texture : {'plain', 'checker', 'stripes'}, optional
+    walls : str or (2,) float, optional
+        Range of the hollow kinds' (tube, cup, bowl, shell) wall thickness drawn when
+        ``thickness`` is not given, as fractions of the radius: a name of
+        :data:`WALL_PRESETS` (``"thin"``: 2-10 %) or ``(lo, hi)`` with ``0 < lo <= hi < 1``.
+        Default: the per-kind ranges of :data:`WALLS` (6-40 %). The same draws are made
+        either way, so the other parameters do not change with it.
     **params : float
         Closed-form parameters (see :data:`PARAMS`), e.g. ``radius=0.4``.
 
@@ -364,7 +370,7 @@ def make_solid(kind: str, rng, resolution: Union[int, str] = "data", color=None,
         raise ValueError(f"unknown solid kind {kind!r}; expected one of {KINDS}")
     rng = _as_rng(rng)
     segments = _resolve_resolution(resolution)
-    values = geo.sample_params(kind, rng, params)
+    values = geo.sample_params(kind, rng, params, walls=walls)
     shape = geo.build_shape(kind, values)
     if color is None:
         color = _mesh.random_color(rng)

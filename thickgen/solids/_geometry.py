@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -388,10 +388,43 @@ def _u(rng, lo, hi) -> float:
     return float(rng.uniform(lo, hi))
 
 
-def _sample_params(kind: str, rng: np.random.Generator, given: Dict[str, float]) -> Dict[str, float]:
+#: Default wall thickness of the hollow kinds, as a range of fractions of their radius.
+WALLS: Dict[str, Tuple[float, float]] = {"tube": (0.1, 0.4), "cup": (0.08, 0.3),
+                                         "bowl": (0.06, 0.35), "shell": (0.06, 0.35)}
+
+#: Named wall ranges for :func:`thickgen.solids.make_solid`'s ``walls``: ``"thin"`` is the
+#: walls of real containers (cups, mugs, bowls: 2-10 % of the radius).
+WALL_PRESETS: Dict[str, Tuple[float, float]] = {"thin": (0.02, 0.1)}
+
+
+def resolve_walls(walls) -> Optional[Tuple[float, float]]:
+    """``None`` (the per-kind defaults of :data:`WALLS`), a preset name of
+    :data:`WALL_PRESETS` or a ``(lo, hi)`` range with ``0 < lo <= hi < 1`` -> the range."""
+    if walls is None:
+        return None
+    if isinstance(walls, str):
+        if walls not in WALL_PRESETS:
+            raise ValueError(f"unknown walls preset {walls!r}; expected one of "
+                             f"{sorted(WALL_PRESETS)} or a (lo, hi) range")
+        return WALL_PRESETS[walls]
+    try:
+        lo, hi = (float(w) for w in walls)
+    except (TypeError, ValueError):
+        raise ValueError(f"walls must be a preset name or a (lo, hi) range of fractions of "
+                         f"the radius, got {walls!r}") from None
+    if not (0.0 < lo <= hi < 1.0):
+        raise ValueError(f"walls range must satisfy 0 < lo <= hi < 1, got {walls!r}")
+    return lo, hi
+
+
+def _sample_params(kind: str, rng: np.random.Generator, given: Dict[str, float],
+                   walls: Optional[Tuple[float, float]] = None) -> Dict[str, float]:
     """Fill in the parameters of ``kind`` not in ``given`` (in a fixed order, so that the
-    same seed and the same given parameters always draw the same values)."""
+    same seed and the same given parameters always draw the same values). ``walls``
+    replaces the hollow kinds' wall range (fractions of the radius); it takes the same
+    draws, so every other parameter is the same as with the default range."""
     g = dict(given)
+    wlo, whi = walls if walls is not None else WALLS.get(kind, (0.0, 0.0))
 
     def take(name, draw):
         if name not in g:
@@ -414,16 +447,16 @@ def _sample_params(kind: str, rng: np.random.Generator, given: Dict[str, float])
         take("length", lambda: _u(rng, 0.1, 0.8))
     elif kind == "tube":
         R = take("radius", lambda: _u(rng, 0.15, 0.5))
-        take("thickness", lambda: R * _u(rng, 0.1, 0.4))
+        take("thickness", lambda: R * _u(rng, wlo, whi))
         take("height", lambda: _u(rng, 0.2, 1.0))
     elif kind == "cup":
         R = take("radius", lambda: _u(rng, 0.15, 0.45))
-        take("thickness", lambda: R * _u(rng, 0.08, 0.3))
+        take("thickness", lambda: R * _u(rng, wlo, whi))
         H = take("height", lambda: _u(rng, 0.25, 1.0))
         take("bottom", lambda: H * _u(rng, 0.05, 0.2))
     elif kind in ("bowl", "shell"):
         R = take("radius", lambda: _u(rng, 0.25, 0.5))
-        take("thickness", lambda: R * _u(rng, 0.06, 0.35))
+        take("thickness", lambda: R * _u(rng, wlo, whi))
     return g
 
 
@@ -474,13 +507,14 @@ def build_shape(kind: str, params: Dict[str, float]) -> Shape:
     return _BUILDERS[kind](**{n: float(params[n]) for n in PARAMS[kind]})
 
 
-def sample_params(kind: str, rng: np.random.Generator, given: Dict[str, float]) -> Dict[str, float]:
+def sample_params(kind: str, rng: np.random.Generator, given: Dict[str, float],
+                  walls=None) -> Dict[str, float]:
     unknown = sorted(set(given) - set(PARAMS[kind]))
     if unknown:
         raise ValueError(f"solid {kind!r}: unknown parameter(s) {unknown}; "
                          f"expected {list(PARAMS[kind])}")
     g = {k: float(v) for k, v in given.items()}
-    out = _sample_params(kind, rng, g)
+    out = _sample_params(kind, rng, g, resolve_walls(walls))
     out = {n: float(out[n]) for n in PARAMS[kind]}
     check_params(kind, out)
     return out

@@ -110,6 +110,17 @@ def random_color(rng: np.random.Generator) -> np.ndarray:
     return np.array([*(np.round(np.array(rgb) * 255)), 255], dtype=np.uint8)
 
 
+def pale_color(rng: np.random.Generator) -> np.ndarray:
+    """(4,) uint8 opaque RGBA of a pale object: white, off-white or a faint tint
+    (saturation 0-0.15, value 0.85-1), as white plastic, porcelain and paper are."""
+    h = rng.uniform(0.0, 1.0)
+    s = rng.uniform(0.0, 0.15)
+    v = rng.uniform(0.85, 1.0)
+    rgb = v * (1.0 - s * np.clip(np.abs((h * 6.0 + np.array([0.0, 4.0, 2.0])) % 6.0 - 3.0)
+                                 - 1.0, 0.0, 1.0))
+    return np.array([*np.round(rgb * 255), 255], dtype=np.uint8)
+
+
 def texture_image(kind: str, color: np.ndarray, rng: np.random.Generator,
                   size: int = 256) -> Image.Image:
     """A procedural RGB texture: ``checker`` (k x k squares) or ``stripes`` (k bands)."""
