@@ -138,3 +138,22 @@ def test_corpus_classes_cover_the_issue():
                      "open_container", "real_ycb"):
         assert required in names
     assert sum(c.count for c in CLASSES.values()) >= 300
+
+
+# meshes of a clean held-out draw (corpus seed 2, view seed 3; run after the opening-depth
+# rule landed) that the rule gets wrong and the rule before it got right: strict, so a fix
+# must move them out (docs/thickness.md, issue 10)
+HELDOUT_REGRESSIONS = {
+    ("holes_r2", 8): "a thin wrench with holes of 2 % of the diagonal: -45.6 % (under-filled)",
+    ("open_container", 8): "a zero-wall open box judged solid and filled: a flood",
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls,index", [
+    pytest.param(c, i, marks=pytest.mark.xfail(strict=True, reason=why))
+    for (c, i), why in sorted(HELDOUT_REGRESSIONS.items())])
+def test_heldout_draw_regressions(cls, index):
+    case = list(corpus(2, [cls], index + 1))[index]
+    r = check_case(case, view_rng(3, case.name), px=128, n_ortho=4, n_persp=1)
+    assert r.ok, (r.name, r.failures)
