@@ -46,7 +46,7 @@ from typing import Optional
 
 import numpy as np
 
-from ._embree import embree_scene, extendable_scene  # noqa: F401 - (embree_scene re-exported)
+from ._embree import embree_scene, extendable_scene
 
 log = logging.getLogger(__name__)
 

@@ -1036,12 +1036,11 @@ def test_a_kill_between_a_shards_record_and_its_tar_leaves_no_unlisted_shard(ref
     inject = tmp_path / "inject"
     inject.mkdir()
     (inject / "sitecustomize.py").write_text(_KILL_AT_COMMIT)
-    cfg_path = tmp_path / "gen.json"
-    cfg_path.write_text(json.dumps(cfg.with_(out=str(out)).to_dict()))
+    conf = _write_config(tmp_path / "gen.json", cfg.with_(out=str(out)))
     env = dict(os.environ, THICKGEN_TEST_KILL_AT_COMMIT="1",
                PYTHONPATH=os.pathsep.join([str(inject), ROOT]))
     proc = subprocess.run([sys.executable, "-m", "thickgen.cli", "generate", "--config",
-                           str(cfg_path), "--workers", "1", "--no-progress"], cwd=ROOT, env=env,
+                           conf, "--workers", "1", "--no-progress"], cwd=ROOT, env=env,
                           start_new_session=True, capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
     visible = sorted(glob.glob(str(out / "*.tar")))
