@@ -837,6 +837,7 @@ class CappedWinding:
         self.caps = fans(vertices, self.cap_edges)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)
         self.counted = counted
+        self._vertices, self._box = vertices, None  # (on_lines: the box of F and its caps)
         self.step = float(step)
         self.max_hits = int(max_hits)
         self._cap_scene = self._cap_field = None
@@ -846,9 +847,10 @@ class CappedWinding:
             self._cap_scene = embree_scene(cv, cf)
             self._cap_field = WindingField(cv, cf)
 
-    def crossings(self, org, dirs):
+    def crossings(self, org, dirs, prims: bool = False):
         """Signed crossings (``ray, t, sign``; +1 = leaving) of F and its caps by rays from
-        ``org`` along unit ``dirs`` ((n, 3) or (1, 3)), sorted along each ray."""
+        ``org`` along unit ``dirs`` ((n, 3) or (1, 3)), sorted along each ray; with
+        ``prims``, also the scene primitive crossed (-1: a cap)."""
         from ._crossings import collect_crossings
 
         org32 = np.ascontiguousarray(org, dtype=np.float32)
@@ -857,13 +859,16 @@ class CappedWinding:
                                                 self.max_hits)
         if self.counted is not None:
             keep = self.counted[prim]
-            ray, t, enter = ray[keep], t[keep], enter[keep]
+            ray, t, prim, enter = ray[keep], t[keep], prim[keep], enter[keep]
         if self._cap_scene is not None:
             cr, ct, _, ce = collect_crossings(self._cap_scene, org32, d32, self.step,
                                               self.max_hits)
             ray, t, enter = (np.concatenate([ray, cr]), np.concatenate([t, ct]),
                              np.concatenate([enter, ce]))
+            prim = np.concatenate([prim, np.full(len(cr), -1, np.int64)])
         o = np.lexsort((t, ray))
+        if prims:
+            return ray[o], t[o], np.where(enter[o], -1, 1), prim[o]
         return ray[o], t[o], np.where(enter[o], -1, 1)
 
     def at_rays(self, org, dirs, ray, s, events=None) -> np.ndarray:
@@ -891,3 +896,64 @@ class CappedWinding:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         k = len(points)
         return self.at_rays(points, d, np.arange(k), np.zeros(k))
+
+    def on_lines(self, points, seed: int = 0, tries: int = 3, reject=None):
+        """w_F at (k, 3) ``points`` from whole lines through them, checked.
+
+        Each point gets a line in a random direction, cast from beyond the bounding box
+        of F and its caps; w_F at the point is the signed count of the crossings beyond
+        it, minus the caps' winding number. The crossings of a whole line with the closed
+        surface F + caps sum to 0, unless one was missed or doubled (a ray returns only
+        one of two coincident faces, a crossing within a re-cast step of another,
+        ``max_hits`` reached): a point whose line does not sum to 0, or one of whose
+        crossings ``reject`` flags (``reject(org, dirs, t, prim)`` on the crossings of F:
+        (c, 3) float32 line starts and directions, (c,) parameters and scene primitives,
+        returns (c,) bool; e.g. a face with a coincident face of the other orientation,
+        where a missed pair would go unseen), is tried again along another line, up to
+        ``tries`` lines.
+
+        Returns
+        -------
+        w : (k,) float64
+            Where ``ok``.
+        ok : (k,) bool
+            A line summed to 0 (elsewhere ``w`` is 0: the caller decides those points).
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        k = len(points)
+        w, ok = np.zeros(k), np.zeros(k, bool)
+        if not k:
+            return w, ok
+        if self._box is None:
+            pts = self._vertices if not len(self.caps) else np.vstack(
+                [self._vertices, self.caps.reshape(-1, 3)])
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            self._box = (0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)))
+        centre, radius = self._box
+        rng = np.random.default_rng(seed)
+        todo = np.arange(k)
+        for _ in range(tries):
+            d = rng.normal(size=(len(todo), 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            p = points[todo]
+            back = np.linalg.norm(p - centre, axis=1) + radius * 1.01 + 10 * self.step
+            org = p - back[:, None] * d
+            er, et, es, ep = self.crossings(org, d, prims=True)
+            total = np.bincount(er, weights=es, minlength=len(todo))
+            beyond = np.bincount(er, weights=es * (et > back[er]), minlength=len(todo))
+            good = total == 0
+            if reject is not None:
+                c = np.flatnonzero((ep >= 0) & good[er])
+                if len(c):
+                    r = er[c]
+                    bad = reject(org[r].astype(np.float32), d[r].astype(np.float32),
+                                 et[c].astype(np.float32), ep[c])
+                    good[r[bad]] = False
+            w[todo[good]] = beyond[good]
+            ok[todo[good]] = True
+            todo = todo[~good]
+            if not len(todo):
+                break
+        if self._cap_field is not None and ok.any():
+            w[ok] -= self._cap_field(points[ok])
+        return w, ok

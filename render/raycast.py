@@ -44,10 +44,10 @@ from typing import Optional
 import numpy as np
 
 from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
-                         _cast_convex, _is_convex_solid, _ray_box, contact_faces, contact_scenes,
-                         hull_signs)
+                         _cast_convex, _is_convex_solid, _paired, _ray_box, contact_faces,
+                         contact_scenes, hull_signs)
 from ._embree import embree_scene
-from ._inside import WindingField, fans, resolve_rays
+from ._inside import CappedWinding, WindingField, fans, resolve_rays, unbalanced_edges
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
 
@@ -400,15 +400,18 @@ class Tracer:
             list(ex.map(work_into, pieces))
         return self._resolve(out, start0, dirs)
 
-    def _winding_field(self, all_solid: bool = False) -> WindingField:
-        """libigl's winding number of the faces solid by winding number (``all_solid``:
-        of all solid faces), built on first need (a ray through one of their holes; a
-        clamped exit): about 1 us per face, once per model."""
+    def _winding_field(self, all_solid: bool = False):
+        """libigl's winding number of the faces solid by winding number, built on first
+        need (a ray through one of their holes): about 1 us per face, once per model; with
+        ``all_solid``, the winding number of all solid faces (:class:`_SolidWinding`: from
+        lines cast into the tracer's scene, on a clamped exit)."""
+        if all_solid:
+            scene = self._get_scene()
         with self._lock:
             p = self._prepare()
             if all_solid:
                 if self._sfield is None:
-                    self._sfield = WindingField(p.vertices, p.faces[p.kind != SHELL])
+                    self._sfield = _SolidWinding(p, scene, self.options, self._contact)
                     # decided by w alone: every solid face as solid by winding number
                     self._wkind = np.where(p.kind == SHELL, SHELL, WSOLID).astype(np.int8)
                 return self._sfield
@@ -525,6 +528,60 @@ class Tracer:
         return Layers(thickness=img_thick.reshape(h, w), extent=img_extent.reshape(h, w),
                       depth=img_depth.reshape(h, w), hits=img_hits.reshape(h, w),
                       unresolved=img_bad.reshape(h, w), camera=camera)
+
+
+class _SolidWinding:
+    """Generalised winding number of the solid faces (``kind != SHELL``) of a prepared
+    mesh, exact where it can be checked: from whole lines cast into the tracer's scene
+    (:meth:`render._inside.CappedWinding.on_lines`; the closed solids need no caps, the
+    bodies solid by winding number are capped), libigl's fast winding number (its
+    hierarchy built on first need, ~1 us per face) at the points none of whose lines summed
+    to 0 (a coincident face of two parts touching face to face on every line tried).
+
+    Parameters
+    ----------
+    p : Prepared
+    scene : embreex EmbreeScene or ExtendableScene
+        The tracer's scene of ``p.faces``.
+    options : TraceOptions
+    contact : tuple, optional
+        The tracer's contact scenes (:func:`render._intervals.contact_scenes`): a line
+        crossing a contact face that has a coincident face of the other orientation is
+        not taken (the line may have missed that face).
+    """
+
+    def __init__(self, p: Prepared, scene, options: TraceOptions, contact=None):
+        solid = p.kind != SHELL
+        self._contact, self._e = contact, 8 * options.step * p.scale
+        self._v, self._f = p.vertices, p.faces[solid]
+        self._lines = CappedWinding(
+            p.vertices, self._f, scene=scene, counted=None if solid.all() else solid,
+            step=options.step * p.scale, max_hits=int(options.max_hits),
+            cap_edges=unbalanced_edges(p.faces[p.kind == WSOLID], len(p.vertices)))
+        self._field = None
+        self._lock = threading.Lock()
+
+    def __call__(self, points) -> np.ndarray:
+        """(k,) float64 winding numbers at (k, 3) ``points``."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        w, ok = self._lines.on_lines(points, reject=None if self._contact is None
+                                     else self._coincident)
+        if not ok.all():
+            with self._lock:
+                if self._field is None:
+                    self._field = WindingField(self._v, self._f)
+            w[~ok] = self._field(points[~ok])
+        return w
+
+    def _coincident(self, org, dirs, t, prim) -> np.ndarray:
+        """Which crossings (lines from ``org`` along ``dirs`` at ``t``, faces ``prim``) are
+        of a contact face with a coincident one of the other orientation."""
+        cs = self._contact[0][prim]
+        out = np.zeros(len(prim), bool)
+        ci = np.flatnonzero(cs)
+        if len(ci):
+            out[ci] = _paired(self._contact, cs[ci], org[ci], dirs[ci], t[ci], self._e)
+        return out
 
 
 def _shared_scene(p: Prepared, robust: bool):
