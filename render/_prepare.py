@@ -71,8 +71,9 @@ class Prepared:
         Boundary edges of the bodies solid by winding number (their holes).
     judged : render._embree.ExtendableScene or None
         The Embree scene the inside judgement cast into, when it holds exactly ``faces``
-        (open bodies not closed by fans): the tracer casts into it rather than building
-        a second BVH of the same triangles (taken once; not pickled).
+        (every body open and judged, none re-wound; the fans closing openings added to it
+        since): the tracer casts into it rather than building a second BVH of the same
+        triangles (taken once; not pickled).
     """
 
     vertices: np.ndarray
@@ -455,11 +456,26 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
-    if judged is not None and not np.array_equal(faces, judged[1]):
-        judged = None  # faces added (closing fans) or re-wound since: freed now
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings, judged=None if judged is None else judged[0])
+                    info=info, openings=openings, judged=_judged_scene(judged, vertices, faces))
+
+
+def _judged_scene(judged, vertices, faces):
+    """The judgement's scene (``judged``: ``(scene, the faces it holds)`` or None) made to
+    hold exactly ``faces``: as it is when they are its faces, extended by the faces
+    appended since (the closing fans, :meth:`render._embree.ExtendableScene.extend`:
+    their BVH alone is built, not a second one of every face); None (freed now) when
+    faces were re-wound or dropped since."""
+    if judged is None:
+        return None
+    scene, held = judged
+    n = len(held)
+    if len(faces) < n or not np.array_equal(faces[:n], held):
+        return None
+    if len(faces) > n and not scene.extend(vertices, faces[n:]):
+        return None
+    return scene
 
 
 def _clean(mesh, name):

@@ -588,12 +588,11 @@ def _shared_scene(p: Prepared, robust: bool):
     """The inside judgement's scene (``p.judged``, taken from ``p`` once) when it holds all
     the faces of ``p``, else None.
 
-    Where closing fans were added after the judgement (``p.judged`` is None then), the
-    judgement's scene extended by the fans (``ExtendableScene.extend``) would give the
-    hits of one scene of all the faces except at ties (a ray through an edge shared by a
-    fan and a wall may report the other face in a two-level BVH: 5 rays of 99 meshes x 5
-    views changed, docs/thickness.md, "Per-model cost now"), so that scene is built anew
-    and the traced values stay those of one scene of all the faces."""
+    Where closing fans were added after the judgement, ``prepare`` has extended the
+    judgement's scene by them (``ExtendableScene.extend``): the hits of one scene of all
+    the faces except at ties (a ray through an edge shared by a fan and a wall may report
+    the other face in a two-level BVH), see docs/thickness.md, "One scene for the
+    judgement and the tracer"."""
     scene, p.judged = p.judged, None
     if scene is None or scene.robust != robust or scene.num_faces != len(p.faces):
         return None
