@@ -47,6 +47,7 @@ from typing import Optional
 import numpy as np
 
 from ._embree import embree_scene, extendable_scene
+from .cleaning import column_bounds
 
 log = logging.getLogger(__name__)
 
@@ -197,11 +198,17 @@ def _body_boxes(vertices, f, fb, candidates):
     k = len(candidates)
     vb = np.full(len(vertices), -1, np.int64)
     vb[f.reshape(-1)] = np.repeat(np.searchsorted(candidates, fb), 3)
-    vo = np.argsort(vb, kind="stable")
-    vo = vo[vb[vo] >= 0]
-    cut = np.searchsorted(vb[vo], np.arange(k))
-    lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
-    hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
+    if k <= 4:  # a pass per body costs less than sorting the vertices by body
+        lo = np.empty((k, 3))
+        hi = np.empty((k, 3))
+        for j in range(k):
+            lo[j], hi[j] = column_bounds(vertices[vb == j])
+    else:
+        vo = np.argsort(vb, kind="stable")
+        vo = vo[vb[vo] >= 0]
+        cut = np.searchsorted(vb[vo], np.arange(k))
+        lo = np.minimum.reduceat(vertices[vo], cut, axis=0)
+        hi = np.maximum.reduceat(vertices[vo], cut, axis=0)
     return vb, lo, hi, np.linalg.norm(hi - lo, axis=1)
 
 
@@ -517,12 +524,17 @@ def fill_apex(vertices, faces, edges, chain, centre):
     from .cleaning import directed_edges as _directed_edges
 
     nv = len(vertices)
-    src, dst = _directed_edges(faces)
+    # the face holding each half-edge (the first in face order) is among the faces at
+    # the chains' vertices: only those are searched
+    at = np.zeros(nv, bool)
+    at[edges[:, 0]] = True
+    near = np.flatnonzero(at[faces].any(axis=1))
+    src, dst = _directed_edges(faces[near])
     key = src * nv + dst
     order = np.argsort(key, kind="stable")
     pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
                      len(key) - 1)
-    face = order[pos] // 3
+    face = near[order[pos] // 3]
     a, b, c = (vertices[faces[face, k]] for k in range(3))
     n = np.cross(b - a, c - a)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
