@@ -216,11 +216,16 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box."""
+    from ._prepare import _corners, _cross
+
     k = len(candidates)
-    v0 = vertices[f[:, 0]]
-    cross = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
-    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
-    order = np.argsort(fb, kind="stable")
+    # the faces' cross products from contiguous corner columns (the bits of np.cross and
+    # of einsum's sum of squares, (0 + 2) + 1, several times faster)
+    c = _corners(vertices, f)
+    cross = _cross([c[1][j] - c[0][j] for j in range(3)], [c[2][j] - c[0][j] for j in range(3)])
+    area = np.sqrt((cross[0] * cross[0] + cross[2] * cross[2]) + cross[1] * cross[1])
+    sorted_ = k == 1 or bool((fb[1:] >= fb[:-1]).all())
+    order = np.arange(len(fb)) if sorted_ else np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)
     ends = np.searchsorted(fb[order], candidates, side="right")
     sel = np.empty((k, N_SURFACE), np.int64)
@@ -232,7 +237,7 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
         sel[j] = loc[pick]
     sel = sel.reshape(-1)
     tri = vertices[f[sel]]
-    normal = cross[sel] / np.maximum(area[sel], 1e-300)[:, None]
+    normal = np.stack([x[sel] for x in cross], axis=1) / np.maximum(area[sel], 1e-300)[:, None]
     off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
     c = tri.mean(axis=1)
     vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]

@@ -349,7 +349,7 @@ def _fill_small_holes(vertices, faces, boundary, max_perimeter):
     """
     fe = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[boundary.reshape(-1)]
     nxt = {}
-    for u, v in fe:
+    for u, v in fe.tolist():
         if u in nxt:
             return None  # two boundary edges leave one vertex: ambiguous
         nxt[u] = v
