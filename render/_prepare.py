@@ -340,6 +340,13 @@ def _balance_patches(out, patch, orientable, uniq, multi, nv):
     return out
 
 
+def _marked_edges(faces, mark):
+    """The half-edges (0->1, 1->2, 2->0 of each face, in face order) of ``faces`` (m, 3)
+    where ``mark`` (m, 3) bool is set, (k, 2); only the faces with a mark are gathered."""
+    rows = np.flatnonzero(mark.any(axis=1))
+    return faces[rows][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[mark[rows].reshape(-1)]
+
+
 def _fill_small_holes(vertices, faces, boundary, max_perimeter):
     """Fan-fill boundary loops shorter than ``max_perimeter``.
 
@@ -347,7 +354,7 @@ def _fill_small_holes(vertices, faces, boundary, max_perimeter):
     new vertices, n_filled, n_left)``; ``None`` when the boundary is not a set of simple
     loops.
     """
-    fe = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[boundary.reshape(-1)]
+    fe = _marked_edges(faces, boundary)
     nxt = {}
     for u, v in fe.tolist():
         if u in nxt:
@@ -569,7 +576,7 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
             if body_balanced[b]:
                 continue
             bal, _, bnd = edge_balance(f, nv)
-        open_edges[b] = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[bnd.reshape(-1)]
+        open_edges[b] = _marked_edges(f, bnd)
         if bal.all() or fill_holes <= 0 or not bnd.any():
             body_balanced[b] = bal.all()
             continue
