@@ -114,7 +114,8 @@ def test_an_extended_scene_hits_as_one_scene_of_all_faces():
 def test_a_tracer_casts_into_the_judgements_scene_with_the_same_layers():
     """An open sphere judged not solid (no faces added after the judgement): the tracer
     casts into the inside judgement's scene (one BVH, not two) and traces what a scene
-    built anew traces; with closing fans added (a smaller cap cut off) it builds its own."""
+    built anew traces; with closing fans added (a smaller cap cut off) it casts into the
+    judgement's scene extended by the fans, again with the layers of a scene built anew."""
     from render import Tracer
     from render._embree import ExtendableScene
     from render.camera import Camera, look_at
@@ -134,7 +135,14 @@ def test_a_tracer_casts_into_the_judgements_scene_with_the_same_layers():
     assert a.hits.max() == 2 and (a.hits > 0).sum() > 1000  # the shell's two walls
     closed = Tracer(trimesh.Trimesh(sphere.vertices,
                                     sphere.faces[sphere.triangles_center[:, 2] < 0.97]))
-    assert closed.info["winding_filled_bodies"] == 1 and closed._prepared.judged is None
-    closed.trace(cam)
-    assert not isinstance(closed._scene, ExtendableScene)
-    assert abs(float(closed.trace(cam).thickness.max()) - 2.0) < 0.02  # the solid ball
+    filled = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] < 0.97])
+    closed, anew = Tracer(filled), Tracer(filled)
+    assert closed.info["winding_filled_bodies"] == 1
+    assert closed._prepared.judged.num_faces == len(closed._prepared.faces)
+    anew._prepared.judged = None
+    a, b = closed.trace(cam), anew.trace(cam)
+    assert isinstance(closed._scene, ExtendableScene) and len(closed._scene._offsets) == 2
+    assert not isinstance(anew._scene, ExtendableScene)
+    for key in ("thickness", "extent", "depth", "hits", "unresolved"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+    assert abs(float(a.thickness.max()) - 2.0) < 0.02  # the solid ball
