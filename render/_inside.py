@@ -331,7 +331,7 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     if not len(e):
         return out, slit
     pts = np.asarray(vertices, np.float64)
-    ci, apex = fan_chains(pts, e)
+    ci, apex = fan_chains(pts, e) if field.chains is None else field.chains
     body = owner[e[:, 0]]
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(pts[e[:, 0]] - apex[ci], axis=1))
@@ -803,9 +803,9 @@ def coplanar_chains(vertices, chain, edges, tol):
     return out
 
 
-def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
+def fans(vertices, edges, dome: float = 0.01, chains=None) -> np.ndarray:
     """One fan triangle (apex, v, u) per half-edge u -> v of ``edges`` (b, 2), the apex
-    being that of its chain (:func:`fan_chains`).
+    being that of its chain (:func:`fan_chains`; ``chains``: its result, when known).
 
     Returns
     -------
@@ -814,7 +814,7 @@ def fans(vertices, edges, dome: float = 0.01) -> np.ndarray:
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if not len(e):
         return np.zeros((0, 3, 3))
-    ci, apex = fan_chains(vertices, e, dome)
+    ci, apex = fan_chains(vertices, e, dome) if chains is None else chains
     pts = np.asarray(vertices, np.float64)
     return np.stack([apex[ci], pts[e[:, 1]], pts[e[:, 0]]], axis=1)
 
@@ -851,7 +851,9 @@ class CappedWinding:
         faces = np.asarray(faces, dtype=np.int64)
         self.cap_edges = unbalanced_edges(faces, len(vertices)) if cap_edges is None \
             else cap_edges
-        self.caps = fans(vertices, self.cap_edges)
+        # the chains of the caps (opening_depth takes them from here)
+        self.chains = fan_chains(vertices, self.cap_edges) if len(self.cap_edges) else None
+        self.caps = fans(vertices, self.cap_edges, chains=self.chains)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)
         self.counted = counted
         self._vertices, self._box = vertices, None  # (on_lines: the box of F and its caps)
