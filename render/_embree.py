@@ -22,9 +22,10 @@ geometry keeps its own BVH and a commit after an addition builds only the new ge
 BVH and the small top level. Its hits are those of one scene of all its faces in order
 (checked bit for bit in tests/test_embree_scene.py) except, rarely, at ties between
 geometries (a ray through an edge shared by two of them). The inside judgement casts
-into an extendable scene of the open bodies, and the tracer casts into that very scene
-where its faces are the same (see docs/thickness.md, "One scene for the judgement and the
-tracer"; it does not extend it, so ties cannot change a traced value).
+into an extendable scene of the open bodies; where those are all the faces, ``prepare``
+extends it by the fans that close openings and the tracer casts into that very scene
+(see docs/thickness.md, "One scene for the judgement and the tracer" and "Open meshes:
+one BVH, no libigl field").
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ Inside rule (see docs/thickness.md):
   so a crossing of a *contact face* (:func:`render._intervals.contact_faces`) with a
   coincident one of the other orientation (one short cast) is an exit and an entry at once;
   rays with a clamped exit are decided by the winding number of all solid faces (1 inside
-  either part).
+  either part; exact, from checked Embree lines, see :class:`_SolidWinding`).
 * every crossing of an **open shell** (a sheet, a zero-thickness-wall mug, a lamp shade)
   adds ``shell_thickness`` x scale, unless the ray is already inside a solid. A shell
   never makes the ray "inside", so a container's cavity stays air and no ray can flood
@@ -429,8 +429,10 @@ class Tracer:
         * the rays with a clamped exit of a solid, not at their first crossing (closed
           parts touching face to face where the contact faces were not paired, see
           :func:`render._intervals.contact_faces`: the ray hit one of two coincident
-          faces and missed the second part's entry), by ``w`` of all solid faces (1
-          inside either part). The field is built on the first such ray.
+          faces and missed the second part's entry; a closing fan folded onto itself),
+          by ``w`` of all solid faces (1 inside either part, :class:`_SolidWinding`:
+          exact from lines cast into the scene, libigl's field only where no line is
+          consistent). It is set up on the first such ray.
 
         Returns ``res`` with its unresolved code turned into a bool."""
         p = self._prepare()

@@ -20,10 +20,12 @@ Per model (``--models``): from a fresh ``trimesh.Trimesh`` of the same arrays,
   ``--model-px``) with default options, against trimesh's build + the same 10 views with
   the same interval pairing;
 
-on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``) and the benchmark's
-meshes; ``--open-sizes`` adds bumpy spheres with a cap cut off (open, judged solid by the
-winding number, so the inside rule's winding-number work is in their figures). Both are
-timed interleaved in one process, best of ``--repeats``.
+on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``), the benchmark's
+meshes and bumpy spheres of 10k, 100k and 1M faces with a cap cut off (``--open-sizes``:
+open, judged solid by the winding number and closed by fans, so the inside rule's
+winding-number work is in their figures; most ShapeNet models are open). Both are timed
+interleaved in one process, best of ``--repeats``; the summary gives the closed and the
+open rows apart.
 
 Examples
 --------
@@ -299,11 +301,17 @@ def run_models(args):
               f"{r['setup_x_build']:7.2f} {r['view_ms']:6.1f} {r['model_ms']:8.1f} "
               f"{r['trimesh_model_ms']:8.1f} {r['model_speedup']:8.2f} "
               f"{100 * r['setup_share']:6.1f}%", flush=True)
-    sx = np.array([r["setup_x_build"] for r in rows])
-    ms = np.array([r["model_speedup"] for r in rows])
-    print(f"\nsetup / trimesh build: max {sx.max():.2f} (target <= 2 every size)")
-    print(f"per model vs trimesh: median {np.median(ms):.2f}x, min {ms.min():.2f}x "
-          f"(target >= 1.5x median, >= 1x every case)")
+    print()
+    for label, sel in (("all meshes", rows),
+                       ("closed", [r for r in rows if not r["mesh"].startswith("open")]),
+                       ("open", [r for r in rows if r["mesh"].startswith("open")])):
+        if not sel:
+            continue
+        sx = np.array([r["setup_x_build"] for r in sel])
+        ms = np.array([r["model_speedup"] for r in sel])
+        print(f"{label} ({len(sel)}): setup / trimesh build max {sx.max():.2f} (target <= 2 "
+              f"every size); per model vs trimesh median {np.median(ms):.2f}x, min "
+              f"{ms.min():.2f}x (targets >= 1.5x median, >= 1x every case)")
     return rows
 
 
@@ -331,9 +339,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="bumpy-sphere face counts for the per-model figures")
     parser.add_argument("--model-views", type=int, default=10)
     parser.add_argument("--model-px", type=int, default=256)
-    parser.add_argument("--open-sizes", nargs="*", type=int, default=[],
-                        help="also bumpy spheres with a cap cut off (open, solid by winding "
-                             "number) of these face counts in the per-model figures")
+    parser.add_argument("--open-sizes", nargs="*", type=int, default=[10000, 100000, 1000000],
+                        help="bumpy spheres with a cap cut off (open, solid by winding number, "
+                             "closed by fans) of about these face counts in the per-model "
+                             "figures (default 10k, 100k, 1M; none: --open-sizes alone)")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--models-only", action="store_true",
                        help="only the setup and per-model figures")
@@ -347,6 +356,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.sizes, args.repeats = [256], 2
         args.model_sizes = [n for n in args.model_sizes if n <= 100000]
+        args.open_sizes = [n for n in args.open_sizes if n <= 100000]
     global _clock
     _clock = CLOCK[args.clock]
     if args.core is not None:
