@@ -480,8 +480,13 @@ def _judged_scene(judged, vertices, faces):
     n = len(held)
     if len(faces) < n or not np.array_equal(faces[:n], held):
         return None
-    if len(faces) > n and not scene.extend(vertices, faces[n:]):
-        return None
+    if len(faces) > n:
+        if not scene.extend(vertices, faces[n:]):
+            return None
+        # committed here, as the judgement's casts committed it before: a tracer casting
+        # from several threads never commits it concurrently
+        ray = np.zeros((1, 3), np.float32)
+        scene.run(ray, ray + np.float32(1))
     return scene
 
 
