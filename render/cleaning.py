@@ -284,14 +284,38 @@ def edge_state(faces, nv):
     fwd, rev, src, dst = _edge_keys(faces, nv)
     sf = np.sort(fwd)
     m = len(faces)
-    if (sf[1:] != sf[:-1]).all() and np.array_equal(sf, np.sort(rev)):
-        return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool), np.zeros(m, bool),
-                None)
+    if (sf[1:] != sf[:-1]).all():
+        if np.array_equal(sf, np.sort(rev)):
+            return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
+                    np.zeros(m, bool), None)
+        return _open_state(sf, fwd, rev, src, dst, nv)
     inv, net, use, first = _edge_groups(fwd, rev, src, dst)
     net_e, use_e = net[inv].reshape(-1, 3), use[inv].reshape(-1, 3)
     balanced_edge = net_e == 0
     return (balanced_edge.all(1), (use_e <= 2).all(1), use_e == 1,
             ((use_e == 2) & ~balanced_edge).any(1), _net_edges(src, dst, net, first))
+
+
+def _open_state(sf, fwd, rev, src, dst, nv):
+    """:func:`edge_state` of faces whose directed edges are all distinct (``sf``: their
+    codes sorted) but not all matched by their reverse (a consistently wound open surface):
+    every edge is used once (boundary) or twice in opposite directions, so none is
+    non-manifold or a conflict; no grouping of the edges is needed."""
+    m = len(fwd) // 3
+    pos = np.minimum(np.searchsorted(sf, rev), len(sf) - 1)
+    has = sf[pos] == rev  # the reverse of each directed edge is used
+    boundary = ~has
+    lo = src < dst
+    # undirected edges a < b in order of a * nv + b: each edge used a -> b (net 0 when its
+    # reverse is used too, else +1), and the boundary edges used b -> a only (net -1)
+    k1 = np.sort(fwd[lo])
+    net1 = np.zeros(len(k1), np.int64)
+    net1[np.searchsorted(k1, np.sort(fwd[boundary & lo]))] = 1
+    k2 = np.sort(rev[boundary & ~lo])
+    at = np.searchsorted(k1, k2)
+    key, net = np.insert(k1, at, k2), np.insert(net1, at, -1)
+    b3 = boundary.reshape(-1, 3)
+    return (~b3.any(1), np.ones(m, bool), b3, np.zeros(m, bool), (key // nv, key % nv, net))
 
 
 def _net_edges(src, dst, net, first):

@@ -156,3 +156,25 @@ def test_textures_are_shrunk_once_at_the_renderers_limit(tmp_path):
     assert shrink_texture(want) is want
     with pytest.raises(ValueError, match="max_texture_size"):
         PrepareOptions(max_texture_size=0)
+
+
+def test_edge_state_of_an_open_consistently_wound_surface():
+    # every directed edge used once, some without their reverse (a sphere with a cap cut
+    # off): edge_state takes the path without grouping the edges; its results against a
+    # plain count of the directed edges
+    from collections import Counter
+
+    s = trimesh.creation.icosphere(3)
+    f = np.asarray(s.faces[s.triangles_center[:, 2] < 0.7], np.int64)
+    bal, man, bnd, conf, (a, b, net) = edge_state(f, len(s.vertices))
+    count = Counter(map(tuple, f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).tolist()))
+    und = sorted({(min(u, v), max(u, v)) for u, v in count})
+    np.testing.assert_array_equal(a, [u for u, _ in und])
+    np.testing.assert_array_equal(b, [v for _, v in und])
+    np.testing.assert_array_equal(net, [count[(u, v)] - count[(v, u)] for u, v in und])
+    expect = np.array([[count[(v, u)] == 0 for u, v in zip(row, np.roll(row, -1))]
+                       for row in f.tolist()])
+    assert expect.sum() > 10
+    np.testing.assert_array_equal(bnd, expect)
+    np.testing.assert_array_equal(bal, ~expect.any(axis=1))
+    assert man.all() and not conf.any()
