@@ -158,7 +158,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
         return empty
     member = np.isin(body, candidates)
     fidx = np.flatnonzero(member)
-    f = faces[fidx]
+    f = faces if len(fidx) == len(faces) else faces[fidx]
     # a scene the tracer casts into when no fan is added (render._prepare: Prepared.judged)
     field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
                           step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),

@@ -695,13 +695,14 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
                                     axis=1)
         barea = np.bincount(body, weights=area, minlength=nb)[cand]
         cand = np.sort(cand[np.argsort(-barea, kind="stable")[:MAX_JUDGED]])
-    keep = ~flat
-    j = judge_open_bodies(vertices, faces[keep], body[keep], cand,
+    # the faces cast against (no copy when none has zero area)
+    fk, bk = (faces, body) if not flat.any() else (faces[~flat], body[~flat])
+    j = judge_open_bodies(vertices, fk, bk, cand,
                           cap_edges=_known_cap_edges(faces, body, flat, cand, found))
     verdict[j.bodies] = j.verdict
     scene = None if j.field is None else j.field.scene
-    judged = (scene, faces[keep]) if isinstance(scene, ExtendableScene) and \
-        np.isin(body[keep], cand).all() else None
+    judged = (scene, fk) if isinstance(scene, ExtendableScene) and \
+        np.isin(bk, cand).all() else None
     flip = j.bodies[j.flip & (j.verdict == SOLID_W)]
     if len(flip):
         faces = faces.copy()
