@@ -62,6 +62,10 @@ MAX_JUDGED = 64      # open bodies judged per model (the largest by area); the r
 MIN_FACES = 4        # smaller bodies are shells without a test
 MAX_OPENING = 0.095  # opening depth (x body size) up to which a body may be solid
 MAX_SLIT = 0.2      # mean radius (x size) above which a lone narrow chain is a slit
+RIM_TURN = 0.25     # mean |cos| between the rim's faces and a lone opening's fan below
+# which (the surface turns by more than 75 deg there: a wall ends, it does not go on
+# across the opening) a flat opening is the mouth of a container
+FLAT_RIM = 0.02     # off-plane distance (x mean radius) up to which a rim is flat
 SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit is solid
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
@@ -181,10 +185,11 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
         (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
     outer = np.where(inside, size[None, :], 0.0).max(axis=1)
-    opening, slit = opening_depth(field, vertices, vb, outer, MAX_OPENING)
+    opening, slit, mouth = opening_depth(field, vertices, vb, outer, MAX_OPENING, faces=f)
     verdict = np.full(k, UNCERTAIN, np.int8)
-    # a slit is judged by the share of ambiguous volume samples it leaves, as a whole
-    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING)
+    # a slit is judged by the share of ambiguous volume samples it leaves, as a whole; a
+    # container's mouth, however narrow, leaves the body open
+    verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING) & ~mouth
             & (~slit | (ambiguous <= SLIT_AMBIGUOUS))] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
     _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
@@ -256,7 +261,9 @@ def _demote_beside_shells(verdict, edges, vertices, owner, size):
     the boundary of a body that is not (the outer wall of a cup open along its rim whose
     inner wall is not solid) become ``UNCERTAIN`` in place: their winding number was
     judged together with the other body's, and alone it would fill what the other
-    closes (never a flood)."""
+    closes (never a flood). Only a body of size at least ``MAX_OPENING`` x the solid's
+    can do that: a smaller one (a fragment of surface left inside a hole) cannot have
+    closed an opening deeper than the opening test allows."""
     from scipy.spatial import cKDTree
 
     if not len(edges):
@@ -269,11 +276,11 @@ def _demote_beside_shells(verdict, edges, vertices, owner, size):
     pts = np.asarray(vertices, np.float64)
     dist, idx = cKDTree(pts[bv[solid]]).query(pts[bv[~solid]])
     near = ob[solid][idx]
-    hit = dist <= NEAR_OPENING * size[near]
+    hit = (dist <= NEAR_OPENING * size[near]) & (size[ob[~solid]] >= MAX_OPENING * size[near])
     verdict[np.unique(near[hit])] = UNCERTAIN
 
 
-def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
+def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, faces=None):
     """How deep the openings of open bodies are: per body, the largest distance from the
     body's boundary of a point of its closing fans where ``w`` is ambiguous
     (1/4 < |w| < 3/4), / the body's size.
@@ -286,6 +293,10 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     the gap is ambiguous: depth ~ half the gap. A long chain with ambiguous points that no
     other chain's boundary bounds (a slit along a shaft, the narrow mouth of a squashed
     cap) is narrow along its length: its depth does not show its extent, it is flagged.
+    Such a lone chain that is flat and where the surface turns by more than 75 degrees
+    (:func:`rim_shape`: a wall ends at it, as at the mouth of an open box or a mug, rather
+    than going on across it, as around a hole in a surface) is a **mouth**, however
+    narrow the opening.
 
     Parameters
     ----------
@@ -302,6 +313,9 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     n_fan : int
         Fan triangles sampled per chain (at the apex and 1/4, 1/2, 3/4 of the way to the
         middle of the triangle's boundary edge).
+    faces : (nf, 3) int64, optional
+        The faces of the field (their normals along the rims tell mouths); without them no
+        body has a mouth.
 
     Returns
     -------
@@ -309,15 +323,20 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     slit : (k,) bool
         Bodies with a slit: a chain with ambiguous points that no other chain bounds within
         ``2 * MAX_OPENING`` x size, of mean radius above ``MAX_SLIT`` x size.
+    mouth : (k,) bool
+        Bodies with a mouth: such a lone chain (of any radius) that is flat to
+        ``FLAT_RIM`` x its mean radius, its faces' normals at a mean ``|cos|`` below
+        ``RIM_TURN`` to its fan's normal.
     """
     from scipy.spatial import cKDTree
 
     k = len(size)
     out = np.zeros(k)
     slit = np.zeros(k, bool)
+    mouth = np.zeros(k, bool)
     e = field.cap_edges
     if not len(e):
-        return out, slit
+        return out, slit, mouth
     pts = np.asarray(vertices, np.float64)
     ci, apex = fan_chains(pts, e)
     body = owner[e[:, 0]]
@@ -327,7 +346,7 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     cb[ci] = body
     todo = np.flatnonzero(reach > min_depth * size[cb])
     if not len(todo):
-        return out, slit
+        return out, slit, mouth
     # boundary polylines sampled at 1/100 of the smallest body size judged here
     h = 0.01 * float(size[cb[todo]].min())
     a, b = pts[e[:, 0]], pts[e[:, 1]]
@@ -339,8 +358,11 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48):
     w = np.abs(field(q))
     amb = (w > W_OUT) & (w < W_IN)
     if amb.any():
-        _ambiguous_reach(tree, seg, ci, cb, a, apex, q[amb], qc[amb], size, out, slit)
-    return out, slit
+        lone = _ambiguous_reach(tree, seg, ci, cb, a, apex, q[amb], qc[amb], size, out, slit)
+        if faces is not None and len(lone):
+            turn, flat = rim_shape(pts, faces, e, ci, lone)
+            mouth[cb[lone[(turn < RIM_TURN) & (flat <= FLAT_RIM)]]] = True
+    return out, slit, mouth
 
 
 def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
@@ -349,6 +371,7 @@ def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
     points in ``tree`` (of edges ``seg``, chains ``ci``, bodies ``cb`` per chain, edge
     starts ``a``); ``slit`` (in place) where a chain of mean radius above ``MAX_SLIT`` x
     size has samples that no other chain bounds within ``2 * MAX_OPENING`` x size.
+    Returns the chains with such samples (lone chains), (j,) int64.
 
     A band bounded by another chain within a plausible gap is a gap; a band that only its
     own chain bounds (a slit, the mouth of a squashed cap) may be narrow along the whole
@@ -370,6 +393,68 @@ def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
             np.bincount(ci)
         long_ = lone[radius[lone] > MAX_SLIT * size[cb[lone]]]
         slit[cb[long_]] = True
+    return lone
+
+
+def rim_shape(vertices, faces, edges, chain, chains):
+    """How the surface meets the openings ``chains``: per chain, the length-weighted
+    mean ``|cos|`` between the normals of the faces holding its half-edges and the normal
+    of its fan (1: the surface goes on across the opening, as around a hole cut in it; 0:
+    it turns by 90 degrees, as at the rim of a wall ending at a mouth), and how far its
+    edges' starts lie off the fan's plane through their centroid, / their mean distance
+    from it (0: a flat rim).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    faces : (nf, 3) int64
+    edges : (b, 2) int64
+        Half-edges u -> v (:func:`unbalanced_edges` of ``faces``), grouped into chains by
+        ``chain`` (b,) int64 (:func:`fan_chains`).
+    chains : (j,) int64
+        Chains measured, sorted.
+
+    Returns
+    -------
+    turn : (j,) float64
+    flat : (j,) float64
+    """
+    sel = np.flatnonzero(np.isin(chain, chains))
+    e = edges[sel]
+    c = np.searchsorted(chains, chain[sel])
+    j = len(chains)
+    a, b = vertices[e[:, 0]], vertices[e[:, 1]]
+    cnt = np.bincount(c, minlength=j)
+    centre = np.stack([np.bincount(c, weights=a[:, i], minlength=j) for i in range(3)],
+                      axis=1) / cnt[:, None]
+    vec = np.stack([np.bincount(c, weights=x, minlength=j)
+                    for x in np.cross(b - centre[c], a - centre[c]).T], axis=1)
+    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    face = edge_faces(faces, e, len(vertices))
+    p0, p1, p2 = (vertices[faces[face, i]] for i in range(3))
+    fn = np.cross(p1 - p0, p2 - p0)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    length = np.linalg.norm(b - a, axis=1)
+    cos = np.abs(np.einsum("ij,ij->i", fn, n[c]))
+    turn = np.bincount(c, weights=length * cos, minlength=j) / np.maximum(
+        np.bincount(c, weights=length, minlength=j), 1e-300)
+    radius = np.bincount(c, weights=np.linalg.norm(a - centre[c], axis=1), minlength=j) / cnt
+    off = np.zeros(j)
+    np.maximum.at(off, c, np.abs(np.einsum("ij,ij->i", a - centre[c], n[c])))
+    return turn, off / np.maximum(radius, 1e-300)
+
+
+def edge_faces(faces, edges, nv) -> np.ndarray:
+    """(b,) int64: a face of ``faces`` (m, 3) holding each half-edge u -> v of ``edges``
+    (b, 2) (each must be one of the faces' directed edges)."""
+    from .cleaning import directed_edges as _directed_edges
+
+    src, dst = _directed_edges(faces)
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
+                     len(key) - 1)
+    return order[pos] // 3
 
 
 def fan_samples(vertices, edges, chain, apex, chains, size, n_fan: int = 48):
@@ -514,15 +599,7 @@ def fill_apex(vertices, faces, edges, chain, centre):
     -------
     (nc, 3) float64
     """
-    from .cleaning import directed_edges as _directed_edges
-
-    nv = len(vertices)
-    src, dst = _directed_edges(faces)
-    key = src * nv + dst
-    order = np.argsort(key, kind="stable")
-    pos = np.minimum(np.searchsorted(key[order], edges[:, 0] * nv + edges[:, 1]),
-                     len(key) - 1)
-    face = order[pos] // 3
+    face = edge_faces(faces, edges, len(vertices))
     a, b, c = (vertices[faces[face, k]] for k in range(3))
     n = np.cross(b - a, c - a)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

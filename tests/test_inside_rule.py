@@ -308,6 +308,61 @@ def test_open_containers_and_sheets_stay_shells(what):
     _assert_shell(mesh)
 
 
+def _open_box(extents, rot=None):
+    """A zero-wall box (each side subdivided) without its top side: a container."""
+    box = trimesh.creation.box(extents=extents).subdivide().subdivide()
+    top = box.face_normals[:, 2] > 0.99
+    mesh = trimesh.Trimesh(box.vertices, box.faces[~top], process=False)
+    if rot is not None:
+        mesh.apply_transform(rot)
+    return mesh
+
+
+@pytest.mark.parametrize("turn", [None, 0, 1])
+def test_deep_open_box_with_a_narrow_mouth_stays_a_shell(turn):
+    # the mouth (0.6 x 0.3) is narrower than the opening-depth limit (half-width 0.15 =
+    # 0.091 x the diagonal, less when turned): only the rim, where the walls end at 90
+    # degrees, tells it from a box with a hole in its top
+    rot = None if turn is None else _rotations(2, 5)[turn]
+    mesh = _open_box((0.6, 0.3, 1.5), rot)
+    tracer = _assert_shell(mesh)
+    assert tracer.info["uncertain_bodies"] == 1, tracer.info
+
+
+def test_rim_shape_tells_a_mouth_from_a_hole():
+    from render._inside import fan_chains, rim_shape, unbalanced_edges
+
+    box = _open_box((0.6, 0.3, 1.5), _rotations(1, 5)[0])
+    holed = _holed_sphere(0.1)
+    for mesh, turn_range in ((box, (0.0, 1e-6)), (holed, (0.9, 1.0))):
+        v = np.asarray(mesh.vertices, np.float64)
+        f = np.asarray(mesh.faces, np.int64)
+        e = unbalanced_edges(f, len(v))
+        ci, _ = fan_chains(v, e)
+        chains = np.unique(ci)
+        turn, flat = rim_shape(v, f, e, ci, chains)
+        assert len(turn) == (1 if mesh is box else 6)
+        assert np.all((turn >= turn_range[0]) & (turn <= turn_range[1])), turn
+        if mesh is box:  # the rim of the box lies in one plane
+            assert flat.max() < 1e-6, flat
+        else:  # a hole's rim lies on the sphere: off its plane by the cap's height
+            assert np.all((flat > 0.02) & (flat < 0.3)), flat
+
+
+def test_fragment_of_surface_left_in_a_hole_keeps_the_body_solid():
+    # a hole cut around a small island of the surface (a piece the cut left behind): the
+    # island is a shell, but too small to have hidden an opening of the sphere
+    sphere = _sphere()
+    rng = np.random.default_rng(2)
+    centres = sphere.vertices[rng.choice(len(sphere.vertices), 3, replace=False)]
+    d = np.linalg.norm(sphere.triangles_center - centres[0], axis=1)
+    drop = _hole_mask(sphere, centres, 0.1) & ~(d < 0.03)
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[~drop], process=False)
+    assert len(mesh.split(only_watertight=False)) == 2
+    tracer = _assert_volume(mesh, sphere.volume)
+    assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["uncertain_bodies"] == 0
+
+
 def test_info_records_how_bodies_were_judged():
     sphere = _sphere()
     holed = _holed_sphere(0.08)
