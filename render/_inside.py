@@ -430,7 +430,11 @@ def rim_shape(vertices, faces, edges, chain, chains):
     vec = np.stack([np.bincount(c, weights=x, minlength=j)
                     for x in np.cross(b - centre[c], a - centre[c]).T], axis=1)
     n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
-    face = edge_faces(faces, e, len(vertices))
+    # only the faces touching the chains' edges are searched
+    mark = np.zeros(len(vertices), bool)
+    mark[e[:, 0]] = True
+    near = np.flatnonzero(mark[faces].any(axis=1))
+    face = near[edge_faces(faces[near], e, len(vertices))]
     p0, p1, p2 = (vertices[faces[face, i]] for i in range(3))
     fn = np.cross(p1 - p0, p2 - p0)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
