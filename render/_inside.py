@@ -360,7 +360,7 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, face
     if amb.any():
         lone = _ambiguous_reach(tree, seg, ci, cb, a, apex, q[amb], qc[amb], size, out, slit)
         if faces is not None and len(lone):
-            turn, flat = rim_shape(pts, faces, e, ci, lone)
+            turn, flat = rim_shape(pts, faces, e, ci, lone, max_flat=FLAT_RIM)
             mouth[cb[lone[(turn < RIM_TURN) & (flat <= FLAT_RIM)]]] = True
     return out, slit, mouth
 
@@ -396,7 +396,7 @@ def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
     return lone
 
 
-def rim_shape(vertices, faces, edges, chain, chains):
+def rim_shape(vertices, faces, edges, chain, chains, max_flat: float = np.inf):
     """How the surface meets the openings ``chains``: per chain, the length-weighted
     mean ``|cos|`` between the normals of the faces holding its half-edges and the normal
     of its fan (1: the surface goes on across the opening, as around a hole cut in it; 0:
@@ -413,6 +413,8 @@ def rim_shape(vertices, faces, edges, chain, chains):
         ``chain`` (b,) int64 (:func:`fan_chains`).
     chains : (j,) int64
         Chains measured, sorted.
+    max_flat : float
+        ``turn`` is measured only on chains with ``flat`` up to this (NaN elsewhere).
 
     Returns
     -------
@@ -430,6 +432,15 @@ def rim_shape(vertices, faces, edges, chain, chains):
     vec = np.stack([np.bincount(c, weights=x, minlength=j)
                     for x in np.cross(b - centre[c], a - centre[c]).T], axis=1)
     n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    radius = np.bincount(c, weights=np.linalg.norm(a - centre[c], axis=1), minlength=j) / cnt
+    off = np.zeros(j)
+    np.maximum.at(off, c, np.abs(np.einsum("ij,ij->i", a - centre[c], n[c])))
+    flat = off / np.maximum(radius, 1e-300)
+    turn = np.full(j, np.nan)
+    keep = flat[c] <= max_flat
+    if not keep.any():
+        return turn, flat
+    e, c, a, b = e[keep], c[keep], a[keep], b[keep]
     # only the faces touching the chains' edges are searched
     mark = np.zeros(len(vertices), bool)
     mark[e[:, 0]] = True
@@ -440,12 +451,11 @@ def rim_shape(vertices, faces, edges, chain, chains):
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     length = np.linalg.norm(b - a, axis=1)
     cos = np.abs(np.einsum("ij,ij->i", fn, n[c]))
-    turn = np.bincount(c, weights=length * cos, minlength=j) / np.maximum(
-        np.bincount(c, weights=length, minlength=j), 1e-300)
-    radius = np.bincount(c, weights=np.linalg.norm(a - centre[c], axis=1), minlength=j) / cnt
-    off = np.zeros(j)
-    np.maximum.at(off, c, np.abs(np.einsum("ij,ij->i", a - centre[c], n[c])))
-    return turn, off / np.maximum(radius, 1e-300)
+    total = np.bincount(c, weights=length, minlength=j)
+    got = np.bincount(c, minlength=j) > 0
+    turn[got] = (np.bincount(c, weights=length * cos, minlength=j) /
+                 np.maximum(total, 1e-300))[got]
+    return turn, flat
 
 
 def edge_faces(faces, edges, nv) -> np.ndarray:
