@@ -19,13 +19,18 @@ all open bodies together (:func:`judge_open_bodies`):
   ~ r); a narrow gap between openings that face each other (a wall open along its rim,
   a hole through both sides of a thin wall, parts with gaps) only in a band as wide as the
   gap;
+* **mouth test** (:func:`rim_shape`): an opening whose ambiguous band no other opening
+  bounds, whose rim is flat (``FLAT_RIM``) and where the surface turns by more than 75
+  degrees (``RIM_TURN``: a wall ends there, as at the mouth of an open box, rather than
+  going on across it, as around a hole) is a container's mouth however narrow: the body
+  is not solid;
 * **volume test**: at points spread over the body's bounding box, the share of ambiguous
   ``w`` among the samples that are not outside; above ``SHELL_AMBIGUOUS`` (a zero-wall
   mug, a bowl, a lamp shade) the body is a shell for sure.
 
-A body passing the surface and opening tests is **solid by winding number** unless its
-boundary passes close to that of a body that is not (:func:`_demote_beside_shells`: its
-``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
+A body passing the surface, opening and mouth tests is **solid by winding number** unless
+its boundary passes close to that of a body that is not, of at least ``MAX_OPENING`` x its
+size (:func:`_demote_beside_shells`: its ``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
 (:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
 surface, whose winding number is an integer ray count, minus the fans' own winding number).
 :func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid
