@@ -570,8 +570,9 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
     """The ``--data`` specs of an arm's fit: the protocol folder's solids and YCB shards, or
     the arm's own where its options change them (``--solids-option``, ``--solid-models``,
     ``--solid-views``: solids; ``--ycb-views``: YCB), plus one source per ``--extra-train
-    NAME[:WEIGHT]`` (collected into ``WORK/train_meshes/NAME``, checked against the held-out
-    meshes). Returns (specs, whether any shards were generated now)."""
+    NAME[:WEIGHT]`` (collected once into ``OUT/extra_meshes/NAME``, checked against the
+    held-out meshes; shards in ``WORK/shards/NAME``). Returns (specs, whether any shards were
+    generated now)."""
     sh = os.path.join(out, "shards")
     specs, ran = [], False
     own = [("solids", bool(a.solids_option or a.solid_models or a.solid_views),
@@ -589,9 +590,9 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
         ran |= now
     for spec in a.extra_train:
         name, _, weight = spec.partition(":")
-        dest = os.path.join(work, "train_meshes", name)
-        marker = os.path.join(work, "shards", name, ARM_MARKER)
-        if a.force or not os.path.exists(marker):
+        # the collected meshes do not depend on the arm: OUT/extra_meshes/NAME, shared
+        dest = os.path.join(out, "extra_meshes", name)
+        if a.force or not os.path.exists(os.path.join(dest, "models.csv")):
             meta.setdefault("extra_train", {})[name] = collect_extra(
                 name, dest, a.wheel_cache, heldout_meshes(out))
         t0 = time.perf_counter()

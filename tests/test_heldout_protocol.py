@@ -173,6 +173,21 @@ def test_arm_data_reuses_marked_shards_and_adds_weighted_sources(tmp_path):
     assert [(j[0], j[1], j[2], j[3]) for j in y] == [
         ("meshes:" + str(out / "train_meshes" / "ycb"), "ycb", s, 40) for s in ("train", "val")]
     assert 'split_file="%s"' % (out / "train_meshes" / "ycb_splits.csv") in y[0][4]
+    # an extra package: collected once into OUT/extra_meshes/NAME (shared by the arms), its
+    # shards the arm's, weighted as given; marked shards of another arm's folder are reused
+    meshes = out / "extra_meshes" / "gymrob"
+    meshes.mkdir(parents=True)
+    (meshes / "models.csv").write_text("package\n")
+    ejobs = hp._mesh_jobs(str(meshes), "gymrob", str(meshes / "splits.csv"), 20)
+    other = tmp_path / "abl" / "other" / "shards" / "gymrob"
+    other.mkdir(parents=True)
+    (other / hp.ARM_MARKER).write_text(json.dumps(
+        {"jobs": [list(j) for j in ejobs], "rgb_size": recipe.rgb_size}))
+    (work / "shards" / "gymrob").symlink_to(other)
+    a.extra_train = ["gymrob:0.2"]
+    specs, ran = hp.arm_data(str(out), str(work), recipe, a, str(tmp_path / "log"), meta)
+    assert specs[2] == str(work / "shards" / "gymrob") + ":0.2" and not ran
+    assert "extra_train" not in meta  # nothing collected again
 
 
 def _ycb_package(monkeypatch, names):
