@@ -39,6 +39,10 @@ Examples::
         --fit-args "--epochs 2 --warmup-steps 30 --threads 1 --loss log_l1"  # one ablation arm
     python scripts/heldout_protocol.py --out heldout --arm thin --solids-option 'walls="thin"' \
         --fit-args "--epochs 2 --warmup-steps 30 --threads 1"   # an arm with its own solids
+    python scripts/heldout_protocol.py --out heldout --arm gymrob --extra-train gymrob:0.2 \
+        --fit-args "--epochs 2 --steps-per-epoch 92 --threads 1"   # + real meshes of a package
+    python scripts/heldout_protocol.py --out heldout --arm uniq --solid-models 3000 \
+        --solid-views 1 --ycb-views 40 --fit-args "--epochs 2 --steps-per-epoch 92"  # more views
 """
 
 from __future__ import annotations
