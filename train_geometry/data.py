@@ -65,6 +65,8 @@ from shards import schema as _schema
 from shards.grid import area_average
 from shards.cli import opt
 
+from .backgrounds import composite, over_white, random_background
+
 
 __all__ = [
     "FOREGROUND",
@@ -97,6 +99,7 @@ FOREGROUND = 1.0 / 32.0
 
 RGB_FIELDS = tuple(_schema.RGB_FIELDS)
 THICK_KEY = _schema.THICK_FIELD
+MASK_KEY = _schema.MASK_FIELD
 
 
 # --------------------------------------------------------------------------- configuration
@@ -115,6 +118,9 @@ class AugmentConfig:
     whiten : probability that the image is faded toward white, ``255 - k (255 - x)`` with ``k``
         uniform in :data:`WHITEN_RANGE`: the white background stays white and the object turns
         pale, as a white object on the white background looks (docs/train.md, item 4 ablations).
+    background : probability that the rendered background is replaced by a random one
+        (:func:`train_geometry.backgrounds.random_background`) through the stored coverage
+        ``mask.png``, before the colour shifts; the target is unchanged.
     """
 
     rotation: float = opt(360.0, "maximum rotation in degrees (uniform in [-r/2, r/2])")
@@ -128,13 +134,17 @@ class AugmentConfig:
     color_prob: float = opt(0.8, "probability that colour shifts are applied at all")
     whiten: float = opt(0.0, "probability of fading the image toward white (pale objects on "
                              "the white background)")
+    background: float = opt(0.0, "probability of putting the object over a random background "
+                                 "(flat colour, gradient or smooth noise; needs mask.png)")
 
     def __post_init__(self):
         lo, hi = self.scale
         if not 0 < lo <= hi:
             raise ValueError(f"scale range must satisfy 0 < lo <= hi, got {self.scale}")
-        if not all(0 <= p <= 1 for p in (self.mirror, self.color_prob, self.whiten)):
-            raise ValueError("mirror, color_prob and whiten are probabilities in [0, 1]")
+        if not all(0 <= p <= 1 for p in (self.mirror, self.color_prob, self.whiten,
+                                         self.background)):
+            raise ValueError("mirror, color_prob, whiten and background are probabilities in "
+                             "[0, 1]")
 
 
 @dataclass(frozen=True)
@@ -259,7 +269,8 @@ def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom:
 
     Parameters
     ----------
-    rgb : (H, W, 3) uint8; thick : (T, T') float; A : (2, 3) normalised affine or None (identity).
+    rgb : (H, W, 3) uint8 (or (H, W, 4): a fourth channel, e.g. the coverage, is 0 outside
+    the source); thick : (T, T') float; A : (2, 3) normalised affine or None (identity).
     zoom : the affine's scale factor; out_size : output image side.
 
     Returns
@@ -282,7 +293,7 @@ def warp_pair(rgb: np.ndarray, thick: np.ndarray, A: Optional[np.ndarray], zoom:
         h, w = rgb.shape[:2]
     M = affine_to_pixels(A, (w, h), (out_size, out_size))
     img = cv2.warpAffine(rgb, M, (out_size, out_size), flags=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255, 0))
     th, tw = thick.shape
     Mt = affine_to_pixels(A, (tw, th), (tw, th))
     t = cv2.warpAffine(np.asarray(thick, dtype=np.float32), Mt, (tw, th), flags=cv2.INTER_LINEAR,
@@ -357,6 +368,17 @@ def _decode_rgb(v, where: str) -> np.ndarray:
             a = np.clip(a * 255 + 0.5, 0, 255).astype(np.uint8)
         else:
             raise ValueError(f"{where}: rgb image has unsupported dtype {a.dtype}")
+    return a
+
+
+def _decode_mask(v, where: str, shape) -> np.ndarray:
+    a = v if isinstance(v, np.ndarray) else cv2.imdecode(np.frombuffer(v, np.uint8),
+                                                          cv2.IMREAD_GRAYSCALE)
+    if a is None:
+        raise ValueError(f"{where}: {MASK_KEY} is not a decodable image")
+    if a.dtype != np.uint8 or a.shape != tuple(shape[:2]):
+        raise ValueError(f"{where}: {MASK_KEY} must be uint8 {tuple(shape[:2])} like the rgb "
+                         f"image, got {a.dtype} {a.shape}")
     return a
 
 
@@ -440,7 +462,10 @@ class SampleTransform:
             if rng is None:
                 raise ValueError("augmenting needs an explicit np.random.Generator")
             A, zoom = sample_affine(rng, self.augment)
-            img, t = warp_pair(rgb, thick, A, zoom, self.input_size)
+            if self.augment.background > 0 and rng.random() < self.augment.background:
+                img, t = self._warp_over_background(sample, where, rgb, thick, A, zoom, rng)
+            else:
+                img, t = warp_pair(rgb, thick, A, zoom, self.input_size)
             img = color_jitter(img, rng, self.augment)
             target = area_average(t, self.grid)
         else:
@@ -449,6 +474,20 @@ class SampleTransform:
         out["image"] = img
         out["target"] = target
         return out
+
+
+    def _warp_over_background(self, sample, where, rgb, thick, A, zoom, rng):
+        """:func:`warp_pair` of the object over a random background (module
+        :mod:`train_geometry.backgrounds`): the coverage is warped with the image."""
+        if MASK_KEY not in sample:
+            raise ValueError(f"{where}: --aug-background needs {MASK_KEY} (has {sorted(sample)})")
+        mask = _decode_mask(sample[MASK_KEY], where, rgb.shape)
+        scene = sample_meta(sample).get("scene") or {}
+        white = over_white(rgb, mask, scene.get("background", (1.0, 1.0, 1.0)))
+        img4, t = warp_pair(np.dstack([white, mask]), thick, A, zoom, self.input_size)
+        bg = random_background(rng, self.input_size)
+        return composite(np.ascontiguousarray(img4[:, :, :3]),
+                         np.ascontiguousarray(img4[:, :, 3]), bg), t
 
 
 def collate(samples: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
