@@ -381,10 +381,12 @@ def run(cmd: Sequence[str], log: str) -> None:
         raise SystemExit(f"command failed (exit {r.returncode}); log {log}:\n{tail}")
 
 
-def _solids_jobs(recipe: Recipe, solids_options: Sequence[str] = ()) -> List[Tuple]:
+def _solids_jobs(recipe: Recipe, solids_options: Sequence[str] = (),
+                 generate_args: Sequence[str] = ()) -> List[Tuple]:
     """The solids' generate jobs (train, val); ``solids_options`` are ``KEY=JSON`` source
-    options (``walls="thin"``, ``pale=0.25``, ``kinds=[...]``: docs/sources.md)."""
-    extra = [x for o in solids_options for x in ("--source-option", o)]
+    options (``walls="thin"``, ``pale=0.25``, ``kinds=[...]``: docs/sources.md),
+    ``generate_args`` further ``thickgen generate`` options (e.g. ``--elevation 20,80``)."""
+    extra = [x for o in solids_options for x in ("--source-option", o)] + list(generate_args)
     return [(f"solids:{recipe.solid_models}", "solids", split, recipe.solid_views, extra)
             for split in ("train", "val")]
 
@@ -417,16 +419,23 @@ def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
 
 
 def generate_arm_solids(work: str, recipe: Recipe, workers: int, log: str,
-                        solids_options: Sequence[str]) -> str:
-    """An arm's own solids shards (``--solids-option``) in ``WORK/shards/solids``; the YCB
-    and held-out shards stay the protocol folder's. Returns the folder."""
+                        solids_options: Sequence[str], generate_args: Sequence[str] = ()) -> str:
+    """An arm's own solids shards (``--solids-option``, ``--solids-generate-args``) in
+    ``WORK/shards/solids``; the YCB and held-out shards stay the protocol folder's. Returns
+    the folder."""
     sh = os.path.join(work, "shards")
     if os.path.isdir(sh):
         shutil.rmtree(sh)
-    _run_generate(sh, _solids_jobs(recipe, solids_options), recipe, workers, log)
+    _run_generate(sh, _solids_jobs(recipe, solids_options, generate_args), recipe, workers, log)
     with open(os.path.join(sh, "solids", "heldout_solids_done"), "w") as f:
-        f.write(json.dumps(list(solids_options)) + "\n")
+        f.write(json.dumps(_arm_solids_key(solids_options, generate_args)) + "\n")
     return os.path.join(sh, "solids")
+
+
+def _arm_solids_key(solids_options: Sequence[str], generate_args: Sequence[str]) -> list:
+    """What an arm's solids shards were generated with (the marker's content)."""
+    return list(solids_options) + ([{"generate_args": list(generate_args)}]
+                                   if generate_args else [])
 
 
 def generated(out: str) -> bool:
@@ -604,9 +613,15 @@ def main(argv=None) -> int:
                         "OUT/abl/NAME/shards/solids with this solids source option (repeat "
                         "it), e.g. 'walls=\"thin\"' or pale=0.25; YCB and held-out shards "
                         "are OUT's")
+    p.add_argument("--solids-generate-args", default="", metavar="ARGS",
+                   help="with --arm: generate the arm's own solids shards with these extra "
+                        "thickgen generate options, e.g. \"--elevation 20,80\" (views from "
+                        "higher up: into the openings of the upright cups, bowls and tubes)")
     a = p.parse_args(argv)
-    if a.solids_option and not a.arm:
-        p.error("--solids-option needs --arm (the protocol's own solids use the defaults)")
+    if (a.solids_option or a.solids_generate_args) and not a.arm:
+        p.error("--solids-option needs --arm, as does --solids-generate-args (the protocol's "
+                "own solids use the defaults)")
+    gen_args = tuple(shlex.split(a.solids_generate_args))
     steps = [s for s in a.steps.split(",") if s]
     bad = [s for s in steps if s not in STEPS]
     if bad:
@@ -645,7 +660,8 @@ def main(argv=None) -> int:
                 pm = json.load(f)
             meta.update({k: pm[k] for k in ("heldout_models", "ycb_models", "categories")
                          if k in pm})
-        meta.update({"arm": a.arm, "fit_args": a.fit_args, "solids_options": a.solids_option})
+        meta.update({"arm": a.arm, "fit_args": a.fit_args, "solids_options": a.solids_option,
+                     "solids_generate_args": list(gen_args)})
     meta.setdefault("times_s", {})
     checkpoint = a.checkpoint or os.path.join(work, "run", "best.pt")
     eval_json = os.path.join(work, "heldout_eval.json")
@@ -670,13 +686,14 @@ def main(argv=None) -> int:
             generate(out, recipe, a.workers, log)
         elif step == "fit":
             solids = None
-            if a.solids_option:
+            if a.solids_option or gen_args:
                 solids = os.path.join(work, "shards", "solids")
                 marker = os.path.join(solids, "heldout_solids_done")
                 if a.force or not os.path.exists(marker) or \
-                        json.load(open(marker)) != list(a.solids_option):
+                        json.load(open(marker)) != _arm_solids_key(a.solids_option, gen_args):
                     t1 = time.perf_counter()
-                    generate_arm_solids(work, recipe, a.workers, log, a.solids_option)
+                    generate_arm_solids(work, recipe, a.workers, log, a.solids_option,
+                                        gen_args)
                     meta["times_s"]["generate_solids"] = time.perf_counter() - t1
                     ran.add("generate")
             checkpoint = fit(out, recipe, log, resume=not (a.force or "generate" in ran),

@@ -126,3 +126,14 @@ def test_arm_solids_options_go_to_the_solids_jobs_only(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # the protocol's own solids keep the defaults
         hp.main(["--out", str(tmp_path), "--solids-option", "pale=0.25"])
     assert e.value.code == 2 and "--solids-option needs --arm" in capsys.readouterr().err
+
+
+def test_arm_solids_generate_args_go_to_the_solids_jobs_and_the_marker(tmp_path, capsys):
+    jobs = hp._solids_jobs(hp.RECIPES["cpu"], ["pale=0.25"], ("--elevation", "20,80"))
+    assert [j[4] for j in jobs] == [["--source-option", "pale=0.25", "--elevation", "20,80"]] * 2
+    assert hp._arm_solids_key(["pale=0.25"], ()) == ["pale=0.25"]   # old markers still match
+    assert hp._arm_solids_key([], ("--elevation", "20,80")) == [
+        {"generate_args": ["--elevation", "20,80"]}]
+    with pytest.raises(SystemExit) as e:
+        hp.main(["--out", str(tmp_path), "--solids-generate-args", "--elevation 20,80"])
+    assert e.value.code == 2 and "--solids-generate-args" in capsys.readouterr().err
