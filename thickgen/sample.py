@@ -14,12 +14,13 @@ import hashlib
 import time
 from dataclasses import asdict, dataclass
 from functools import lru_cache
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
 from shards import schema
 from shards.cli import check_field_types, opt
+from render.scene_options import DEFAULT_RANGES as SCENE_RANGES
 from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
@@ -52,6 +53,10 @@ class SampleConfig:
     image_format: str = opt("png", "RGB encoding", choices=("png", "jpg"))
     jpeg_quality: int = opt(95, "JPEG quality, 1..100 (--image-format jpg)")
     png_compression: int = opt(3, "PNG compression level, 0..9")
+    exposure: Tuple[float, float] = opt(
+        SCENE_RANGES["exposure"], "range of the scene exposure that multiplies every light "
+        "(e.g. 0.6,0.7 keeps white objects from clipping to the white background)",
+        flag="--exposure", comma=True)
     view: ViewConfig = opt(default_factory=ViewConfig)
 
     def __post_init__(self):
@@ -69,6 +74,11 @@ class SampleConfig:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if not 0 <= self.png_compression <= 9:
             raise ValueError(f"png_compression must be in 0..9, got {self.png_compression}")
+        lo, hi = (float(v) for v in self.exposure)
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"SampleConfig.exposure must be a range 0 < lo <= hi, "
+                             f"got {self.exposure!r}")
+        object.__setattr__(self, "exposure", (lo, hi))
         if isinstance(self.view, dict):
             object.__setattr__(self, "view", ViewConfig.from_dict(self.view))
 
@@ -194,7 +204,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     t1 = time.perf_counter()
     timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
 
-    options, rgb, mask, used = _render(loaded, cam, seed, renderer)
+    options, rgb, mask, used = _render(loaded, cam, seed, renderer, config.exposure)
     t2 = time.perf_counter()
     timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
 
@@ -229,13 +239,13 @@ def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
     return _Thickness(thick, thick_world, target, layers)
 
 
-def _render(loaded, cam, seed: int, renderer):
-    """The scene drawn from :func:`scene_rng`, the RGB image and coverage mask (uint8) and
-    the renderer's ``{backend, platform}`` for the JSON."""
+def _render(loaded, cam, seed: int, renderer, exposure: Tuple[float, float]):
+    """The scene drawn from :func:`scene_rng` (``exposure``: its exposure range), the RGB
+    image and coverage mask (uint8) and the renderer's ``{backend, platform}`` for the JSON."""
     from render.renderers import render_rgb
     from render.scene_options import sample_scene_options
 
-    options = sample_scene_options(scene_rng(seed))
+    options = sample_scene_options(scene_rng(seed), exposure=tuple(exposure))
     # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
     parts = getattr(loaded, "render_meshes", None)
     res = render_rgb(list(parts) if parts else loaded.mesh, cam, options, renderer=renderer,
