@@ -149,8 +149,14 @@ class GenerateConfig:
         return cls(sample=SampleConfig(**_pop_sample(d)), **d)
 
     def fingerprint_dict(self) -> Dict[str, Any]:
-        """:meth:`to_dict` without the runtime fields (``out``)."""
-        return fingerprint(self)
+        """:meth:`to_dict` without the runtime fields (``out``), and without the keys added
+        after output folders existed while they hold their default (:data:`_ADDED_KEYS`), so
+        those folders' hashes, and their resumes, are unchanged."""
+        fp = fingerprint(self)
+        for key, default in _ADDED_KEYS.items():
+            if fp.get(key) == default:
+                del fp[key]
+        return fp
 
     def fingerprint(self) -> str:
         """sha256 of everything that shapes the output bytes."""
@@ -165,6 +171,9 @@ class GenerateConfig:
 
 
 _SAMPLE_KEYS = tuple(f.name for f in fields(SampleConfig))
+#: flat keys added after shards were written with the configs that lacked them, with the
+#: default (flat form) that reproduces those shards' bytes
+_ADDED_KEYS: Dict[str, Any] = {"exposure": list(SampleConfig().exposure)}
 
 
 def _pop_sample(d: Dict[str, Any]) -> Dict[str, Any]:
