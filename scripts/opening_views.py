@@ -3,8 +3,9 @@
 A hollow object's emptiness shows in a picture only where the camera sees into it: through a
 mug's mouth, into a bin from above. A view is counted as *into an opening* when enough of
 the object's pixels show a cavity: the ray enters the object's convex hull and travels
-through air for more than ``--depth`` image widths (default 1/32, the foreground threshold)
-before it meets the surface. That is measured with the tracer on the mesh each sample was
+through air for more than ``--depth`` (default 25 %) of its chord through the hull before
+it meets the surface (into a cup: most of the chord; under a rim's lip or past a handle: a
+few per cent, which a threshold in image widths would count at grazing angles). That is measured with the tracer on the mesh each sample was
 generated from (rebuilt from the folder's ``config-SPLIT.json``: the same source, options and
 camera as the sample's JSON records), against its convex hull; nothing is read from the
 object's category, so it works on any source.
@@ -36,13 +37,14 @@ from render.camera import Camera  # noqa: E402
 from render.raycast import trace  # noqa: E402
 from shards.reader import iter_raw_samples  # noqa: E402
 from thickgen.sources import open_source  # noqa: E402
-from train_geometry.data import FOREGROUND, sample_meta, split_info  # noqa: E402
+from train_geometry.data import sample_meta, split_info  # noqa: E402
 
 
-def cavity_share(mesh, camera: Camera, depth_widths: float) -> tuple:
+def cavity_share(mesh, camera: Camera, depth: float) -> tuple:
     """``(cavity pixels / object pixels, object pixels)`` of one view: object pixels are
     the mesh's hits; cavity pixels are those whose first hit on the mesh lies more than
-    ``depth_widths`` image widths (at that depth) behind the first hit on its convex hull."""
+    ``depth`` x the ray's chord through the convex hull behind the hull's first hit (depths
+    are camera-space z: the ratio is the same along the ray)."""
     on_mesh = trace(mesh, camera)
     on_hull = trace(mesh.convex_hull, camera)
     hit = on_mesh.mask & on_hull.mask
@@ -50,9 +52,10 @@ def cavity_share(mesh, camera: Camera, depth_widths: float) -> tuple:
     if n == 0:
         return 0.0, 0
     d_mesh, d_hull = on_mesh.depth[hit], on_hull.depth[hit]
-    widths = np.array([camera.image_width_at(float(z)) for z in d_hull]) if not \
-        camera.is_orthographic else camera.image_width_at(1.0)
-    deep = (d_mesh - d_hull) > depth_widths * widths
+    _, dirs = camera.rays()
+    cos = np.abs(dirs.reshape(on_hull.depth.shape + (3,)) @ camera.forward)[hit]
+    chord_z = on_hull.extent[hit] * cos            # the chord's camera-space depth span
+    deep = (d_mesh - d_hull) > depth * np.maximum(chord_z, 1e-12)
     return float(deep.sum()) / n, n
 
 
@@ -62,7 +65,7 @@ def _source_of(folder: str, split: str):
     return open_source(cfg["source"], **(cfg.get("source_options") or {}))
 
 
-def measure(folder: str, split: str, depth_widths: float, hollow_only: bool,
+def measure(folder: str, split: str, depth: float, hollow_only: bool,
             max_views: int, seed: int):
     """Per-view records ``{key, category, hollow, cavity_share, object_pixels}``."""
     source = _source_of(folder, split)
@@ -84,7 +87,7 @@ def measure(folder: str, split: str, depth_widths: float, hollow_only: bool,
         if mid not in loaded:
             loaded = {mid: source.load(mid)}   # samples are grouped by model: keep one
         cam = Camera.from_dict(meta["camera"])
-        share, n = cavity_share(loaded[mid].trace_mesh, cam, depth_widths)
+        share, n = cavity_share(loaded[mid].trace_mesh, cam, depth)
         out.append({"key": meta["key"], "model_id": mid, "category": meta.get("category"),
                     "hollow": bool((meta.get("object") or {}).get("hollow")),
                     "elevation_deg": (meta.get("view") or {}).get("elevation_deg"),
@@ -113,8 +116,9 @@ def main(argv=None):
                                 epilog=__doc__[__doc__.index("Examples"):])
     p.add_argument("--data", required=True, help="a thickgen shard folder")
     p.add_argument("--split", default="test")
-    p.add_argument("--depth", type=float, default=FOREGROUND,
-                   help="air a ray must cross inside the hull, image widths (default 1/32)")
+    p.add_argument("--depth", type=float, default=0.25,
+                   help="share of its chord through the convex hull that a ray must cross "
+                        "in air before it meets the surface (default 0.25)")
     p.add_argument("--min-share", type=float, default=0.10,
                    help="cavity share of the object's pixels that makes a view 'into an "
                         "opening' (default 0.10)")
@@ -127,7 +131,7 @@ def main(argv=None):
     rows = measure(a.data, a.split, a.depth, a.hollow_only, a.max_views, a.seed)
     table = summarise(rows, a.min_share)
     print(f"{a.data} [{a.split}]: views into an opening (cavity >= {a.min_share:.0%} of the "
-          f"object's pixels, deeper than {a.depth:.4g} image widths)")
+          f"object's pixels, deeper than {a.depth:.0%} of the hull's chord)")
     print(f"{'group':28s} {'views':>6s} {'into opening':>13s} {'mean cavity':>12s}")
     for name in sorted(table, key=lambda n: (n != "all", n != "hollow", n)):
         t = table[name]
