@@ -5,8 +5,8 @@ mug's mouth, into a bin from above. A view is counted as *into an opening* when 
 the object's pixels show a cavity: the ray enters the object's convex hull and travels
 through air for more than ``--depth`` (default 25 %) of its chord through the hull before
 it meets the surface (into a cup: most of the chord; under a rim's lip or past a handle: a
-few per cent, which a threshold in image widths would count at grazing angles). That is measured with the tracer on the mesh each sample was
-generated from (rebuilt from the folder's ``config-SPLIT.json``: the same source, options and
+few per cent, which a threshold in image widths would count at grazing angles). That is
+measured with the tracer on the mesh each sample was generated from (rebuilt from the folder's ``config-SPLIT.json``: the same source, options and
 camera as the sample's JSON records), against its convex hull; nothing is read from the
 object's category, so it works on any source.
 

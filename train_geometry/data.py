@@ -475,12 +475,12 @@ class SampleTransform:
         out["target"] = target
         return out
 
-
     def _warp_over_background(self, sample, where, rgb, thick, A, zoom, rng):
         """:func:`warp_pair` of the object over a random background (module
         :mod:`train_geometry.backgrounds`): the coverage is warped with the image."""
         if MASK_KEY not in sample:
-            raise ValueError(f"{where}: --aug-background needs {MASK_KEY} (has {sorted(sample)})")
+            raise ValueError(f"{where}: --aug-background needs {MASK_KEY} "
+                             f"(has {sorted(sample)})")
         mask = _decode_mask(sample[MASK_KEY], where, rgb.shape)
         scene = sample_meta(sample).get("scene") or {}
         white = over_white(rgb, mask, scene.get("background", (1.0, 1.0, 1.0)))
