@@ -35,7 +35,9 @@ def test_every_config_field_has_a_flag_with_the_dataclass_default(capsys):
     for f in dataclasses.fields(SampleConfig):
         if f.name != "view":
             assert f"--{f.name.replace('_', '-')} " in text, f.name
-            assert f"(default: {f.default})" in text, f.name
+            default = (",".join(str(v) for v in f.default) if isinstance(f.default, tuple)
+                       else f.default)   # ranges (--exposure LO,HI) print as LO,HI
+            assert f"(default: {default})" in text, f.name
     for flag in ("--samples-per-shard", "--model-timeout", "--max-models", "--name",
                  "--view-distribution", "--azimuth LO,HI", "--elevation LO,HI", "--roll LO,HI",
                  "--fov LO,HI", "--orthographic-prob", "--fill LO,HI", "--allow-cutoff",
