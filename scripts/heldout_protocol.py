@@ -503,10 +503,12 @@ def run(cmd: Sequence[str], log: str) -> None:
         raise SystemExit(f"command failed (exit {r.returncode}); log {log}:\n{tail}")
 
 
-def _solids_jobs(recipe: Recipe, solids_options: Sequence[str] = ()) -> List[Tuple]:
+def _solids_jobs(recipe: Recipe, solids_options: Sequence[str] = (),
+                 generate_args: Sequence[str] = ()) -> List[Tuple]:
     """The solids' generate jobs (train, val); ``solids_options`` are ``KEY=JSON`` source
-    options (``walls="thin"``, ``pale=0.25``, ``kinds=[...]``: docs/sources.md)."""
-    extra = [x for o in solids_options for x in ("--source-option", o)]
+    options (``walls="thin"``, ``pale=0.25``, ``kinds=[...]``: docs/sources.md),
+    ``generate_args`` further ``thickgen generate`` options (e.g. ``--elevation 20,80``)."""
+    extra = [x for o in solids_options for x in ("--source-option", o)] + list(generate_args)
     return [(f"solids:{recipe.solid_models}", "solids", split, recipe.solid_views, extra)
             for split in ("train", "val")]
 
@@ -562,6 +564,12 @@ def generate_arm_source(work: str, jobs: Sequence[Tuple], recipe: Recipe, worker
             if f.read().strip() == want:
                 return folder, False
     if os.path.isdir(folder):
+        real, own = os.path.realpath(folder), os.path.realpath(work)
+        if os.path.islink(folder) or os.path.commonpath([real, own]) != own:
+            # never delete another folder's shards through a link (they may be in use)
+            raise SystemExit(f"{folder}: a link to {real}, outside the arm's folder {work}; "
+                             "not deleting shards through it (remove the link or use "
+                             "another --arm)")
         shutil.rmtree(folder)
     _run_generate(sh, jobs, recipe, workers, log)
     with open(marker, "w") as f:
@@ -579,8 +587,9 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
     generated now)."""
     sh = os.path.join(out, "shards")
     specs, ran = [], False
-    own = [("solids", bool(a.solids_option or a.solid_models or a.solid_views),
-            lambda: _solids_jobs(recipe, a.solids_option)),
+    gen_args = tuple(shlex.split(a.solids_generate_args))
+    own = [("solids", bool(a.solids_option or gen_args or a.solid_models or a.solid_views),
+            lambda: _solids_jobs(recipe, a.solids_option, gen_args)),
            ("ycb", bool(a.ycb_views), lambda: _ycb_jobs(out, recipe.ycb_views))]
     for name, changed, jobs in own:
         if not changed:
@@ -608,6 +617,7 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
         specs.append(folder + (f":{weight}" if weight else ""))
         ran |= now
     return specs, ran
+
 
 
 def generated(out: str) -> bool:
@@ -799,8 +809,13 @@ def main(argv=None) -> int:
                         "that is not a held-out source to the training mix (train-geometry "
                         "fit --data DIR[:WEIGHT]); they are checked against the held-out "
                         "meshes first")
+    p.add_argument("--solids-generate-args", default="", metavar="ARGS",
+                   help="with --arm: generate the arm's own solids shards with these extra "
+                        "thickgen generate options, e.g. \"--elevation 20,80\" (views from "
+                        "higher up: into the openings of the upright cups, bowls and tubes)")
     a = p.parse_args(argv)
-    arm_only = {"--solids-option": a.solids_option, "--solid-models": a.solid_models,
+    arm_only = {"--solids-option": a.solids_option,
+                "--solids-generate-args": a.solids_generate_args, "--solid-models": a.solid_models,
                 "--solid-views": a.solid_views, "--ycb-views": a.ycb_views,
                 "--extra-train": a.extra_train}
     for flag, value in arm_only.items():
@@ -816,6 +831,7 @@ def main(argv=None) -> int:
             p.error(f"--extra-train {spec!r}: choose from {sorted(EXTRA_TRAIN)}")
         if weight and not re.fullmatch(r"\d*\.?\d+", weight):
             p.error(f"--extra-train {spec!r}: WEIGHT must be a number")
+    gen_args = tuple(shlex.split(a.solids_generate_args))
     steps = [s for s in a.steps.split(",") if s]
     bad = [s for s in steps if s not in STEPS]
     if bad:
@@ -858,7 +874,8 @@ def main(argv=None) -> int:
             meta.update({k: pm[k] for k in ("heldout_models", "ycb_models", "categories")
                          if k in pm})
         meta.update({"arm": a.arm, "fit_args": a.fit_args, "solids_options": a.solids_option,
-                     "extra_train_specs": a.extra_train})
+                     "extra_train_specs": a.extra_train,
+                     "solids_generate_args": list(gen_args)})
     meta.setdefault("times_s", {})
     checkpoint = a.checkpoint or os.path.join(work, "run", "best.pt")
     eval_json = os.path.join(work, "heldout_eval.json")

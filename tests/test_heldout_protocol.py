@@ -161,7 +161,8 @@ def test_arm_data_reuses_marked_shards_and_adds_weighted_sources(tmp_path):
     folder.mkdir(parents=True)
     (folder / hp.ARM_MARKER).write_text(json.dumps(
         {"jobs": [list(j) for j in jobs], "rgb_size": recipe.rgb_size}) + "\n")
-    a = hp.argparse.Namespace(solids_option=[], solid_models=3000, solid_views=1,
+    a = hp.argparse.Namespace(solids_option=[], solids_generate_args="", solid_models=3000,
+                              solid_views=1,
                               ycb_views=None, extra_train=[], workers=1, force=False,
                               wheel_cache=str(tmp_path / "wheels"))
     meta = {"times_s": {}}
@@ -237,3 +238,30 @@ def test_collect_extra_writes_splits_and_licences_and_refuses_heldout_meshes(tmp
     with pytest.raises(SystemExit) as e:
         hp.collect_extra("pb", str(tmp_path / "z"), str(tmp_path / "wheels"), [])
     assert "held-out source" in str(e.value)
+
+
+def test_arm_solids_generate_args_go_to_the_solids_jobs_and_the_marker(tmp_path, capsys):
+    jobs = hp._solids_jobs(hp.RECIPES["cpu"], ["pale=0.25"], ("--elevation", "20,80"))
+    assert [j[4] for j in jobs] == [["--source-option", "pale=0.25", "--elevation", "20,80"]] * 2
+    # the arm's marker records the jobs, so other generate args make other shards
+    assert jobs != hp._solids_jobs(hp.RECIPES["cpu"], ["pale=0.25"])
+    with pytest.raises(SystemExit) as e:
+        hp.main(["--out", str(tmp_path), "--solids-generate-args", "--elevation 20,80"])
+    assert e.value.code == 2 and "--solids-generate-args" in capsys.readouterr().err
+
+
+def test_arm_shards_are_never_deleted_through_a_link(tmp_path):
+    # a linked shard folder whose marker does not match is not emptied (another arm may be
+    # reading it): the arm stops with the reason instead
+    recipe = hp.RECIPES["cpu"]
+    other = tmp_path / "elsewhere" / "solids"
+    other.mkdir(parents=True)
+    (other / "shard-000000.tar").write_bytes(b"x")
+    work = tmp_path / "abl" / "a"
+    (work / "shards").mkdir(parents=True)
+    (work / "shards" / "solids").symlink_to(other)
+    with pytest.raises(SystemExit) as e:
+        hp.generate_arm_source(str(work), hp._solids_jobs(recipe, ["pale=0.25"]), recipe, 1,
+                               str(tmp_path / "log"))
+    assert "not deleting shards through it" in str(e.value)
+    assert (other / "shard-000000.tar").read_bytes() == b"x"
