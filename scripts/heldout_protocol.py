@@ -523,6 +523,12 @@ def _run_generate(sh: str, jobs: Sequence[Tuple], recipe: Recipe, workers: int,
              "--views-per-model", str(views), *common, *extra], log)
 
 
+# pybullet, robosuite and metaworld store their meshes +Z up (the robot simulators'
+# convention): read so, the mugs, cups, bins and bottles stand upright as in product photos
+# (read +Y up before 2026-12-15 they lay on their sides; docs/train.md)
+HELDOUT_AXES = ("--source-option", 'axes="z_up"')
+
+
 def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
     """Step 2: train/val shards of the solids and the YCB scans, test shards of the held-out."""
     sh = os.path.join(out, "shards")
@@ -530,7 +536,7 @@ def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
         shutil.rmtree(sh)
     jobs = _solids_jobs(recipe) + _ycb_jobs(out, recipe.ycb_views) + [
         ("meshes:" + os.path.join(out, "heldout_meshes"), "heldout", "test",
-         recipe.test_views, ["--source-split", "all"])]
+         recipe.test_views, ["--source-split", "all", *HELDOUT_AXES])]
     _run_generate(sh, jobs, recipe, workers, log)
 
 

@@ -36,7 +36,7 @@ def test_ycb_category_names():
     assert hp.ycb_category("065-a_cups.stl") == "cups"
 
 
-def test_copy_model_loads_and_does_not_match_ycb(tmp_path):
+def test_copy_model_loads_and_does_not_match_ycb(tmp_path, monkeypatch):
     pytest.importorskip("pybullet_data")
     from importlib import metadata
 
@@ -64,6 +64,31 @@ def test_copy_model_loads_and_does_not_match_ycb(tmp_path):
     loaded = {r.category: src.load(r) for r in recs}
     assert loaded["container"].stats["textured_parts"] >= 1
     assert loaded["mug"].stats["faces"] == 864
+
+    # the simulators' meshes are +Z up: read with the held-out jobs' axes the mug stands
+    # upright, a line down its axis falls into the cavity to the bottom (lying on its side,
+    # +Y up, the line meets the wall at once)
+    import trimesh
+
+    from thickgen.mesh_io import axis_matrix
+
+    opt = dict(o.split("=", 1) for o in hp.HELDOUT_AXES[1::2])
+    assert hp.HELDOUT_AXES[0::2] == ("--source-option",) and opt == {"axes": '"z_up"'}
+    mug = trimesh.load(str(root / "mug" / "mug" / "mug.obj"), force="mesh")
+    for axes, deep in (("z_up", True), ("y_up", False)):
+        v = mug.vertices @ axis_matrix(axes).T
+        m = trimesh.Trimesh(v, mug.faces, process=False)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        c = v[v[:, 1] < lo[1] + 0.02 * (hi[1] - lo[1])].mean(axis=0)
+        loc, _, _ = m.ray.intersects_location([[c[0], hi[1] + 1.0, c[2]]], [[0.0, -1.0, 0.0]],
+                                              multiple_hits=True)
+        drop = (hi[1] - loc[:, 1].max()) / (hi[1] - lo[1])
+        assert (drop > 0.8) if deep else (drop < 0.05), (axes, drop)
+    jobs = []
+    monkeypatch.setattr(hp, "_run_generate", lambda sh, j, *a: jobs.extend(j))  # the plan
+    hp.generate(str(tmp_path / "plan"), hp.RECIPES["cpu"], 1, str(tmp_path / "log"))
+    held = [j for j in jobs if j[1] == "heldout"]
+    assert held and all('axes="z_up"' in j[4] for j in held)
 
     # overlap check: a held-out mesh's fingerprint differs from every YCB scan's, and a
     # YCB scan copied under another name is caught (same fingerprint)
