@@ -292,10 +292,17 @@ def _above_sampled_planes(v, f, height) -> bool:
     if not keep.any():
         return False
     n = n[keep] / length[keep, None]
+    off = np.einsum("ij,ij->i", tri[keep, 0], n)
+    # every 64th vertex first, by a margin far above the rounding of a dot product (a
+    # non-convex mesh nearly always has such a vertex, and then all vertices would
+    # answer the same); then all of them
+    sub = v[::64]
+    margin = 1e-6 * height + 1e-12 * float(np.abs(sub).max(initial=0.0))
+    if ((sub @ n.T).max(axis=0) - off).max() > height + margin:
+        return True
     # max over vertices, then minus the offset: the same bits as the max of the
     # differences (rounding is monotonic)
-    return bool(((v @ n.T).max(axis=0) - np.einsum("ij,ij->i", tri[keep, 0], n)).max()
-                > height)
+    return bool(((v @ n.T).max(axis=0) - off).max() > height)
 
 
 def _concave_neighbours(f, area, above, limit) -> bool:
@@ -498,13 +505,12 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
     pos = sign > 0
     on = None
     for key in keys:
-        kp, kn = np.sort(key[pos]), np.sort(key[~pos])
+        kp, kn = np.sort(key[pos]), key[~pos]
         if not len(kp) or not len(kn):
             return None  # one orientation only
-        at = np.minimum(np.searchsorted(kp, kn), len(kp) - 1)
-        both = kn[kp[at] == kn]  # planes with faces of both orientations
+        both = np.unique(kn[_in_sorted(kn, kp)])  # planes with faces of both orientations
         if len(both):
-            hit = np.isin(key, both)
+            hit = _in_sorted(key, both)
             on = hit if on is None else on | hit
     if on is None:
         return None
@@ -514,6 +520,23 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
 
 
 _BLOCK = 16384  # faces per block of :func:`_plane_keys`
+
+
+def _in_sorted(key, values):
+    """Whether each of ``key`` (n,) int64 is in ``values`` (k,) int64, sorted: a table
+    of the values' low bits first (a few ms for a million keys, where a search of every
+    key among the values costs ~45 ms and np.isin's sort more), then a search for the
+    keys it lets through only. Exact (a shared low-bit pattern only lets a key through)."""
+    bits = min(22, max(12, (8 * len(values)).bit_length()))
+    low = np.int64((1 << bits) - 1)
+    table = np.zeros(1 << bits, bool)
+    table[values & low] = True
+    cand = np.flatnonzero(table[key & low])
+    out = np.zeros(len(key), bool)
+    if len(cand) and len(values):
+        kc = key[cand]
+        out[cand] = values[np.minimum(np.searchsorted(values, kc), len(values) - 1)] == kc
+    return out
 
 
 def _plane_keys(vt, ft, tol_normal, tol_offset):
