@@ -47,7 +47,7 @@ from typing import Optional
 import numpy as np
 
 from ._embree import embree_scene, extendable_scene
-from .cleaning import column_bounds
+from .cleaning import column_bounds, radius_about
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +67,13 @@ SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit i
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
 # non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
+
+
+def _size(vertices) -> float:
+    """Diagonal of the bounding box of (n, 3) ``vertices`` (``norm(ptp(v, axis=0))``,
+    column by column: the same values)."""
+    lo, hi = column_bounds(vertices)
+    return float(np.linalg.norm(hi - lo))
 
 
 class WindingField:
@@ -161,7 +168,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     f = faces if len(fidx) == len(faces) else faces[fidx]
     # a scene the tracer casts into when no fan is added (render._prepare: Prepared.judged)
     field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
-                          step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
+                          step=1e-6 * _size(vertices),
                           cap_edges=cap_edges)
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
@@ -486,7 +493,7 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     vbody[faces.reshape(-1)] = np.repeat(body, 3)
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
-    scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    scale = _size(vertices)
     apex = fill_apex(vertices, faces[mine], he, ci, apex)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
@@ -567,8 +574,9 @@ def fill_apex(vertices, faces, edges, chain, centre):
     far = np.linalg.norm(off, axis=1)
     x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
     # inside the mesh's bounding sphere (no ray may find more material than its diameter)
-    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
-    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
+    lo, hi = column_bounds(vertices)
+    mid = 0.5 * (lo + hi)
+    big = radius_about(vertices, mid)
     r = np.linalg.norm(x - mid, axis=1)
     return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
@@ -944,9 +952,10 @@ class CappedWinding:
         if not k:
             return w, ok
         if self._box is None:
-            pts = self._vertices if not len(self.caps) else np.vstack(
-                [self._vertices, self.caps.reshape(-1, 3)])
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            lo, hi = column_bounds(self._vertices)
+            if len(self.caps):
+                clo, chi = column_bounds(self.caps.reshape(-1, 3))
+                lo, hi = np.minimum(lo, clo), np.maximum(hi, chi)
             self._box = (0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)))
         centre, radius = self._box
         rng = np.random.default_rng(seed)

@@ -39,6 +39,17 @@ def column_bounds(vertices):
     return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
 
 
+def radius_about(vertices, centre) -> float:
+    """Largest distance of the (n, 3) ``vertices`` from ``centre`` (3,), column by column
+    (the same float64 operations, in the same order, as on the rows:
+    ``sqrt(((v - centre) ** 2).sum(axis=1).max())``)."""
+    d2 = None
+    for k in range(3):
+        d = vertices[:, k].astype(np.float64) - centre[k]
+        d2 = d * d if d2 is None else d2 + d * d
+    return float(np.sqrt(d2.max()))
+
+
 def _all_distinct(key) -> bool:
     """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
     s = np.sort(key)

@@ -47,6 +47,7 @@ from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
                          _cast_convex, _is_convex_solid, _paired, _ray_box, contact_faces,
                          contact_scenes, hull_signs)
 from ._embree import embree_scene
+from .cleaning import radius_about
 from ._inside import CappedWinding, WindingField, fans, resolve_rays, unbalanced_edges
 from ._prepare import SHELL, WSOLID, Prepared, prepare
 from .camera import Camera
@@ -266,7 +267,7 @@ class Tracer:
                 0 if csign is None else np.count_nonzero(csign))
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
-            self._sphere = (centre, _radius(self._prepared.vertices, centre))
+            self._sphere = (centre, radius_about(self._prepared.vertices, centre))
         return self._prepared
 
     @property
@@ -599,16 +600,6 @@ def _shared_scene(p: Prepared, robust: bool):
     if scene is None or scene.robust != robust or scene.num_faces != len(p.faces):
         return None
     return scene
-
-
-def _radius(vertices, centre) -> float:
-    """Largest distance of the (n, 3) ``vertices`` from ``centre`` (3,), column by column
-    (the same float64 operations, in the same order, as on the rows)."""
-    d2 = None
-    for k in range(3):
-        d = vertices[:, k].astype(np.float64) - centre[k]
-        d2 = d * d if d2 is None else d2 + d * d
-    return float(np.sqrt(d2.max()))
 
 
 def _outside_box(camera: Camera, bounds, pad) -> bool:
