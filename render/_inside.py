@@ -209,7 +209,8 @@ def _body_boxes(vertices, f, fb, candidates):
         lo = np.empty((k, 3))
         hi = np.empty((k, 3))
         for j in range(k):
-            lo[j], hi[j] = column_bounds(vertices[vb == j])
+            sel = vb == j
+            lo[j], hi[j] = column_bounds(vertices if k == 1 and sel.all() else vertices[sel])
     else:
         vo = np.argsort(vb, kind="stable")
         vo = vo[vb[vo] >= 0]

@@ -296,7 +296,9 @@ def edge_state(faces, nv):
     sf = np.sort(fwd)
     m = len(faces)
     if (sf[1:] != sf[:-1]).all():
-        if np.array_equal(sf, np.sort(rev)):
+        # the reversed codes are the same set only if their (wrapping int64) sums agree:
+        # an open surface skips that sort
+        if fwd.sum() == rev.sum() and np.array_equal(sf, np.sort(rev)):
             return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
                     np.zeros(m, bool), None)
         return _open_state(sf, fwd, rev, src, dst, nv)
@@ -319,12 +321,12 @@ def _open_state(sf, fwd, rev, src, dst, nv):
     lo = src < dst
     # undirected edges a < b in order of a * nv + b: each edge used a -> b (net 0 when its
     # reverse is used too, else +1), and the boundary edges used b -> a only (net -1)
-    k1 = np.sort(fwd[lo])
-    net1 = np.zeros(len(k1), np.int64)
-    net1[np.searchsorted(k1, np.sort(fwd[boundary & lo]))] = 1
-    k2 = np.sort(rev[boundary & ~lo])
-    at = np.searchsorted(k1, k2)
-    key, net = np.insert(k1, at, k2), np.insert(net1, at, -1)
+    # (the two sets are disjoint: one sort of both, no np.insert of one into the other)
+    back = boundary & ~lo
+    key = np.sort(np.concatenate([fwd[lo], rev[back]]))
+    net = np.zeros(len(key), np.int64)
+    net[np.searchsorted(key, fwd[boundary & lo])] = 1
+    net[np.searchsorted(key, rev[back])] = -1
     b3 = boundary.reshape(-1, 3)
     return (~b3.any(1), np.ones(m, bool), b3, np.zeros(m, bool), (key // nv, key % nv, net))
 
