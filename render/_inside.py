@@ -224,14 +224,12 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box."""
-    from ._prepare import _corners, _cross
+    from ._prepare import _by_blocks, _corners
 
     k = len(candidates)
     # the faces' cross products from contiguous corner columns (the bits of np.cross and
-    # of einsum's sum of squares, (0 + 2) + 1, several times faster)
-    c = _corners(vertices, f)
-    cross = _cross([c[1][j] - c[0][j] for j in range(3)], [c[2][j] - c[0][j] for j in range(3)])
-    area = np.sqrt((cross[0] * cross[0] + cross[2] * cross[2]) + cross[1] * cross[1])
+    # of einsum's sum of squares, (0 + 2) + 1, several times faster), block by block
+    area = _by_blocks(vertices, f, _cross_length)
     sorted_ = k == 1 or bool((fb[1:] >= fb[:-1]).all())
     order = np.arange(len(fb)) if sorted_ else np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)
@@ -245,12 +243,27 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
         sel[j] = loc[pick]
     sel = sel.reshape(-1)
     tri = vertices[f[sel]]
-    normal = np.stack([x[sel] for x in cross], axis=1) / np.maximum(area[sel], 1e-300)[:, None]
+    cross = _corner_cross(*_corners(vertices, f[sel]))  # of the sampled faces only
+    normal = np.stack(cross, axis=1) / np.maximum(area[sel], 1e-300)[:, None]
     off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
     c = tri.mean(axis=1)
     vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
     return np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
                            (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+
+
+def _corner_cross(a, b, c):
+    """Cross products (b - a) x (c - a) of faces given as corner columns (three (m,)
+    arrays each): the bits of ``np.cross``."""
+    from ._prepare import _cross
+
+    return _cross([b[j] - a[j] for j in range(3)], [c[j] - a[j] for j in range(3)])
+
+
+def _cross_length(a, b, c):
+    """Length of :func:`_corner_cross`, squares summed as einsum sums them ((0 + 2) + 1)."""
+    x = _corner_cross(a, b, c)
+    return np.sqrt((x[0] * x[0] + x[2] * x[2]) + x[1] * x[1])
 
 
 def _surface_shares(behind, front):
