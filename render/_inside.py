@@ -499,7 +499,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     if not len(solid):
         return none
     mine = np.isin(body, solid)
-    he = unbalanced_edges(faces[mine], nv) if edges is None else edges
+    fm = faces if mine.all() else faces[mine]
+    he = unbalanced_edges(fm, nv) if edges is None else edges
     if not len(he):
         return none
     ci, apex = fan_chains(vertices, he, dome=0.0)
@@ -508,7 +509,7 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
     scale = _size(vertices)
-    apex = fill_apex(vertices, faces[mine], he, ci, apex)
+    apex = fill_apex(vertices, fm, he, ci, apex)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
@@ -554,7 +555,8 @@ def fill_apex(vertices, faces, edges, chain, centre):
     # the chains' vertices: only those are searched
     at = np.zeros(nv, bool)
     at[edges[:, 0]] = True
-    near = np.flatnonzero(at[faces].any(axis=1))
+    ft = np.ascontiguousarray(faces.T)
+    near = np.flatnonzero(at[ft[0]] | at[ft[1]] | at[ft[2]])
     src, dst = _directed_edges(faces[near])
     key = src * nv + dst
     order = np.argsort(key, kind="stable")

@@ -555,7 +555,9 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
         return vertices, faces, body, flat, open_edges
     nv = len(vertices)
     nv_total = nv
-    order = np.argsort(body, kind="stable")
+    # (bodies numbered in face order, one body always: the stable sort is the identity)
+    order = np.arange(len(body)) if nb == 1 or bool((body[1:] >= body[:-1]).all()) \
+        else np.argsort(body, kind="stable")
     starts = np.searchsorted(body[order], np.arange(nb + 1))
     faces = faces.copy()
     extra_v, new_faces, new_body = [], [], []
