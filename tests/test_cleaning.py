@@ -11,9 +11,10 @@ from PIL import Image
 sys.path.insert(0, os.path.dirname(__file__))
 from test_meshes import textured_obj  # noqa: E402
 
-from render.cleaning import (components, duplicate_face_groups, duplicate_faces, edge_balance,  # noqa: E402
-                             edge_net, edge_state, edge_uses, merge_by_position,
-                             repeated_vertex_faces, unique_rows)
+from render.cleaning import (column_bounds, components, duplicate_face_groups,  # noqa: E402
+                             duplicate_faces, edge_balance, edge_net, edge_state, edge_uses,
+                             merge_by_position, radius_about, repeated_vertex_faces,
+                             unique_rows)
 from render.materials import MAX_TEXTURE_SIZE, part_look, shrink_texture  # noqa: E402
 from thickgen.meshes import PrepareOptions, load_mesh_file, prepare_parts  # noqa: E402
 
@@ -178,3 +179,17 @@ def test_edge_state_of_an_open_consistently_wound_surface():
     np.testing.assert_array_equal(bnd, expect)
     np.testing.assert_array_equal(bal, ~expect.any(axis=1))
     assert man.all() and not conf.any()
+
+
+def test_bounds_and_radius_column_by_column_are_the_row_values_bit_for_bit():
+    # column_bounds and radius_about replace min(0)/max(0)/ptp and the row formula
+    # sqrt(((v - c) ** 2).sum(axis=1).max()) in prepare and the tracer: the same bits
+    rng = np.random.default_rng(5)
+    for dtype in (np.float64, np.float32):
+        v = (rng.normal(size=(20011, 3)) * [1.0, 1e-3, 1e3]).astype(dtype)
+        lo, hi = column_bounds(v)
+        np.testing.assert_array_equal(lo, v.min(axis=0))
+        np.testing.assert_array_equal(hi, v.max(axis=0))
+        c = 0.5 * (lo.astype(np.float64) + hi)
+        want = float(np.sqrt(((v.astype(np.float64) - c) ** 2).sum(axis=1).max()))
+        assert radius_about(v, c) == want

@@ -344,3 +344,61 @@ def test_contact_faces_match_their_definition(case):
         assert np.count_nonzero(got) >= 4
     # the solid mask restricts the candidates: no solid face, no contact
     assert contact_faces(v, f, np.zeros(len(f), bool)) is None
+
+
+def test_membership_by_low_bit_table_is_exact():
+    # render._intervals._in_sorted (the contact planes' set tests): keys that share their
+    # low bits with a value (let through by the table) but differ above them are not
+    # members; the same answer as np.isin on random, colliding and negative keys
+    from render._intervals import _in_sorted
+
+    rng = np.random.default_rng(3)
+    values = np.unique(rng.integers(-2 ** 62, 2 ** 62, 300))
+    shifted = values + (np.int64(1) << 40)  # same low 22 bits, never a member
+    key = np.concatenate([rng.integers(-2 ** 62, 2 ** 62, 5000), values[::3], shifted,
+                          -values[::5]])
+    got = _in_sorted(key, values)
+    np.testing.assert_array_equal(got, np.isin(key, values))
+    assert got.sum() >= len(values[::3]) and not got[5000 + len(values[::3]):][:300].any()
+    assert not _in_sorted(key, values[:0]).any()
+    assert not _in_sorted(key[:0], values).size
+    # many values (a table of 2**22 entries): still exact
+    big = np.unique(rng.integers(-2 ** 62, 2 ** 62, 600000))
+    key = np.concatenate([big[::7], big[::11] + (np.int64(1) << 50),
+                          rng.integers(-2 ** 62, 2 ** 62, 10000)])
+    np.testing.assert_array_equal(_in_sorted(key, big), np.isin(key, big))
+
+
+def test_convexity_certificate_on_a_subset_agrees_with_all_vertices():
+    # render._intervals._above_sampled_planes looks at every 64th vertex first: the same
+    # verdict as the test of every vertex, on convex meshes (no vertex above: both False),
+    # a dented one (a vertex far above a face plane among the subset) and one where the only
+    # offending vertex is not among the subset
+    from render._intervals import _above_sampled_planes
+
+    def every_vertex(v, f, height):
+        tri = v[f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        return bool(max(((v - t[0]) @ nn).max() for t, nn in zip(tri, n)) > height)
+
+    s = trimesh.creation.icosphere(4)
+    v, f = np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+    cases = [(v, f)]
+    dented = v.copy()
+    dented[::64] *= 1.2  # bumps at the subset's vertices
+    cases.append((dented, f))
+    # one bump above the first sampled face's plane, at a vertex not among every 64th
+    # one nor of a sampled face: only the test of every vertex finds it
+    sampled = f[np.unique(np.linspace(0, len(f) - 1, 16).astype(np.int64))]
+    n0 = np.cross(*(v[sampled[0, 1:]] - v[sampled[0, 0]]))
+    cand = np.setdiff1d(np.arange(len(v)), np.union1d(sampled, np.arange(0, len(v), 64)))
+    lone = v.copy()
+    lone[cand[np.argmax(v[cand] @ n0)]] *= 1.2
+    cases.append((lone, f))
+    verdicts = []
+    for vv, ff in cases:
+        want = every_vertex(vv, ff, 1e-3)
+        assert _above_sampled_planes(vv, ff, 1e-3) == want
+        verdicts.append(want)
+    assert verdicts == [False, True, True]
