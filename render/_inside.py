@@ -772,10 +772,15 @@ def fan_chains(vertices, edges, dome: float = 0.01):
     if not len(e):
         return np.zeros(0, np.int64), np.zeros((0, 3))
     u, v = e[:, 0], e[:, 1]
-    nv = len(vertices)
-    g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
+    # the graph of the chains' vertices only, numbered in vertex order (components are
+    # labelled in order of their lowest vertex either way: the same chains, in the same
+    # order, without a sparse matrix of every vertex)
+    used, local = np.unique(e, return_inverse=True)
+    local = local.reshape(-1, 2)
+    g = coo_matrix((np.ones(len(u), np.int8), (local[:, 0], local[:, 1])),
+                   shape=(len(used), len(used)))
     _, lab = connected_components(g, directed=False)
-    _, ci = np.unique(lab[u], return_inverse=True)
+    _, ci = np.unique(lab[local[:, 0]], return_inverse=True)
     ci = ci.reshape(-1)
     pts = np.asarray(vertices, np.float64)
     cnt = np.bincount(ci)
