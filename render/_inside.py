@@ -52,7 +52,7 @@ from typing import Optional
 import numpy as np
 
 from ._embree import embree_scene, extendable_scene
-from .cleaning import column_bounds
+from .cleaning import column_bounds, radius_about
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,13 @@ SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit i
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
 # non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
+
+
+def _size(vertices) -> float:
+    """Diagonal of the bounding box of (n, 3) ``vertices`` (``norm(ptp(v, axis=0))``,
+    column by column: the same values)."""
+    lo, hi = column_bounds(vertices)
+    return float(np.linalg.norm(hi - lo))
 
 
 class WindingField:
@@ -170,7 +177,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     f = faces if len(fidx) == len(faces) else faces[fidx]
     # a scene the tracer casts into when no fan is added (render._prepare: Prepared.judged)
     field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
-                          step=1e-6 * float(np.linalg.norm(np.ptp(vertices, axis=0))),
+                          step=1e-6 * _size(vertices),
                           cap_edges=cap_edges)
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
@@ -212,7 +219,8 @@ def _body_boxes(vertices, f, fb, candidates):
         lo = np.empty((k, 3))
         hi = np.empty((k, 3))
         for j in range(k):
-            lo[j], hi[j] = column_bounds(vertices[vb == j])
+            sel = vb == j
+            lo[j], hi[j] = column_bounds(vertices if k == 1 and sel.all() else vertices[sel])
     else:
         vo = np.argsort(vb, kind="stable")
         vo = vo[vb[vo] >= 0]
@@ -226,14 +234,12 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box."""
-    from ._prepare import _corners, _cross
+    from ._prepare import _by_blocks, _corners
 
     k = len(candidates)
     # the faces' cross products from contiguous corner columns (the bits of np.cross and
-    # of einsum's sum of squares, (0 + 2) + 1, several times faster)
-    c = _corners(vertices, f)
-    cross = _cross([c[1][j] - c[0][j] for j in range(3)], [c[2][j] - c[0][j] for j in range(3)])
-    area = np.sqrt((cross[0] * cross[0] + cross[2] * cross[2]) + cross[1] * cross[1])
+    # of einsum's sum of squares, (0 + 2) + 1, several times faster), block by block
+    area = _by_blocks(vertices, f, _cross_length)
     sorted_ = k == 1 or bool((fb[1:] >= fb[:-1]).all())
     order = np.arange(len(fb)) if sorted_ else np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)
@@ -247,12 +253,27 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
         sel[j] = loc[pick]
     sel = sel.reshape(-1)
     tri = vertices[f[sel]]
-    normal = np.stack([x[sel] for x in cross], axis=1) / np.maximum(area[sel], 1e-300)[:, None]
+    cross = _corner_cross(*_corners(vertices, f[sel]))  # of the sampled faces only
+    normal = np.stack(cross, axis=1) / np.maximum(area[sel], 1e-300)[:, None]
     off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
     c = tri.mean(axis=1)
     vol = lo[:, None, :] + rng.random((k, N_VOLUME, 3)) * (hi - lo)[:, None, :]
     return np.concatenate([(c - off).reshape(k, N_SURFACE, 3),
                            (c + off).reshape(k, N_SURFACE, 3), vol], axis=1)
+
+
+def _corner_cross(a, b, c):
+    """Cross products (b - a) x (c - a) of faces given as corner columns (three (m,)
+    arrays each): the bits of ``np.cross``."""
+    from ._prepare import _cross
+
+    return _cross([b[j] - a[j] for j in range(3)], [c[j] - a[j] for j in range(3)])
+
+
+def _cross_length(a, b, c):
+    """Length of :func:`_corner_cross`, squares summed as einsum sums them ((0 + 2) + 1)."""
+    x = _corner_cross(a, b, c)
+    return np.sqrt((x[0] * x[0] + x[2] * x[2]) + x[1] * x[1])
 
 
 def _surface_shares(behind, front):
@@ -484,7 +505,8 @@ def edge_faces(faces, edges, nv) -> np.ndarray:
     # the half-edges' start vertices: only those are searched
     at = np.zeros(nv, bool)
     at[edges[:, 0]] = True
-    near = np.flatnonzero(at[faces].any(axis=1))
+    ft = np.ascontiguousarray(faces.T)
+    near = np.flatnonzero(at[ft[0]] | at[ft[1]] | at[ft[2]])
     src, dst = _directed_edges(faces[near])
     key = src * nv + dst
     order = np.argsort(key, kind="stable")
@@ -587,7 +609,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     if not len(solid):
         return none
     mine = np.isin(body, solid)
-    he = unbalanced_edges(faces[mine], nv) if edges is None else edges
+    fm = faces if mine.all() else faces[mine]
+    he = unbalanced_edges(fm, nv) if edges is None else edges
     if not len(he):
         return none
     ci, apex = fan_chains(vertices, he, dome=0.0)
@@ -595,8 +618,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     vbody[faces.reshape(-1)] = np.repeat(body, 3)
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
-    scale = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-    apex = fill_apex(vertices, faces[mine], he, ci, apex)
+    scale = _size(vertices)
+    apex = fill_apex(vertices, fm, he, ci, apex)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
@@ -663,8 +686,9 @@ def fill_apex(vertices, faces, edges, chain, centre):
     far = np.linalg.norm(off, axis=1)
     x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
     # inside the mesh's bounding sphere (no ray may find more material than its diameter)
-    mid = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
-    big = float(np.sqrt(((vertices - mid) ** 2).sum(axis=1).max()))
+    lo, hi = column_bounds(vertices)
+    mid = 0.5 * (lo + hi)
+    big = radius_about(vertices, mid)
     r = np.linalg.norm(x - mid, axis=1)
     return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
 
@@ -844,10 +868,15 @@ def fan_chains(vertices, edges, dome: float = 0.01):
     if not len(e):
         return np.zeros(0, np.int64), np.zeros((0, 3))
     u, v = e[:, 0], e[:, 1]
-    nv = len(vertices)
-    g = coo_matrix((np.ones(len(u), np.int8), (u, v)), shape=(nv, nv))
+    # the graph of the chains' vertices only, numbered in vertex order (components are
+    # labelled in order of their lowest vertex either way: the same chains, in the same
+    # order, without a sparse matrix of every vertex)
+    used, local = np.unique(e, return_inverse=True)
+    local = local.reshape(-1, 2)
+    g = coo_matrix((np.ones(len(u), np.int8), (local[:, 0], local[:, 1])),
+                   shape=(len(used), len(used)))
     _, lab = connected_components(g, directed=False)
-    _, ci = np.unique(lab[u], return_inverse=True)
+    _, ci = np.unique(lab[local[:, 0]], return_inverse=True)
     ci = ci.reshape(-1)
     pts = np.asarray(vertices, np.float64)
     cnt = np.bincount(ci)
@@ -1040,9 +1069,10 @@ class CappedWinding:
         if not k:
             return w, ok
         if self._box is None:
-            pts = self._vertices if not len(self.caps) else np.vstack(
-                [self._vertices, self.caps.reshape(-1, 3)])
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            lo, hi = column_bounds(self._vertices)
+            if len(self.caps):
+                clo, chi = column_bounds(self.caps.reshape(-1, 3))
+                lo, hi = np.minimum(lo, clo), np.maximum(hi, chi)
             self._box = (0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)))
         centre, radius = self._box
         rng = np.random.default_rng(seed)
