@@ -18,6 +18,7 @@ import numpy as np
 from ._crossings import _advance, _dot
 from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
+from ._stacked import coincident_count
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -458,7 +459,7 @@ _PLANE_HASH = (np.int64(0x9E3779B97F4A7C15 - (1 << 64)), np.int64(0x7F4A7C159E37
 
 
 def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
-                  tol_offset: float = 1e-4):
+                  tol_offset: float = 1e-4, keys=None):
     """Solid faces in a plane that holds solid faces of both orientations: where closed
     parts touch face to face (coincident opposite faces, triangulated differently). A ray
     crossing there is returned only one of the coincident faces, so its counter cannot see
@@ -475,6 +476,8 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
     vertices : (nv, 3) float
     faces : (nf, 3) int
     solid : (nf,) bool
+    keys : tuple, optional
+        :func:`plane_keys` of the same arguments (computed here when None).
 
     Returns
     -------
@@ -483,18 +486,11 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
         first component of the normal that does not round to 0 positive); 0 for the
         others.
     """
-    idx = np.flatnonzero(solid)
-    if len(idx) < 2:
+    if keys is None:
+        keys = plane_keys(vertices, faces, solid, tol_normal, tol_offset)
+    if keys is None:
         return None
-    vt = np.ascontiguousarray(np.asarray(vertices).T, dtype=np.float64)
-    f = np.asarray(faces)
-    ft = np.ascontiguousarray((f if len(idx) == len(f) else f[idx]).T)
-    size = float(max(x.max() - x.min() for x in vt)) or 1.0
-    # face by face arithmetic in blocks that stay in the CPU cache (2x faster here)
-    parts = [_plane_keys(vt, ft[:, i:i + _BLOCK], tol_normal, tol_offset * size)
-             for i in range(0, len(idx), _BLOCK)]
-    ok, sign, *keys = (np.concatenate(x) for x in zip(*parts))
-    idx = idx[ok]
+    idx, sign, *keys = keys
     pos = sign > 0
     on = None
     for key in keys:
@@ -514,6 +510,31 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
 
 
 _BLOCK = 16384  # faces per block of :func:`_plane_keys`
+
+
+def plane_keys(vertices, faces, solid, tol_normal: float = 1e-3, tol_offset: float = 1e-4):
+    """The rounded planes of the solid faces, as :func:`contact_faces` and
+    :func:`render._stacked.stacked_faces` compare them.
+
+    Returns
+    -------
+    tuple or None (fewer than 2 solid faces)
+        ``(idx (k,) int64, sign (k,), key (k,) int64, key (k,) int64)``: the solid faces
+        with a normal, the sign of their normal's canonical orientation and their plane
+        keys on the two grids (:func:`_plane_keys`).
+    """
+    idx = np.flatnonzero(solid)
+    if len(idx) < 2:
+        return None
+    vt = np.ascontiguousarray(np.asarray(vertices).T, dtype=np.float64)
+    f = np.asarray(faces)
+    ft = np.ascontiguousarray((f if len(idx) == len(f) else f[idx]).T)
+    size = float(max(x.max() - x.min() for x in vt)) or 1.0
+    # face by face arithmetic in blocks that stay in the CPU cache (2x faster here)
+    parts = [_plane_keys(vt, ft[:, i:i + _BLOCK], tol_normal, tol_offset * size)
+             for i in range(0, len(idx), _BLOCK)]
+    ok, sign, key0, key1 = (np.concatenate(x) for x in zip(*parts))
+    return idx[ok], sign, key0, key1
 
 
 def _plane_keys(vt, ft, tol_normal, tol_offset):
@@ -664,7 +685,7 @@ class _Live:
 
 
 def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=None,
-          contact=None):
+          contact=None, stacked=None):
     """The re-cast loop over compact arrays of live rays.
 
     Parameters
@@ -688,6 +709,10 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         :func:`contact_scenes`: a crossing of a contact face with a coincident contact
         face of the other orientation is an exit and an entry at once (two parts touching
         face to face; Embree returns only one of the two): the counter is left as it is.
+    stacked : render._stacked.Stacked or None
+        A crossing of a stacked face moves the counter by the number of coincident faces
+        of its orientation there (:func:`render._stacked.coincident_count`; overlapping
+        parts sharing a face plane).
 
     Returns
     -------
@@ -733,19 +758,22 @@ def _cast(scene, solid_face, org, dirs, t0, step, shell, max_hits, hull_sign=Non
         else:
             d = live.dirs
             dot = ng[:, 0] * d[:, 0] + ng[:, 1] * d[:, 1] + ng[:, 2] * d[:, 2]
+        k = None if stacked is None else coincident_count(stacked, prim, live.org,
+                                                          live.dirs, tf, step)
         if it == 0:
-            _first_crossing(live, prim, t, dot < 0, solid_face, shell)
+            _first_crossing(live, prim, t, dot < 0, solid_face, shell, k)
         else:
-            _next_crossing(live, prim, t, tf, dot < 0, dup, solid_face, shell, contact, step)
+            _next_crossing(live, prim, t, tf, dot < 0, dup, solid_face, shell, contact, step,
+                           k)
         live.advance(t, adv, prim)
         if hull_sign is not None and not _hull_exit(live, hull_sign, prim, dot, dup):
             break
     return live.out
 
 
-def _first_crossing(live, prim, t, enter, solid_face, shell):
+def _first_crossing(live, prim, t, enter, solid_face, shell, k=None):
     """Counter state after each live ray's first crossing (at ``t``): the ray was outside
-    (counter 0) until there."""
+    (counter 0) until there; ``k`` (or None: 1) coincident faces crossed at once."""
     live.out[1][live.idx] = t
     live.thick = np.zeros(len(t))
     live.nh = np.ones(len(t), np.int32)
@@ -760,13 +788,17 @@ def _first_crossing(live, prim, t, enter, solid_face, shell):
         live.flag = ((solid & ~enter).astype(np.int8) * np.int8(FIRST_EXIT)) | \
             (~solid).astype(np.int8)
         live.thick[~solid] = shell
+    if k is not None:
+        live.w *= k
+        live.net *= k
 
 
-def _next_crossing(live, prim, t, tf, enter, dup, solid_face, shell, contact, step):
+def _next_crossing(live, prim, t, tf, enter, dup, solid_face, shell, contact, step, k=None):
     """Counter update at a later crossing: material since the last one while inside, +1
-    entering / -1 leaving a solid (clamped at 0, flagged), one shell thickness per shell
+    entering / -1 leaving a solid (clamped at 0, flagged; ± ``k`` where ``k`` coincident
+    faces of one orientation are crossed at once), one shell thickness per shell
     crossing outside solids, nothing for a skipped repeat (``dup``, or None) or a paired
-    contact crossing."""
+    contact crossing (one face fewer of ``k``)."""
     thick, flag, w = live.thick, live.flag, live.w
     inside = w > 0
     np.add(thick, t - live.tlast, out=thick, where=inside)
@@ -784,6 +816,8 @@ def _next_crossing(live, prim, t, tf, enter, dup, solid_face, shell, contact, st
         if sh.any():
             flag ^= sh.astype(np.int8)  # bit 0: odd number of shell crossings
             np.add(thick, shell, out=thick, where=sh & ~inside)
+    if k is not None:
+        delta *= k
     if contact is not None:
         cs = contact[0][prim]
         ci = np.flatnonzero(cs)
@@ -791,7 +825,8 @@ def _next_crossing(live, prim, t, tf, enter, dup, solid_face, shell, contact, st
             d = live.dirs if live.shared else np.take(live.dirs, ci, axis=0)
             pair = _paired(contact, cs[ci], np.take(live.org, ci, axis=0), d, tf[ci],
                            8 * step)
-            delta[ci[pair]] = 0
+            cp = ci[pair]
+            delta[cp] -= np.sign(delta[cp])
     live.nh += 1 if dup is None else (~dup).astype(np.int32)
     live.net += delta
     w += delta

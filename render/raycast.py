@@ -45,10 +45,11 @@ import numpy as np
 
 from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
                          _cast_convex, _is_convex_solid, _paired, _ray_box, contact_faces,
-                         contact_scenes, hull_signs)
+                         contact_scenes, hull_signs, plane_keys)
 from ._embree import embree_scene
 from ._inside import CappedWinding, WindingField, fans, resolve_rays, unbalanced_edges
 from ._prepare import SHELL, WSOLID, Prepared, prepare
+from ._stacked import stacked_faces
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -228,6 +229,7 @@ class Tracer:
         self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
         self._any_solid = False  # solid faces (closed bodies may touch face to face)
         self._contact = None  # solid faces where parts touch face to face
+        self._stacked = None  # coincident solid faces of one orientation (overlapping parts)
         self._sfield = None  # winding number of all solid faces (built on first need)
         self._wkind = None  # face kinds with every solid face WSOLID (with _sfield)
         self._caps = None  # Embree scene of the fans closing their openings
@@ -256,14 +258,21 @@ class Tracer:
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             self._any_solid = bool(solid.any())
-            csign = None if self._convex else contact_faces(
+            # the planes of the solid faces: parts touching face to face (contact faces)
+            # and overlapping parts sharing a face plane (stacked faces)
+            keys = None if self._convex else plane_keys(
                 self._prepared.vertices, self._prepared.faces, solid)
+            csign = None if keys is None else contact_faces(
+                self._prepared.vertices, self._prepared.faces, solid, keys=keys)
             if csign is not None:
                 self._contact = contact_scenes(self._prepared.vertices,
                                                self._prepared.faces, csign,
                                                self.options.robust)
             self._prepared.info["contact_faces"] = int(
                 0 if csign is None else np.count_nonzero(csign))
+            self._stacked = stacked_faces(self._prepared.vertices, self._prepared.faces, keys)
+            self._prepared.info["stacked_faces"] = int(
+                0 if self._stacked is None else len(self._stacked.members))
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
             self._sphere = (centre, _radius(self._prepared.vertices, centre))
@@ -374,13 +383,13 @@ class Tracer:
             dsel = dirs if shared else dirs[sel]
             if not self._convex:
                 return _cast(scene, solid_face, org, dsel, tsel, step, shell,
-                             int(o.max_hits), hull_sign, self._contact)
+                             int(o.max_hits), hull_sign, self._contact, self._stacked)
             res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
             if len(redo):
                 sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
                             dsel if shared else np.take(dsel, redo, axis=0),
                             tsel[redo], step, shell, int(o.max_hits), hull_sign,
-                            self._contact)
+                            self._contact, self._stacked)
                 for arr, val in zip(res, sub):
                     arr[redo] = val
             return res

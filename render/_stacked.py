@@ -1,0 +1,204 @@
+"""Stacked faces: coincident solid faces of the same orientation (private to
+:mod:`render.raycast`).
+
+Overlapping closed parts that share a face plane (the hulls of a convex decomposition
+along a flat side of the object, each of them bounded by it) enter or leave material
+through coincident faces of the same orientation, triangulated differently. Embree returns
+only one of them and the re-cast starts past both, so a winding counter sees one entry
+where there are two: after the thinner part's exit it is 0 while the ray is still inside
+the other part, and when the exits are coincident as well no exit is clamped (the error
+is silent: −7 % on a V-HACD box of 5 hulls). :func:`stacked_faces` finds the solid faces
+in a plane (rounded as :func:`render._intervals.contact_faces` rounds it) whose faces of
+one orientation form more than one patch (faces joined across edges within the plane);
+:func:`coincident_count` counts, at a crossing of such a face, the patches with a face
+through the crossing point within one re-cast step along the ray, and the counter moves by
+that many.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Stacked:
+    """The stacked faces of a mesh and what :func:`coincident_count` needs.
+
+    Attributes
+    ----------
+    group : (nf,) int64
+        Plane-and-orientation group of each face; -1 for faces that are not stacked.
+    indptr : (g + 1,) int64
+        CSR offsets of the groups' faces in ``members``.
+    members : (s,) int64
+        The stacked faces, group by group.
+    patch : (s,) int64
+        Patch of each member (faces joined across edges within their group).
+    v0, e1, e2, normal : (s, 3) float64
+        Corner, edge vectors and unit normal of each member.
+    """
+
+    group: np.ndarray
+    indptr: np.ndarray
+    members: np.ndarray
+    patch: np.ndarray
+    v0: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    normal: np.ndarray
+
+
+def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
+    """Solid faces in a plane whose faces of their orientation form ≥ 2 patches.
+
+    Planes are rounded as in :func:`render._intervals.contact_faces`; faces in one plane
+    on either of its two grids are in one group. A closed surface with two separate flat regions in one plane (two
+    teeth of a comb ending in one plane) is stacked too: the count finds one patch and the
+    crossing counts as before.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float
+    faces : (nf, 3) int
+    keys : tuple or None
+        :func:`render._intervals.plane_keys` of the solid faces.
+
+    Returns
+    -------
+    Stacked or None (no stacked face)
+    """
+    if keys is None:
+        return None
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from ._intervals import _csr
+
+    idx, sign, *grids = keys
+    # faces in one plane with one orientation on either grid (a plane one grid's rounding
+    # splits is whole on the other): pairs of neighbours in the order of each grid's keys
+    ii, jj = [], []
+    for key in grids:
+        with np.errstate(over="ignore"):
+            key = key * np.int64(2) + (sign > 0)  # the normal along the canonical one
+        if not (np.diff(np.sort(key)) == 0).any():
+            continue  # every face in a plane of its own (a smooth surface)
+        order = np.argsort(key, kind="stable")
+        same = key[order[1:]] == key[order[:-1]]
+        ii.append(order[:-1][same])
+        jj.append(order[1:][same])
+    if not ii:
+        return None
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    mark = np.zeros(len(idx), bool)
+    mark[i] = True
+    mark[j] = True
+    nodes = np.flatnonzero(mark)
+    m = len(nodes)
+    pos = np.cumsum(mark) - 1  # face -> node
+    li, lj = pos[i], pos[j]
+    _, lab = connected_components(coo_matrix((np.ones(len(li)), (li, lj)), shape=(m, m)),
+                                  directed=False)
+    order = np.argsort(lab, kind="stable")
+    idx, grp = idx[nodes[order]], lab[order].astype(np.int64)
+    # patches: faces of one group joined across an edge (either vertex order)
+    f = np.asarray(faces, dtype=np.int64)
+    fm = f[idx]
+    a = fm.reshape(-1)
+    b = fm[:, [1, 2, 0]].reshape(-1)
+    nv = np.int64(len(vertices))
+    edge = np.minimum(a, b) * nv + np.maximum(a, b)
+    owner = np.repeat(np.arange(len(idx)), 3)
+    eo = np.argsort(edge, kind="stable")
+    es, oo = edge[eo], owner[eo]
+    same = (es[1:] == es[:-1]) & (grp[oo[1:]] == grp[oo[:-1]])
+    i, j = oo[:-1][same], oo[1:][same]
+    n = len(idx)
+    _, patch = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)),
+                                    directed=False)
+    patch = patch.astype(np.int64)
+    # groups with two patches or more (grp is sorted: a patch lies in one group)
+    ps = np.sort(patch + grp * n)  # grp * n + patch: patches in group order
+    distinct = np.ones(n, bool)
+    distinct[1:] = ps[1:] != ps[:-1]
+    per_group = np.bincount(ps[distinct] // n, minlength=int(grp[-1]) + 1)
+    keep = per_group[grp] >= 2
+    if not keep.any():
+        return None
+    idx, grp, patch = idx[keep], grp[keep], patch[keep]
+    grp = np.cumsum(np.r_[True, grp[1:] != grp[:-1]]) - 1
+    indptr, members = _csr(grp, idx, int(grp[-1]) + 1)
+    group = np.full(len(f), -1, np.int64)
+    group[idx] = grp
+    c = np.asarray(vertices, dtype=np.float64)[f[members]]
+    e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+    nrm = np.cross(e1, e2)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    return Stacked(group, indptr, members, patch, c[:, 0], e1, e2, nrm)
+
+
+def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
+                     tol: float = 1e-6) -> Optional[np.ndarray]:
+    """How many coincident faces of the same orientation each crossing stands for.
+
+    Parameters
+    ----------
+    st : Stacked
+    prim : (k,) int
+        The faces hit.
+    org : (k, 3) float32
+        Where the casts started.
+    dirs : (k, 3) or (1, 3) float32
+        Unit directions.
+    tf : (k,) float32
+        Distances of the hits from ``org``.
+    step : float
+        The re-cast step: faces crossed within it of the hit were skipped with it.
+    tol : float
+        Barycentric tolerance of the point-in-triangle test.
+
+    Returns
+    -------
+    (k,) int32 or None
+        The number of patches of the hit face's group with a face crossed within ``step``
+        of the hit (at least 1); None when no crossing is of a stacked face.
+    """
+    g = st.group[prim]
+    ci = np.flatnonzero(g >= 0)
+    if not len(ci):
+        return None
+    from ._intervals import _ranges
+
+    gi = g[ci]
+    start, deg = st.indptr[gi], st.indptr[gi + 1] - st.indptr[gi]
+    pair = np.repeat(np.arange(len(ci)), deg)  # (crossing, member) pairs
+    m = _ranges(start, deg)
+    d = np.asarray(dirs, dtype=np.float64)
+    d = d[np.zeros(len(ci), np.int64)] if len(d) == 1 else d[ci]
+    p = np.asarray(org, dtype=np.float64)[ci] + d * np.asarray(tf, np.float64)[ci, None]
+    dp, pp = d[pair], p[pair]
+    nrm = st.normal[m]
+    den = np.einsum("ij,ij->i", nrm, dp)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("ij,ij->i", nrm, st.v0[m] - pp) / den
+    near = np.abs(t) <= step
+    q = pp + t[:, None] * dp - st.v0[m]
+    e1, e2 = st.e1[m], st.e2[m]
+    d11 = np.einsum("ij,ij->i", e1, e1)
+    d12 = np.einsum("ij,ij->i", e1, e2)
+    d22 = np.einsum("ij,ij->i", e2, e2)
+    q1, q2 = np.einsum("ij,ij->i", q, e1), np.einsum("ij,ij->i", q, e2)
+    det = d11 * d22 - d12 * d12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (d22 * q1 - d12 * q2) / det
+        v = (d11 * q2 - d12 * q1) / det
+    inside = near & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol)
+    npatch = np.int64(st.patch.max()) + 1
+    hits = np.unique(pair[inside] * npatch + st.patch[m[inside]])  # (crossing, patch)
+    k = np.maximum(np.bincount(hits // npatch, minlength=len(ci)), 1)
+    out = np.ones(len(prim), np.int32)
+    out[ci] = k
+    return out

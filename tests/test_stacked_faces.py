@@ -1,0 +1,95 @@
+"""Overlapping closed parts sharing a face plane (V-HACD hulls along a flat side).
+
+Three closed convex hulls of a cylinder's axis: the long one (32 sides) and two thin
+slabs at its ends (24 and 40 sides), each bounded by one of its end planes. A ray along
+the axis enters the long hull and the first slab through coincident faces of the same
+orientation (triangulated differently); Embree returns one of them, so the winding counter
+saw one entry, went to 0 at the slab's exit and lost the chord up to the second slab,
+whose exit coincides with the long hull's: no clamped exit, no flag, −84 % on the axis
+(the V-HACD decompositions of the stress corpus: −7.0 % on a box of 5 hulls). Ground
+truth: the union's volume from manifold3d (tests/corpus.py)."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from render import Camera, look_at
+from render._intervals import plane_keys
+from render._stacked import stacked_faces
+from render.raycast import TraceOptions, Tracer
+
+from tests.corpus import union_volume
+
+TOL = 0.02
+
+
+def _prism(sections, z0, z1, r=0.5, turn=0.0):
+    a = turn + 2 * np.pi * np.arange(sections) / sections
+    ring = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+    pts = np.concatenate([np.c_[ring, np.full(sections, z0)], np.c_[ring, np.full(sections, z1)]])
+    return trimesh.Trimesh(pts).convex_hull
+
+
+def _hulls(rot):
+    parts = [_prism(32, 0.0, 1.0), _prism(24, 0.0, 0.06, turn=0.1),
+             _prism(40, 0.9, 1.0, turn=0.05)]
+    for p in parts:
+        p.apply_transform(rot)
+    return parts
+
+
+def _ortho_volume(tracer, mesh, direction):
+    centre = mesh.bounds.mean(axis=0)
+    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max()) * 1.01
+    d = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    up = np.cross(d, [0.3, 0.5, 0.8])
+    cam = Camera.orthographic(160, 160, radius, radius, look_at(centre + 3 * radius * d,
+                                                                   centre, up))
+    layers = tracer.trace(cam)
+    return float(layers.thickness.astype(np.float64).sum()) * cam.pixel_area_at(), layers
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_overlapping_hulls_sharing_end_planes_keep_the_union_volume(seed):
+    rot = trimesh.transformations.random_rotation_matrix(np.random.default_rng(seed).random(3))
+    parts = _hulls(rot)
+    mesh = trimesh.util.concatenate(parts)
+    volume = union_volume(parts)
+    axis = rot[:3, :3] @ [0.0, 0.0, 1.0]
+    tracer = Tracer(mesh)
+    assert tracer.info["closed_bodies"] == 3 and tracer.info["stacked_faces"] > 0
+    for direction in (axis, -axis, axis + 0.2 * np.cross(axis, [1.0, 0.0, 0.0])):
+        got, layers = _ortho_volume(tracer, mesh, direction)
+        assert got == pytest.approx(volume, rel=TOL), (got / volume - 1, tracer.info)
+        # every ray's crossings matched: nothing left for the winding number to decide
+        assert layers.num_unresolved <= 0.01 * layers.mask.sum()
+    # threads split the rays: same bytes
+    got1 = _ortho_volume(Tracer(mesh, TraceOptions(threads=2)), mesh, axis)[1].thickness
+    np.testing.assert_array_equal(_ortho_volume(tracer, mesh, axis)[1].thickness, got1)
+
+
+def test_coplanar_faces_of_one_closed_surface_count_once():
+    # two separate boxes ending in one plane, each face split: the plane holds two
+    # patches of one orientation (stacked), but each crossing meets one of them
+    a = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]]).subdivide()
+    b = trimesh.creation.box(bounds=[[1.5, 0, 0], [2.5, 1, 0.7]]).subdivide().subdivide()
+    mesh = trimesh.util.concatenate([a, b])
+    tracer = Tracer(mesh)
+    assert tracer.info["stacked_faces"] > 0
+    for direction in ((0, 0, 1), (0.2, 0.3, -1), (1, 0.1, 0.2)):
+        got, layers = _ortho_volume(tracer, mesh, direction)
+        assert got == pytest.approx(1.7, rel=5e-3)
+        assert layers.num_unresolved == 0
+
+
+def test_one_closed_surface_has_no_stacked_faces():
+    box = trimesh.creation.box().subdivide().subdivide()
+    v, f = np.asarray(box.vertices, np.float32), np.asarray(box.faces, np.int32)
+    assert stacked_faces(v, f, plane_keys(v, f, np.ones(len(f), bool))) is None
+    hulls = trimesh.util.concatenate(_hulls(np.eye(4)))
+    v, f = np.asarray(hulls.vertices, np.float32), np.asarray(hulls.faces, np.int32)
+    st = stacked_faces(v, f, plane_keys(v, f, np.ones(len(f), bool)))
+    # the two end planes, each with faces of two hulls
+    assert st is not None and len(st.indptr) - 1 == 2
+    assert sorted(len(np.unique(st.patch[st.indptr[g]:st.indptr[g + 1]])) for g in (0, 1)) \
+        == [2, 2]
