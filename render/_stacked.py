@@ -29,22 +29,29 @@ class Stacked:
 
     Attributes
     ----------
-    group : (nf,) int64
-        Plane-and-orientation group of each face; -1 for faces that are not stacked.
-    indptr : (g + 1,) int64
-        CSR offsets of the groups' faces in ``members``.
+    face_patch : (nf,) int64
+        Patch of each face; -1 for faces that are not stacked.
+    patch_group : (p,) int64
+        Plane-and-orientation group of each patch.
+    gptr : (g + 1,) int64
+        CSR offsets of the groups' patches (patches are numbered group by group).
+    pptr : (p + 1,) int64
+        CSR offsets of the patches' faces in ``members``.
     members : (s,) int64
-        The stacked faces, group by group.
-    patch : (s,) int64
-        Patch of each member (faces joined across edges within their group).
+        The stacked faces, patch by patch.
+    lo, hi : (p, 3) float64
+        Bounding box of each patch.
     v0, e1, e2, normal : (s, 3) float64
         Corner, edge vectors and unit normal of each member.
     """
 
-    group: np.ndarray
-    indptr: np.ndarray
+    face_patch: np.ndarray
+    patch_group: np.ndarray
+    gptr: np.ndarray
+    pptr: np.ndarray
     members: np.ndarray
-    patch: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
     v0: np.ndarray
     e1: np.ndarray
     e2: np.ndarray
@@ -129,15 +136,26 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     if not keep.any():
         return None
     idx, grp, patch = idx[keep], grp[keep], patch[keep]
-    grp = np.cumsum(np.r_[True, grp[1:] != grp[:-1]]) - 1
-    indptr, members = _csr(grp, idx, int(grp[-1]) + 1)
-    group = np.full(len(f), -1, np.int64)
-    group[idx] = grp
-    c = np.asarray(vertices, dtype=np.float64)[f[members]]
+    # patches numbered group by group, members patch by patch
+    order = np.lexsort((patch, grp))
+    idx, grp, patch = idx[order], grp[order], patch[order]
+    newp = np.r_[True, (patch[1:] != patch[:-1]) | (grp[1:] != grp[:-1])]
+    pid = np.cumsum(newp) - 1
+    starts = np.flatnonzero(newp)
+    pptr = np.r_[starts, len(idx)].astype(np.int64)
+    pgrp = grp[starts]
+    pgrp = np.cumsum(np.r_[True, pgrp[1:] != pgrp[:-1]]) - 1
+    gptr = np.r_[np.flatnonzero(np.r_[True, pgrp[1:] != pgrp[:-1]]), len(pgrp)].astype(np.int64)
+    face_patch = np.full(len(f), -1, np.int64)
+    face_patch[idx] = pid
+    c = np.asarray(vertices, dtype=np.float64)[f[idx]]
+    lo = np.minimum.reduceat(c.min(axis=1), starts, axis=0)
+    hi = np.maximum.reduceat(c.max(axis=1), starts, axis=0)
     e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
     nrm = np.cross(e1, e2)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    return Stacked(group, indptr, members, patch, c[:, 0], e1, e2, nrm)
+    return Stacked(face_patch, pgrp.astype(np.int64), gptr, pptr, idx, lo, hi, c[:, 0], e1,
+                   e2, nrm)
 
 
 def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
@@ -166,25 +184,56 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
         The number of patches of the hit face's group with a face crossed within ``step``
         of the hit (at least 1); None when no crossing is of a stacked face.
     """
-    g = st.group[prim]
-    ci = np.flatnonzero(g >= 0)
+    ph = st.face_patch[prim]
+    ci = np.flatnonzero(ph >= 0)
     if not len(ci):
         return None
     from ._intervals import _ranges
 
-    gi = g[ci]
-    start, deg = st.indptr[gi], st.indptr[gi + 1] - st.indptr[gi]
-    pair = np.repeat(np.arange(len(ci)), deg)  # (crossing, member) pairs
-    m = _ranges(start, deg)
+    ph = ph[ci]
     d = np.asarray(dirs, dtype=np.float64)
     d = d[np.zeros(len(ci), np.int64)] if len(d) == 1 else d[ci]
     p = np.asarray(org, dtype=np.float64)[ci] + d * np.asarray(tf, np.float64)[ci, None]
-    dp, pp = d[pair], p[pair]
+    # the other patches of the hit face's group whose box holds the point
+    g = st.patch_group[ph]
+    deg = st.gptr[g + 1] - st.gptr[g]
+    cr = np.repeat(np.arange(len(ci)), deg)
+    q = _ranges(st.gptr[g], deg)
+    pad = 2.0 * step
+    near = (q != ph[cr]) & (p[cr] >= st.lo[q] - pad).all(axis=1) & \
+        (p[cr] <= st.hi[q] + pad).all(axis=1)
+    cr, q = cr[near], q[near]
+    out = np.ones(len(prim), np.int32)
+    if not len(q):
+        return out
+    # their faces: (crossing, face) pairs, in blocks of at most _PAIRS
+    size = st.pptr[q + 1] - st.pptr[q]
+    found = np.zeros(len(q), bool)
+    ends = np.cumsum(size)
+    a = 0
+    while a < len(q):
+        b = max(int(np.searchsorted(ends, ends[a] - size[a] + _PAIRS, side="right")), a + 1)
+        sel = np.arange(a, b)
+        pair = np.repeat(sel, size[sel])
+        m = _ranges(st.pptr[q[sel]], size[sel])
+        hit = _crosses(st, m, p[cr[pair]], d[cr[pair]], step, tol)
+        found[np.unique(pair[hit])] = True
+        a = b
+    k = 1 + np.bincount(cr[found], minlength=len(ci))
+    out[ci] = k
+    return out
+
+
+_PAIRS = 1 << 20  # (crossing, face) pairs tested at once by :func:`coincident_count`
+
+
+def _crosses(st: Stacked, m, pp, dp, step, tol) -> np.ndarray:
+    """Whether the lines through ``pp`` (k, 3) along ``dp`` (k, 3) cross members ``m``
+    (k,) within ``step`` of ``pp`` (barycentric tolerance ``tol``)."""
     nrm = st.normal[m]
     den = np.einsum("ij,ij->i", nrm, dp)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.einsum("ij,ij->i", nrm, st.v0[m] - pp) / den
-    near = np.abs(t) <= step
     q = pp + t[:, None] * dp - st.v0[m]
     e1, e2 = st.e1[m], st.e2[m]
     d11 = np.einsum("ij,ij->i", e1, e1)
@@ -195,10 +244,4 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (d22 * q1 - d12 * q2) / det
         v = (d11 * q2 - d12 * q1) / det
-    inside = near & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol)
-    npatch = np.int64(st.patch.max()) + 1
-    hits = np.unique(pair[inside] * npatch + st.patch[m[inside]])  # (crossing, patch)
-    k = np.maximum(np.bincount(hits // npatch, minlength=len(ci)), 1)
-    out = np.ones(len(prim), np.int32)
-    out[ci] = k
-    return out
+    return (np.abs(t) <= step) & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol)

@@ -90,6 +90,20 @@ def test_one_closed_surface_has_no_stacked_faces():
     v, f = np.asarray(hulls.vertices, np.float32), np.asarray(hulls.faces, np.int32)
     st = stacked_faces(v, f, plane_keys(v, f, np.ones(len(f), bool)))
     # the two end planes, each with faces of two hulls
-    assert st is not None and len(st.indptr) - 1 == 2
-    assert sorted(len(np.unique(st.patch[st.indptr[g]:st.indptr[g + 1]])) for g in (0, 1)) \
-        == [2, 2]
+    assert st is not None and np.diff(st.gptr).tolist() == [2, 2]
+
+
+@pytest.mark.slow
+def test_vhacd_box_of_the_seed_1_draw_keeps_its_union_volume():
+    # decomp_vhacd/002_box48 of the draw of seed 1 (view seed 2): 5 hulls of a box, the
+    # end faces of several in one plane; one view was -7.0 %, 10-20 % of the rays
+    # unresolved (docs/thickness.md, "V-HACD decompositions")
+    from tests.corpus import corpus
+    from tests.corpus_check import check_case, view_rng
+
+    case = list(corpus(1, ["decomp_vhacd"], 3))[2]
+    assert case.name == "decomp_vhacd/002_box48"
+    r = check_case(case, view_rng(2, case.name), px=128, n_ortho=4, n_persp=1)
+    assert r.ok, (r.failures, r.info)
+    assert r.max_error < 0.002, r.max_error
+    assert max(v.unresolved for v in r.views) < 0.01, [v.unresolved for v in r.views]
