@@ -49,7 +49,7 @@ from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
 from ._embree import embree_scene
 from ._inside import CappedWinding, WindingField, fans, resolve_rays, unbalanced_edges
 from ._prepare import SHELL, WSOLID, Prepared, prepare
-from ._stacked import stacked_faces
+from ._stacked import coincident_count, stacked_faces
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -420,7 +420,8 @@ class Tracer:
             p = self._prepare()
             if all_solid:
                 if self._sfield is None:
-                    self._sfield = _SolidWinding(p, scene, self.options, self._contact)
+                    self._sfield = _SolidWinding(p, scene, self.options, self._contact,
+                                                 self._stacked)
                     # decided by w alone: every solid face as solid by winding number
                     self._wkind = np.where(p.kind == SHELL, SHELL, WSOLID).astype(np.int8)
                 return self._sfield
@@ -559,11 +560,16 @@ class _SolidWinding:
         The tracer's contact scenes (:func:`render._intervals.contact_scenes`): a line
         crossing a contact face that has a coincident face of the other orientation is
         not taken (the line may have missed that face).
+    stacked : render._stacked.Stacked, optional
+        The tracer's stacked faces: a line crossing coincident faces of one orientation
+        is not taken either (it counted one of them).
     """
 
-    def __init__(self, p: Prepared, scene, options: TraceOptions, contact=None):
+    def __init__(self, p: Prepared, scene, options: TraceOptions, contact=None,
+                 stacked=None):
         solid = p.kind != SHELL
         self._contact, self._e = contact, 8 * options.step * p.scale
+        self._stacked, self._step = stacked, options.step * p.scale
         self._v, self._f = p.vertices, p.faces[solid]
         self._lines = CappedWinding(
             p.vertices, self._f, scene=scene, counted=None if solid.all() else solid,
@@ -575,8 +581,8 @@ class _SolidWinding:
     def __call__(self, points) -> np.ndarray:
         """(k,) float64 winding numbers at (k, 3) ``points``."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        w, ok = self._lines.on_lines(points, reject=None if self._contact is None
-                                     else self._coincident)
+        w, ok = self._lines.on_lines(points, reject=None if self._contact is None and
+                                     self._stacked is None else self._coincident)
         if not ok.all():
             with self._lock:
                 if self._field is None:
@@ -586,12 +592,18 @@ class _SolidWinding:
 
     def _coincident(self, org, dirs, t, prim) -> np.ndarray:
         """Which crossings (lines from ``org`` along ``dirs`` at ``t``, faces ``prim``) are
-        of a contact face with a coincident one of the other orientation."""
-        cs = self._contact[0][prim]
+        of a contact face with a coincident one of the other orientation, or of coincident
+        faces of one orientation."""
         out = np.zeros(len(prim), bool)
-        ci = np.flatnonzero(cs)
-        if len(ci):
-            out[ci] = _paired(self._contact, cs[ci], org[ci], dirs[ci], t[ci], self._e)
+        if self._contact is not None:
+            cs = self._contact[0][prim]
+            ci = np.flatnonzero(cs)
+            if len(ci):
+                out[ci] = _paired(self._contact, cs[ci], org[ci], dirs[ci], t[ci], self._e)
+        if self._stacked is not None:
+            k = coincident_count(self._stacked, prim, org, dirs, t, self._step)
+            if k is not None:
+                out |= k > 1
         return out
 
 
