@@ -59,12 +59,14 @@ class Stacked:
 
 
 def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
-    """Solid faces in a plane whose faces of their orientation form ≥ 2 patches.
+    """Solid faces in a plane whose faces of their orientation form ≥ 2 patches that may
+    overlap.
 
     Planes are rounded as in :func:`render._intervals.contact_faces`; faces in one plane
-    on either of its two grids are in one group. A closed surface with two separate flat regions in one plane (two
-    teeth of a comb ending in one plane) is stacked too: the count finds one patch and the
-    crossing counts as before.
+    on either of its two grids are in one group. Only patches whose bounding box meets
+    that of another patch of the group are kept. Separate flat regions of closed surfaces
+    in one plane whose boxes meet (two parts standing on one floor, side by side) are
+    stacked too: the count finds one patch there and the crossing counts as before.
 
     Parameters
     ----------
@@ -82,7 +84,7 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    from ._intervals import _csr
+    from ._intervals import _ranges
 
     idx, sign, *grids = keys
     # faces in one plane with one orientation on either grid (a plane one grid's rounding
@@ -136,6 +138,29 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     if not keep.any():
         return None
     idx, grp, patch = idx[keep], grp[keep], patch[keep]
+    st = _build(vertices, f, idx, grp, patch)
+    # only patches whose box meets the box of another patch of their group can stack
+    size = float(np.ptp(np.asarray(vertices, dtype=np.float64), axis=0).max()) or 1.0
+    pad = 1e-6 * size
+    g = st.patch_group
+    deg = st.gptr[g + 1] - st.gptr[g]
+    a = np.repeat(np.arange(len(g)), deg)
+    b = _ranges(st.gptr[g], deg)
+    meet = (a != b) & (st.lo[a] <= st.hi[b] + pad).all(axis=1) & \
+        (st.lo[b] <= st.hi[a] + pad).all(axis=1)
+    over = np.zeros(len(g), bool)
+    over[a[meet]] = True
+    if not over.any():
+        return None
+    if over.all():
+        return st
+    keep = over[st.face_patch[idx]]
+    return _build(vertices, f, idx[keep], grp[keep], patch[keep])
+
+
+def _build(vertices, f, idx, grp, patch) -> Stacked:
+    """The :class:`Stacked` of faces ``idx`` of ``f`` in groups ``grp`` and patches
+    ``patch`` (labels, any order)."""
     # patches numbered group by group, members patch by patch
     order = np.lexsort((patch, grp))
     idx, grp, patch = idx[order], grp[order], patch[order]

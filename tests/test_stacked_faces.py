@@ -68,18 +68,23 @@ def test_overlapping_hulls_sharing_end_planes_keep_the_union_volume(seed):
     np.testing.assert_array_equal(_ortho_volume(tracer, mesh, axis)[1].thickness, got1)
 
 
-def test_coplanar_faces_of_one_closed_surface_count_once():
-    # two separate boxes ending in one plane, each face split: the plane holds two
-    # patches of one orientation (stacked), but each crossing meets one of them
+def test_coplanar_faces_of_separate_closed_surfaces_count_once():
+    # two separate boxes standing on one plane, the second turned by 45 degrees, so that
+    # the boxes of their bottoms meet although the bottoms do not: stacked, but each
+    # crossing meets one of them; boxes apart along the plane are not even stacked
     a = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]]).subdivide()
-    b = trimesh.creation.box(bounds=[[1.5, 0, 0], [2.5, 1, 0.7]]).subdivide().subdivide()
-    mesh = trimesh.util.concatenate([a, b])
-    tracer = Tracer(mesh)
-    assert tracer.info["stacked_faces"] > 0
-    for direction in ((0, 0, 1), (0.2, 0.3, -1), (1, 0.1, 0.2)):
-        got, layers = _ortho_volume(tracer, mesh, direction)
-        assert got == pytest.approx(1.7, rel=5e-3)
-        assert layers.num_unresolved == 0
+    b = trimesh.creation.box(extents=(0.5, 0.5, 0.5)).subdivide().subdivide()
+    b.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 4, [0, 0, 1]))
+    b.apply_translation([1.3, 1.3, 0.25])
+    far = trimesh.creation.box(bounds=[[1.5, 0, 0], [2.5, 1, 0.7]]).subdivide()
+    for parts, volume, stacked in (([a, b], 1.125, True), ([a, far], 1.7, False)):
+        mesh = trimesh.util.concatenate(parts)
+        tracer = Tracer(mesh)
+        assert (tracer.info["stacked_faces"] > 0) == stacked
+        for direction in ((0, 0, 1), (0.2, 0.3, -1), (1, 0.1, 0.2)):
+            got, layers = _ortho_volume(tracer, mesh, direction)
+            assert got == pytest.approx(volume, rel=5e-3)
+            assert layers.num_unresolved == 0
 
 
 def test_one_closed_surface_has_no_stacked_faces():
