@@ -45,11 +45,12 @@ import numpy as np
 
 from ._intervals import (CLAMPED, FIRST_EXIT, _camera_rays, _cast,
                          _cast_convex, _is_convex_solid, _paired, _ray_box, contact_faces,
-                         contact_scenes, hull_signs)
+                         contact_scenes, hull_signs, plane_keys)
 from ._embree import embree_scene
 from .cleaning import radius_about
 from ._inside import CappedWinding, WindingField, fans, resolve_rays, unbalanced_edges
 from ._prepare import SHELL, WSOLID, Prepared, prepare
+from ._stacked import coincident_count, stacked_faces
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -229,6 +230,7 @@ class Tracer:
         self._has_wsolid = False  # bodies solid by winding number (open, closed in intent)
         self._any_solid = False  # solid faces (closed bodies may touch face to face)
         self._contact = None  # solid faces where parts touch face to face
+        self._stacked = None  # coincident solid faces of one orientation (overlapping parts)
         self._sfield = None  # winding number of all solid faces (built on first need)
         self._wkind = None  # face kinds with every solid face WSOLID (with _sfield)
         self._caps = None  # Embree scene of the fans closing their openings
@@ -257,14 +259,21 @@ class Tracer:
             solid = self._kind != SHELL
             self._solid_face = None if solid.all() else solid
             self._any_solid = bool(solid.any())
-            csign = None if self._convex else contact_faces(
+            # the planes of the solid faces: parts touching face to face (contact faces)
+            # and overlapping parts sharing a face plane (stacked faces)
+            keys = None if self._convex else plane_keys(
                 self._prepared.vertices, self._prepared.faces, solid)
+            csign = None if keys is None else contact_faces(
+                self._prepared.vertices, self._prepared.faces, solid, keys=keys)
             if csign is not None:
                 self._contact = contact_scenes(self._prepared.vertices,
                                                self._prepared.faces, csign,
                                                self.options.robust)
             self._prepared.info["contact_faces"] = int(
                 0 if csign is None else np.count_nonzero(csign))
+            self._stacked = stacked_faces(self._prepared.vertices, self._prepared.faces, keys)
+            self._prepared.info["stacked_faces"] = int(
+                0 if self._stacked is None else len(self._stacked.members))
             # bounding sphere (about the box centre) for culling rays that cannot hit
             centre = self._prepared.bounds.mean(axis=0)
             self._sphere = (centre, radius_about(self._prepared.vertices, centre))
@@ -375,13 +384,13 @@ class Tracer:
             dsel = dirs if shared else dirs[sel]
             if not self._convex:
                 return _cast(scene, solid_face, org, dsel, tsel, step, shell,
-                             int(o.max_hits), hull_sign, self._contact)
+                             int(o.max_hits), hull_sign, self._contact, self._stacked)
             res, redo = _cast_convex(scene, org, dsel, tsel, step, 1.01 * p.scale)
             if len(redo):
                 sub = _cast(scene, solid_face, np.take(org, redo, axis=0),
                             dsel if shared else np.take(dsel, redo, axis=0),
                             tsel[redo], step, shell, int(o.max_hits), hull_sign,
-                            self._contact)
+                            self._contact, self._stacked)
                 for arr, val in zip(res, sub):
                     arr[redo] = val
             return res
@@ -412,7 +421,8 @@ class Tracer:
             p = self._prepare()
             if all_solid:
                 if self._sfield is None:
-                    self._sfield = _SolidWinding(p, scene, self.options, self._contact)
+                    self._sfield = _SolidWinding(p, scene, self.options, self._contact,
+                                                 self._stacked)
                     # decided by w alone: every solid face as solid by winding number
                     self._wkind = np.where(p.kind == SHELL, SHELL, WSOLID).astype(np.int8)
                 return self._sfield
@@ -551,11 +561,16 @@ class _SolidWinding:
         The tracer's contact scenes (:func:`render._intervals.contact_scenes`): a line
         crossing a contact face that has a coincident face of the other orientation is
         not taken (the line may have missed that face).
+    stacked : render._stacked.Stacked, optional
+        The tracer's stacked faces: a line crossing coincident faces of one orientation
+        is not taken either (it counted one of them).
     """
 
-    def __init__(self, p: Prepared, scene, options: TraceOptions, contact=None):
+    def __init__(self, p: Prepared, scene, options: TraceOptions, contact=None,
+                 stacked=None):
         solid = p.kind != SHELL
         self._contact, self._e = contact, 8 * options.step * p.scale
+        self._stacked, self._step = stacked, options.step * p.scale
         self._v, self._f = p.vertices, p.faces[solid]
         self._lines = CappedWinding(
             p.vertices, self._f, scene=scene, counted=None if solid.all() else solid,
@@ -567,8 +582,8 @@ class _SolidWinding:
     def __call__(self, points) -> np.ndarray:
         """(k,) float64 winding numbers at (k, 3) ``points``."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        w, ok = self._lines.on_lines(points, reject=None if self._contact is None
-                                     else self._coincident)
+        w, ok = self._lines.on_lines(points, reject=None if self._contact is None and
+                                     self._stacked is None else self._coincident)
         if not ok.all():
             with self._lock:
                 if self._field is None:
@@ -578,12 +593,18 @@ class _SolidWinding:
 
     def _coincident(self, org, dirs, t, prim) -> np.ndarray:
         """Which crossings (lines from ``org`` along ``dirs`` at ``t``, faces ``prim``) are
-        of a contact face with a coincident one of the other orientation."""
-        cs = self._contact[0][prim]
+        of a contact face with a coincident one of the other orientation, or of coincident
+        faces of one orientation."""
         out = np.zeros(len(prim), bool)
-        ci = np.flatnonzero(cs)
-        if len(ci):
-            out[ci] = _paired(self._contact, cs[ci], org[ci], dirs[ci], t[ci], self._e)
+        if self._contact is not None:
+            cs = self._contact[0][prim]
+            ci = np.flatnonzero(cs)
+            if len(ci):
+                out[ci] = _paired(self._contact, cs[ci], org[ci], dirs[ci], t[ci], self._e)
+        if self._stacked is not None:
+            k = coincident_count(self._stacked, prim, org, dirs, t, self._step)
+            if k is not None:
+                out |= k > 1
         return out
 
 
