@@ -37,7 +37,8 @@ from ._embree import ExtendableScene
 from .cleaning import (column_bounds, components, duplicate_face_groups, edge_balance,
                        edge_state, merge_by_position, repeated_vertex_faces)
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, closing_fans, half_edges, judge_open_bodies)
+                      CappedWinding, closing_fans, half_edges, judge_open_bodies,
+                      rim_bridges)
 
 log = logging.getLogger(__name__)
 
@@ -700,10 +701,21 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
     j = judge_open_bodies(vertices, fk, bk, cand,
                           cap_edges=_known_cap_edges(faces, body, flat, cand, found))
     verdict[j.bodies] = j.verdict
+    # rims of different bodies bounding one wall (a tube open at both rims): bridged by
+    # strips where the winding number says so (render._inside.rim_bridges)
+    bridged = np.zeros(0, np.int64)
+    if len(cand) >= 2 and j.field is not None and len(j.field.cap_edges):
+        sf, sb, bridged = rim_bridges(vertices, fk, bk, j.field)
+        if len(bridged):
+            verdict[bridged] = SOLID_W
+            filled[bridged] = True
+            faces = np.concatenate([faces, sf])
+            body = np.concatenate([body, sb])
+            flat = np.concatenate([flat, np.zeros(len(sf), bool)])
     scene = None if j.field is None else j.field.scene
     judged = (scene, fk) if isinstance(scene, ExtendableScene) and \
         np.isin(bk, cand).all() else None
-    flip = j.bodies[j.flip & (j.verdict == SOLID_W)]
+    flip = j.bodies[j.flip & (j.verdict == SOLID_W) & ~np.isin(j.bodies, bridged)]
     if len(flip):
         faces = faces.copy()
         m = np.isin(body, flip)
@@ -711,7 +723,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
         info["winding_flipped"] = int(len(flip))
     # openings of the solid bodies closed by fans (render._inside.closing_fans); their
     # boundary is the field's when the field was built on exactly their faces
-    solid = j.bodies[j.verdict == SOLID_W]
+    solid = j.bodies[(j.verdict == SOLID_W) & ~np.isin(j.bodies, bridged)]
     same = (j.field is not None and len(solid) == len(j.bodies) and not len(flip)
             and not flat[np.isin(body, solid)].any())
     apex, ff, fb = closing_fans(vertices, faces, body, solid, j.field,

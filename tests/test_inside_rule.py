@@ -163,8 +163,9 @@ def test_thick_walled_cup_open_along_its_rim():
     _assert_no_raise(cup, tracer)
 
 
-def test_sphere_split_into_three_parts_with_gaps():
-    # three vertex-disjoint pieces, pulled apart by a gap of 0.4 % of the diameter
+def _split_sphere():
+    """A sphere in three vertex-disjoint pieces, pulled apart by a gap of 0.4 % of the
+    diameter (parts with gaps: their fans would cut through material, decided by w)."""
     sphere = _sphere()
     ang = np.arctan2(sphere.triangles_center[:, 1], sphere.triangles_center[:, 0])
     part = np.digitize(ang, [-np.pi / 3, np.pi / 3])
@@ -175,10 +176,50 @@ def test_sphere_split_into_three_parts_with_gaps():
         c[2] = 0
         sub.apply_translation(0.002 * c / np.linalg.norm(c))
         pieces.append(sub)
-    mesh = trimesh.util.concatenate(pieces)
+    return trimesh.util.concatenate(pieces), sphere.volume
+
+
+def _tube_wall(r, z0, z1, sections=64, invert=False):
+    """The side of a cylinder alone (open at both ends)."""
+    c = trimesh.creation.cylinder(radius=r, height=z1 - z0, sections=sections)
+    c.apply_translation([0, 0, 0.5 * (z0 + z1)])
+    f = c.faces[np.abs(c.face_normals[:, 2]) < 0.1]
+    return trimesh.Trimesh(c.vertices, f[:, ::-1] if invert else f, process=False)
+
+
+@pytest.mark.parametrize("outer, inner, height", [(0.4, 0.3, 1.0), (0.45, 0.3, 0.45)])
+def test_thick_tube_open_at_both_rims_keeps_the_annulus(outer, inner, height):
+    # a tube modelled with thickness, both flat rim annuli missing: two disjoint open
+    # cylinders (the outer wall, the inner wall inside out), each a shell on its own; the
+    # winding number of the pair is clear in the wall and in the hollow: the rims are
+    # bridged by strips and the tube is a closed solid (the annulus' volume)
+    sec = 64
+    tube = trimesh.util.concatenate([_tube_wall(outer, -height / 2, height / 2, sec),
+                                     _tube_wall(inner, -height / 2, height / 2, sec + 8,
+                                                invert=True)])
+    tube.apply_transform(_rotations(1, 5)[0])
+    volume = (_polygon_area(outer, sec) - _polygon_area(inner, sec + 8)) * height
+    tracer = _assert_volume(tube, volume)
+    assert tracer.info["bodies"] == 2 and tracer.info["winding_filled_bodies"] == 2
+    assert tracer.info["shell_bodies"] == 0
+    _assert_no_raise(tube, tracer)
+
+
+def test_nested_open_cylinders_with_ambiguous_gap_stay_shells():
+    # two short open cylinders far apart, coplanar nested rims of opposite orientation
+    # (the inner inside out, as a tube's inner wall): in the gap between them w is about
+    # 0.25-0.3 (ambiguous), so no strip bridges them
+    pair = trimesh.util.concatenate([_tube_wall(0.5, -0.1, 0.1),
+                                     _tube_wall(0.1, -0.1, 0.1, invert=True)])
+    tracer = _assert_shell(pair)
+    assert tracer.info["winding_filled_bodies"] == 0
+
+
+def test_sphere_split_into_three_parts_with_gaps():
+    mesh, volume = _split_sphere()
     tracer = Tracer(mesh)
     assert tracer.info["bodies"] == 3 and tracer.info["winding_solid_bodies"] == 3
-    _assert_volume(mesh, sphere.volume)
+    _assert_volume(mesh, volume)
 
 
 def test_non_manifold_junction_with_inconsistent_winding():
@@ -389,7 +430,7 @@ def _rim_open_cup(sec=64):
 
 
 def test_rays_decided_by_winding_number_do_not_depend_on_threads():
-    holed = _rim_open_cup()
+    holed, _ = _split_sphere()
     one, two = Tracer(holed), Tracer(holed, TraceOptions(threads=2))
     for rot in _rotations(2, 0):
         a, la = _ortho_volume(one, holed, rot)
