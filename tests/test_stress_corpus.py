@@ -101,6 +101,23 @@ def test_former_failures_of_the_full_corpus(cls):
             assert r.info["solid_bodies"] == 0, r.info  # the vase stays a shell
 
 
+# thick-walled tubes open at both rims in draws of other corpus seeds, two open bodies
+# each, that were both shells before their rims were bridged (docs/thickness.md, "Rims of
+# different bodies bridged by strips"): (corpus seed, index in rim_open)
+RIM_OPEN_TUBES = ((6, 10),)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, index", RIM_OPEN_TUBES)
+def test_rim_open_tubes_of_the_draws_are_bridged(seed, index):
+    case = list(corpus(seed, ["rim_open"], index + 1))[index]
+    assert case.name.split("/")[1][4:].startswith("tube")
+    r = check_case(case, view_rng(seed, case.name), px=128, n_ortho=4, n_persp=1)
+    assert r.ok, (r.name, r.failures, r.info)
+    assert r.info["bodies"] == 2 and r.info["winding_filled_bodies"] == 2, r.info
+    assert r.max_error < 0.01
+
+
 @pytest.mark.skipif(os.environ.get("THICKGEN_STRESS_FULL") != "1",
                     reason="full corpus: set THICKGEN_STRESS_FULL=1 (several minutes)")
 def test_full_corpus():
