@@ -104,7 +104,7 @@ def test_former_failures_of_the_full_corpus(cls):
 # thick-walled tubes open at both rims in draws of other corpus seeds, two open bodies
 # each, that were both shells before their rims were bridged (docs/thickness.md, "Rims of
 # different bodies bridged by strips"): (corpus seed, index in rim_open)
-RIM_OPEN_TUBES = ((6, 10),)
+RIM_OPEN_TUBES = ((1, 11), (6, 10), (7, 5), (8, 5))
 
 
 @pytest.mark.slow
