@@ -41,6 +41,12 @@ closed solid's, and the rays whose crossings do not match (through a hole) get t
 intervals decided by ``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill
 et al. 2018). A body failing the surface test or the volume test is a thin shell; one in
 between is **uncertain** and also kept as a shell (never a flood).
+
+Whatever their verdicts, open bodies whose flat boundary loops pair up across bodies (the
+outer and inner wall of a tube open at both rims: coplanar, nested, opposite loops) are
+bridged by strips (:func:`rim_bridges`) where the winding number of the open bodies
+calls the wall below the strips material and the hollow below the inner loop empty: they
+become closed solids (``winding_filled_bodies``).
 """
 
 from __future__ import annotations
