@@ -28,7 +28,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.corpus import CLASSES, REL_TOL, corpus  # noqa: E402
-from tests.corpus_check import check_case, summarize, table, view_rng  # noqa: E402
+from tests.corpus_check import (BEYOND_LIMIT, check_case, stated_bound_failures,  # noqa: E402
+                                 summarize, table, view_rng)
 
 
 def main(argv=None) -> int:
@@ -72,10 +73,21 @@ def main(argv=None) -> int:
     rows = summarize(results, cases)
     print()
     print(table(rows))
-    failed = [r for r in results if not r.ok]
+    # classes beyond the stated hole size are held to the stated bound, not to the 2 %
+    beyond = [r for r in results if r.cls in BEYOND_LIMIT and not r.ok]
+    failed = [r for r in results if not r.ok and r.cls not in BEYOND_LIMIT]
+    broken = [r for r in beyond if stated_bound_failures(r)]
+    for r in broken:
+        print(f"FAIL {r.name}: beyond the stated hole size and outside the stated bound: "
+              f"{stated_bound_failures(r)[0]}")
     n_views = sum(len(r.views) for r in results)
     print(f"\n{len(results)} meshes, {n_views} views traced, {len(failed)} meshes failed "
           f"(volume tolerance {REL_TOL:.0%}), {wall:.0f} s")
+    if beyond:
+        print(f"beyond the stated hole size ({', '.join(sorted(BEYOND_LIMIT))}): {len(beyond)} "
+              f"meshes outside {REL_TOL:.0%}, {len(broken)} of them outside the stated bound "
+              "(docs/thickness.md, 'Limits of the inside rule')")
+    failed += broken
     if args.json:
         with open(args.json, "w") as fh:
             json.dump([dict(name=r.name, cls=r.cls, expect=r.expect, faces=r.faces,

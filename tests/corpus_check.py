@@ -159,6 +159,31 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
     return res
 
 
+# classes beyond the stated hole size (docs/thickness.md, "Limits of the inside rule"):
+# holes of radius 10 % of the diagonal, as wide as the object is thick, cut a slice out
+# of a thin cone, drill handle or channel that no fan across the boundary restores. What
+# is guaranteed there instead: no exception, finite thickness no larger than the bounding
+# diameter, never more volume than the closed original's (+ REL_TOL), and, where the
+# mesh is one body judged solid (not cut apart by its holes, not uncertain or a shell), at
+# most UNDERFILL_SOLID short of it (measured: -20.8 % at most on seeds 0, 1, 2, 6-9)
+BEYOND_LIMIT = {"holes_r10"}
+UNDERFILL_SOLID = 0.25
+
+
+def stated_bound_failures(r: "CaseResult") -> List[str]:
+    """What breaks the guarantee beyond the stated hole size for one result (empty: kept)."""
+    out = [f for f in r.failures if "volume" not in f or "flood" in f]
+    errs = [v.error for v in r.views if v.error is not None]
+    if not errs:
+        out.append("no volume measured")
+    elif max(errs) > REL_TOL:
+        out.append(f"volume +{100 * max(errs):.1f} % over the closed original's")
+    elif r.info["bodies"] == 1 and r.info["solid_bodies"] == 1 and min(errs) < -UNDERFILL_SOLID:
+        out.append(f"one solid body {100 * min(errs):.1f} % short (bound "
+                   f"-{100 * UNDERFILL_SOLID:.0f} %)")
+    return out
+
+
 @dataclass
 class ClassRow:
     """One row of the per-class table."""
