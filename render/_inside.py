@@ -240,7 +240,7 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box."""
-    from ._prepare import _by_blocks, _corners
+    from .cleaning import _by_blocks, _corners
 
     k = len(candidates)
     # the faces' cross products from contiguous corner columns (the bits of np.cross and
@@ -271,7 +271,7 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
 def _corner_cross(a, b, c):
     """Cross products (b - a) x (c - a) of faces given as corner columns (three (m,)
     arrays each): the bits of ``np.cross``."""
-    from ._prepare import _cross
+    from .cleaning import _cross
 
     return _cross([b[j] - a[j] for j in range(3)], [c[j] - a[j] for j in range(3)])
 

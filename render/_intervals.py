@@ -19,6 +19,7 @@ from ._crossings import _advance, _dot
 from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
 from ._stacked import coincident_count
+from .cleaning import _ranges
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -163,12 +164,6 @@ def _csr(rows, values, n):
     return indptr, values[np.argsort(rows, kind="stable")]
 
 
-def _ranges(starts, counts):
-    """Concatenated ``arange(s, s + c)`` for each start and count (int64)."""
-    first = np.cumsum(counts) - counts
-    return np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
-
-
 def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.ndarray:
     """Which faces lie on the convex hull of the mesh, and which side faces out.
 
@@ -253,7 +248,7 @@ def _convexity(v, f, connected: bool = False):
     1e-5 x scale above the first's plane. Both orders of every pair are evaluated, so a
     clear answer here is trimesh's answer whichever order it takes.
     """
-    from ._prepare import _corners, _cross, _norm
+    from .cleaning import _corners, _cross, _norm
 
     nv = len(v)
     vt = np.ascontiguousarray(v.T)  # columns: much faster reductions and gathers
@@ -568,7 +563,7 @@ def _plane_keys(vt, ft, tol_normal, tol_offset):
     normal (``ok``): the sign of the canonical orientation and one int64 hash of the
     rounded plane (wrapping; a collision only adds contact faces) per grid (shifted by
     0 and by half a cell)."""
-    from ._prepare import _cross, _norm
+    from .cleaning import _cross, _norm
 
     c0, c1, c2 = ([vt[k].take(ft[i]) for k in range(3)] for i in range(3))
     nrm = _cross([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])

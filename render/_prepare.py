@@ -34,8 +34,9 @@ from typing import Dict, Optional
 import numpy as np
 
 from ._embree import ExtendableScene
-from .cleaning import (column_bounds, components, duplicate_face_groups, edge_balance,
-                       edge_state, merge_by_position, repeated_vertex_faces)
+from .cleaning import (_by_blocks, _cross, _norm, column_bounds, components,
+                       duplicate_face_groups, edge_balance, edge_state, merge_by_position,
+                       repeated_vertex_faces)
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
                       CappedWinding, closing_fans, half_edges, judge_open_bodies,
                       rim_bridges)
@@ -123,27 +124,6 @@ def check_mesh(mesh):
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise ValueError(f"{name}: face indices out of range [0, {len(vertices)})")
     return vertices, faces
-
-
-def _corners(vertices, faces):
-    """Coordinates of the faces' corners, column by column: ``c[i][k]`` (m,) is
-    coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
-    columns of (m, 3) arrays)."""
-    vt = np.ascontiguousarray(vertices.T)
-    ft = np.ascontiguousarray(faces.T)
-    return [[vt[k].take(ft[i]) for k in range(3)] for i in range(3)]
-
-
-def _cross(a, b):
-    """Cross product of vectors given as three (m,) coordinate arrays, as a list of three
-    (m,) arrays: the same operations, hence the same bits, as ``np.cross``."""
-    return [a[j] * b[k] - a[k] * b[j] for j, k in ((1, 2), (2, 0), (0, 1))]
-
-
-def _norm(x):
-    """Length of vectors given as three (m,) coordinate arrays (the same bits as
-    ``np.linalg.norm(..., axis=1)``: squares summed in order)."""
-    return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
 
 def _drop_bad_faces(vertices, faces, scale):
@@ -410,22 +390,6 @@ def _volume6(a, b, c):
 def _double_area(a, b, c):
     """Twice the area of the triangles (a, b, c), from corner columns."""
     return _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
-
-
-_BLOCK = 16384  # faces per block of _by_blocks
-
-
-def _by_blocks(vertices, faces, fn):
-    """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
-    value per face) block by block: the same values as on whole columns, with the
-    temporaries kept in the CPU cache (about twice as fast on large meshes)."""
-    vt = np.ascontiguousarray(vertices.T)
-    ft = np.ascontiguousarray(faces.T)
-    out = np.empty(len(faces))
-    for i in range(0, len(faces), _BLOCK):
-        fi = ft[:, i:i + _BLOCK]
-        out[i:i + _BLOCK] = fn(*([vt[k].take(fi[j]) for k in range(3)] for j in range(3)))
-    return out
 
 
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:

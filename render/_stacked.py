@@ -22,6 +22,8 @@ from typing import Optional
 
 import numpy as np
 
+from .cleaning import _ranges
+
 
 @dataclass(frozen=True)
 class Stacked:
@@ -84,7 +86,6 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    from ._intervals import _ranges
 
     idx, sign, *grids = keys
     # faces in one plane with one orientation on either grid (a plane one grid's rounding
@@ -213,7 +214,6 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
     ci = np.flatnonzero(ph >= 0)
     if not len(ci):
         return None
-    from ._intervals import _ranges
 
     ph = ph[ci]
     d = np.asarray(dirs, dtype=np.float64)

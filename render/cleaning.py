@@ -370,3 +370,48 @@ def components(faces, nv: int) -> np.ndarray:
     used = np.zeros(n, dtype=np.int64)
     used[body] = 1
     return (np.cumsum(used) - 1)[body]
+
+
+# face arithmetic column by column (shared by the preparation, the judgement and the
+# contact planes)
+_BLOCK = 16384  # faces per block of _by_blocks
+
+
+def _corners(vertices, faces):
+    """Coordinates of the faces' corners, column by column: ``c[i][k]`` (m,) is
+    coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
+    columns of (m, 3) arrays)."""
+    vt = np.ascontiguousarray(vertices.T)
+    ft = np.ascontiguousarray(faces.T)
+    return [[vt[k].take(ft[i]) for k in range(3)] for i in range(3)]
+
+
+def _cross(a, b):
+    """Cross product of vectors given as three (m,) coordinate arrays, as a list of three
+    (m,) arrays: the same operations, hence the same bits, as ``np.cross``."""
+    return [a[j] * b[k] - a[k] * b[j] for j, k in ((1, 2), (2, 0), (0, 1))]
+
+
+def _norm(x):
+    """Length of vectors given as three (m,) coordinate arrays (the same bits as
+    ``np.linalg.norm(..., axis=1)``: squares summed in order)."""
+    return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+
+
+def _by_blocks(vertices, faces, fn):
+    """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
+    value per face) block by block: the same values as on whole columns, with the
+    temporaries kept in the CPU cache (about twice as fast on large meshes)."""
+    vt = np.ascontiguousarray(vertices.T)
+    ft = np.ascontiguousarray(faces.T)
+    out = np.empty(len(faces))
+    for i in range(0, len(faces), _BLOCK):
+        fi = ft[:, i:i + _BLOCK]
+        out[i:i + _BLOCK] = fn(*([vt[k].take(fi[j]) for k in range(3)] for j in range(3)))
+    return out
+
+
+def _ranges(starts, counts):
+    """Concatenated ``arange(s, s + c)`` for each start and count (int64)."""
+    first = np.cumsum(counts) - counts
+    return np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
