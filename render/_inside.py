@@ -415,14 +415,19 @@ def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
     own chain bounds (a slit, the mouth of a squashed cap) may be narrow along the whole
     chain."""
     sz = size[cb[own]]
-    k = min(64, len(seg))
-    dist, idx = tree.query(qa, k=k)
-    dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
-    other = ci[seg[idx]] != own[:, None]
-    d_other = np.where(other.any(axis=1), dist[np.arange(len(qa)), other.argmax(axis=1)],
-                       np.inf)
-    gap = d_other <= 2 * MAX_OPENING * sz
-    np.maximum.at(out, cb[own], dist[:, 0] / sz)
+    if len(apex) == 1:  # a single chain: no other chain bounds any sample
+        near = tree.query(qa, k=1)[0].reshape(len(qa))
+        gap = np.zeros(len(qa), bool)
+    else:
+        k = min(64, len(seg))
+        dist, idx = tree.query(qa, k=k)
+        dist, idx = dist.reshape(len(qa), k), idx.reshape(len(qa), k)
+        other = ci[seg[idx]] != own[:, None]
+        d_other = np.where(other.any(axis=1),
+                           dist[np.arange(len(qa)), other.argmax(axis=1)], np.inf)
+        gap = d_other <= 2 * MAX_OPENING * sz
+        near = dist[:, 0]
+    np.maximum.at(out, cb[own], near / sz)
     lone = np.unique(own[~gap])
     if len(lone):
         # a chain only its own boundary bounds, of mean radius above MAX_SLIT x size:
@@ -613,7 +618,10 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     he = unbalanced_edges(fm, nv) if edges is None else edges
     if not len(he):
         return none
-    ci, apex = fan_chains(vertices, he, dome=0.0)
+    # the field's chains when these are its edges (only the apexes differ)
+    known = field.chains[0] if edges is not None and edges is field.cap_edges and \
+        field.chains is not None else None
+    ci, apex = fan_chains(vertices, he, dome=0.0, chain=known)
     vbody = np.zeros(nv, np.int64)
     vbody[faces.reshape(-1)] = np.repeat(body, 3)
     cb = np.zeros(len(apex), np.int64)
@@ -849,11 +857,13 @@ def half_edges(a, b, net) -> np.ndarray:
     return np.stack([np.repeat(u, rep), np.repeat(v, rep)], axis=1)
 
 
-def fan_chains(vertices, edges, dome: float = 0.01):
+def fan_chains(vertices, edges, dome: float = 0.01, chain=None):
     """The connected chains of half-edges ``edges`` (b, 2) (non-simple boundaries, such as
     two holes touching at a vertex, make one chain) and the apex of each chain's fan: its
     centroid, raised by ``dome`` x the chain's mean radius along the fan's normal (so that
     the fans of two coplanar openings, the outer and inner rim of a cup, never coincide).
+    ``chain``: the chains of these edges when known (from a call with another ``dome``):
+    only the apexes are computed.
 
     Returns
     -------
@@ -861,23 +871,11 @@ def fan_chains(vertices, edges, dome: float = 0.01):
         Chain of each half-edge.
     apex : (nc, 3) float64
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if not len(e):
         return np.zeros(0, np.int64), np.zeros((0, 3))
     u, v = e[:, 0], e[:, 1]
-    # the graph of the chains' vertices only, numbered in vertex order (components are
-    # labelled in order of their lowest vertex either way: the same chains, in the same
-    # order, without a sparse matrix of every vertex)
-    used, local = np.unique(e, return_inverse=True)
-    local = local.reshape(-1, 2)
-    g = coo_matrix((np.ones(len(u), np.int8), (local[:, 0], local[:, 1])),
-                   shape=(len(used), len(used)))
-    _, lab = connected_components(g, directed=False)
-    _, ci = np.unique(lab[local[:, 0]], return_inverse=True)
-    ci = ci.reshape(-1)
+    ci = _chain_labels(e) if chain is None else chain
     pts = np.asarray(vertices, np.float64)
     cnt = np.bincount(ci)
     centre = np.stack([np.bincount(ci, weights=pts[u, k]) for k in range(3)], axis=1)
@@ -888,6 +886,24 @@ def fan_chains(vertices, edges, dome: float = 0.01):
     radius = np.bincount(ci, weights=np.linalg.norm(pu, axis=1)) / cnt
     centre += vec / np.maximum(nrm, 1e-300) * (dome * radius)[:, None]
     return ci, centre
+
+
+def _chain_labels(e) -> np.ndarray:
+    """Chain (connected component) of each of the half-edges ``e`` (b, 2), (b,) int64,
+    numbered in order of their lowest vertex."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    # the graph of the chains' vertices only, numbered in vertex order (components are
+    # labelled in order of their lowest vertex either way: the same chains, in the same
+    # order, without a sparse matrix of every vertex)
+    used, local = np.unique(e, return_inverse=True)
+    local = local.reshape(-1, 2)
+    g = coo_matrix((np.ones(len(e), np.int8), (local[:, 0], local[:, 1])),
+                   shape=(len(used), len(used)))
+    _, lab = connected_components(g, directed=False)
+    _, ci = np.unique(lab[local[:, 0]], return_inverse=True)
+    return ci.reshape(-1)
 
 
 def coplanar_chains(vertices, chain, edges, tol):
