@@ -72,15 +72,25 @@ def collect_crossings(scene, org, dirs, step, max_hits):
         if len(keep) < len(live):
             live, org, tb, lastp = live[keep], np.take(org, keep, axis=0), tb[keep], lastp[keep]
             d = dirs if shared else np.take(d, keep, axis=0)
-        prim = prim[keep]
-        tf = res["tfar"][keep]
+            prim = prim[keep]
+            tf = res["tfar"][keep]
+            ng = np.take(res["Ng"], keep, axis=0)
+        else:
+            tf, ng = res["tfar"], res["Ng"]
         dup = prim == lastp
-        real = ~dup
-        out_r.append(live[real])
-        out_t.append((tb + tf.astype(np.float64))[real])
-        out_p.append(prim[real])
-        out_e.append((_dot(np.take(res["Ng"], keep, axis=0), d) < 0)[real])
-        adv = tf + step32 + np.where(dup, np.float32(15 * step), np.float32(0))
+        if dup.any():
+            real = ~dup
+            out_r.append(live[real])
+            out_t.append((tb + tf.astype(np.float64))[real])
+            out_p.append(prim[real])
+            out_e.append((_dot(ng, d) < 0)[real])
+            adv = tf + step32 + np.where(dup, np.float32(15 * step), np.float32(0))
+        else:  # no face hit twice in a row: nothing to drop, no extra step
+            out_r.append(live)
+            out_t.append(tb + tf.astype(np.float64))
+            out_p.append(prim)
+            out_e.append(_dot(ng, d) < 0)
+            adv = tf + step32
         _advance(org, d, adv)
         tb = tb + adv.astype(np.float64)
         lastp = prim
