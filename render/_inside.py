@@ -890,19 +890,31 @@ def fan_chains(vertices, edges, dome: float = 0.01, chain=None):
 
 def _chain_labels(e) -> np.ndarray:
     """Chain (connected component) of each of the half-edges ``e`` (b, 2), (b,) int64,
-    numbered in order of their lowest vertex."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    numbered in order of their lowest vertex.
 
-    # the graph of the chains' vertices only, numbered in vertex order (components are
-    # labelled in order of their lowest vertex either way: the same chains, in the same
-    # order, without a sparse matrix of every vertex)
+    Union-find on the chains' vertices (numbered in vertex order) by rounds of hooking and
+    pointer jumping: each round hooks the larger of the two roots of every edge that joins
+    two trees onto the smaller, so a root is its tree's lowest vertex and every tree with
+    an edge out merges (at most log2(vertices) rounds). The same labels as scipy's
+    ``connected_components`` (which numbers components in order of their lowest vertex),
+    without its graph validation (~0.3 ms, most of a few hundred edges' cost)."""
     used, local = np.unique(e, return_inverse=True)
     local = local.reshape(-1, 2)
-    g = coo_matrix((np.ones(len(e), np.int8), (local[:, 0], local[:, 1])),
-                   shape=(len(used), len(used)))
-    _, lab = connected_components(g, directed=False)
-    _, ci = np.unique(lab[local[:, 0]], return_inverse=True)
+    a, b = local[:, 0], local[:, 1]
+    parent = np.arange(len(used))
+    while True:
+        pa, pb = parent[a], parent[b]  # roots: parent is fully compressed here
+        join = np.flatnonzero(pa != pb)
+        if not len(join):
+            break
+        pa, pb = pa[join], pb[join]
+        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+        while True:
+            up = parent[parent]
+            if np.array_equal(up, parent):
+                break
+            parent = up
+    _, ci = np.unique(parent[a], return_inverse=True)
     return ci.reshape(-1)
 
 

@@ -349,6 +349,43 @@ def test_rim_shape_tells_a_mouth_from_a_hole():
             assert np.all((flat > 0.02) & (flat < 0.3)), flat
 
 
+def test_chain_labels_are_the_components_numbered_by_lowest_vertex():
+    # fan_chains' union-find against scipy's connected components (numbered in order of
+    # their lowest vertex): the 6 hole rims of a sphere, and random graphs with long paths
+    # in shuffled vertex order, several components and repeated edges
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from render._inside import _chain_labels, unbalanced_edges
+
+    def reference(e):
+        n = int(e.max()) + 1
+        _, lab = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])),
+                                                 shape=(n, n)), directed=False)
+        low = np.full(lab.max() + 1, n)
+        np.minimum.at(low, lab[e.reshape(-1)], e.reshape(-1))
+        # components renumbered 0.. in order of their lowest vertex
+        return np.unique(low[lab[e[:, 0]]], return_inverse=True)[1].reshape(-1)
+
+    holed = _holed_sphere(0.1)
+    e = unbalanced_edges(np.asarray(holed.faces, np.int64), len(holed.vertices))
+    ci = _chain_labels(e)
+    assert ci.max() + 1 == 6 and np.array_equal(ci, reference(e))
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        n = int(rng.integers(2, 400))
+        perm = rng.permutation(10 * n)[:n]  # vertex ids, path order shuffled
+        cut = np.sort(rng.choice(np.arange(1, n), min(n - 1, 4), replace=False))
+        path = np.stack([perm[:-1], perm[1:]], axis=1)
+        path = np.delete(path, cut - 1, axis=0)  # break the path into components
+        extra = perm[rng.integers(0, n, (int(rng.integers(0, 20)), 2))]
+        e = np.concatenate([path, extra, path[: len(path) // 3]])[rng.permutation(
+            len(path) + len(extra) + len(path) // 3)]
+        if not len(e):
+            continue
+        assert np.array_equal(_chain_labels(e), reference(e))
+
+
 def test_fragment_of_surface_left_in_a_hole_keeps_the_body_solid():
     # a hole cut around a small island of the surface (a piece the cut left behind): the
     # island is a shell, but too small to have hidden an opening of the sphere
