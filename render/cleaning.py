@@ -301,7 +301,7 @@ def edge_state(faces, nv):
         if fwd.sum() == rev.sum() and np.array_equal(sf, np.sort(rev)):
             return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
                     np.zeros(m, bool), None)
-        return _open_state(sf, fwd, rev, src, dst, nv)
+        return _open_state(fwd, rev, src, dst, nv)
     inv, net, use, first = _edge_groups(fwd, rev, src, dst)
     net_e, use_e = net[inv].reshape(-1, 3), use[inv].reshape(-1, 3)
     balanced_edge = net_e == 0
@@ -309,21 +309,36 @@ def edge_state(faces, nv):
             ((use_e == 2) & ~balanced_edge).any(1), _net_edges(src, dst, net, first))
 
 
-def _open_state(sf, fwd, rev, src, dst, nv):
-    """:func:`edge_state` of faces whose directed edges are all distinct (``sf``: their
-    codes sorted) but not all matched by their reverse (a consistently wound open surface):
+def _open_state(fwd, rev, src, dst, nv):
+    """:func:`edge_state` of faces whose directed edges are all distinct but not all matched by their reverse (a consistently wound open surface):
     every edge is used once (boundary) or twice in opposite directions, so none is
     non-manifold or a conflict; no grouping of the edges is needed."""
     m = len(fwd) // 3
-    pos = np.minimum(np.searchsorted(sf, rev), len(sf) - 1)
-    has = sf[pos] == rev  # the reverse of each directed edge is used
-    boundary = ~has
+    # undirected codes min * nv + max, sorted: with distinct directed edges, a code held
+    # once is a boundary edge (its reverse is not used) and one held twice an edge used in
+    # both directions; a search among the few boundary codes (not of every reverse code
+    # among all edges, ~4x the cost of this sort)
+    und = np.minimum(fwd, rev)
+    su = np.sort(und)
+    first = np.ones(len(su), bool)
+    np.not_equal(su[1:], su[:-1], out=first[1:])
+    once = first.copy()
+    once[:-1] &= first[1:]
+    single = su[once]
+    loop = src == dst  # (a repeated vertex) its own reverse: used, not a boundary
+    boundary = np.zeros(len(und), bool)
+    if len(single):
+        boundary = single[np.minimum(np.searchsorted(single, und), len(single) - 1)] == und
+        if loop.any():
+            boundary &= ~loop
+    # undirected edges a < b in order of a * nv + b (each code once, loops a -> a left
+    # out): each edge used a -> b (net 0 when its reverse is used too, else +1), and the
+    # boundary edges used b -> a only (net -1)
     lo = src < dst
-    # undirected edges a < b in order of a * nv + b: each edge used a -> b (net 0 when its
-    # reverse is used too, else +1), and the boundary edges used b -> a only (net -1)
-    # (the two sets are disjoint: one sort of both, no np.insert of one into the other)
     back = boundary & ~lo
-    key = np.sort(np.concatenate([fwd[lo], rev[back]]))
+    key = su[first]
+    if loop.any():
+        key = key[key // nv != key % nv]
     net = np.zeros(len(key), np.int64)
     net[np.searchsorted(key, fwd[boundary & lo])] = 1
     net[np.searchsorted(key, rev[back])] = -1

@@ -181,6 +181,33 @@ def test_edge_state_of_an_open_consistently_wound_surface():
     assert man.all() and not conf.any()
 
 
+def test_edge_state_of_an_open_surface_with_a_repeated_vertex_face():
+    # the open path of edge_state finds boundary edges among the undirected codes: a face
+    # with a repeated vertex adds an edge u -> u, its own reverse (not a boundary, not an
+    # undirected edge); a second cap cut leaves two rims. Against a plain count.
+    from collections import Counter
+
+    s = trimesh.creation.icosphere(3)
+    z = s.triangles_center[:, 2]
+    f = np.asarray(s.faces[(z < 0.7) & (z > -0.8)], np.int64)
+    u = f[0, 0]
+    v = f[~(f == u).any(axis=1)][-1, 0]  # a vertex of a face not at u
+    f = np.concatenate([f, [[u, u, v]]])  # u -> u, u -> v and v -> u (new: matched)
+    bal, man, bnd, conf, (a, b, net) = edge_state(f, len(s.vertices))
+    count = Counter(map(tuple, f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).tolist()))
+    assert max(count.values()) == 1 and count[(u, u)] == 1
+    und = sorted({(min(p, q), max(p, q)) for p, q in count if p != q})
+    np.testing.assert_array_equal(a, [p for p, _ in und])
+    np.testing.assert_array_equal(b, [q for _, q in und])
+    np.testing.assert_array_equal(net, [count[(p, q)] - count[(q, p)] for p, q in und])
+    expect = np.array([[count[(q, p)] == 0 for p, q in zip(row, np.roll(row, -1))]
+                       for row in f.tolist()])
+    assert expect.sum() > 20 and not expect[-1].any()
+    np.testing.assert_array_equal(bnd, expect)
+    np.testing.assert_array_equal(bal, ~expect.any(axis=1))
+    assert man.all() and not conf.any()
+
+
 def test_bounds_and_radius_column_by_column_are_the_row_values_bit_for_bit():
     # column_bounds and radius_about replace min(0)/max(0)/ptp and the row formula
     # sqrt(((v - c) ** 2).sum(axis=1).max()) in prepare and the tracer: the same bits
