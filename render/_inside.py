@@ -445,6 +445,37 @@ def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
     return lone
 
 
+def chain_planes(vertices, edges, c, j):
+    """The plane of each chain of half-edges: ``edges`` (b, 2) u -> v in chains ``c``
+    (b,) int64 numbered 0..j-1.
+
+    Returns
+    -------
+    cnt : (j,) int64
+        Half-edges per chain.
+    centre : (j, 3) float64
+        Centroid of the half-edges' starts.
+    normal : (j, 3) float64
+        Unit normal of the chain's fan about ``centre``.
+    radius : (j,) float64
+        Mean distance of the starts from ``centre``.
+    off : (j,) float64
+        Largest distance of a start from the plane through ``centre``.
+    """
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    cnt = np.bincount(c, minlength=j)
+    centre = np.stack([np.bincount(c, weights=a[:, i], minlength=j) for i in range(3)],
+                      axis=1) / cnt[:, None]
+    vec = np.stack([np.bincount(c, weights=x, minlength=j)
+                    for x in np.cross(b - centre[c], a - centre[c]).T], axis=1)
+    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
+    d = a - centre[c]
+    radius = np.bincount(c, weights=np.linalg.norm(d, axis=1), minlength=j) / cnt
+    off = np.zeros(j)
+    np.maximum.at(off, c, np.abs(np.einsum("ij,ij->i", d, n[c])))
+    return cnt, centre, n, radius, off
+
+
 def rim_shape(vertices, faces, edges, chain, chains, max_flat: float = np.inf):
     """How the surface meets the openings ``chains``: per chain, the length-weighted
     mean ``|cos|`` between the normals of the faces holding its half-edges and the normal
@@ -475,26 +506,14 @@ def rim_shape(vertices, faces, edges, chain, chains, max_flat: float = np.inf):
     c = np.searchsorted(chains, chain[sel])
     j = len(chains)
     a, b = vertices[e[:, 0]], vertices[e[:, 1]]
-    cnt = np.bincount(c, minlength=j)
-    centre = np.stack([np.bincount(c, weights=a[:, i], minlength=j) for i in range(3)],
-                      axis=1) / cnt[:, None]
-    vec = np.stack([np.bincount(c, weights=x, minlength=j)
-                    for x in np.cross(b - centre[c], a - centre[c]).T], axis=1)
-    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
-    radius = np.bincount(c, weights=np.linalg.norm(a - centre[c], axis=1), minlength=j) / cnt
-    off = np.zeros(j)
-    np.maximum.at(off, c, np.abs(np.einsum("ij,ij->i", a - centre[c], n[c])))
+    _, _, n, radius, off = chain_planes(vertices, e, c, j)
     flat = off / np.maximum(radius, 1e-300)
     turn = np.full(j, np.nan)
     keep = flat[c] <= max_flat
     if not keep.any():
         return turn, flat
     e, c, a, b = e[keep], c[keep], a[keep], b[keep]
-    # only the faces touching the chains' edges are searched
-    mark = np.zeros(len(vertices), bool)
-    mark[e[:, 0]] = True
-    near = np.flatnonzero(mark[faces].any(axis=1))
-    face = near[edge_faces(faces[near], e, len(vertices))]
+    face = edge_faces(faces, e, len(vertices))
     p0, p1, p2 = (vertices[faces[face, i]] for i in range(3))
     fn = np.cross(p1 - p0, p2 - p0)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
@@ -1196,17 +1215,7 @@ def rim_bridges(vertices, faces, body, field, seed: int = 0):
     cb = np.where(lo_b == hi_b, hi_b, -1)  # the body of each chain (-1: several)
     if len(np.unique(cb[cb >= 0])) < 2:
         return none
-    cnt = np.bincount(ci, minlength=nc)
-    centre = np.stack([np.bincount(ci, weights=pts[e[:, 0], k], minlength=nc)
-                       for k in range(3)], axis=1) / cnt[:, None]
-    vec = np.stack([np.bincount(ci, weights=x, minlength=nc)
-                    for x in np.cross(pts[e[:, 1]] - centre[ci], pts[e[:, 0]] - centre[ci]).T],
-                   axis=1)
-    n = vec / np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-300)
-    d = pts[e[:, 0]] - centre[ci]
-    radius = np.bincount(ci, weights=np.linalg.norm(d, axis=1), minlength=nc) / cnt
-    off = np.zeros(nc)
-    np.maximum.at(off, ci, np.abs(np.einsum("ij,ij->i", d, n[ci])))
+    cnt, centre, n, radius, off = chain_planes(pts, e, ci, nc)
     rim = np.flatnonzero((cb >= 0) & (cnt >= 3) & (off <= FLAT_RIM * radius))
     if len(rim) < 2 or len(rim) > MAX_RIMS:
         return none

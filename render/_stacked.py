@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from .cleaning import _ranges
+from .cleaning import _ranges, directed_edges
 
 
 @dataclass(frozen=True)
@@ -117,8 +117,7 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     # patches: faces of one group joined across an edge (either vertex order)
     f = np.asarray(faces, dtype=np.int64)
     fm = f[idx]
-    a = fm.reshape(-1)
-    b = fm[:, [1, 2, 0]].reshape(-1)
+    a, b = directed_edges(fm)
     nv = np.int64(len(vertices))
     edge = np.minimum(a, b) * nv + np.maximum(a, b)
     owner = np.repeat(np.arange(len(idx)), 3)
