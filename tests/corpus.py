@@ -58,7 +58,8 @@ class Case:
         Corpus class (see :data:`CLASSES`).
     mesh : trimesh.Trimesh
     volume : float or None
-        Known volume (``expect="solid"``), else None.
+        Known volume (``expect="solid"``); for ``expect="any"`` an upper bound where one is
+        known (a narrow-necked vase: the capped vase's), else None.
     expect : {'solid', 'shell', 'any'}
     note : str
         What was done, e.g. the hole size.
@@ -726,8 +727,10 @@ def _arc_tube(r, h, k=8, m=12):
 
 def _open_container(rng, n):
     """Single-surface containers that must stay thin shells: lamp shades (open at both
-    ends), zero-wall mugs and bowls, open boxes and vases with a wide opening (radius
-    >= 0.3 x the largest radius, well above any hole that is filled)."""
+    ends), zero-wall mugs and bowls, open boxes and vases with a mouth of radius >= 0.3 x
+    their largest radius. A vase whose neck is so narrow that its own generalised winding
+    number exceeds 0.9 over :data:`VASE_CLOSED_SHARE` of its interior is closed in intent by
+    issue 10's reference: it is ``expect="any"``, bounded by the capped vase's volume."""
     kinds = ("lampshade", "mug", "bowl", "openbox", "vase")
     for i in range(n):
         kind = kinds[i % len(kinds)]
@@ -750,15 +753,62 @@ def _open_container(rng, n):
             box = box.subdivide().subdivide()
             top = (box.face_normals[:, 2] > 0.99)
             mesh = trimesh.Trimesh(box.vertices, box.faces[~top])
-        else:  # vase: a wavy profile, a wide opening
+        else:  # vase: a wavy profile, a mouth of at least 0.3 x the largest radius
             z = np.linspace(0, h, 12)
             rad = r * (0.6 + 0.4 * np.sin(rng.uniform(1, 3) * z / h * np.pi + rng.uniform(0, 6)))
             rad[-1] = max(rad[-1], 0.3 * rad.max())
             mesh = trimesh.creation.revolve(np.vstack([[0, 0], np.stack([rad, z], 1)]),
                                             sections=sections)
         mesh = _mk(mesh.vertices @ _rotation(rng)[:3, :3].T, mesh.faces)
-        yield Case(f"open_container/{i:03d}_{kind}", "open_container", mesh, None, SHELL,
-                   note=f"single-surface {kind}")
+        name = f"open_container/{i:03d}_{kind}"
+        if kind == "vase":
+            closed_volume, inside = _mouth_winding(mesh, name)
+            if inside >= VASE_CLOSED_SHARE:
+                # a narrow neck: by the generalised winding number (issue 10's reference)
+                # the vase is closed in intent, filled or thin-walled are both accepted,
+                # never more than the capped vase
+                yield Case(name, "open_container", mesh, closed_volume, ANY,
+                           note=f"single-surface vase, narrow neck: |w| > 0.9 over "
+                                f"{inside:.0%} of its interior (ambiguous)")
+                continue
+        yield Case(name, "open_container", mesh, None, SHELL, note=f"single-surface {kind}")
+
+
+# an open vase whose own |w| exceeds 0.9 over at least this share of the capped vase's
+# interior is closed in intent by the winding number: it is not held to "stays a shell"
+VASE_CLOSED_SHARE = 0.9
+
+
+def _mouth_winding(mesh, name: str):
+    """``(volume, share)``: the volume of ``mesh`` (one open surface with one boundary loop)
+    capped by a fan at the loop's centroid, and the share of points drawn uniformly in
+    that capped body where the open surface's generalised winding number |w| > 0.9 (libigl's
+    ``fast_winding_number``; 4,000 points, a generator seeded by ``name``)."""
+    import igl
+
+    edges = mesh.edges_sorted
+    loop = edges[trimesh.grouping.group_rows(edges, require_count=1)]
+    if not len(loop):
+        return float(mesh.volume), 1.0
+    centre = mesh.vertices[np.unique(loop)].mean(0)
+    # orient each boundary edge as its face runs it, so the fan continues the surface
+    fe = mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    code = lambda e: np.sort(e, 1) @ np.array([1, len(mesh.vertices) + 1])  # noqa: E731
+    directed = fe[np.isin(code(fe), code(loop))]
+    v = np.vstack([mesh.vertices, centre])
+    f = np.vstack([mesh.faces, np.c_[directed[:, 1], directed[:, 0],
+                                     np.full(len(directed), len(mesh.vertices))]])
+    capped = trimesh.Trimesh(v, f, process=False)
+    volume = abs(float(capped.volume))
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    lo, hi = capped.bounds
+    pts = lo + (hi - lo) * rng.random((4000, 3))
+    fv = np.asarray(v, np.float64)
+    w_closed = np.abs(igl.fast_winding_number(fv, np.asarray(f, np.int64), pts))
+    pts = pts[w_closed > 0.5]
+    w = np.abs(igl.fast_winding_number(np.asarray(mesh.vertices, np.float64),
+                                       np.asarray(mesh.faces, np.int64), pts))
+    return volume, float((w > 0.9).mean()) if len(w) else 0.0
 
 
 # --------------------------------------------------------------------------- registry

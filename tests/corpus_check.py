@@ -8,7 +8,9 @@ views also give the volume identity V = sum(thickness) x pixel area:
 * ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %);
 * ``expect="shell"``: no flood, V <= 1.05 x surface area x shell thickness (every crossing
   counts one shell; the sum of the crossings over the image is at most the area), and on
-  every view and pixel thickness <= extent + hits x shell.
+  every view and pixel thickness <= extent + hits x shell;
+* ``expect="any"`` with a volume (a single-surface vase whose neck is so narrow that the
+  winding number calls its inside closed): V <= that volume (the capped vase) + 2 %.
 
 :func:`summarize` folds the results into the per-class table of docs/thickness.md.
 """
@@ -151,6 +153,11 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
                 cap = (1.05 * area + 4 * cam.pixel_area_at()) * shell
                 if vol > cap:
                     bad.append(f"flood: volume {vol:.4g} > area x shell {cap:.4g}")
+            elif case.volume is not None:  # ambiguous: filled or thin, never more than full
+                over = vol / case.volume - 1.0
+                if over > REL_TOL:
+                    bad.append(f"volume {vol:.5g} over the filled {case.volume:.5g} "
+                               f"({over:+.1%})")
         res.views.append(ViewResult(kind, vol, err,
                                     float(layers.unresolved.sum()) / max(hit, 1), hit))
         if bad:
