@@ -58,6 +58,7 @@ from typing import Optional
 import numpy as np
 
 from ._embree import embree_scene, extendable_scene
+from ._holefill import WRAPPED, loop_triangulations
 from .cleaning import column_bounds, radius_about
 
 log = logging.getLogger(__name__)
@@ -80,6 +81,8 @@ RIM_TURN = 0.25     # mean |cos| between the rim's faces and a lone opening's fa
 FLAT_RIM = 0.02     # off-plane distance (x mean radius) up to which a rim is flat
 SLIT_AMBIGUOUS = 0.08  # ambiguous volume share up to which a body with a slit is solid
 FAN_IN_SOLID = 0.1   # share of a closing fan inside material (|w| > 3/4): not filled
+FILL_CONSISTENT = 0.95  # share of the area of a loop's triangulation that must close
+# the surface consistently (render._holefill; else the loop keeps its fan)
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
 # non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
 
@@ -608,7 +611,11 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     """Fans that close the openings of the bodies ``solid`` (judged solid by winding
     number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
     :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
-    about 0 in a hole through a thin wall, both of whose sides are open). A body is left
+    about 0 in a hole through a thin wall, both of whose sides are open). A chain that
+    is one simple loop far from flat (off its plane by more than ``WRAPPED`` x its mean
+    radius) whose faces' planes miss one point (a hole wrapping around the edge of a
+    part thinner than the hole: a knife blade) is closed instead by
+    :func:`render._holefill.continued_triangulation` of its own vertices. A body is left
     open (decided by ``w`` at trace time) when one of its fans would coincide with another
     (:func:`coplanar_chains`: a wall open along a flat rim) or cut through what ``w`` calls
     material (:func:`fans_in_solid` above ``FAN_IN_SOLID``: parts with gaps between them).
@@ -632,6 +639,7 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     apex : (c, 3) float64
         New vertices, numbered from ``nv`` on.
     fan_faces : (t, 3) int64
+        The fans, then the triangulated loops.
     fan_body : (t,) int64
     """
     nv = len(vertices)
@@ -652,7 +660,7 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
     scale = _size(vertices)
-    apex = fill_apex(vertices, fm, he, ci, apex)
+    apex, meet = fill_apex(vertices, fm, he, ci, apex)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
@@ -662,9 +670,70 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     fill = ~np.isin(cb, skip)
     if not fill.any():
         return none
-    idx = np.cumsum(fill) - 1 + nv
-    e = fill[ci]
-    return (apex[fill], np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1), cb[ci[e]])
+    # loops far from flat that no point continues (around the edge of a part thinner
+    # than the hole): triangulated by their own vertices, continuing the surface on
+    # either side (render._holefill)
+    fan = fill.copy()
+    tri, tri_chain = np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    wrap = np.flatnonzero(fill & ~meet)
+    if len(wrap):
+        _, _, _, radius, off = chain_planes(vertices, he, ci, len(apex))
+        wrap = wrap[off[wrap] > WRAPPED * radius[wrap]]
+    if len(wrap):
+        sel = np.flatnonzero(np.isin(ci, wrap))
+        tri, tri_chain, done = loop_triangulations(
+            vertices, he[sel], fm[edge_faces(fm, he[sel], nv)], ci[sel], wrap)
+        if done.any():
+            keep = _consistent_fills(vertices, fm, he, ci, apex, fill, tri, tri_chain,
+                                     radius, scale)
+            tri, tri_chain = tri[keep[tri_chain]], tri_chain[keep[tri_chain]]
+            fan[np.unique(tri_chain)] = False
+    idx = np.cumsum(fan) - 1 + nv
+    e = fan[ci]
+    return (apex[fan], np.concatenate([np.stack([idx[ci[e]], he[e, 1], he[e, 0]], axis=1),
+                                       tri]),
+            np.concatenate([cb[ci[e]], cb[tri_chain]]))
+
+
+def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain, radius,
+                      scale):
+    """Which chains' triangulations ``tri`` (chain ``tri_chain``) close the surface
+    consistently: with every other chain of ``fill`` closed by its fan, the winding number
+    of the closed surface is 1 just behind and 0 just in front of (offset 1e-3 x the
+    chain's mean ``radius``) at the centroids of at least ``FILL_CONSISTENT`` of the area
+    of the chain's triangles. A triangulation of a loop around the rim of a wall much thinner
+    than the hole's sagitta crosses the other side's (the walls of a bowl 0.0008 thick
+    with holes of radius 0.023: +41 % on one view); such a chain keeps its fan.
+
+    Returns
+    -------
+    (nc,) bool
+        True for the chains whose triangulation is kept.
+    """
+    nv = len(vertices)
+    nc = len(apex)
+    own = np.zeros(nc, bool)
+    own[tri_chain] = True
+    e = fill[chain] & ~own[chain]
+    closed = np.concatenate([faces, tri, np.stack([nv + chain[e], edges[e, 1], edges[e, 0]],
+                                                  axis=1)])
+    pts = np.concatenate([vertices, apex])
+    a, b, c = (pts[tri[:, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1)
+    good = length > 0
+    n = n[good] / length[good, None]
+    off = (1e-3 * radius[tri_chain[good]])[:, None] * n
+    centre = (a + b + c)[good] / 3.0
+    w = CappedWinding(pts, closed, step=1e-6 * scale)(np.concatenate([centre - off,
+                                                                       centre + off]))
+    k = len(centre)
+    ok = (np.rint(w[:k]) == 1) & (np.rint(w[k:]) == 0)
+    area = length[good]
+    share = np.bincount(tri_chain[good], weights=area * ok, minlength=nc) / np.maximum(
+        np.bincount(tri_chain[good], weights=area, minlength=nc), 1e-300)
+    log.debug("consistent share of the triangulated loops: %s", share[np.unique(tri_chain)])
+    return share >= FILL_CONSISTENT
 
 
 def fill_apex(vertices, faces, edges, chain, centre):
@@ -689,7 +758,9 @@ def fill_apex(vertices, faces, edges, chain, centre):
 
     Returns
     -------
-    (nc, 3) float64
+    apex : (nc, 3) float64
+    meet : (nc,) bool
+        Whether the planes meet near one point (else ``apex`` is from the centroid).
     """
     face = edge_faces(faces, edges, len(vertices))
     a, b, c = (vertices[faces[face, k]] for k in range(3))
@@ -723,7 +794,7 @@ def fill_apex(vertices, faces, edges, chain, centre):
     mid = 0.5 * (lo + hi)
     big = radius_about(vertices, mid)
     r = np.linalg.norm(x - mid, axis=1)
-    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None]
+    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None], meet
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,

@@ -1,0 +1,180 @@
+"""Triangulations of boundary loops that continue the surface around them (private to
+:mod:`render`).
+
+A fan closes an opening well where the surface around it is continued by one point
+(:func:`render._inside.fill_apex`: a hole in a sphere, in a cone, across the edge of a
+box). A hole wider than the part it is cut in is thick has a boundary loop that wraps
+around the part's edge: along one side of a knife blade, across its edge, back along the
+other side. No point continues both sides; the fan to the loop's centroid cuts a wedge out
+of the blade (``holes_r5/011_032_knife`` of the corpus draw of seed 4: -7.1 %).
+:func:`continued_triangulation` closes such a loop by a triangulation of its own vertices
+(the dynamic programme over sub-polygons of Barequet and Sharir 1995, as in Liepa 2003,
+"Filling holes in meshes") whose triangles along the loop lie, as nearly as they can, in
+the planes of the faces they meet: the two sides are closed flat, each in its own plane,
+and the edge across (-0.3 % on that knife). Liepa's weight, the largest dihedral angle
+anywhere in the fill, rounds a square edge off instead (a slab 0.03 thick with a hole of
+radius 0.05 around its edge: -1.1 %, the fan -0.5 %, this weight 0.0 %).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+WRAPPED = 0.2  # off-plane distance (x mean radius) above which a loop whose faces' planes
+# miss one point is triangulated (a slice of a thin part: 0.3-1.2; a jagged cut across a
+# bumpy sphere: 0.03-0.08, a hole in a can: 0.09, closed by their fan)
+MAX_LOOP = 200  # loops of more half-edges keep their fan (the programme is O(n^3):
+# 0.26 s of process CPU time at 200)
+
+
+def loop_order(u, v):
+    """The vertices of one closed chain of half-edges ``u -> v`` (each (b,) int64) in
+    order, or None when the chain is not one simple loop (a vertex used twice: two holes
+    touching at a vertex).
+
+    Returns
+    -------
+    q : (b,) int64
+        Vertices, ``q[j] -> q[j + 1]`` (and ``q[-1] -> q[0]``) being half-edges.
+    order : (b,) int64
+        Index into ``u`` of the half-edge leaving ``q[j]``.
+    """
+    b = len(u)
+    if b < 3 or len(np.unique(u)) != b or len(np.unique(v)) != b:
+        return None
+    su = np.argsort(u)
+    pos = np.searchsorted(u[su], v)
+    pos = np.minimum(pos, b - 1)
+    nxt = su[pos]
+    if not np.array_equal(u[nxt], v):
+        return None  # a half-edge ends where none starts
+    order = np.empty(b, np.int64)
+    j = 0
+    for t in range(b):
+        order[t] = j
+        j = nxt[j]
+        if j == 0 and t < b - 1:
+            return None  # more than one loop
+    return u[order], order
+
+
+def _unit_normals(a, b, c):
+    """Unit normals (..., 3) of triangles a, b, c (zero for degenerate ones) and their
+    areas (...)."""
+    n = np.cross(b - a, c - a)
+    s = np.linalg.norm(n, axis=-1)
+    return n / np.maximum(s, 1e-300)[..., None], 0.5 * s
+
+
+def continued_triangulation(points, normals):
+    """Triangulate a closed loop by its own vertices so that the fill continues the
+    faces along the loop: least sum, over the loop's half-edges, of the dihedral angle
+    between the fill triangle on it and the face it bounds (x the half-edge's length; to
+    1e-6 of the loop's length), then least area.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Loop vertices; ``points[j] -> points[j + 1]`` (and ``points[-1] -> points[0]``)
+        are half-edges of faces of the surface.
+    normals : (n, 3) float64
+        Unit normal of the face holding half-edge ``j``.
+
+    Returns
+    -------
+    (n - 2, 3) int64
+        Triangles as indices into ``points``, oriented to close the surface (each holds
+        the reverse of the loop's half-edges).
+    """
+    p = np.asarray(points, np.float64)
+    n = len(p)
+    length = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
+    tol = 1e-6 * max(float(length.sum()), 1e-300)
+    cost = np.full((n, n), np.inf)
+    area = np.full((n, n), np.inf)
+    best = np.full((n, n), -1, np.int64)
+    i1 = np.arange(n - 1)
+    cost[i1, i1 + 1] = 0.0
+    area[i1, i1 + 1] = 0.0
+
+    def turn(t, j):  # dihedral angle x length at the loop's half-edge j
+        cos = np.einsum("...k,...k->...", t, normals[j])
+        return np.arccos(np.clip(cos, -1.0, 1.0)) * length[j]
+
+    for d in range(2, n):
+        i = np.arange(n - d)[:, None]           # (r, 1)
+        k = i + d
+        m = i + np.arange(1, d)[None, :]        # (r, d - 1)
+        # triangle (k, m, i): holds m -> i, i -> k and k -> m
+        t, a = _unit_normals(p[k], p[m], p[i])
+        c = cost[i, m] + cost[m, k]
+        first, last = m == i + 1, k == m + 1
+        c[first] += turn(t[first], np.broadcast_to(i, m.shape)[first])
+        c[last] += turn(t[last], m[last])
+        if d == n - 1:  # the chord (0, n - 1) is the loop's half-edge n-1 -> 0
+            c += turn(t, n - 1)
+        s = area[i, m] + area[m, k] + a
+        low = c.min(axis=1, keepdims=True)
+        pick = np.argmin(np.where(c <= low + tol, s, np.inf), axis=1)
+        r = np.arange(n - d)
+        cost[r, r + d] = c[r, pick]
+        area[r, r + d] = s[r, pick]
+        best[r, r + d] = m[r, pick]
+    out = np.empty((n - 2, 3), np.int64)
+    stack, o = [(0, n - 1)], 0
+    while stack:
+        i, k = stack.pop()
+        if k - i < 2:
+            continue
+        m = int(best[i, k])
+        out[o] = (k, m, i)
+        o += 1
+        stack += [(i, m), (m, k)]
+    return out
+
+
+def loop_triangulations(vertices, edges, held, chain, chains):
+    """:func:`continued_triangulation` of each of the chains ``chains`` of half-edges
+    that is one simple loop of at most ``MAX_LOOP`` half-edges.
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64
+    edges : (b, 2) int64
+        Half-edges u -> v (unbalanced: on the boundary of the surface).
+    held : (b, 3) int64
+        The face holding each half-edge.
+    chain : (b,) int64
+        Chain of each half-edge.
+    chains : (j,) int64
+        Chains to triangulate.
+
+    Returns
+    -------
+    tri : (t, 3) int64
+        Triangles (vertex indices) closing the chains done.
+    tri_chain : (t,) int64
+        Chain of each triangle.
+    done : (j,) bool
+        Chains closed by ``tri`` (the others: not a simple loop, or too long).
+    """
+    pts = np.asarray(vertices, np.float64)
+    chains = np.asarray(chains, np.int64)
+    done = np.zeros(len(chains), bool)
+    tris, owner = [], []
+    for t, c in enumerate(chains):
+        sel = np.flatnonzero(chain == c)
+        if len(sel) > MAX_LOOP:
+            continue
+        loop = loop_order(edges[sel, 0], edges[sel, 1])
+        if loop is None:
+            continue
+        q, order = loop
+        f = held[sel[order]]
+        normals = _unit_normals(pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]])[0]
+        tris.append(q[continued_triangulation(pts[q], normals)])
+        owner.append(np.full(len(q) - 2, c, np.int64))
+        done[t] = True
+    if not tris:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), done
+    return np.concatenate(tris), np.concatenate(owner), done
