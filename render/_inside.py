@@ -34,7 +34,9 @@ size (:func:`_demote_beside_shells`: its ``w`` was judged together with the othe
 (:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
 surface, whose winding number is an integer ray count, minus the fans' own winding number).
 :func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid
-body by fans where a fan fits them (the body becomes a closed solid:
+body by fans where a fan fits them, or by a triangulation of the loop continuing the faces
+along it where the loop wraps around the edge of a part thinner than the hole
+(:mod:`render._holefill`) (the body becomes a closed solid:
 ``winding_filled_bodies``); the others (``WSOLID``: coplanar openings of a wall open along a
 flat rim, cuts along two half-planes) keep their faces driving the winding counter like a
 closed solid's, and the rays whose crossings do not match (through a hole) get their
