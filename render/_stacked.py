@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from .cleaning import _ranges, directed_edges
+from .cleaning import _groups, _ranges
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,9 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     in one plane whose boxes meet (two parts standing on one floor, side by side) are
     stacked too: the count finds one patch there and the crossing counts as before.
 
+    About 0.1 us per solid face on a smooth scan (one sort of each grid's keys, one of the
+    candidate faces' edges; see :func:`_plane_groups` and :func:`_patches`).
+
     Parameters
     ----------
     vertices : (nv, 3) float
@@ -83,64 +86,26 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     """
     if keys is None:
         return None
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-
     idx, sign, *grids = keys
-    # faces in one plane with one orientation on either grid (a plane one grid's rounding
-    # splits is whole on the other): pairs of neighbours in the order of each grid's keys
-    ii, jj = [], []
-    for key in grids:
-        with np.errstate(over="ignore"):
-            key = key * np.int64(2) + (sign > 0)  # the normal along the canonical one
-        if not (np.diff(np.sort(key)) == 0).any():
-            continue  # every face in a plane of its own (a smooth surface)
-        order = np.argsort(key, kind="stable")
-        same = key[order[1:]] == key[order[:-1]]
-        ii.append(order[:-1][same])
-        jj.append(order[1:][same])
-    if not ii:
+    with np.errstate(over="ignore"):
+        # the normal along the canonical one
+        k0, k1 = (key * np.int64(2) + (sign > 0) for key in grids)
+    grouped = _plane_groups(k0, k1)
+    if grouped is None:
         return None
-    i, j = np.concatenate(ii), np.concatenate(jj)
-    mark = np.zeros(len(idx), bool)
-    mark[i] = True
-    mark[j] = True
-    nodes = np.flatnonzero(mark)
-    m = len(nodes)
-    pos = np.cumsum(mark) - 1  # face -> node
-    li, lj = pos[i], pos[j]
-    _, lab = connected_components(coo_matrix((np.ones(len(li)), (li, lj)), shape=(m, m)),
-                                  directed=False)
-    order = np.argsort(lab, kind="stable")
-    idx, grp = idx[nodes[order]], lab[order].astype(np.int64)
-    # patches: faces of one group joined across an edge (either vertex order)
-    f = np.asarray(faces, dtype=np.int64)
-    fm = f[idx]
-    a, b = directed_edges(fm)
-    nv = np.int64(len(vertices))
-    edge = np.minimum(a, b) * nv + np.maximum(a, b)
-    owner = np.repeat(np.arange(len(idx)), 3)
-    eo = np.argsort(edge, kind="stable")
-    es, oo = edge[eo], owner[eo]
-    same = (es[1:] == es[:-1]) & (grp[oo[1:]] == grp[oo[:-1]])
-    i, j = oo[:-1][same], oo[1:][same]
-    n = len(idx)
-    _, patch = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)),
-                                    directed=False)
-    patch = patch.astype(np.int64)
-    # groups with two patches or more (grp is sorted: a patch lies in one group)
-    ps = np.sort(patch + grp * n)  # grp * n + patch: patches in group order
-    distinct = np.ones(n, bool)
-    distinct[1:] = ps[1:] != ps[:-1]
-    per_group = np.bincount(ps[distinct] // n, minlength=int(grp[-1]) + 1)
-    keep = per_group[grp] >= 2
-    if not keep.any():
+    at, grp = grouped
+    idx = idx[at]
+    found = _patches(faces, idx, len(vertices), grp)
+    if found is None:
         return None
-    idx, grp, patch = idx[keep], grp[keep], patch[keep]
+    sel, patch = found
+    idx, grp = idx[sel], grp[sel]
+    f = np.asarray(faces)
     st = _build(vertices, f, idx, grp, patch)
     # only patches whose box meets the box of another patch of their group can stack
-    size = float(np.ptp(np.asarray(vertices, dtype=np.float64), axis=0).max()) or 1.0
+    # np.ptp of the float64 vertices (min and max are exact in their own dtype)
+    vt = np.ascontiguousarray(np.asarray(vertices).T)
+    size = float((vt.max(axis=1).astype(np.float64) - vt.min(axis=1)).max()) or 1.0
     pad = 1e-6 * size
     g = st.patch_group
     deg = st.gptr[g + 1] - st.gptr[g]
@@ -156,6 +121,152 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
         return st
     keep = over[st.face_patch[idx]]
     return _build(vertices, f, idx[keep], grp[keep], patch[keep])
+
+
+def _sorted_pairs(hi, lo):
+    """``(hi, lo)`` of non-negative int64 pairs sorted by ``hi``, then ``lo``: one plain
+    sort of ``hi << b | lo`` where that fits in 63 bits (~10x faster than a stable
+    argsort), else a lexsort."""
+    if not len(hi):
+        return hi, lo
+    b = int(lo.max()).bit_length()
+    if int(hi.max()).bit_length() + b <= 63:
+        s = np.sort((hi << b) | lo)
+        return s >> b, s & np.int64((1 << b) - 1)
+    order = np.lexsort((lo, hi))
+    return hi[order], lo[order]
+
+
+def _plane_groups(k0, k1):
+    """Faces in one plane on either grid: the connected components of the faces with
+    equal keys on one grid or the other.
+
+    Parameters
+    ----------
+    k0, k1 : (k,) int64
+        Plane keys (with the orientation) of the faces on the two grids.
+
+    Returns
+    -------
+    ``(at (n,) int64, grp (n,) int64)`` or None (every face in a plane of its own)
+        The faces (positions in ``k0``) in groups of two or more, group by group, in
+        order of position within a group, and their group: groups numbered 0.. in order
+        of their first face.
+
+    Notes
+    -----
+    One sort of ``k0`` makes its classes (equal keys); classes are joined where they share
+    a ``k1`` key, found among one entry per class and run of ``k1`` within it (a plane one
+    grid's rounding splits is rare: a few entries more than classes).
+    """
+    k = len(k0)
+    if k < 2:
+        return None
+    # a smooth surface: every face in a plane of its own on both grids (a plain sort each)
+    if not any((np.diff(np.sort(x)) == 0).any() for x in (k0, k1)):
+        return None
+    o, new = _groups(k0, stable=False)
+    cs = np.cumsum(new) - 1  # class at each sorted position
+    starts = np.flatnonzero(new)
+    nc = len(starts)
+    t = k1[o]
+    run = new.copy()
+    run[1:] |= t[1:] != t[:-1]
+    ent = np.flatnonzero(run)
+    ek, ec = t[ent], cs[ent]
+    oe = np.argsort(ek)
+    link = ek[oe[1:]] == ek[oe[:-1]]
+    a, b = ec[oe[:-1]][link], ec[oe[1:]][link]
+    cross = a != b
+    size = np.diff(np.r_[starts, k])
+    first = np.minimum.reduceat(o, starts)  # lowest position of each class
+    if cross.any():
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        a, b = a[cross], b[cross]
+        ncomp, comp = connected_components(
+            coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(nc, nc)), directed=False)
+        comp = comp.astype(np.int64)
+        csize = np.bincount(comp, weights=size, minlength=ncomp)
+        cfirst = np.full(ncomp, k, np.int64)
+        np.minimum.at(cfirst, comp, first)
+    else:
+        comp, csize, cfirst = np.arange(nc), size, first
+    kc = np.flatnonzero(csize >= 2)
+    if not len(kc):
+        return None
+    rank = np.full(len(csize), -1, np.int64)
+    rank[kc[np.argsort(cfirst[kc])]] = np.arange(len(kc))
+    gp = np.empty(k, np.int64)
+    gp[o] = rank[comp[cs]]
+    at = np.flatnonzero(gp >= 0)
+    grp, at = _sorted_pairs(gp[at], at)
+    return at, grp
+
+
+def _patches(faces, idx, nv: int, grp):
+    """The faces of the groups with two patches or more (faces of one group joined across
+    an edge, either vertex order) and their patch.
+
+    Parameters
+    ----------
+    faces : (nf, 3) int
+    idx : (n,) int64
+        The faces of the groups, group by group.
+    nv : int
+        Number of vertices.
+    grp : (n,) int64
+        Group of each of them (sorted).
+
+    Returns
+    -------
+    ``(sel (s,) int64, patch (s,) int64)`` or None (no group with two patches)
+        Positions in ``idx`` and patch labels (numbered in order of their first face).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(idx)
+    nv = np.int64(nv)
+    # edges of one group used by two faces: consecutive in the order of (edge, face); the
+    # code of edge (a, b) is min * nv + max, for each of the three edges of every face
+    ft = np.ascontiguousarray(np.asarray(faces).T)
+    c = [ft[k].take(idx) for k in range(3)]
+    bits = max(n - 1, 1).bit_length()
+    code = np.empty(3 * n, np.int64)
+    for k in range(3):
+        x, y = c[k], c[(k + 1) % 3]
+        part = code[k * n:(k + 1) * n]
+        np.minimum(x, y, out=part)
+        part *= nv
+        part += np.maximum(x, y)
+    if (int(nv) ** 2 - 1).bit_length() + bits <= 63:
+        # one plain sort of code << bits | face (an equal code differs below bit `bits`)
+        code <<= bits
+        owner = np.arange(n, dtype=np.int64)
+        for k in range(3):
+            code[k * n:(k + 1) * n] |= owner
+        code.sort()
+        eq = np.flatnonzero((code[1:] ^ code[:-1]) < (1 << bits))
+        low = np.int64((1 << bits) - 1)
+        i, j = code[eq] & low, code[eq + 1] & low
+    else:
+        es, oo = _sorted_pairs(code, np.tile(np.arange(n, dtype=np.int64), 3))
+        eq = np.flatnonzero(es[1:] == es[:-1])
+        i, j = oo[eq], oo[eq + 1]
+    same = grp[i] == grp[j]
+    i, j = i[same].astype(np.int32), j[same].astype(np.int32)
+    npatch, patch = connected_components(coo_matrix((np.ones(len(i), np.int8), (i, j)),
+                                                    shape=(n, n)), directed=False)
+    patch = patch.astype(np.int64)
+    # groups with two patches or more (a patch lies in one group)
+    group_of = np.empty(npatch, np.int64)
+    group_of[patch] = grp
+    keep = np.flatnonzero(np.bincount(group_of)[grp] >= 2)
+    if not len(keep):
+        return None
+    return keep, patch[keep]
 
 
 def _build(vertices, f, idx, grp, patch) -> Stacked:
@@ -207,7 +318,7 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
     -------
     (k,) int32 or None
         The number of patches of the hit face's group with a face crossed within ``step``
-        of the hit (at least 1); None when no crossing is of a stacked face.
+        of the hit (at least 1); None when that is 1 for every crossing.
     """
     ph = st.face_patch[prim]
     ci = np.flatnonzero(ph >= 0)
@@ -227,9 +338,8 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
     near = (q != ph[cr]) & (p[cr] >= st.lo[q] - pad).all(axis=1) & \
         (p[cr] <= st.hi[q] + pad).all(axis=1)
     cr, q = cr[near], q[near]
-    out = np.ones(len(prim), np.int32)
     if not len(q):
-        return out
+        return None
     # their faces: (crossing, face) pairs, in blocks of at most _PAIRS
     size = st.pptr[q + 1] - st.pptr[q]
     found = np.zeros(len(q), bool)
@@ -243,8 +353,10 @@ def coincident_count(st: Stacked, prim, org, dirs, tf, step: float,
         hit = _crosses(st, m, p[cr[pair]], d[cr[pair]], step, tol)
         found[np.unique(pair[hit])] = True
         a = b
-    k = 1 + np.bincount(cr[found], minlength=len(ci))
-    out[ci] = k
+    if not found.any():
+        return None
+    out = np.ones(len(prim), np.int32)
+    out[ci] = 1 + np.bincount(cr[found], minlength=len(ci))
     return out
 
 

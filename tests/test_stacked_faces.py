@@ -15,7 +15,7 @@ import trimesh
 
 from render import Camera, look_at
 from render._intervals import plane_keys
-from render._stacked import stacked_faces
+from render._stacked import _patches, _plane_groups, stacked_faces
 from render.raycast import TraceOptions, Tracer
 
 from tests.corpus import union_volume
@@ -112,3 +112,73 @@ def test_vhacd_box_of_the_seed_1_draw_keeps_its_union_volume():
     assert r.ok, (r.failures, r.info)
     assert r.max_error < 0.002, r.max_error
     assert max(v.unresolved for v in r.views) < 0.01, [v.unresolved for v in r.views]
+
+
+def _components(n, pairs):
+    """Connected components of ``n`` nodes joined by ``pairs`` (a plain union-find): the
+    label of each node is its component's lowest node."""
+    parent = list(range(n))
+
+    def root(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in pairs:
+        ra, rb = root(int(a)), root(int(b))
+        parent[max(ra, rb)] = min(ra, rb)
+    return np.array([root(x) for x in range(n)])
+
+
+@pytest.mark.parametrize("split", [0.0, 0.1, 1.0])
+def test_plane_groups_are_the_components_of_equal_keys_on_either_grid(split):
+    # keys from few values (many equal ones); the second grid equals the first except
+    # for a share `split` of the faces (a plane one grid's rounding splits)
+    rng = np.random.default_rng(7)
+    k0 = rng.integers(0, 60, 300).astype(np.int64) * 1_000_003
+    k1 = np.where(rng.random(300) < split, rng.integers(0, 60, 300) * 7_919, k0 + 1)
+    n = len(k0)
+    pairs = [(a, b) for a in range(n) for b in range(a + 1, n)
+             if k0[a] == k0[b] or k1[a] == k1[b]]
+    root = _components(n, pairs)
+    size = np.bincount(root, minlength=n)
+    grouped = np.flatnonzero(size[root] >= 2)
+    at, grp = _plane_groups(k0, k1)
+    # faces in groups of two or more, group by group in order of their first face
+    firsts = np.unique(root[grouped])
+    want_grp = np.searchsorted(firsts, root[grouped])
+    order = np.lexsort((grouped, want_grp))
+    np.testing.assert_array_equal(at, grouped[order])
+    np.testing.assert_array_equal(grp, want_grp[order])
+    assert _plane_groups(np.arange(5) * 3, np.arange(5) * 5) is None
+
+
+def test_patches_are_the_faces_of_a_group_joined_across_an_edge():
+    # a subdivided box, a second one touching it along a vertical edge (floors and tops in
+    # its planes, joined at a vertex only) and a third overlapping it up to its top (two
+    # coincident tops, triangulated differently): patches against a union-find of the
+    # faces of one group sharing an edge; the packed sort and the lexsort (a vertex count
+    # whose edge codes do not fit beside the face numbers) give the same
+    a = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]]).subdivide()
+    b = trimesh.creation.box(bounds=[[1, 1, 0], [2, 2, 1]]).subdivide()
+    c = trimesh.creation.box(bounds=[[0, 0, 0.2], [1, 1, 1]])
+    mesh = trimesh.util.concatenate([a, b, c])
+    mesh.merge_vertices()
+    v, f = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
+    keys = plane_keys(v, f, np.ones(len(f), bool))
+    at, grp = _plane_groups(*(k * 2 + (keys[1] > 0) for k in keys[2:]))
+    idx = keys[0][at]
+    fs = [set(f[i].tolist()) for i in idx]
+    pairs = [(p, q) for p in range(len(idx)) for q in range(p + 1, len(idx))
+             if grp[p] == grp[q] and len(fs[p] & fs[q]) >= 2]
+    root = _components(len(idx), pairs)
+    per_group = np.array([len(set(root[grp == g])) for g in grp])
+    want = np.flatnonzero(per_group >= 2)
+    assert len(want) and len(want) < len(idx)  # some groups of one patch, some of more
+    for nv in (len(v), 2 ** 40):
+        sel, patch = _patches(f, idx, nv, grp)
+        np.testing.assert_array_equal(sel, want)
+        # the same partition, patches numbered in order of their first face
+        np.testing.assert_array_equal(np.unique(patch, return_inverse=True)[1],
+                                      np.unique(root[want], return_inverse=True)[1])
