@@ -59,37 +59,44 @@ def collect_crossings(scene, org, dirs, step, max_hits):
     org = np.array(org, dtype=np.float32)
     live = np.arange(n)
     tb = np.zeros(n)
-    lastp = np.full(n, -1, np.int64)
+    lastp = None  # the face each live ray hit last (none before the first cast)
     step32 = np.float32(step)
+    d = dirs  # the directions of the live rays
     out_r, out_t, out_p, out_e = [], [], [], []
     for _ in range(max_hits):
-        d = dirs if shared else np.take(dirs, live, axis=0)
         res = scene.run(org, d, output=1)
-        prim = res["primID"].astype(np.int64)
-        keep = np.flatnonzero(prim >= 0)
-        if not len(keep):
+        prim = res["primID"]
+        hit = prim >= 0
+        k = int(np.count_nonzero(hit))
+        if not k:
             break
-        if len(keep) < len(live):
-            live, org, tb, lastp = live[keep], np.take(org, keep, axis=0), tb[keep], lastp[keep]
-            d = dirs if shared else np.take(d, keep, axis=0)
-            prim = prim[keep]
-            tf = res["tfar"][keep]
-            ng = np.take(res["Ng"], keep, axis=0)
-        else:
-            tf, ng = res["tfar"], res["Ng"]
-        dup = prim == lastp
-        if dup.any():
+        tf, ng = res["tfar"], res["Ng"]
+        if k < len(live):
+            keep = np.flatnonzero(hit)
+            live, org, tb = live[keep], np.take(org, keep, axis=0), tb[keep]
+            if lastp is not None:
+                lastp = lastp[keep]
+            if not shared:
+                d = np.take(d, keep, axis=0)
+            prim, tf, ng = prim[keep], tf[keep], np.take(ng, keep, axis=0)
+        prim = prim.astype(np.int64)
+        # (the normals of hits only: no garbage, no need for _dot's error state)
+        dd = d[0] if shared else d.T
+        enter = (ng[:, 0] * dd[0] + ng[:, 1] * dd[1] + ng[:, 2] * dd[2]) < 0
+        t = tb + tf.astype(np.float64)
+        dup = None if lastp is None else prim == lastp
+        if dup is not None and dup.any():
             real = ~dup
             out_r.append(live[real])
-            out_t.append((tb + tf.astype(np.float64))[real])
+            out_t.append(t[real])
             out_p.append(prim[real])
-            out_e.append((_dot(ng, d) < 0)[real])
+            out_e.append(enter[real])
             adv = tf + step32 + np.where(dup, np.float32(15 * step), np.float32(0))
         else:  # no face hit twice in a row: nothing to drop, no extra step
             out_r.append(live)
-            out_t.append(tb + tf.astype(np.float64))
+            out_t.append(t)
             out_p.append(prim)
-            out_e.append(_dot(ng, d) < 0)
+            out_e.append(enter)
             adv = tf + step32
         _advance(org, d, adv)
         tb = tb + adv.astype(np.float64)

@@ -189,7 +189,15 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
     queries = _judge_queries(vertices, f, fb, candidates, lo, hi, size,
                              np.random.default_rng(seed))
-    w = field(queries.reshape(-1, 3)).reshape(k, 2 * N_SURFACE + N_VOLUME)
+    # openings measured against the largest judged body whose box holds the body's (the
+    # inner wall of a hollow ball with holes through both walls: the ball's size)
+    inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
+        (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
+    outer = np.where(inside, size[None, :], 0.0).max(axis=1)
+    # the opening test's fan samples cast with the queries (the same values as apart)
+    plan = opening_samples(field, vertices, vb, outer, MAX_OPENING)
+    w, *w_fan = field.many([queries.reshape(-1, 3)] + ([] if plan is None else [plan[0]]))
+    w = w.reshape(k, 2 * N_SURFACE + N_VOLUME)
     behind, front, vol = (w[:, :N_SURFACE], w[:, N_SURFACE:2 * N_SURFACE],
                           w[:, 2 * N_SURFACE:])
     flip, surface = _surface_shares(behind, front)
@@ -199,12 +207,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     # share of the ambiguous among the non-outside samples (at least a quarter of all:
     # the bounding box of a cavity's wall holds almost no material)
     ambiguous = amb / np.maximum(amb + inn, N_VOLUME // 4)
-    # openings measured against the largest judged body whose box holds the body's (the
-    # inner wall of a hollow ball with holes through both walls: the ball's size)
-    inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
-        (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
-    outer = np.where(inside, size[None, :], 0.0).max(axis=1)
-    opening, slit, mouth = opening_depth(field, vertices, vb, outer, MAX_OPENING, faces=f)
+    opening, slit, mouth = opening_verdict(plan, w_fan[0] if w_fan else None, outer, faces=f)
     verdict = np.full(k, UNCERTAIN, np.int8)
     # a slit is judged by the share of ambiguous volume samples it leaves, as a whole; a
     # container's mouth, however narrow, leaves the body open
@@ -372,15 +375,20 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, face
         ``FLAT_RIM`` x its mean radius, its faces' normals at a mean ``|cos|`` below
         ``RIM_TURN`` to its fan's normal.
     """
+    plan = opening_samples(field, vertices, owner, size, min_depth, n_fan)
+    return opening_verdict(plan, None if plan is None else field(plan[0]), size, faces)
+
+
+def opening_samples(field, vertices, owner, size, min_depth, n_fan: int = 48):
+    """The points of the closing fans at which :func:`opening_depth` needs ``w`` and what
+    :func:`opening_verdict` needs with them: ``(points (p, 3), ...)``, or None (no chain to
+    sample). Arguments as :func:`opening_depth`; the points are its ``field``'s queries, so
+    they can be cast together with others (:meth:`CappedWinding.many`)."""
     from scipy.spatial import cKDTree
 
-    k = len(size)
-    out = np.zeros(k)
-    slit = np.zeros(k, bool)
-    mouth = np.zeros(k, bool)
     e = field.cap_edges
     if not len(e):
-        return out, slit, mouth
+        return None
     pts = np.asarray(vertices, np.float64)
     ci, apex = fan_chains(pts, e) if field.chains is None else field.chains
     body = owner[e[:, 0]]
@@ -390,7 +398,7 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, face
     cb[ci] = body
     todo = np.flatnonzero(reach > min_depth * size[cb])
     if not len(todo):
-        return out, slit, mouth
+        return None
     # boundary polylines sampled at 1/100 of the smallest body size judged here
     h = 0.01 * float(size[cb[todo]].min())
     a, b = pts[e[:, 0]], pts[e[:, 1]]
@@ -399,7 +407,21 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, face
     frac = (np.arange(len(seg)) - np.repeat(np.cumsum(m) - m, m)) / np.repeat(m, m)
     tree = cKDTree(a[seg] + frac[:, None] * (b - a)[seg])
     q, qc = fan_samples(pts, e, ci, apex, todo, size[cb], n_fan)
-    w = np.abs(field(q))
+    return q, qc, tree, seg, ci, cb, a, apex, e, pts
+
+
+def opening_verdict(plan, w, size, faces=None):
+    """:func:`opening_depth`'s ``(depth, slit, mouth)`` from :func:`opening_samples`'
+    ``plan`` and the winding number ``w`` (p,) at its points (both None: no chain
+    sampled)."""
+    k = len(size)
+    out = np.zeros(k)
+    slit = np.zeros(k, bool)
+    mouth = np.zeros(k, bool)
+    if plan is None:
+        return out, slit, mouth
+    q, qc, tree, seg, ci, cb, a, apex, e, pts = plan
+    w = np.abs(w)
     amb = (w > W_OUT) & (w < W_IN)
     if amb.any():
         lone = _ambiguous_reach(tree, seg, ci, cb, a, apex, q[amb], qc[amb], size, out, slit)
@@ -1088,11 +1110,29 @@ class CappedWinding:
 
     def __call__(self, points, seed: int = 0) -> np.ndarray:
         """w_F at (k, 3) ``points`` (one ray each, in random directions)."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        d = np.random.default_rng(seed).normal(size=points.shape)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        k = len(points)
-        return self.at_rays(points, d, np.arange(k), np.zeros(k))
+        return self.many([points], seed)[0]
+
+    def many(self, point_sets, seed: int = 0) -> list:
+        """``[self(p, seed) for p in point_sets]``, the rays of all sets cast together:
+        one pass of re-casts instead of one per set (each ray's crossings do not depend
+        on the others, and each set gets the directions and the arithmetic of its own
+        call, so the values are the same)."""
+        sets = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets]
+        dirs = []
+        for p in sets:
+            d = np.random.default_rng(seed).normal(size=p.shape)
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            dirs.append(d)
+        if len(sets) == 1:
+            k = len(sets[0])
+            return [self.at_rays(sets[0], dirs[0], np.arange(k), np.zeros(k))]
+        er, et, es = self.crossings(np.concatenate(sets), np.concatenate(dirs))
+        first = np.cumsum([0] + [len(p) for p in sets])
+        cut = np.searchsorted(er, first)
+        return [self.at_rays(p, d, np.arange(len(p)), np.zeros(len(p)),
+                             events=(er[cut[i]:cut[i + 1]] - first[i], et[cut[i]:cut[i + 1]],
+                                     es[cut[i]:cut[i + 1]]))
+                for i, (p, d) in enumerate(zip(sets, dirs))]
 
     def on_lines(self, points, seed: int = 0, tries: int = 3, reject=None):
         """w_F at (k, 3) ``points`` from whole lines through them, checked.
