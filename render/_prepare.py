@@ -328,14 +328,14 @@ def _marked_edges(faces, mark):
     return faces[rows][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[mark[rows].reshape(-1)]
 
 
-def _fill_small_holes(vertices, faces, boundary, max_perimeter):
-    """Fan-fill boundary loops shorter than ``max_perimeter``.
+def _fill_small_holes(vertices, fe, max_perimeter):
+    """Fan-fill boundary loops (of the boundary half-edges ``fe`` (k, 2), as
+    :func:`_marked_edges` gives them) shorter than ``max_perimeter``.
 
     Returns ``(new_vertices (k,3), new_faces (j,3) with indices >= len(vertices) for the
     new vertices, n_filled, n_left)``; ``None`` when the boundary is not a set of simple
     loops.
     """
-    fe = _marked_edges(faces, boundary)
     nxt = {}
     for u, v in fe.tolist():
         if u in nxt:
@@ -552,7 +552,7 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
         if bal.all() or fill_holes <= 0 or not bnd.any():
             body_balanced[b] = bal.all()
             continue
-        fill = _fill_body_holes(vertices, f, bnd, fill_holes, nv_total)
+        fill = _fill_body_holes(vertices, f, open_edges[b], fill_holes, nv_total)
         if fill is None:
             continue
         nv_new, nf_new, n_filled = fill
@@ -570,10 +570,10 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
     return vertices, faces, body, flat, open_edges
 
 
-def _fill_body_holes(vertices, f, boundary, fill_holes, nv_total):
-    """Fill the holes of one open body (faces ``f`` of ``vertices``, boundary edges
-    ``boundary`` (k, 3) bool) when all are shorter than ``fill_holes`` x the body's size
-    and the filled body is a balanced closed surface.
+def _fill_body_holes(vertices, f, fe, fill_holes, nv_total):
+    """Fill the holes of one open body (faces ``f`` of ``vertices``, boundary half-edges
+    ``fe`` (k, 2) of :func:`_marked_edges`) when all are shorter than ``fill_holes`` x the
+    body's size and the filled body is a balanced closed surface.
 
     Returns ``(new vertices (j, 3), new faces with new vertices numbered from nv_total,
     holes filled)``, or None when the body stays as found.
@@ -582,7 +582,7 @@ def _fill_body_holes(vertices, f, boundary, fill_holes, nv_total):
     fv = vertices[np.flatnonzero(np.bincount(f.reshape(-1)))]  # = np.unique(f), faster
     lo, hi = column_bounds(fv)
     size = float(np.linalg.norm(hi - lo))
-    filled = _fill_small_holes(vertices, f, boundary, fill_holes * size)
+    filled = _fill_small_holes(vertices, fe, fill_holes * size)
     if filled is None or filled[2] == 0:
         return None
     nv_new, nf_new, n_filled, n_left = filled

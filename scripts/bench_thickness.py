@@ -24,8 +24,10 @@ on bumpy spheres of 1k, 10k, 100k and 1M faces (``--model-sizes``), the benchmar
 meshes and bumpy spheres of 10k, 100k and 1M faces with a cap cut off (``--open-sizes``:
 open, judged solid by the winding number and closed by fans, so the inside rule's
 winding-number work is in their figures; most ShapeNet models are open). Both are timed
-interleaved in one process, best of ``--repeats``; the summary gives the closed and the
-open rows apart.
+interleaved in one process, best of ``--repeats``; the setup and build figures best of more
+interleaved pairs where they are quick (up to ``SETUP_BUDGET`` = 1 s of pairs, at most 30:
+a best of 3 of a few milliseconds is noisy on a loaded machine); the summary gives the
+closed and the open rows apart.
 
 Examples
 --------
@@ -229,6 +231,11 @@ def model_cameras(mesh, n: int, px: int):
     return out
 
 
+# setup / build pairs per mesh: --repeats, then more up to this many seconds of them
+SETUP_BUDGET = 1.0
+SETUP_REPEATS = 30
+
+
 def bench_model(name, mesh, views, px, repeats):
     """Setup and per-model cost from a fresh mesh, ours vs trimesh (interleaved)."""
     from trimesh.ray.ray_pyembree import RayMeshIntersector
@@ -263,6 +270,19 @@ def bench_model(name, mesh, views, px, repeats):
         for o, d in rays:
             run_trimesh(inter, fresh, o, d)
         t["trimesh"] = min(t["trimesh"], _clock() - t0)
+    # the setup figure takes milliseconds on small meshes, where a best of 3 on a loaded
+    # machine is noisy: more interleaved setup / build pairs, up to SETUP_BUDGET seconds
+    # (both sides alike; at most SETUP_REPEATS pairs in all)
+    extra = min(SETUP_REPEATS, int(SETUP_BUDGET / (t["setup"] + t["build"]))) - repeats
+    for _ in range(max(0, extra)):
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        Tracer(fresh).trace_rays(one_o, one_d)
+        t["setup"] = min(t["setup"], _clock() - t0)
+        fresh = trimesh.Trimesh(V, F, process=False)
+        t0 = _clock()
+        RayMeshIntersector(fresh).intersects_location(one_o, one_d, multiple_hits=True)
+        t["build"] = min(t["build"], _clock() - t0)
     setup = t["setup"]
     return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3,
                 trimesh_build_ms=t["build"] * 1e3,
