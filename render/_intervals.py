@@ -19,7 +19,7 @@ from ._crossings import _advance, _dot
 from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
 from ._stacked import coincident_count
-from .cleaning import _ranges
+from .cleaning import _in_sorted, _ranges
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -511,23 +511,6 @@ def contact_faces(vertices, faces, solid, tol_normal: float = 1e-3,
 
 
 _BLOCK = 16384  # faces per block of :func:`_plane_keys`
-
-
-def _in_sorted(key, values):
-    """Whether each of ``key`` (n,) int64 is in ``values`` (k,) int64, sorted: a table
-    of the values' low bits first (a few ms for a million keys, where a search of every
-    key among the values costs ~45 ms and np.isin's sort more), then a search for the
-    keys it lets through only. Exact (a shared low-bit pattern only lets a key through)."""
-    bits = min(22, max(12, (8 * len(values)).bit_length()))
-    low = np.int64((1 << bits) - 1)
-    table = np.zeros(1 << bits, bool)
-    table[values & low] = True
-    cand = np.flatnonzero(table[key & low])
-    out = np.zeros(len(key), bool)
-    if len(cand) and len(values):
-        kc = key[cand]
-        out[cand] = values[np.minimum(np.searchsorted(values, kc), len(values) - 1)] == kc
-    return out
 
 
 def plane_keys(vertices, faces, solid, tol_normal: float = 1e-3, tol_offset: float = 1e-4):

@@ -123,6 +123,23 @@ def unique_rows(a) -> Tuple[np.ndarray, np.ndarray]:
     return order[new], _inverse(order, new)
 
 
+def _in_sorted(key, values):
+    """Whether each of ``key`` (n,) int64 is in ``values`` (k,) int64, sorted: a table
+    of the values' low bits first (a few ms for a million keys, where a search of every
+    key among the values costs ~45 ms and np.isin's sort more), then a search for the
+    keys it lets through only. Exact (a shared low-bit pattern only lets a key through)."""
+    bits = min(22, max(12, (8 * len(values)).bit_length()))
+    low = np.int64((1 << bits) - 1)
+    table = np.zeros(1 << bits, bool)
+    table[values & low] = True
+    cand = np.flatnonzero(table[key & low])
+    out = np.zeros(len(key), bool)
+    if len(cand) and len(values):
+        kc = key[cand]
+        out[cand] = values[np.minimum(np.searchsorted(values, kc), len(values) - 1)] == kc
+    return out
+
+
 # --------------------------------------------------------------------------- vertices
 def merge_by_position(vertices, faces):
     """Merge vertices with identical positions (to ~1e-9 of the scale).
@@ -326,11 +343,9 @@ def _open_state(fwd, rev, src, dst, nv):
     once[:-1] &= first[1:]
     single = su[once]
     loop = src == dst  # (a repeated vertex) its own reverse: used, not a boundary
-    boundary = np.zeros(len(und), bool)
-    if len(single):
-        boundary = single[np.minimum(np.searchsorted(single, und), len(single) - 1)] == und
-        if loop.any():
-            boundary &= ~loop
+    boundary = _in_sorted(und, single)  # (a low-bit table first: ~4x less than a search)
+    if loop.any():
+        boundary &= ~loop
     # undirected edges a < b in order of a * nv + b (each code once, loops a -> a left
     # out): each edge used a -> b (net 0 when its reverse is used too, else +1), and the
     # boundary edges used b -> a only (net -1)
