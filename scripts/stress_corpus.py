@@ -28,8 +28,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.corpus import CLASSES, REL_TOL, corpus  # noqa: E402
-from tests.corpus_check import (BEYOND_LIMIT, check_case, stated_bound_failures,  # noqa: E402
-                                 summarize, table, view_rng)
+from tests.corpus_check import (check_case, held_failures,  # noqa: E402
+                                 stated_bound_failures, summarize, table, view_rng)
 
 
 def main(argv=None) -> int:
@@ -73,25 +73,29 @@ def main(argv=None) -> int:
     rows = summarize(results, cases)
     print()
     print(table(rows))
-    # classes beyond the stated hole size are held to the stated bound, not to the 2 %
-    beyond = [r for r in results if r.cls in BEYOND_LIMIT and not r.ok]
-    failed = [r for r in results if not r.ok and r.cls not in BEYOND_LIMIT]
-    broken = [r for r in beyond if stated_bound_failures(r)]
-    for r in broken:
-        print(f"FAIL {r.name}: beyond the stated hole size and outside the stated bound: "
-              f"{stated_bound_failures(r)[0]}")
+    # holes beyond the stated size are held to the stated bound, not to the 2 %
+    beyond = [r for r in results if r.beyond and not r.ok]
+    failed = held_failures(results)
+    for r in failed:
+        if r.beyond:
+            print(f"FAIL {r.name}: beyond the stated hole size ({'; '.join(r.beyond)}) and "
+                  f"outside the stated bound: {stated_bound_failures(r)[0]}")
     n_views = sum(len(r.views) for r in results)
-    print(f"\n{len(results)} meshes, {n_views} views traced, {len(failed)} meshes failed "
+    print(f"\n{len(results)} meshes, {n_views} views traced, "
+          f"{len([r for r in failed if not r.beyond])} meshes failed "
           f"(volume tolerance {REL_TOL:.0%}), {wall:.0f} s")
     if beyond:
-        print(f"beyond the stated hole size ({', '.join(sorted(BEYOND_LIMIT))}): {len(beyond)} "
-              f"meshes outside {REL_TOL:.0%}, {len(broken)} of them outside the stated bound "
-              "(docs/thickness.md, 'Limits of the inside rule')")
-    failed += broken
+        print(f"beyond the stated hole size: {len(beyond)} meshes outside {REL_TOL:.0%}, "
+              f"{len([r for r in failed if r.beyond])} of them outside the stated bound "
+              "(docs/thickness.md, 'Limits of the inside rule'):")
+        for r in beyond:
+            print(f"  {r.name}: {'; '.join(r.beyond)}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump([dict(name=r.name, cls=r.cls, expect=r.expect, faces=r.faces,
                             info=r.info, failures=r.failures, seconds=r.seconds,
+                            beyond=r.beyond, reach=cases[r.name].reach,
+                            split=cases[r.name].split, through=cases[r.name].through,
                             views=[v.__dict__ for v in r.views]) for r in results], fh,
                       indent=1)
     return 1 if failed else 0

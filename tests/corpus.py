@@ -65,6 +65,14 @@ class Case:
         What was done, e.g. the hole size.
     hole : float or None
         Largest hole perimeter / bounding-box diagonal, for the hole classes.
+    reach : float or None
+        The holes' actual radius / diagonal, for the ``holes_*`` classes
+        (:func:`hole_radius`).
+    split : bool
+        The holes left a body of the closed original in pieces (:func:`cut_apart`).
+    through : bool
+        The holes cut through a whole cross-section of a body of the closed original
+        (:func:`cut_through`: left it in pieces, or a ring, link or handle cut open).
     """
 
     name: str
@@ -74,6 +82,9 @@ class Case:
     expect: str
     note: str = ""
     hole: Optional[float] = None
+    reach: Optional[float] = None
+    split: bool = False
+    through: bool = False
 
 
 # --------------------------------------------------------------------------- volumes
@@ -312,8 +323,20 @@ def _mk(v, f) -> trimesh.Trimesh:
 # --------------------------------------------------------------------------- damage
 def cut_holes(mesh, rng, radius: float, count: int):
     """Remove the faces whose centre lies within ``radius`` x diagonal of ``count`` random
-    surface points (at least the face under each point). Returns the holed mesh and its
-    largest hole perimeter / diagonal."""
+    surface points (at least the face under each point).
+
+    Returns
+    -------
+    holed : trimesh.Trimesh
+    hole : float
+        Largest hole perimeter / diagonal.
+    reach : float
+        The holes' actual radius / diagonal (:func:`hole_radius`; a coarse mesh's long
+        faces make it far larger than ``radius``).
+    split, through : bool
+        The cut left a body of the closed original in pieces (:func:`cut_apart`); it cut
+        through a whole cross-section of one (:func:`cut_through`: also a ring cut open).
+    """
     centres = mesh.triangles_center
     area = mesh.area_faces
     drop = np.zeros(len(mesh.faces), bool)
@@ -321,7 +344,127 @@ def cut_holes(mesh, rng, radius: float, count: int):
         drop |= np.linalg.norm(centres - centres[i], axis=1) <= radius * mesh.scale
         drop[i] = True
     holed = _mk(mesh.vertices, mesh.faces[~drop])
-    return holed, _largest_hole(holed)
+    return (holed, _largest_hole(holed), hole_radius(mesh, drop), cut_apart(mesh, drop),
+            cut_through(mesh, drop))
+
+
+MIN_PIECE = 0.01  # share of a body's area below which a piece the cut left is a fragment
+
+
+def _edge_pieces(faces):
+    """Body of each (m, 3) face of ``faces`` connected through shared edges (not through a
+    vertex alone: pieces a cut leaves joined at a vertex are apart), (m,) int64."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, key = np.unique(e, axis=0, return_inverse=True)
+    key = key.reshape(-1)
+    fi = np.repeat(np.arange(len(faces)), 3)
+    m = len(faces)
+    # faces and edges as nodes of one graph: face f -- edge k for each of its edges
+    g = coo_matrix((np.ones(len(fi)), (fi, m + key)), shape=(m + key.max() + 1,) * 2)
+    return connected_components(g, directed=False)[1][:m]
+
+
+def _merged(mesh):
+    """``mesh``'s vertices merged by exact position, (nu, 3), and its faces on them,
+    (nf, 3) int64."""
+    uniq, inv = np.unique(np.asarray(mesh.vertices), axis=0, return_inverse=True)
+    return uniq, inv.reshape(-1)[np.asarray(mesh.faces)]
+
+
+def hole_radius(mesh, drop) -> float:
+    """The actual radius of the holes left by removing the faces ``drop`` ((nf,) bool) of
+    ``mesh``, / its diagonal: per hole (removed faces connected through shared vertices,
+    as :func:`render.cleaning.components` connects them: holes touching at a vertex leave
+    one boundary loop), the farthest of its vertices from their mean; the largest. A hole
+    of one face touching no other leaves a triangle, which its fan closes exactly whatever
+    its size: 0 when every hole is one such face."""
+    from render.cleaning import components
+
+    vertices, faces = _merged(mesh)
+    faces = faces[drop]
+    if not len(faces):
+        return 0.0
+    patch = np.repeat(components(faces, len(vertices)), 3)
+    v = faces.reshape(-1)
+    out = 0.0
+    for p in np.flatnonzero(np.bincount(patch) > 3):
+        pts = vertices[np.unique(v[patch == p])]
+        out = max(out, float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max()))
+    return out / float(mesh.scale)
+
+
+def _pieces(mesh, drop):
+    """What removing ``drop`` ((nf,) bool) leaves of the closed ``mesh``: ``(faces, keep,
+    piece, big, owner)``: the faces on merged vertices, (nf, 3); the faces kept, (nf,)
+    bool; the piece of each face (connected through shared edges; -1 where removed),
+    (nf,); per piece label whether it holds at least ``MIN_PIECE`` x its body's area and
+    its body, (np,) bool and (np,) int64. None when nothing or everything is removed."""
+    faces = _merged(mesh)[1]
+    keep = ~np.asarray(drop, bool)
+    if keep.all() or not keep.any():
+        return None
+    body = _edge_pieces(faces)
+    area = np.asarray(mesh.area_faces)
+    piece = np.full(len(faces), -1)
+    piece[keep] = _edge_pieces(faces[keep])
+    owner = np.zeros(piece.max() + 1, np.int64)
+    owner[piece[keep]] = body[keep]  # a piece lies within one body
+    big = np.bincount(piece[keep], weights=area[keep], minlength=len(owner)) >= \
+        MIN_PIECE * np.bincount(body, weights=area)[owner]
+    return faces, keep, piece, big, owner
+
+
+def cut_apart(mesh, drop) -> bool:
+    """Whether removing the faces ``drop`` ((nf,) bool) left a body of the closed ``mesh``
+    in two or more pieces: bodies and pieces are faces connected through shared edges
+    (vertices merged by position: pieces a cut leaves touching at a vertex, which the
+    tracer's bodies connect, are apart), a piece at least ``MIN_PIECE`` x its body's
+    area (a fragment of surface left inside a hole is not one)."""
+    cut = _pieces(mesh, drop)
+    if cut is None:
+        return False
+    big, owner = cut[3], cut[4]
+    return bool(big.any() and np.bincount(owner[big]).max() >= 2)
+
+
+def cut_through(mesh, drop) -> bool:
+    """Whether removing the faces ``drop`` ((nf,) bool) of the closed ``mesh`` cut through
+    a whole cross-section of a part: a patch of removed faces (connected through shared
+    edges) that is not a disk but meets the rest along two or more boundary loops (of
+    pieces of at least ``MIN_PIECE`` x their body's area, see :func:`cut_apart`): a ring
+    or a link cut open, a handle cut through, every cut that leaves a body in pieces. A
+    hole in a surface, also one wrapping around an edge, leaves one loop."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    cut = _pieces(mesh, drop)
+    if cut is None:
+        return False
+    faces, keep, piece, big, _ = cut
+    patch = np.full(len(faces), -1)
+    patch[~keep] = _edge_pieces(faces[~keep])
+    # the edges between a removed face and a kept face of a piece, in loops
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, key = np.unique(e, axis=0, return_inverse=True)
+    key = key.reshape(-1)
+    fi = np.repeat(np.arange(len(faces)), 3)
+    gone = np.full(len(uniq), -1)
+    kept = np.full(len(uniq), -1)
+    gone[key[~keep[fi]]] = fi[~keep[fi]]
+    kept[key[keep[fi]]] = fi[keep[fi]]
+    rim = np.flatnonzero((gone >= 0) & (kept >= 0))
+    rim = rim[big[piece[kept[rim]]]]
+    if not len(rim):
+        return False
+    ev = uniq[rim]
+    nv = int(faces.max()) + 1
+    loop = connected_components(coo_matrix((np.ones(len(ev)), (ev[:, 0], ev[:, 1])),
+                                           shape=(nv, nv)), directed=False)[1][ev[:, 0]]
+    pairs = np.unique(np.stack([patch[gone[rim]], loop], axis=1), axis=0)
+    return bool(np.bincount(pairs[:, 0]).max() >= 2)
 
 
 def _largest_hole(mesh) -> float:
@@ -348,10 +491,11 @@ def _holes(radius, label):
         for i in range(n):
             name, mesh, vol = _base(rng, min_faces=500)
             count = int(rng.integers(1, 4)) if radius > 0 else int(rng.integers(1, 21))
-            holed, hole = cut_holes(mesh, rng, radius, count)
+            holed, hole, reach, split, through = cut_holes(mesh, rng, radius, count)
             yield Case(f"{label}/{i:03d}_{name}", label, holed, vol, SOLID,
                        note=f"{count} holes of radius {radius:g} x diagonal",
-                       hole=hole)
+                       hole=hole, reach=reach, split=split,
+                       through=through)
     return build
 
 
@@ -438,7 +582,7 @@ def soup(mesh, rng):
 
 
 def soup_flipped_holes(mesh, rng):
-    holed, hole = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))
+    holed, hole = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))[:2]
     flipped, share = flip_share(holed, rng)
     s, _ = soup(flipped, rng)
     return s, f"{share}, one-face holes (largest perimeter {hole:.3f} x diagonal)"

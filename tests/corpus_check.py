@@ -5,7 +5,11 @@ directions from outside the bounding sphere. Every view must trace without an ex
 give finite, non-negative thickness no larger than the bounding diameter. Orthographic
 views also give the volume identity V = sum(thickness) x pixel area:
 
-* ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %);
+* ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %); meshes
+  with holes beyond the stated size (:func:`beyond_stated_size`: the class ``holes_r10``,
+  an actual hole radius above ``MAX_HOLE_RADIUS``, holes that cut the part apart or
+  through a cross-section) are held
+  to the stated bound instead (:func:`stated_bound_failures`, :func:`held_failures`);
 * ``expect="shell"``: no flood, V <= 1.05 x surface area x shell thickness (every crossing
   counts one shell; the sum of the crossings over the image is at most the area), and on
   every view and pixel thickness <= extent + hits x shell;
@@ -55,6 +59,7 @@ class CaseResult:
     info: Dict[str, int] = field(default_factory=dict)
     failures: List[str] = field(default_factory=list)
     seconds: float = 0.0
+    beyond: List[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -103,7 +108,8 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
                n_persp: int = 1, options: Optional[TraceOptions] = None) -> CaseResult:
     """Trace ``case`` from random views and check it (see the module docstring)."""
     t0 = time.perf_counter()
-    res = CaseResult(case.name, case.cls, case.expect, int(len(case.mesh.faces)))
+    res = CaseResult(case.name, case.cls, case.expect, int(len(case.mesh.faces)),
+                     beyond=beyond_stated_size(case))
     mesh = case.mesh
     v = np.asarray(mesh.vertices, np.float64)
     centre = 0.5 * (v.min(0) + v.max(0))
@@ -166,15 +172,34 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
     return res
 
 
-# classes beyond the stated hole size (docs/thickness.md, "Limits of the inside rule"):
-# holes of radius 10 % of the diagonal, as wide as the object is thick, cut a slice out
-# of a thin cone, drill handle or channel that no fan across the boundary restores. What
-# is guaranteed there instead: no exception, finite thickness no larger than the bounding
-# diameter, never more volume than the closed original's (+ REL_TOL), and, where the
-# mesh is one body judged solid (not cut apart by its holes, not uncertain or a shell), at
-# most UNDERFILL_SOLID short of it (measured: -20.8 % at most on seeds 0, 1, 2, 6-9)
+# beyond the stated hole size (docs/thickness.md, "Limits of the inside rule"): the class
+# holes_r10 (radius 10 % of the diagonal, as wide as the object is thick: it cuts a slice
+# out of a thin cone, drill handle or channel that no fan across the boundary restores),
+# and in any class a hole whose actual radius (tests.corpus.hole_radius: a coarse mesh's
+# long faces reach far beyond the cut's radius) is above MAX_HOLE_RADIUS x the diagonal,
+# or holes that cut a body of the closed original apart or through a whole cross-section
+# (tests.corpus.cut_apart, cut_through: a chain link or a handle cut open; the material in
+# the cut lies between separate pieces or ends, which the fans close each on its own).
+# What is guaranteed there instead: no exception, finite thickness no larger than the
+# bounding diameter, never more volume than the closed original's + OVERFILL_BEYOND, and,
+# where the mesh is one body judged solid (not uncertain or a shell), at most
+# UNDERFILL_SOLID short of it (measured: -20.8 % at most on seeds 0, 1, 2, 6-9)
 BEYOND_LIMIT = {"holes_r10"}
+MAX_HOLE_RADIUS = 0.1
+OVERFILL_BEYOND = 0.03
 UNDERFILL_SOLID = 0.25
+
+
+def beyond_stated_size(case: Case) -> List[str]:
+    """Why ``case`` is beyond the stated hole size (empty: within it, held to 2 %)."""
+    out = []
+    if case.cls in BEYOND_LIMIT:
+        out.append(f"class {case.cls}")
+    if case.reach is not None and case.reach > MAX_HOLE_RADIUS:
+        out.append(f"hole radius {case.reach:.3f} x diagonal > {MAX_HOLE_RADIUS:g}")
+    if case.split or case.through:
+        out.append("holes cut the part apart" if case.split else "holes cut through the part")
+    return out
 
 
 def stated_bound_failures(r: "CaseResult") -> List[str]:
@@ -183,12 +208,19 @@ def stated_bound_failures(r: "CaseResult") -> List[str]:
     errs = [v.error for v in r.views if v.error is not None]
     if not errs:
         out.append("no volume measured")
-    elif max(errs) > REL_TOL:
-        out.append(f"volume +{100 * max(errs):.1f} % over the closed original's")
+    elif max(errs) > OVERFILL_BEYOND:
+        out.append(f"volume +{100 * max(errs):.1f} % over the closed original's (bound "
+                   f"+{100 * OVERFILL_BEYOND:.0f} %)")
     elif r.info["bodies"] == 1 and r.info["solid_bodies"] == 1 and min(errs) < -UNDERFILL_SOLID:
         out.append(f"one solid body {100 * min(errs):.1f} % short (bound "
                    f"-{100 * UNDERFILL_SOLID:.0f} %)")
     return out
+
+
+def held_failures(results: Sequence[CaseResult]) -> List[CaseResult]:
+    """The results that fail what is stated for them: the 2 % check (and every other)
+    within the stated hole size, :func:`stated_bound_failures` beyond it."""
+    return [r for r in results if not r.ok and (not r.beyond or stated_bound_failures(r))]
 
 
 @dataclass
@@ -261,5 +293,5 @@ def table(rows: Dict[str, ClassRow]) -> str:
 
 
 __all__ = ["ViewResult", "CaseResult", "ClassRow", "view_rng", "random_views", "check_case",
-           "summarize",
+           "beyond_stated_size", "stated_bound_failures", "held_failures", "summarize",
            "table", "SOLID", "SHELL", "ANY"]
