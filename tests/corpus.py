@@ -344,8 +344,10 @@ def cut_holes(mesh, rng, radius: float, count: int):
         drop |= np.linalg.norm(centres - centres[i], axis=1) <= radius * mesh.scale
         drop[i] = True
     holed = _mk(mesh.vertices, mesh.faces[~drop])
-    return (holed, _largest_hole(holed), hole_radius(mesh, drop), cut_apart(mesh, drop),
-            cut_through(mesh, drop))
+    cut = _pieces(mesh, drop)
+    return (holed, _largest_hole(holed), hole_radius(mesh, drop),
+            cut is not None and cut_apart(mesh, drop, cut),
+            cut is not None and cut_through(mesh, drop, cut))
 
 
 MIN_PIECE = 0.01  # share of a body's area below which a piece the cut left is a fragment
@@ -357,8 +359,8 @@ def _edge_pieces(faces):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, key = np.unique(e, axis=0, return_inverse=True)
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    _, key = np.unique(e[:, 0] * (int(e.max()) + 1) + e[:, 1], return_inverse=True)
     key = key.reshape(-1)
     fi = np.repeat(np.arange(len(faces)), 3)
     m = len(faces)
@@ -417,38 +419,42 @@ def _pieces(mesh, drop):
     return faces, keep, piece, big, owner
 
 
-def cut_apart(mesh, drop) -> bool:
+def cut_apart(mesh, drop, cut=None) -> bool:
     """Whether removing the faces ``drop`` ((nf,) bool) left a body of the closed ``mesh``
     in two or more pieces: bodies and pieces are faces connected through shared edges
     (vertices merged by position: pieces a cut leaves touching at a vertex, which the
     tracer's bodies connect, are apart), a piece at least ``MIN_PIECE`` x its body's
-    area (a fragment of surface left inside a hole is not one)."""
-    cut = _pieces(mesh, drop)
+    area (a fragment of surface left inside a hole is not one). ``cut``: ``_pieces(mesh,
+    drop)`` when already known."""
+    cut = _pieces(mesh, drop) if cut is None else cut
     if cut is None:
         return False
     big, owner = cut[3], cut[4]
     return bool(big.any() and np.bincount(owner[big]).max() >= 2)
 
 
-def cut_through(mesh, drop) -> bool:
+def cut_through(mesh, drop, cut=None) -> bool:
     """Whether removing the faces ``drop`` ((nf,) bool) of the closed ``mesh`` cut through
     a whole cross-section of a part: a patch of removed faces (connected through shared
     edges) that is not a disk but meets the rest along two or more boundary loops (of
     pieces of at least ``MIN_PIECE`` x their body's area, see :func:`cut_apart`): a ring
     or a link cut open, a handle cut through, every cut that leaves a body in pieces. A
-    hole in a surface, also one wrapping around an edge, leaves one loop."""
+    hole in a surface, also one wrapping around an edge, leaves one loop. ``cut``:
+    ``_pieces(mesh, drop)`` when already known."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    cut = _pieces(mesh, drop)
+    cut = _pieces(mesh, drop) if cut is None else cut
     if cut is None:
         return False
     faces, keep, piece, big, _ = cut
     patch = np.full(len(faces), -1)
     patch[~keep] = _edge_pieces(faces[~keep])
     # the edges between a removed face and a kept face of a piece, in loops
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    uniq, key = np.unique(e, axis=0, return_inverse=True)
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    nv = int(faces.max()) + 1
+    code, key = np.unique(e[:, 0] * nv + e[:, 1], return_inverse=True)
+    uniq = np.stack([code // nv, code % nv], axis=1)
     key = key.reshape(-1)
     fi = np.repeat(np.arange(len(faces)), 3)
     gone = np.full(len(uniq), -1)
@@ -460,7 +466,6 @@ def cut_through(mesh, drop) -> bool:
     if not len(rim):
         return False
     ev = uniq[rim]
-    nv = int(faces.max()) + 1
     loop = connected_components(coo_matrix((np.ones(len(ev)), (ev[:, 0], ev[:, 1])),
                                            shape=(nv, nv)), directed=False)[1][ev[:, 0]]
     pairs = np.unique(np.stack([patch[gone[rim]], loop], axis=1), axis=0)
