@@ -58,6 +58,9 @@ def legacy_shards(tmp_path_factory):
 
 #: augmentation options added after the legacy run was written, at their defaults
 ADDED_AUG = {"whiten": 0.0, "background": 0.0}
+#: TrainConfig fields added after the legacy run was written, at their defaults (they follow
+#: the legacy keys)
+ADDED = {"sum_weight": 0.0, "sum_kind": "o1"}
 
 
 def test_old_config_yaml_and_checkpoint_load_to_the_same_flat_form():
@@ -67,23 +70,23 @@ def test_old_config_yaml_and_checkpoint_load_to_the_same_flat_form():
                                      head_channels=4)
     assert cfg.loader == LoaderOptions(aug=AugmentConfig(rotation=90.0, scale=(0.9, 1.0)),
                                        shuffle_buffer=8, num_workers=0)
-    # same keys, same order; options added since (aug.whiten, aug.background) follow at
-    # their defaults
-    d = dict(d, aug=dict(d["aug"], **ADDED_AUG))
+    # same keys, same order; options added since (aug.whiten, aug.background, sum_weight,
+    # sum_kind) follow at their defaults
+    d = dict(d, **ADDED, aug=dict(d["aug"], **ADDED_AUG))
     assert cfg.to_dict() == d and list(cfg.to_dict()) == list(d)
     assert list(cfg.to_dict()["aug"]) == list(d["aug"])
     assert (yaml.safe_dump({"train": cfg.to_dict()}, sort_keys=False)
             == yaml.safe_dump({"train": d}, sort_keys=False))
     ck = torch.load(os.path.join(LEGACY, "last.pt"), map_location="cpu", weights_only=True)
     saved = ck["extra"]["train_config"]
-    assert TrainConfig.from_dict(saved).to_dict() == dict(saved,
+    assert TrainConfig.from_dict(saved).to_dict() == dict(saved, **ADDED,
                                                           aug=dict(saved["aug"], **ADDED_AUG))
     # the options --resume compares: everything but the 13 runtime fields of the old code
     runtime = {"resume", "stop_after", "progress", "tensorboard", "threads", "log_every",
                "num_workers", "device", "out_dir", "data_dir", "overwrite", "max_bad_samples",
                "max_bad_fraction"}
-    assert cfg.fingerprint() == {k: (dict(v, **ADDED_AUG) if k == "aug" else v)
-                                 for k, v in saved.items() if k not in runtime}
+    assert cfg.fingerprint() == {**{k: (dict(v, **ADDED_AUG) if k == "aug" else v)
+                                    for k, v in saved.items() if k not in runtime}, **ADDED}
 
 
 def test_old_run_resumes_with_the_same_numbers(legacy_shards, tmp_path, caplog):

@@ -69,3 +69,92 @@ def test_unknown_loss_is_refused_by_the_config(tmp_path):
         TrainConfig(data_dir=str(tmp_path), out_dir=str(tmp_path / "r"), loss="log")
     assert TrainConfig(data_dir=str(tmp_path), out_dir=str(tmp_path / "r"),
                        loss="log_l1").loss == "log_l1"
+
+
+# ----------------------------------------------------------------- the volume term (sum_weight)
+
+def _block(value=0.25, peak=None):
+    """(1, 19, 19): a 4 x 6 block of ``value`` at rows 5-8, columns 3-8; ``peak`` at (6, 5)."""
+    g = torch.zeros(1, 19, 19)
+    g[0, 5:9, 3:9] = value
+    if peak is not None:
+        g[0, 6, 5] = peak
+    return g
+
+
+def test_volume_term_o1_matches_the_features_and_its_gradient_closes_the_gap():
+    import numpy as np
+
+    from train_geometry.features import geometric_features
+    from train_geometry.train import volume_log_error
+
+    target = _block()                       # a face-on box: o1 = 1
+    pred = _block(peak=0.5).requires_grad_(True)
+    # o1(pred) = S / (A * M) = (23 * 0.25 + 0.5) / (24 * 0.5) = 6.25 / 12 (the cells cancel)
+    o1p = 6.25 / 12.0
+    assert geometric_features(pred.detach()[0].numpy())["o1"] == pytest.approx(o1p, rel=1e-9)
+    assert geometric_features(target[0].numpy())["o1"] == pytest.approx(1.0, rel=1e-9)
+    err, ok = volume_log_error(pred, target, "o1")
+    assert ok.tolist() == [True]
+    assert err.item() == pytest.approx(abs(math.log(o1p)), rel=1e-5)
+    err.sum().backward()
+    g = pred.grad[0]
+    # ln o1 = ln S - ln A - ln M: o1 too low, so descent raises every foreground cell by
+    # 1 / S (S in image widths: 6.25) and lowers the maximum by 1 / M - 1 / S
+    assert g[5, 3].item() == pytest.approx(-1 / 6.25, rel=1e-5)
+    assert g[6, 5].item() == pytest.approx(1 / 0.5 - 1 / 6.25, rel=1e-5)
+    assert g[0, 0].item() == 0.0 and g[4, 3].item() == 0.0      # background: no gradient
+    with torch.no_grad():
+        stepped = pred - 0.05 * pred.grad
+    after = geometric_features(stepped[0].numpy())["o1"]
+    assert o1p < after < 1.0
+    assert np.isfinite(after)
+
+
+def test_volume_term_sum_kind_and_which_images_count():
+    from train_geometry.train import volume_log_error
+
+    target = torch.cat([_block(), _block(), torch.zeros(1, 19, 19)])   # third: empty mask
+    pred = torch.cat([_block(0.125), torch.zeros(1, 19, 19), _block()]).requires_grad_(True)
+    err, ok = volume_log_error(pred, target, "sum")
+    # an empty true mask does not count; an empty prediction does (its sum is ~0)
+    assert ok.tolist() == [True, True, False]
+    assert err[0].item() == pytest.approx(math.log(6.0 / 3.0), rel=1e-5)
+    assert err[1].item() == pytest.approx(math.log(6.0 / 1e-6), rel=1e-4)
+    assert err[2].item() == 0.0
+    err[0].backward()
+    # sum too low: descent raises every cell, background included, by 1 / sum
+    assert torch.allclose(pred.grad[0], torch.full((19, 19), -1 / 3.0), rtol=1e-5)
+    # o1 needs a foreground cell in both masks: only the first image counts
+    e1, ok1 = volume_log_error(pred.detach(), target, "o1")
+    assert ok1.tolist() == [True, False, False]
+    assert e1[0].item() == pytest.approx(0.0, abs=1e-6)     # a uniformly thinner box: o1 = 1
+
+
+def test_grid_loss_adds_the_volume_term_as_a_mean_over_the_images_that_count():
+    from train_geometry.train import volume_log_error
+
+    target = torch.cat([_block(), torch.zeros(1, 19, 19)])
+    pred = torch.cat([_block(peak=0.5), _block()])
+    base = grid_loss(pred, target, "l1", fg_weight=0.5).item()
+    err, _ = volume_log_error(pred, target, "o1")
+    assert grid_loss(pred, target, "l1", fg_weight=0.5, sum_weight=0.3).item() == pytest.approx(
+        base + 0.3 * err[0].item(), rel=1e-6)
+    # no image counts: the term is 0, not NaN
+    assert grid_loss(pred, torch.zeros_like(target), "l1", sum_weight=1.0).item() == (
+        pytest.approx(grid_loss(pred, torch.zeros_like(target), "l1").item(), rel=1e-7))
+
+
+def test_volume_term_options_are_checked_by_the_config(tmp_path):
+    from train_geometry.train import TrainConfig
+
+    kw = dict(data_dir=str(tmp_path), out_dir=str(tmp_path / "r"))
+    with pytest.raises(ValueError, match="sum_kind must be one of"):
+        TrainConfig(**kw, sum_kind="volume")
+    with pytest.raises(ValueError, match="sum_weight must be finite and >= 0"):
+        TrainConfig(**kw, sum_weight=-1.0)
+    c = TrainConfig(**kw, sum_weight=0.25, sum_kind="sum")
+    d = c.to_dict()
+    assert (d["sum_weight"], d["sum_kind"]) == (0.25, "sum")
+    assert TrainConfig.from_dict(d) == c
+    assert TrainConfig(**kw).sum_weight == 0.0            # off by default

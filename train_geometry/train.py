@@ -3,11 +3,15 @@
 Loss (on the G x G grid, thickness in image-width units)::
 
     loss = L(pred, target) + fg_weight * L(pred, target | target cell > 1/32)
+           + sum_weight * mean over images |ln o1(pred) - ln o1(target)|
 
 ``L`` is the mean absolute error by default (``loss="l1"``: robust, in the units the metrics
 report; ``"mse"`` and ``"smooth_l1"`` are available). Background cells are most of the grid, so
 the optional foreground term (mean over foreground cells only) keeps thin parts of the object
-from being traded for a clean background.
+from being traded for a clean background. The optional volume term (``sum_weight``, off by
+default; :func:`volume_log_error`) scores each image's mask as a whole, by what the image2mass
+volume feature reads from it: ``o1`` (``sum_kind="o1"``, the occupied share of the mask's box,
+:func:`train_geometry.features.geometric_features`) or the plain grid sum (``sum_kind="sum"``).
 
 Optimisation: AdamW (default) with linear warmup and cosine decay to ``min_lr_ratio * lr``, or
 Adadelta (the paper's choice, ``optimizer="adadelta"``, ``lr=1``), gradient clipping, optional
@@ -59,11 +63,13 @@ from . import mixing
 from .data import FOREGROUND, LoaderConfig, LoaderOptions, eval_loader
 from .data import normalize_images, split_info
 from .evaluate import GridMetrics
+from .features import fit_rect
 from .model import GeometryModel, ModelOptions, create_geometry_model, read_checkpoint
 from .model import resolve_device, save_checkpoint
 from .skips import BadSampleBudget
 
-__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "log_l1", "lr_lambda", "RUN_FILES"]
+__all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "log_l1", "volume_log_error",
+           "lr_lambda", "RUN_FILES"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +81,8 @@ _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "f
 
 OPTIMIZERS = ("adamw", "adadelta")
 LOSSES = ("l1", "mse", "smooth_l1", "log_l1")
+#: what the volume term (``sum_weight``) compares per image: ln o1 or ln of the grid's sum
+SUM_KINDS = ("o1", "sum")
 #: scale of the ``log_l1`` loss (image widths): below it errors count as in L1, above it relatively
 LOG_L1_SCALE = FOREGROUND
 AMP_MODES = ("auto", "bf16", "off")
@@ -146,18 +154,28 @@ class TrainConfig:
                                     "and logged before training stops, or --max-bad-fraction "
                                     "of the samples read if that is more", runtime=True)
     max_bad_fraction: float = opt(0.01, "see --max-bad-samples", runtime=True)
+    # loss, added after the fields above (last, so that older runs' keys keep their order)
+    sum_weight: float = opt(0.0, "weight of the volume term: mean over the images with a "
+                                 "non-empty true mask of |ln X(pred) - ln X(target)|, X "
+                                 "chosen by --sum-kind; 0 = off")
+    sum_kind: str = opt("o1", "what the volume term compares: o1 (mask sum over foreground "
+                              "cells / (minAreaRect area * max), the occupancy of "
+                              "o1*L*W*H) or sum (the sum of all cells)", choices=SUM_KINDS)
 
     def __post_init__(self):
         if isinstance(self.data_dir, (list, tuple)):
             object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
         mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
         for name, allowed in (("optimizer", OPTIMIZERS), ("loss", LOSSES), ("amp", AMP_MODES),
+                              ("sum_kind", SUM_KINDS),
                               ("val_metric", VAL_METRICS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got "
                                  f"{getattr(self, name)!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
+        if not (math.isfinite(self.sum_weight) and self.sum_weight >= 0):
+            raise ValueError(f"sum_weight must be finite and >= 0, got {self.sum_weight}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("steps_per_epoch", "val_every", "save_every", "stop_after", "log_every",
@@ -228,8 +246,11 @@ class FitResult:
 # ------------------------------------------------------------------------------------ helpers
 
 def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
-              fg_weight: float = 0.0) -> torch.Tensor:
-    """Loss on (B, G, G) grids (see the module docstring)."""
+              fg_weight: float = 0.0, sum_weight: float = 0.0,
+              sum_kind: str = "o1") -> torch.Tensor:
+    """Loss on (B, G, G) grids (see the module docstring); ``sum_weight`` adds
+    ``sum_weight * mean(volume_log_error(pred, target, sum_kind))`` over the images where that
+    error is defined (none: the term is 0)."""
     if kind == "l1":
         e = (pred - target).abs()
     elif kind == "log_l1":
@@ -242,7 +263,68 @@ def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
     if fg_weight > 0:
         fg = target > FOREGROUND
         loss = loss + fg_weight * (e * fg).sum() / fg.sum().clamp_min(1)
+    if sum_weight > 0:
+        err, ok = volume_log_error(pred, target, sum_kind)
+        loss = loss + sum_weight * (err * ok).sum() / ok.sum().clamp_min(1)
     return loss
+
+
+def _log_o1(grid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``ln o1`` of each (G, G) grid of ``grid`` (B, G, G) and whether it is defined (B,) bool.
+
+    ``o1 = S / (A * M)`` as in :func:`train_geometry.features.geometric_features`: ``S`` the
+    sum of the foreground cells (``> 1/32``), ``M`` the maximum, both in cells (x G), ``A`` the
+    area of the minimum-area rectangle around the foreground cells
+    (:func:`train_geometry.features.fit_rect`). ``A`` depends on which cells cross the
+    threshold, not smoothly on their values: it is computed on the CPU and enters as a
+    constant, so the gradient flows through ``S`` (up on every foreground cell) and ``M``
+    (down on the maximum cell). Undefined (False, value 0) where no cell is foreground.
+    """
+    g = grid.shape[-1]
+    fg = grid > FOREGROUND
+    ok = fg.flatten(1).any(dim=1)
+    s = (grid * fg).sum(dim=(1, 2)) * g
+    m = grid.amax(dim=(1, 2)) * g
+    host = grid.detach().float().cpu().numpy()
+    area = [(r.area if r is not None else 0.0) for r in
+            (fit_rect(host[i]) if bool(ok[i]) else None for i in range(len(host)))]
+    a = torch.tensor(area, dtype=grid.dtype, device=grid.device)
+    tiny = torch.finfo(grid.dtype).tiny
+    lo = torch.log(s.clamp_min(tiny)) - torch.log(a.clamp_min(tiny)) - torch.log(m.clamp_min(tiny))
+    return torch.where(ok, lo, torch.zeros_like(lo)), ok
+
+
+def volume_log_error(pred: torch.Tensor, target: torch.Tensor,
+                     kind: str = "o1") -> Tuple[torch.Tensor, torch.Tensor]:
+    """Per-image ``|ln X(pred) - ln X(target)|`` of (B, G, G) grids, the volume term of
+    :func:`grid_loss`.
+
+    ``kind="o1"``: ``X`` is the occupancy ``o1`` that the volume estimate ``o1 * L * W * H``
+    reads from the mask (see :func:`_log_o1`; the metric's own definition), defined where both
+    the prediction and the target have a foreground cell. ``kind="sum"``: ``X`` is the sum of
+    all cells (``eps`` = 1e-6 image widths added), defined where the target has a foreground
+    cell; its gradient is ``±1 / (sum + eps)`` on every cell.
+
+    Returns
+    -------
+    err : (B,) float, 0 where undefined; ok : (B,) bool, where it is defined.
+    """
+    t_ok = (target > FOREGROUND).flatten(1).any(dim=1)
+    if kind == "o1":
+        lp, p_ok = _log_o1(pred)
+        with torch.no_grad():
+            lt, _ = _log_o1(target)
+        ok = t_ok & p_ok
+    elif kind == "sum":
+        eps = 1e-6
+        lp = torch.log(pred.sum(dim=(1, 2)) + eps)
+        lt = torch.log(target.sum(dim=(1, 2)) + eps)
+        ok = t_ok
+    else:
+        raise ValueError(f"sum_kind must be one of {', '.join(map(repr, SUM_KINDS))}, "
+                         f"got {kind!r}")
+    err = (lp - lt).abs()
+    return torch.where(ok, err, torch.zeros_like(err)), ok
 
 
 def log_l1(pred: torch.Tensor, target: torch.Tensor, scale: float = LOG_L1_SCALE) -> torch.Tensor:
@@ -422,7 +504,8 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 pred = model(x).float()
             t = batch["target"].to(device)
-            loss_sum += torch.tensor([grid_loss(pred, t, config.loss, config.fg_weight).item()
+            loss_sum += torch.tensor([grid_loss(pred, t, config.loss, config.fg_weight,
+                                                config.sum_weight, config.sum_kind).item()
                                       * len(t), len(t)], dtype=torch.float64)
             m.update(pred, t)
     m.state = _all_reduce(m.state, world, device)
@@ -703,7 +786,7 @@ class _Trainer:
         with torch.autocast(self.device.type, dtype=self.amp_dtype,
                             enabled=self.amp_dtype is not None):
             pred = self.train_model(x)
-        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight)
+        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight, c.sum_weight, c.sum_kind)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:
