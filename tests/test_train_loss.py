@@ -158,3 +158,26 @@ def test_volume_term_options_are_checked_by_the_config(tmp_path):
     assert (d["sum_weight"], d["sum_kind"]) == (0.25, "sum")
     assert TrainConfig.from_dict(d) == c
     assert TrainConfig(**kw).sum_weight == 0.0            # off by default
+
+
+def test_volume_term_o1_fg_reads_the_prediction_on_the_true_foreground():
+    from train_geometry.train import volume_log_error
+
+    target = _block()
+    # a spurious cell outside the true mask and a peak inside it
+    pred = _block(peak=0.5)
+    pred[0, 12, 12] = 0.9
+    pred.requires_grad_(True)
+    err, ok = volume_log_error(pred, target, "o1_fg")
+    assert ok.tolist() == [True]
+    # S_p / S_t = 6.25 / 6, M_p / M_t = 0.5 / 0.25: the 0.9 outside does not count
+    assert err.item() == pytest.approx(abs(math.log(6.25 / 6.0) - math.log(2.0)), rel=1e-5)
+    err.sum().backward()
+    g = pred.grad[0]
+    assert g[12, 12].item() == 0.0 and g[0, 0].item() == 0.0
+    assert g[5, 3].item() == pytest.approx(-1 / 6.25, rel=1e-5)       # raise the wall cells
+    assert g[6, 5].item() == pytest.approx(1 / 0.5 - 1 / 6.25, rel=1e-5)  # lower the peak
+    # an all-zero prediction gives a finite value (no NaN from ln 0)
+    zero = torch.zeros(1, 19, 19, requires_grad=True)
+    e0, ok0 = volume_log_error(zero, target, "o1_fg")
+    assert ok0.tolist() == [True] and torch.isfinite(e0).all()

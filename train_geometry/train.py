@@ -82,7 +82,7 @@ _CSV_FIELDS = ("step", "epoch", "split", "loss", "lr", "images_per_s", "mae", "f
 OPTIMIZERS = ("adamw", "adadelta")
 LOSSES = ("l1", "mse", "smooth_l1", "log_l1")
 #: what the volume term (``sum_weight``) compares per image: ln o1 or ln of the grid's sum
-SUM_KINDS = ("o1", "sum")
+SUM_KINDS = ("o1", "o1_fg", "sum")
 #: scale of the ``log_l1`` loss (image widths): below it errors count as in L1, above it relatively
 LOG_L1_SCALE = FOREGROUND
 AMP_MODES = ("auto", "bf16", "off")
@@ -160,7 +160,9 @@ class TrainConfig:
                                  "chosen by --sum-kind; 0 = off")
     sum_kind: str = opt("o1", "what the volume term compares: o1 (mask sum over foreground "
                               "cells / (minAreaRect area * max), the occupancy of "
-                              "o1*L*W*H) or sum (the sum of all cells)", choices=SUM_KINDS)
+                              "o1*L*W*H), o1_fg (the same read on the true mask's "
+                              "foreground cells: no gradient outside them) or sum (the sum "
+                              "of all cells)", choices=SUM_KINDS)
 
     def __post_init__(self):
         if isinstance(self.data_dir, (list, tuple)):
@@ -301,7 +303,11 @@ def volume_log_error(pred: torch.Tensor, target: torch.Tensor,
 
     ``kind="o1"``: ``X`` is the occupancy ``o1`` that the volume estimate ``o1 * L * W * H``
     reads from the mask (see :func:`_log_o1`; the metric's own definition), defined where both
-    the prediction and the target have a foreground cell. ``kind="sum"``: ``X`` is the sum of
+    the prediction and the target have a foreground cell. ``kind="o1_fg"``: ``o1`` of the prediction read on the
+    *target's* foreground cells (``S`` and ``M`` over those cells, the target's rectangle,
+    which cancels): ``|ln(S_p / S_t) - ln(M_p / M_t)|``, defined where the target has a
+    foreground cell; no gradient reaches the cells outside the true mask, so the term cannot
+    raise o1 by growing the mask (which :func:`_log_o1`'s constant rectangle does not see). ``kind="sum"``: ``X`` is the sum of
     all cells (``eps`` = 1e-6 image widths added), defined where the target has a foreground
     cell; its gradient is ``±1 / (sum + eps)`` on every cell.
 
@@ -315,6 +321,18 @@ def volume_log_error(pred: torch.Tensor, target: torch.Tensor,
         with torch.no_grad():
             lt, _ = _log_o1(target)
         ok = t_ok & p_ok
+    elif kind == "o1_fg":
+        # o1 of pred with the target's foreground as its own: the rectangle is the target's
+        # and cancels, ln o1_fg(pred) - ln o1(target) = ln(S_p / S_t) - ln(M_p / M_t)
+        fg = target > FOREGROUND
+        tiny = torch.finfo(pred.dtype).tiny
+        lo = []
+        for g in (pred, target):
+            s = (g * fg).sum(dim=(1, 2))
+            m = torch.where(fg, g, torch.zeros_like(g)).amax(dim=(1, 2))
+            lo.append(torch.log(s.clamp_min(tiny)) - torch.log(m.clamp_min(tiny)))
+        lp, lt = lo
+        ok = t_ok
     elif kind == "sum":
         eps = 1e-6
         lp = torch.log(pred.sum(dim=(1, 2)) + eps)
