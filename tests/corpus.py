@@ -938,7 +938,7 @@ def _mouth_winding(mesh, name: str):
     edges = mesh.edges_sorted
     loop = edges[trimesh.grouping.group_rows(edges, require_count=1)]
     if not len(loop):
-        return float(mesh.volume), 1.0
+        return abs(float(mesh.volume)), 1.0
     centre = mesh.vertices[np.unique(loop)].mean(0)
     # orient each boundary edge as its face runs it, so the fan continues the surface
     fe = mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
