@@ -12,8 +12,16 @@ of the blade (``holes_r5/011_032_knife`` of the corpus draw of seed 4: -7.1 %).
 "Filling holes in meshes") whose triangles along the loop lie, as nearly as they can, in
 the planes of the faces they meet: the two sides are closed flat, each in its own plane,
 and the edge across (-0.3 % on that knife). Liepa's weight, the largest dihedral angle
-anywhere in the fill, rounds a square edge off instead (a slab 0.03 thick with a hole of
-radius 0.05 around its edge: -1.1 %, the fan -0.5 %, this weight 0.0 %).
+anywhere in the fill, rounds a square edge off instead (a slab 1 x 0.3 x 0.03 with one
+hole of radius 0.05 around its edge: -1.1 %, the fan -0.5 %, this weight 0.0 %; the
+narrower slab 1 x 0.1 x 0.03 of ``tests/test_inside_rule.py``, two such holes: the fan
+-3.6 %, -1.8 % with one, this weight 0.0 %).
+
+Cost: the programme takes about 0.09 ms x n + 0.017 us x n^3 of process CPU time for a
+loop of n half-edges (0.025 s at 100, 0.15 s at 200, measured at load 6 on 2 cores);
+loops of more than ``MAX_LOOP`` half-edges keep their fan, and the loops of one mesh are
+triangulated in chain order while the summed :func:`loop_cost` stays within
+``LOOP_BUDGET`` (about 0.3 s; the others keep their fan).
 """
 
 from __future__ import annotations
@@ -23,8 +31,12 @@ import numpy as np
 WRAPPED = 0.2  # off-plane distance (x mean radius) above which a loop whose faces' planes
 # miss one point is triangulated (a slice of a thin part: 0.3-1.2; a jagged cut across a
 # bumpy sphere: 0.03-0.08, a hole in a can: 0.09, closed by their fan)
-MAX_LOOP = 200  # loops of more half-edges keep their fan (the programme is O(n^3):
-# 0.26 s of process CPU time at 200)
+MAX_LOOP = 200  # loops of more half-edges keep their fan (the programme costs about
+# 0.09 ms x n + 0.017 us x n^3 of process CPU time: 0.15 s at 200, 0.025 s at 100)
+LOOP_WORK = 5000  # the programme's cost per loop in units of the O(n^3) term: n^3 +
+# LOOP_WORK x n (the n steps' fixed cost; 0.017 us each)
+LOOP_BUDGET = 1.8e7  # loops of a mesh triangulated, in chain order, while their summed
+# cost stays within this (about 0.3 s: two loops of 200); the others keep their fan
 
 
 def loop_order(u, v):
@@ -82,12 +94,15 @@ def continued_triangulation(points, normals):
 
     Returns
     -------
-    (n - 2, 3) int64
+    (n - 2, 3) int64 or None
         Triangles as indices into ``points``, oriented to close the surface (each holds
-        the reverse of the loop's half-edges).
+        the reverse of the loop's half-edges); None when ``n < 3`` (no loop: the caller
+        keeps its fan).
     """
     p = np.asarray(points, np.float64)
     n = len(p)
+    if n < 3:
+        return None
     length = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
     tol = 1e-6 * max(float(length.sum()), 1e-300)
     cost = np.full((n, n), np.inf)
@@ -133,9 +148,19 @@ def continued_triangulation(points, normals):
     return out
 
 
-def loop_triangulations(vertices, edges, held, chain, chains):
+def loop_cost(n):
+    """Cost of :func:`continued_triangulation` of loops of ``n`` half-edges (int or
+    array), in units of its O(n^3) term (``n^3 + LOOP_WORK x n``; ``LOOP_BUDGET`` bounds
+    its sum over a mesh)."""
+    n = np.asarray(n, np.float64)
+    return n ** 3 + LOOP_WORK * n
+
+
+def loop_triangulations(vertices, edges, held, chain, chains, budget=None):
     """:func:`continued_triangulation` of each of the chains ``chains`` of half-edges
-    that is one simple loop of at most ``MAX_LOOP`` half-edges.
+    that is one simple loop of at most ``MAX_LOOP`` half-edges, in the order of
+    ``chains``, while the summed :func:`loop_cost` of the loops triangulated stays within
+    ``budget`` (a loop that would exceed it is skipped; later, smaller ones may still fit).
 
     Parameters
     ----------
@@ -145,9 +170,11 @@ def loop_triangulations(vertices, edges, held, chain, chains):
     held : (b, 3) int64
         The face holding each half-edge.
     chain : (b,) int64
-        Chain of each half-edge.
+        Chain of each half-edge (non-negative).
     chains : (j,) int64
         Chains to triangulate.
+    budget : float, optional
+        Bound on the summed :func:`loop_cost` (default ``LOOP_BUDGET``).
 
     Returns
     -------
@@ -156,25 +183,44 @@ def loop_triangulations(vertices, edges, held, chain, chains):
     tri_chain : (t,) int64
         Chain of each triangle.
     done : (j,) bool
-        Chains closed by ``tri`` (the others: not a simple loop, or too long).
+        Chains closed by ``tri`` (the others: not a simple loop, too long, or beyond the
+        budget).
+    over : int
+        Chains left to their fan by the budget alone.
     """
     pts = np.asarray(vertices, np.float64)
     chains = np.asarray(chains, np.int64)
+    chain = np.asarray(chain, np.int64)
     done = np.zeros(len(chains), bool)
     tris, owner = [], []
+    # the half-edges grouped by chain once (each group in increasing index order)
+    order = np.argsort(chain, kind="stable")
+    start = np.searchsorted(chain[order], np.arange(int(chain.max(initial=-1)) + 2))
+    budget = LOOP_BUDGET if budget is None else float(budget)
+    spent, over = 0.0, 0
     for t, c in enumerate(chains):
-        sel = np.flatnonzero(chain == c)
+        if c + 1 >= len(start):
+            continue
+        sel = order[start[c]:start[c + 1]]
         if len(sel) > MAX_LOOP:
             continue
         loop = loop_order(edges[sel, 0], edges[sel, 1])
         if loop is None:
             continue
-        q, order = loop
-        f = held[sel[order]]
+        q, order_ = loop
+        cost = float(loop_cost(len(q)))
+        if spent + cost > budget:
+            over += 1
+            continue
+        spent += cost
+        f = held[sel[order_]]
         normals = _unit_normals(pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]])[0]
-        tris.append(q[continued_triangulation(pts[q], normals)])
+        fill = continued_triangulation(pts[q], normals)
+        if fill is None:
+            continue
+        tris.append(q[fill])
         owner.append(np.full(len(q) - 2, c, np.int64))
         done[t] = True
     if not tris:
-        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), done
-    return np.concatenate(tris), np.concatenate(owner), done
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), done, over
+    return np.concatenate(tris), np.concatenate(owner), done, over

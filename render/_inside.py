@@ -639,7 +639,11 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     is one simple loop far from flat (off its plane by more than ``WRAPPED`` x its mean
     radius) whose faces' planes miss one point (a hole wrapping around the edge of a
     part thinner than the hole: a knife blade) is closed instead by
-    :func:`render._holefill.continued_triangulation` of its own vertices. A body is left
+    :func:`render._holefill.continued_triangulation` of its own vertices, when it has at
+    most ``render._holefill.MAX_LOOP`` half-edges, fits in what is left of the mesh's
+    ``render._holefill.LOOP_BUDGET`` (loops taken in chain order) and its triangulation
+    closes the surface consistently (:func:`_consistent_fills`, ``FILL_CONSISTENT``);
+    else it keeps its fan. A body is left
     open (decided by ``w`` at trace time) when one of its fans would coincide with another
     (:func:`coplanar_chains`: a wall open along a flat rim) or cut through what ``w`` calls
     material (:func:`fans_in_solid` above ``FAN_IN_SOLID``: parts with gaps between them).
@@ -676,15 +680,15 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     if not len(he):
         return none
     # the field's chains when these are its edges (only the apexes differ)
-    known = field.chains[0] if edges is not None and edges is field.cap_edges and \
-        field.chains is not None else None
+    same = edges is not None and edges is field.cap_edges
+    known = field.chains[0] if same and field.chains is not None else None
     ci, apex = fan_chains(vertices, he, dome=0.0, chain=known)
     vbody = np.zeros(nv, np.int64)
     vbody[faces.reshape(-1)] = np.repeat(body, 3)
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
     scale = _size(vertices)
-    apex, meet = fill_apex(vertices, fm, he, ci, apex)
+    apex, meet, held = fill_apex(vertices, fm, he, ci, apex)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
@@ -704,12 +708,13 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
         _, _, _, radius, off = chain_planes(vertices, he, ci, len(apex))
         wrap = wrap[off[wrap] > WRAPPED * radius[wrap]]
     if len(wrap):
-        sel = np.flatnonzero(np.isin(ci, wrap))
-        tri, tri_chain, done = loop_triangulations(
-            vertices, he[sel], fm[edge_faces(fm, he[sel], nv)], ci[sel], wrap)
+        tri, tri_chain, done, over = loop_triangulations(vertices, he, fm[held], ci, wrap)
+        if over:
+            log.info("%d of %d wrapped loops keep their fan (LOOP_BUDGET)", over,
+                     len(wrap))
         if done.any():
             keep = _consistent_fills(vertices, fm, he, ci, apex, fill, tri, tri_chain,
-                                     radius, scale)
+                                     radius, scale, field if same else None)
             tri, tri_chain = tri[keep[tri_chain]], tri_chain[keep[tri_chain]]
             fan[np.unique(tri_chain)] = False
     idx = np.cumsum(fan) - 1 + nv
@@ -720,14 +725,25 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
 
 
 def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain, radius,
-                      scale):
+                      scale, same=None):
     """Which chains' triangulations ``tri`` (chain ``tri_chain``) close the surface
-    consistently: with every other chain of ``fill`` closed by its fan, the winding number
-    of the closed surface is 1 just behind and 0 just in front of (offset 1e-3 x the
-    chain's mean ``radius``) at the centroids of at least ``FILL_CONSISTENT`` of the area
-    of the chain's triangles. A triangulation of a loop around the rim of a wall much thinner
-    than the hole's sagitta crosses the other side's (the walls of a bowl 0.0008 thick
-    with holes of radius 0.023: +41 % on one view); such a chain keeps its fan.
+    consistently: with all of them in place and every other chain of ``fill`` closed by
+    its fan, the winding number of the surface so closed, rounded, is 1 just behind and 0
+    just in front of (offset 1e-3 x the chain's mean ``radius``) the centroids of at least
+    ``FILL_CONSISTENT`` of the area of the chain's triangles. The winding number is
+    :class:`CappedWinding`'s (one ray per point, in a random direction, no
+    :meth:`CappedWinding.on_lines` check): a centroid whose ray grazes an edge may count
+    wrong, which the 5 % margin absorbs. A triangulation of a loop around the rim of a wall
+    much thinner than the hole's sagitta crosses the other side's (the walls of a bowl
+    0.0008 thick with holes of radius 0.023: +41 % on one view); such a chain keeps its
+    fan.
+
+    Parameters
+    ----------
+    same : CappedWinding, optional
+        The winding number of exactly ``faces`` (the judgement's, when it was built on
+        them): the closed surface's is then ``same`` plus the libigl winding number of the
+        triangulations and fans alone (no Embree scene of every face is built).
 
     Returns
     -------
@@ -739,8 +755,8 @@ def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain,
     own = np.zeros(nc, bool)
     own[tri_chain] = True
     e = fill[chain] & ~own[chain]
-    closed = np.concatenate([faces, tri, np.stack([nv + chain[e], edges[e, 1], edges[e, 0]],
-                                                  axis=1)])
+    added = np.concatenate([tri, np.stack([nv + chain[e], edges[e, 1], edges[e, 0]],
+                                          axis=1)])
     pts = np.concatenate([vertices, apex])
     a, b, c = (pts[tri[:, k]] for k in range(3))
     n = np.cross(b - a, c - a)
@@ -749,8 +765,12 @@ def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain,
     n = n[good] / length[good, None]
     off = (1e-3 * radius[tri_chain[good]])[:, None] * n
     centre = (a + b + c)[good] / 3.0
-    w = CappedWinding(pts, closed, step=1e-6 * scale)(np.concatenate([centre - off,
-                                                                       centre + off]))
+    q = np.concatenate([centre - off, centre + off])
+    if same is not None:
+        used, inv = np.unique(added.reshape(-1), return_inverse=True)
+        w = same(q) + WindingField(pts[used], inv.reshape(-1, 3))(q)
+    else:
+        w = CappedWinding(pts, np.concatenate([faces, added]), step=1e-6 * scale)(q)
     k = len(centre)
     ok = (np.rint(w[:k]) == 1) & (np.rint(w[k:]) == 0)
     area = length[good]
@@ -785,6 +805,8 @@ def fill_apex(vertices, faces, edges, chain, centre):
     apex : (nc, 3) float64
     meet : (nc,) bool
         Whether the planes meet near one point (else ``apex`` is from the centroid).
+    face : (b,) int64
+        The face of ``faces`` holding each half-edge (:func:`edge_faces`).
     """
     face = edge_faces(faces, edges, len(vertices))
     a, b, c = (vertices[faces[face, k]] for k in range(3))
@@ -818,7 +840,8 @@ def fill_apex(vertices, faces, edges, chain, centre):
     mid = 0.5 * (lo + hi)
     big = radius_about(vertices, mid)
     r = np.linalg.norm(x - mid, axis=1)
-    return mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None], meet
+    return (mid + (x - mid) * np.minimum(1.0, big / np.maximum(r, 1e-300))[:, None], meet,
+            face)
 
 
 def resolve_rays(scene, kind, field, org, dirs, t_end, step, shell, max_hits,

@@ -134,6 +134,16 @@ def test_holes_touching_each_other_non_simple_boundary():
     assert tracer.info["solid_bodies"] == 1
 
 
+def _holed_blade(centres=((0.2, 0.05, 0.0), (-0.3, -0.05, 0.0))):
+    """A slab 1 x 0.1 x 0.03 (a knife blade) with holes of radius 0.05 centred on its
+    long edges at ``centres``."""
+    box = trimesh.creation.box(extents=(1.0, 0.1, 0.03))
+    v, f = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=0.02)
+    blade = trimesh.Trimesh(v, f, process=True)
+    drop = _hole_mask(blade, np.array(centres, dtype=float), 0.05)
+    return trimesh.Trimesh(blade.vertices, blade.faces[~drop], process=False)
+
+
 def test_holes_around_the_edge_of_a_blade_thinner_than_the_hole():
     # a slab 0.03 thick (a knife blade) with two holes of radius 0.05 (5 % of the
     # diagonal) cut around its long edges: each boundary loop runs along the top, across
@@ -142,11 +152,7 @@ def test_holes_around_the_edge_of_a_blade_thinner_than_the_hole():
     # them (render._holefill.continued_triangulation)
     from render._holefill import WRAPPED
 
-    box = trimesh.creation.box(extents=(1.0, 0.1, 0.03))
-    v, f = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=0.02)
-    blade = trimesh.Trimesh(v, f, process=True)
-    drop = _hole_mask(blade, np.array([[0.2, 0.05, 0.0], [-0.3, -0.05, 0.0]]), 0.05)
-    holed = trimesh.Trimesh(blade.vertices, blade.faces[~drop], process=False)
+    holed = _holed_blade()
     assert len(holed.split(only_watertight=False)) == 1 and not holed.is_watertight
     # the loops wrap around the edge: far off any plane
     from render._inside import chain_planes, fan_chains, unbalanced_edges
