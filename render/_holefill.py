@@ -36,7 +36,8 @@ MAX_LOOP = 200  # loops of more half-edges keep their fan (the programme costs a
 LOOP_WORK = 5000  # the programme's cost per loop in units of the O(n^3) term: n^3 +
 # LOOP_WORK x n (the n steps' fixed cost; 0.017 us each)
 LOOP_BUDGET = 1.8e7  # loops of a mesh triangulated, in chain order, while their summed
-# cost stays within this (about 0.3 s: two loops of 200); the others keep their fan
+# cost stays within this (0.27-0.36 s: 2 loops of 200, 12 of 100, 352 of 10); the others
+# keep their fan
 
 
 def loop_order(u, v):

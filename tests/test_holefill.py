@@ -147,6 +147,9 @@ def test_inconsistent_triangulation_of_a_thin_bowl_rim_keeps_its_fan(monkeypatch
 
     def spy(*a):
         keep = orig(*a)
+        # the judgement's scene reused (its field is of exactly these faces) or a scene
+        # of every face built: the same verdicts
+        assert a[-1] is not None and np.array_equal(orig(*a[:-1], None), keep)
         shares.append(keep[np.unique(a[7])])
         return keep
 
