@@ -41,6 +41,8 @@ Examples::
         --fit-args "--epochs 2 --warmup-steps 30 --threads 1"   # an arm with its own solids
     python scripts/heldout_protocol.py --out heldout --arm gymrob --extra-train gymrob:0.2 \
         --fit-args "--epochs 2 --steps-per-epoch 92 --threads 1"   # + real meshes of a package
+    python scripts/heldout_protocol.py --out ho_exp --steps collect,generate \
+        --generate-args "--exposure 0.6,0.7"          # every shard set with darker lights
     python scripts/heldout_protocol.py --out heldout --arm uniq --solid-models 3000 \
         --solid-views 1 --ycb-views 40 --fit-args "--epochs 2 --steps-per-epoch 92"  # more views
 """
@@ -529,28 +531,39 @@ def _run_generate(sh: str, jobs: Sequence[Tuple], recipe: Recipe, workers: int,
 HELDOUT_AXES = ("--source-option", 'axes="z_up"')
 
 
-def generate(out: str, recipe: Recipe, workers: int, log: str) -> None:
-    """Step 2: train/val shards of the solids and the YCB scans, test shards of the held-out."""
+def generate(out: str, recipe: Recipe, workers: int, log: str,
+             generate_args: Sequence[str] = ()) -> None:
+    """Step 2: train/val shards of the solids and the YCB scans, test shards of the held-out;
+    ``generate_args`` are further ``thickgen generate`` options of every one of them
+    (``--generate-args``, e.g. ``--exposure 0.6,0.7``)."""
     sh = os.path.join(out, "shards")
     if os.path.isdir(sh):  # the plan depends on the collected meshes: start afresh
         shutil.rmtree(sh)
-    jobs = _solids_jobs(recipe) + _ycb_jobs(out, recipe.ycb_views) + [
-        ("meshes:" + os.path.join(out, "heldout_meshes"), "heldout", "test",
-         recipe.test_views, ["--source-split", "all", *HELDOUT_AXES])]
-    _run_generate(sh, jobs, recipe, workers, log)
+    _run_generate(sh, protocol_jobs(out, recipe, generate_args), recipe, workers, log)
 
 
-def _mesh_jobs(folder: str, name: str, split_file: str, views: int) -> List[Tuple]:
+def protocol_jobs(out: str, recipe: Recipe, generate_args: Sequence[str] = ()) -> List[Tuple]:
+    """The generate jobs of the protocol folder's shards (solids, YCB, held-out), each with
+    the further ``thickgen generate`` options ``generate_args`` last."""
+    return (_solids_jobs(recipe, (), generate_args)
+            + _ycb_jobs(out, recipe.ycb_views, generate_args)
+            + [("meshes:" + os.path.join(out, "heldout_meshes"), "heldout", "test",
+                recipe.test_views, ["--source-split", "all", *HELDOUT_AXES, *generate_args])])
+
+
+def _mesh_jobs(folder: str, name: str, split_file: str, views: int,
+               generate_args: Sequence[str] = ()) -> List[Tuple]:
     """Generate jobs (train, val) of a ``meshes:`` folder of +Z-up meshes split by
-    ``split_file``, into the shard folder ``name``."""
+    ``split_file``, into the shard folder ``name``, with the further ``thickgen generate``
+    options ``generate_args``."""
     opts = ["--source-option", 'axes="z_up"', "--source-option",
-            f"split_file={json.dumps(split_file)}"]
+            f"split_file={json.dumps(split_file)}", *generate_args]
     return [("meshes:" + folder, name, split, views, opts) for split in ("train", "val")]
 
 
-def _ycb_jobs(out: str, views: int) -> List[Tuple]:
+def _ycb_jobs(out: str, views: int, generate_args: Sequence[str] = ()) -> List[Tuple]:
     return _mesh_jobs(os.path.join(out, "train_meshes", "ycb"), "ycb",
-                      os.path.join(out, "train_meshes", "ycb_splits.csv"), views)
+                      os.path.join(out, "train_meshes", "ycb_splits.csv"), views, generate_args)
 
 
 ARM_MARKER = "heldout_arm_done"
@@ -589,14 +602,17 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
     the arm's own where its options change them (``--solids-option``, ``--solid-models``,
     ``--solid-views``: solids; ``--ycb-views``: YCB), plus one source per ``--extra-train
     NAME[:WEIGHT]`` (collected once into ``OUT/extra_meshes/NAME``, checked against the
-    held-out meshes; shards in ``WORK/shards/NAME``). Returns (specs, whether any shards were
-    generated now)."""
+    held-out meshes; shards in ``WORK/shards/NAME``). The arm's own shards are generated with
+    the protocol folder's ``--generate-args`` (``meta["generate_args"]``, as its other shards
+    were), the solids' with ``--solids-generate-args`` after them. Returns (specs, whether any
+    shards were generated now)."""
     sh = os.path.join(out, "shards")
     specs, ran = [], False
-    gen_args = tuple(shlex.split(a.solids_generate_args))
-    own = [("solids", bool(a.solids_option or gen_args or a.solid_models or a.solid_views),
-            lambda: _solids_jobs(recipe, a.solids_option, gen_args)),
-           ("ycb", bool(a.ycb_views), lambda: _ycb_jobs(out, recipe.ycb_views))]
+    common = tuple(meta.get("generate_args") or ())
+    solids_args = tuple(shlex.split(a.solids_generate_args))
+    own = [("solids", bool(a.solids_option or solids_args or a.solid_models or a.solid_views),
+            lambda: _solids_jobs(recipe, a.solids_option, common + solids_args)),
+           ("ycb", bool(a.ycb_views), lambda: _ycb_jobs(out, recipe.ycb_views, common))]
     for name, changed, jobs in own:
         if not changed:
             specs.append(os.path.join(sh, name))
@@ -616,8 +632,8 @@ def arm_data(out: str, work: str, recipe: Recipe, a: argparse.Namespace, log: st
                 name, dest, a.wheel_cache, heldout_meshes(out))
         t0 = time.perf_counter()
         folder, now = generate_arm_source(
-            work, _mesh_jobs(dest, name, os.path.join(dest, "splits.csv"), recipe.ycb_views),
-            recipe, a.workers, log, a.force)
+            work, _mesh_jobs(dest, name, os.path.join(dest, "splits.csv"), recipe.ycb_views,
+                             common), recipe, a.workers, log, a.force)
         if now:
             meta["times_s"][f"generate_{name}"] = time.perf_counter() - t0
         specs.append(folder + (f":{weight}" if weight else ""))
@@ -815,6 +831,10 @@ def main(argv=None) -> int:
                         "that is not a held-out source to the training mix (train-geometry "
                         "fit --data DIR[:WEIGHT]); they are checked against the held-out "
                         "meshes first")
+    p.add_argument("--generate-args", metavar="ARGS",
+                   help="extra thickgen generate options for every shard set of the protocol "
+                        "folder (solids, YCB, held-out; the arms' own shards inherit them), "
+                        "e.g. \"--exposure 0.6,0.7\"; recorded in heldout_meta.json")
     p.add_argument("--solids-generate-args", default="", metavar="ARGS",
                    help="with --arm: generate the arm's own solids shards with these extra "
                         "thickgen generate options, e.g. \"--elevation 20,80\" (views from "
@@ -838,6 +858,7 @@ def main(argv=None) -> int:
         if weight and not re.fullmatch(r"\d*\.?\d+", weight):
             p.error(f"--extra-train {spec!r}: WEIGHT must be a number")
     gen_args = tuple(shlex.split(a.solids_generate_args))
+    common_args = None if a.generate_args is None else shlex.split(a.generate_args)
     steps = [s for s in a.steps.split(",") if s]
     bad = [s for s in steps if s not in STEPS]
     if bad:
@@ -864,6 +885,16 @@ def main(argv=None) -> int:
                     "(run the protocol once without --arm)")
         steps = [s for s in steps if s not in ("collect", "generate")]
         work = os.path.join(out, "abl", a.arm)
+    # the generate options the folder's shards were made with (none before --generate-args)
+    parent_path = os.path.join(out, "heldout_meta.json")
+    parent_meta = json.load(open(parent_path)) if os.path.exists(parent_path) else {}
+    made_with = parent_meta.get("generate_args", []) if generated(out) else None
+    regenerate = "generate" in steps and (a.force or made_with is None)
+    if common_args is not None and made_with is not None and common_args != made_with \
+            and not regenerate:
+        p.error(f"--generate-args {a.generate_args!r}: the shards in {out}/shards were "
+                f"generated with {shlex.join(made_with) or 'none'!r} (heldout_meta.json); "
+                + ("an arm uses them as they are" if a.arm else "pass --force to regenerate"))
     os.makedirs(work, exist_ok=True)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     log = os.path.join(work, "heldout_protocol.log")
@@ -873,12 +904,8 @@ def main(argv=None) -> int:
                  "train_note": f"solids:{recipe.solid_models} ({recipe.solid_views} view(s) "
                                f"each) + YCB scans ({recipe.ycb_views} views each)"})
     if a.arm:   # what the collect step found, from the protocol folder's own meta
-        parent = os.path.join(out, "heldout_meta.json")
-        if os.path.exists(parent):
-            with open(parent) as f:
-                pm = json.load(f)
-            meta.update({k: pm[k] for k in ("heldout_models", "ycb_models", "categories")
-                         if k in pm})
+        meta.update({k: parent_meta[k] for k in ("heldout_models", "ycb_models", "categories",
+                                                 "generate_args") if k in parent_meta})
         meta.update({"arm": a.arm, "fit_args": a.fit_args, "solids_options": a.solids_option,
                      "extra_train_specs": a.extra_train,
                      "solids_generate_args": list(gen_args)})
@@ -903,7 +930,10 @@ def main(argv=None) -> int:
         if step == "collect":
             meta.update(collect(out, recipe, a.wheel_cache))
         elif step == "generate":
-            generate(out, recipe, a.workers, log)
+            meta["generate_args"] = list(common_args or ())
+            with open(log, "a") as f:
+                f.write(f"# generate args of every shard set: {meta['generate_args']}\n")
+            generate(out, recipe, a.workers, log, meta["generate_args"])
         elif step == "fit":
             data = None
             if a.arm:

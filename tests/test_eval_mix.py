@@ -68,8 +68,9 @@ OBJECTS = {
 }
 
 
-def write_folder(root, per_split, prefix=""):
-    """``per_split`` = {split: [category, ...]} -> real shards (2 per split) + ``_info.json``."""
+def write_folder(root, per_split, prefix="", turn=0):
+    """``per_split`` = {split: [category, ...]} -> real shards (2 per split) + ``_info.json``;
+    ``turn``: quarter turns (``np.rot90``) of every image, thickness map, grid and mask."""
     os.makedirs(root, exist_ok=True)
     entries = []
     for split, cats in per_split.items():
@@ -79,7 +80,7 @@ def write_folder(root, per_split, prefix=""):
             with writer.ShardWriter(os.path.join(root, name)) as w:
                 for j, cat in enumerate(part):
                     shape, ext, vol = OBJECTS[cat]
-                    t = thickness(shape)
+                    t = np.ascontiguousarray(np.rot90(thickness(shape), turn))
                     rgb = np.full((T, T, 3), 255, np.uint8)
                     rgb[t > 0] = (90, 120, 200)
                     key = schema.make_key(f"{prefix}{cat}", f"{split}{si}m{j}", j)
@@ -440,6 +441,39 @@ def test_evaluate_several_folders_and_categories(checkpoint, folders, tmp_path):
     assert sum(g["num_samples"] for g in full["categories"].values()) == 13
     with pytest.raises(ValueError, match="no samples of categories"):
         evaluate(checkpoint, [a], "val", num_workers=0, categories=["chair"])
+
+
+def test_evaluate_tta_is_the_paper_median_and_exactly_equivariant(checkpoint, tmp_path,
+                                                                  capsys):
+    # the same views turned a quarter: with the median over the 8 flips/rotations the
+    # predicted grids turn with the images (the 8 inputs are the same set), so every metric
+    # is the same; one forward pass is not equivariant and scores them differently
+    cats = {"val": ["box", "step", "step", "cup"]}
+    plain = write_folder(str(tmp_path / "plain"), cats)
+    turned = write_folder(str(tmp_path / "turned"), cats, turn=1)
+    keys = ("mae", "fg_mae", "iou", "sum_rel_err", "max_err")
+    res = {(d, tta): evaluate(checkpoint, d, "val", num_workers=0, tta=tta)
+           for d in (plain, turned) for tta in (None, "median")}
+    a, b = res[plain, "median"], res[turned, "median"]
+    assert a["tta"] == "median" and res[plain, None]["tta"] is None
+    for k in keys:
+        assert a["model"][k] == pytest.approx(b["model"][k], abs=1e-6), k
+    # baselines and targets are not transformed: the same with and without TTA
+    assert a["baselines"] == res[plain, None]["baselines"]
+    assert max(abs(res[plain, None]["model"][k] - res[turned, None]["model"][k])
+               for k in keys) > 1e-4
+    # the median of 8 differs from one pass (the model is not equivariant by itself)
+    assert abs(a["model"]["mae"] - res[plain, None]["model"]["mae"]) > 1e-6
+    # the CLI flag: --tta alone is the median, recorded in the JSON
+    out = str(tmp_path / "tta.json")
+    assert cli.main(["eval", "--checkpoint", checkpoint, "--data", plain, "--out", out,
+                     "--workers", "0", "--worst-k", "0", "--tta"]) == 0
+    assert "TTA (median of 8 flips/rotations)" in capsys.readouterr().out
+    with open(out) as f:
+        js = json.load(f)
+    assert js["tta"] == "median" and js["model"]["mae"] == pytest.approx(a["model"]["mae"])
+    with pytest.raises(ValueError, match="tta must be"):
+        evaluate(checkpoint, plain, "val", num_workers=0, tta="max")
 
 
 def test_evaluate_generator_shards(checkpoint, solids_shards):

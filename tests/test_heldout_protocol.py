@@ -290,3 +290,65 @@ def test_arm_shards_are_never_deleted_through_a_link(tmp_path):
                                str(tmp_path / "log"))
     assert "not deleting shards through it" in str(e.value)
     assert (other / "shard-000000.tar").read_bytes() == b"x"
+
+
+def _generated_folder(out, generate_args):
+    """A protocol folder whose generate step has finished with ``generate_args`` (recorded
+    in heldout_meta.json as the step records them)."""
+    (out / "shards" / "heldout").mkdir(parents=True)
+    (out / "shards" / "heldout" / "_info.json").write_text(json.dumps(
+        {"splits": {"test": {"thickgen": {"complete": True}}}}))
+    (out / "heldout_meta.json").write_text(json.dumps(
+        {"generate_args": list(generate_args), "heldout_models": 46}))
+
+
+def test_generate_args_go_to_every_shard_set_and_the_arms_own(tmp_path, capsys):
+    exp = ("--exposure", "0.6,0.7")
+    recipe = hp.RECIPES["cpu"]
+    jobs = hp.protocol_jobs(str(tmp_path), recipe, exp)
+    assert [(j[1], j[2]) for j in jobs] == [("solids", "train"), ("solids", "val"),
+                                            ("ycb", "train"), ("ycb", "val"),
+                                            ("heldout", "test")]
+    assert all(tuple(j[4][-2:]) == exp for j in jobs)
+    plain = hp.protocol_jobs(str(tmp_path), recipe)
+    assert [j[4][:-2] for j in jobs] == [j[4] for j in plain]   # added, nothing else changed
+    # an arm on that folder: its own solids, YCB and extra-package shards get the folder's
+    # options (then --solids-generate-args); marked shards of those jobs are reused
+    out, work = tmp_path, tmp_path / "abl" / "a"
+    meshes = out / "extra_meshes" / "gymrob"
+    meshes.mkdir(parents=True)
+    (meshes / "models.csv").write_text("package\n")
+    own = {"solids": hp._solids_jobs(recipe, ["pale=0.25"], exp + ("--elevation", "20,80")),
+           "ycb": hp._ycb_jobs(str(out), 40, exp),
+           "gymrob": hp._mesh_jobs(str(meshes), "gymrob", str(meshes / "splits.csv"), 40, exp)}
+    for name, js in own.items():
+        assert all(j[4][-2:] == ["--elevation", "20,80"] if name == "solids"
+                   else tuple(j[4][-2:]) == exp for j in js)
+        (work / "shards" / name).mkdir(parents=True)
+        (work / "shards" / name / hp.ARM_MARKER).write_text(json.dumps(
+            {"jobs": [list(j) for j in js], "rgb_size": recipe.rgb_size}))
+    a = hp.argparse.Namespace(solids_option=["pale=0.25"], solids_generate_args="--elevation 20,80",
+                              solid_models=None, solid_views=None, ycb_views=40,
+                              extra_train=["gymrob:0.2"], workers=1, force=False,
+                              wheel_cache=str(tmp_path / "wheels"))
+    arm_recipe = hp.dataclasses.replace(recipe, ycb_views=40)
+    meta = {"times_s": {}, "generate_args": list(exp)}
+    specs, ran = hp.arm_data(str(out), str(work), arm_recipe, a, str(tmp_path / "log"), meta)
+    assert not ran and specs == [str(work / "shards" / "solids"), str(work / "shards" / "ycb"),
+                                 str(work / "shards" / "gymrob") + ":0.2"]
+    # the arm takes the folder's options from its heldout_meta.json into its own
+    _generated_folder(out, exp)
+    (work / "heldout_eval.json").write_text("{}")
+    assert hp.main(["--out", str(out), "--arm", "a", "--steps", "report"]) == 0
+    arm_meta = json.loads((work / "heldout_meta.json").read_text())
+    assert arm_meta["generate_args"] == list(exp)
+    capsys.readouterr()
+    # other options than the folder's shards were made with: refused, naming them
+    for argv in (["--arm", "a", "--steps", "report"], ["--steps", "eval,report"]):
+        with pytest.raises(SystemExit) as e:
+            hp.main(["--out", str(out), "--generate-args", "--exposure 0.5,0.6", *argv])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "generated with '--exposure 0.6,0.7'" in err
+    # the same options are accepted (the generate step is skipped: its outputs exist)
+    assert hp.main(["--out", str(out), "--generate-args", "--exposure 0.6,0.7", "--arm", "a",
+                    "--steps", "report"]) == 0

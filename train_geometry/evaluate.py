@@ -42,6 +42,7 @@ from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, 
 from .metrics import EvalReport, GridMetrics, WorstCases
 from .model import load_checkpoint, resolve_device
 from .skips import describe
+from .tta import tta_predict
 
 __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
 
@@ -50,14 +51,21 @@ log = logging.getLogger(__name__)
 METRICS = ("mae", "fg_mae", "rmse", "iou", "iou_mean", "sum_rel_err", "sum_rel_bias", "max_err")
 
 @torch.no_grad()
-def predict_batches(model, batches, device, amp_dtype=None, channels_last=True):
-    """Yield ``(batch, pred)`` with ``pred`` (B, G, G) float32 on the CPU."""
+def predict_batches(model, batches, device, amp_dtype=None, channels_last=True,
+                    tta: Optional[str] = None):
+    """Yield ``(batch, pred)`` with ``pred`` (B, G, G) float32 on the CPU.
+
+    ``tta``: ``None`` (one forward pass), or ``"median"`` / ``"mean"``: the paper's test-time
+    augmentation, the 8 flips/rotations of each image reduced so
+    (:func:`train_geometry.tta.tta_predict`, as :class:`train_geometry.predict.Predictor`
+    does; 8 times the compute).
+    """
     cfg = model.config
     for batch in batches:
         x = normalize_images(batch["image"], cfg.mean, cfg.std, device, channels_last)
         with torch.autocast(device_type=torch.device(device).type, dtype=amp_dtype,
                             enabled=amp_dtype is not None):
-            pred = model(x)
+            pred = model(x) if tta is None else tta_predict(model, x, tta)
         yield batch, pred.float().cpu()
 
 
@@ -67,7 +75,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
              worst_png: Optional[str] = None, worst_k: int = 8,
              max_samples: Optional[int] = None,
              categories: Optional[Sequence[str]] = None,
-             skip_bad: bool = False) -> Dict[str, Any]:
+             skip_bad: bool = False, tta: Optional[str] = None) -> Dict[str, Any]:
     """Evaluate ``checkpoint`` on ``split`` of ``data_dir`` (see the module docstring).
 
     Parameters
@@ -82,6 +90,10 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     max_samples : stop after this many samples (quick looks).
     skip_bad : score a damaged split's readable samples instead of refusing it (see the module
         docstring); the result then has ``skipped_samples`` and ``skipped``.
+    tta : ``None`` (default: one forward pass per image) or ``"median"`` / ``"mean"``: score
+        the reduction of the predictions on the 8 flips/rotations of each image (the paper's
+        test time, :func:`predict_batches`); recorded as ``result["tta"]``. The baselines
+        and the targets are not transformed.
 
     Returns
     -------
@@ -96,6 +108,8 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         raise ValueError(f"max_samples must be >= 1, got {max_samples}")
     if int(batch_size) < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if tta not in (None, "median", "mean"):
+        raise ValueError(f"tta must be None, 'median' or 'mean', got {tta!r}")
     if worst_k == 0:
         worst_png = None          # nothing to show
     model, config, fg_mean, dev, amp = _load_for_eval(checkpoint, device, fg_mean)
@@ -113,7 +127,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     worst = WorstCases(worst_k if worst_png else 0)
     skips = _SkipTally(dirs, split, skip_bad)
     batches = predict_batches(model, skips.watch(loader), dev, amp,
-                              channels_last=dev.type == "cuda")
+                              channels_last=dev.type == "cuda", tta=tta)
     n = _score(batches, fg_mean, max_samples, metrics, report, worst)
     where = skips.data_dir
     if n == 0:
@@ -126,7 +140,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
                  else [os.path.abspath(d) for d in dirs]),
         "categories_filter": categories, "split": split, "grid": config.grid,
         "backbone": config.backbone,
-        "input_size": config.input_size, "num_samples": n, "foreground_threshold": FOREGROUND,
+        "input_size": config.input_size, "tta": tta, "num_samples": n, "foreground_threshold": FOREGROUND,
         "train_fg_mean": fg_mean,
         "model": metrics["model"].result(),
         "baselines": {"zeros": metrics["zeros"].result(),

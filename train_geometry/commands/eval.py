@@ -19,6 +19,8 @@ EXAMPLES = """\\
   # two folders, only their mugs and bowls (one worst-case sheet per category)
   train-geometry eval --checkpoint runs/mix/best.pt --data /data/scans --data /data/ycb \\
       --split test --categories mug,bowl --out runs/mix/containers.json
+  # the paper's test time: the median over the 8 flips/rotations of each image
+  train-geometry eval --checkpoint best.pt --data /data/shards --split test --tta
   # a split with a damaged shard is refused; score what can be read and count the rest
   train-geometry eval --checkpoint best.pt --data /data/shards --skip-bad
 """
@@ -43,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fg-mean", type=float, default=None,
                    help="silhouette baseline thickness (default: the checkpoint's train_fg_mean)")
     p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--tta", nargs="?", const="median", choices=("median", "mean"),
+                   default=None,
+                   help="score the paper's test-time augmentation: the median (or mean) of "
+                        "the predictions on the 8 flips/rotations of each image, as "
+                        "train-geometry predict does (8x the compute; default off)")
     p.add_argument("--skip-bad", action="store_true",
                    help="score the readable samples of a damaged split (and report how many of "
                         "the manifest's samples were skipped) instead of refusing it")
@@ -106,14 +113,15 @@ def run(args) -> int:
                        num_workers=args.workers, device=args.device, fg_mean=args.fg_mean,
                        out_json=args.out, worst_png=worst, worst_k=args.worst_k,
                        max_samples=args.max_samples, categories=categories,
-                       skip_bad=args.skip_bad)
+                       skip_bad=args.skip_bad, tta=args.tta)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
     except DiskFullError as exc:
         log.error("%s", exc)
         return 1
-    print(f"{res['num_samples']} samples of {', '.join(args.data)} ({args.split})")
+    print(f"{res['num_samples']} samples of {', '.join(args.data)} ({args.split})"
+          + (f"; model with TTA ({args.tta} of 8 flips/rotations)" if args.tta else ""))
     if res.get("skipped_samples"):
         print(f"skipped {res['skipped_samples']} damaged samples of the "
               f"{res['manifest_samples']} the manifest lists ({len(res['skipped'])} problems; "
