@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from .cleaning import _groups, _ranges
+from .cleaning import _groups, _in_sorted, _ranges
 
 
 @dataclass(frozen=True)
@@ -163,8 +163,29 @@ def _plane_groups(k0, k1):
     if k < 2:
         return None
     # a smooth surface: every face in a plane of its own on both grids (a plain sort each)
-    if not any((np.diff(np.sort(x)) == 0).any() for x in (k0, k1)):
+    rep = []
+    for x in (k0, k1):
+        srt = np.sort(x)
+        eq = srt[1:] == srt[:-1]
+        rep.append(srt[1:][eq] if eq.any() else None)  # the repeated keys, sorted
+    if rep[0] is None and rep[1] is None:
         return None
+    # a face whose keys are unique on both grids is a group of its own; the others keep
+    # every class and link they have, so the groups of the rest are those of all faces
+    hold = np.zeros(k, bool)
+    for x, r in zip((k0, k1), rep):
+        if r is not None:
+            hold |= _in_sorted(x, r)
+    pos = np.flatnonzero(hold)
+    if len(pos) == k:
+        return _joined(k0, k1)
+    found = _joined(k0[pos], k1[pos])
+    return None if found is None else (pos[found[0]], found[1])
+
+
+def _joined(k0, k1):
+    """:func:`_plane_groups` of faces (two or more) without the gates."""
+    k = len(k0)
     o, new = _groups(k0, stable=False)
     cs = np.cumsum(new) - 1  # class at each sorted position
     starts = np.flatnonzero(new)

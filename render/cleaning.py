@@ -310,15 +310,36 @@ def edge_state(faces, nv):
     at the edges used exactly twice only), and :func:`edge_net`'s ``(a, b, net)`` (None when
     every edge is balanced: the two-sort case)."""
     fwd, rev, src, dst = _edge_keys(faces, nv)
-    sf = np.sort(fwd)
     m = len(faces)
+    if m and not (src == dst).any() and (int(nv) ** 2).bit_length() < 62:
+        # one plain sort of the undirected codes tagged with the direction: the directed
+        # edges are distinct when the tagged codes are; then (no loop a -> a) the surface
+        # is closed when every undirected code is held twice (once each way)
+        und = np.minimum(fwd, rev)
+        tagged = und << 1
+        tagged |= src > dst
+        tagged.sort()
+        if (tagged[1:] != tagged[:-1]).all():
+            tagged >>= 1
+            if len(tagged) % 2 == 0 and (tagged[0::2] == tagged[1::2]).all():
+                return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
+                        np.zeros(m, bool), None)
+            return _open_state(fwd, rev, src, dst, nv, und, tagged)
+        return _shared_state(fwd, rev, src, dst)
+    sf = np.sort(fwd)
     if (sf[1:] != sf[:-1]).all():
-        # the reversed codes are the same set only if their (wrapping int64) sums agree:
-        # an open surface skips that sort
-        if fwd.sum() == rev.sum() and np.array_equal(sf, np.sort(rev)):
+        # the reversed codes are the same set only if their (wrapping int64) sums of
+        # squares agree (their plain sums always do: every vertex of a face starts one of
+        # its edges and ends one): an open surface skips that sort
+        if np.dot(fwd, fwd) == np.dot(rev, rev) and np.array_equal(sf, np.sort(rev)):
             return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
                     np.zeros(m, bool), None)
         return _open_state(fwd, rev, src, dst, nv)
+    return _shared_state(fwd, rev, src, dst)
+
+
+def _shared_state(fwd, rev, src, dst):
+    """:func:`edge_state` of faces with a directed edge used twice or more."""
     inv, net, use, first = _edge_groups(fwd, rev, src, dst)
     net_e, use_e = net[inv].reshape(-1, 3), use[inv].reshape(-1, 3)
     balanced_edge = net_e == 0
@@ -326,7 +347,7 @@ def edge_state(faces, nv):
             ((use_e == 2) & ~balanced_edge).any(1), _net_edges(src, dst, net, first))
 
 
-def _open_state(fwd, rev, src, dst, nv):
+def _open_state(fwd, rev, src, dst, nv, und=None, su=None):
     """:func:`edge_state` of faces whose directed edges are all distinct but not all matched by their reverse (a consistently wound open surface):
     every edge is used once (boundary) or twice in opposite directions, so none is
     non-manifold or a conflict; no grouping of the edges is needed."""
@@ -335,8 +356,9 @@ def _open_state(fwd, rev, src, dst, nv):
     # once is a boundary edge (its reverse is not used) and one held twice an edge used in
     # both directions; a search among the few boundary codes (not of every reverse code
     # among all edges, ~4x the cost of this sort)
-    und = np.minimum(fwd, rev)
-    su = np.sort(und)
+    if su is None:  # (und and its sorted copy may be given)
+        und = np.minimum(fwd, rev)
+        su = np.sort(und)
     first = np.ones(len(su), bool)
     np.not_equal(su[1:], su[:-1], out=first[1:])
     once = first.copy()
