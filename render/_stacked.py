@@ -111,16 +111,40 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     deg = st.gptr[g + 1] - st.gptr[g]
     a = np.repeat(np.arange(len(g)), deg)
     b = _ranges(st.gptr[g], deg)
-    meet = (a != b) & (st.lo[a] <= st.hi[b] + pad).all(axis=1) & \
-        (st.lo[b] <= st.hi[a] + pad).all(axis=1)
+    # each pair once (a < b: the test is symmetric), column by column
+    pair = a < b
+    a, b = a[pair], b[pair]
+    lo, hi = np.ascontiguousarray(st.lo.T), np.ascontiguousarray((st.hi + pad).T)
+    meet = np.ones(len(a), bool)
+    for j in range(3):
+        meet &= lo[j].take(a) <= hi[j].take(b)
+        meet &= lo[j].take(b) <= hi[j].take(a)
     over = np.zeros(len(g), bool)
     over[a[meet]] = True
+    over[b[meet]] = True
     if not over.any():
         return None
     if over.all():
         return st
-    keep = over[st.face_patch[idx]]
-    return _build(vertices, f, idx[keep], grp[keep], patch[keep])
+    return _kept(st, over)
+
+
+def _kept(st: Stacked, over) -> Stacked:
+    """The :class:`Stacked` of the patches ``over`` (p,) bool of ``st``: what
+    :func:`_build` gives for their faces (the same order, numbering and values)."""
+    size = np.diff(st.pptr)
+    keep = np.repeat(over, size)  # per member
+    pid = np.cumsum(over) - 1
+    pgrp = st.patch_group[over]
+    change = np.r_[True, pgrp[1:] != pgrp[:-1]]
+    members = st.members[keep]
+    face_patch = np.full(len(st.face_patch), -1, np.int64)
+    face_patch[members] = np.repeat(pid[over], size[over])
+    return Stacked(face_patch, (np.cumsum(change) - 1).astype(np.int64),
+                   np.r_[np.flatnonzero(change), len(pgrp)].astype(np.int64),
+                   np.r_[0, np.cumsum(size[over])].astype(np.int64), members,
+                   st.lo[over], st.hi[over], st.v0[keep], st.e1[keep], st.e2[keep],
+                   st.normal[keep])
 
 
 def _sorted_pairs(hi, lo):
