@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from .cleaning import _groups, _ranges
+from .cleaning import _groups, _in_sorted, _ranges
 
 
 @dataclass(frozen=True)
@@ -111,16 +111,40 @@ def stacked_faces(vertices, faces, keys) -> Optional[Stacked]:
     deg = st.gptr[g + 1] - st.gptr[g]
     a = np.repeat(np.arange(len(g)), deg)
     b = _ranges(st.gptr[g], deg)
-    meet = (a != b) & (st.lo[a] <= st.hi[b] + pad).all(axis=1) & \
-        (st.lo[b] <= st.hi[a] + pad).all(axis=1)
+    # each pair once (a < b: the test is symmetric), column by column
+    pair = a < b
+    a, b = a[pair], b[pair]
+    lo, hi = np.ascontiguousarray(st.lo.T), np.ascontiguousarray((st.hi + pad).T)
+    meet = np.ones(len(a), bool)
+    for j in range(3):
+        meet &= lo[j].take(a) <= hi[j].take(b)
+        meet &= lo[j].take(b) <= hi[j].take(a)
     over = np.zeros(len(g), bool)
     over[a[meet]] = True
+    over[b[meet]] = True
     if not over.any():
         return None
     if over.all():
         return st
-    keep = over[st.face_patch[idx]]
-    return _build(vertices, f, idx[keep], grp[keep], patch[keep])
+    return _kept(st, over)
+
+
+def _kept(st: Stacked, over) -> Stacked:
+    """The :class:`Stacked` of the patches ``over`` (p,) bool of ``st``: what
+    :func:`_build` gives for their faces (the same order, numbering and values)."""
+    size = np.diff(st.pptr)
+    keep = np.repeat(over, size)  # per member
+    pid = np.cumsum(over) - 1
+    pgrp = st.patch_group[over]
+    change = np.r_[True, pgrp[1:] != pgrp[:-1]]
+    members = st.members[keep]
+    face_patch = np.full(len(st.face_patch), -1, np.int64)
+    face_patch[members] = np.repeat(pid[over], size[over])
+    return Stacked(face_patch, (np.cumsum(change) - 1).astype(np.int64),
+                   np.r_[np.flatnonzero(change), len(pgrp)].astype(np.int64),
+                   np.r_[0, np.cumsum(size[over])].astype(np.int64), members,
+                   st.lo[over], st.hi[over], st.v0[keep], st.e1[keep], st.e2[keep],
+                   st.normal[keep])
 
 
 def _sorted_pairs(hi, lo):
@@ -163,8 +187,29 @@ def _plane_groups(k0, k1):
     if k < 2:
         return None
     # a smooth surface: every face in a plane of its own on both grids (a plain sort each)
-    if not any((np.diff(np.sort(x)) == 0).any() for x in (k0, k1)):
+    rep = []
+    for x in (k0, k1):
+        srt = np.sort(x)
+        eq = srt[1:] == srt[:-1]
+        rep.append(srt[1:][eq] if eq.any() else None)  # the repeated keys, sorted
+    if rep[0] is None and rep[1] is None:
         return None
+    # a face whose keys are unique on both grids is a group of its own; the others keep
+    # every class and link they have, so the groups of the rest are those of all faces
+    hold = np.zeros(k, bool)
+    for x, r in zip((k0, k1), rep):
+        if r is not None:
+            hold |= _in_sorted(x, r)
+    pos = np.flatnonzero(hold)
+    if len(pos) == k:
+        return _joined(k0, k1)
+    found = _joined(k0[pos], k1[pos])
+    return None if found is None else (pos[found[0]], found[1])
+
+
+def _joined(k0, k1):
+    """:func:`_plane_groups` of faces (two or more) without the gates."""
+    k = len(k0)
     o, new = _groups(k0, stable=False)
     cs = np.cumsum(new) - 1  # class at each sorted position
     starts = np.flatnonzero(new)
