@@ -231,7 +231,7 @@ def _joined(k0, k1):
 
         a, b = a[cross], b[cross]
         ncomp, comp = connected_components(
-            coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(nc, nc)), directed=False)
+            coo_matrix((np.ones(len(a), bool), (a, b)), shape=(nc, nc)), directed=False)
         comp = comp.astype(np.int64)
         csize = np.bincount(comp, weights=size, minlength=ncomp)
         cfirst = np.full(ncomp, k, np.int64)
@@ -302,7 +302,7 @@ def _patches(faces, idx, nv: int, grp):
         i, j = oo[eq], oo[eq + 1]
     same = grp[i] == grp[j]
     i, j = i[same].astype(np.int32), j[same].astype(np.int32)
-    npatch, patch = connected_components(coo_matrix((np.ones(len(i), np.int8), (i, j)),
+    npatch, patch = connected_components(coo_matrix((np.ones(len(i), bool), (i, j)),
                                                     shape=(n, n)), directed=False)
     patch = patch.astype(np.int64)
     # groups with two patches or more (a patch lies in one group)
