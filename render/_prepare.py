@@ -413,20 +413,25 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
     vertices, faces, body, flat, verdict, filled, judged = _judge_open(
-        vertices, faces, body, flat, closed, verdict, info, found)
+        vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale)
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
-    # (the bodies closed by filling their openings were oriented by the winding number)
-    faces = _orient_closed(vertices, faces, body, closed, wsolid | filled, vol, scale, info)
-    closed = closed | filled
+    # (the bodies closed by filling their openings were oriented by the winding number:
+    # never flipped, but a cavity among them is one as a closed body's is)
+    if filled.any():
+        vol = np.where(filled, _signed_volumes(vertices, faces, body, nb), vol)
+    faces, to_w = _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale,
+                                 info)
+    closed = (closed | filled) & ~to_w
+    wsolid = wsolid | to_w
     # zero-area slivers took part in the topology; the scene does without them
     if flat.any():
         faces, body = faces[~flat], body[~flat]
     kind = np.where(closed[body], SOLID, np.where(wsolid[body], WSOLID, SHELL)).astype(np.int8)
     _count_kinds(info, closed, wsolid, filled, verdict, kind)
     info["faces"] = int(len(faces))
-    ws = [open_edges[b] for b in np.flatnonzero(wsolid) if b in open_edges]
+    ws = [open_edges[b] for b in np.flatnonzero(wsolid & ~filled) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
@@ -640,11 +645,12 @@ def _known_cap_edges(faces, body, flat, cand, found):
     return half_edges(a[sel], b[sel], net[sel])
 
 
-def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
+def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclosing, scale):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
     bodies found inside out and closes the openings of those judged solid with fans where
     a fan fits (:func:`render._inside.closing_fans`). ``found``: see
-    :func:`_known_cap_edges`. Returns ``(vertices, faces, body, flat, verdict (nb,) int8,
+    :func:`_known_cap_edges`; ``enclosing``: (nb,) bool, the closed bodies of positive
+    volume; ``scale``: the mesh's diagonal. Returns ``(vertices, faces, body, flat, verdict (nb,) int8,
     filled (nb,) bool, judged)``, the fans appended; ``judged``: ``(scene, faces)``, the
     judgement's :class:`render._embree.ExtendableScene` and the faces it holds when those
     are all the faces left once the zero-area ones are dropped, else None."""
@@ -700,39 +706,74 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found):
         body = np.concatenate([body, fb])
         flat = np.concatenate([flat, np.zeros(len(ff), bool)])
         filled[np.unique(fb)] = True
+        # a body inside out by its own winding number (the inner wall of a hollow ball,
+        # holed, judged without the closed outer wall) is a cavity when it lies inside
+        # the closed solids (``enclosing``): flipped back, with its fans, it is counted
+        # as one (_orient_closed)
+        back = flip[filled[flip]]
+        if len(back) and enclosing.any():
+            back = back[_inside_share(vertices, faces, body, back, enclosing[body],
+                                      scale) >= 0.9]
+            if len(back):
+                m = np.isin(body, back)
+                faces[m] = faces[m][:, ::-1]
+                info["winding_flipped"] -= int(len(back))
     return vertices, faces, body, flat, verdict, filled, judged
 
 
-def _orient_closed(vertices, faces, body, closed, wsolid, vol, scale, info):
+def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, info):
     """Flip closed bodies of negative volume, unless they are cavities: a closed body is a
     cavity when the winding number of the other solids exceeds 3/4 at nearly all (90 %) of
     up to 16 of its vertices (the inner wall of a hollow ball). An inverted hull of a convex
-    decomposition has vertices on the outer surface (w <= 1/2 there) and is flipped."""
+    decomposition has vertices on the outer surface (w <= 1/2 there) and is flipped.
+    ``filled``: bodies closed by fans (:func:`_judge_open`), oriented by the winding
+    number: tested as cavities too, never flipped.
+
+    A cavity inside a body solid by winding number only (``wsolid``: open, e.g. the outer
+    wall of a hollow ball with holes), not inside the closed ones, cannot be counted by
+    the crossing counter of the closed solids (clamped at 0, it would count from the
+    cavity's far wall on); it is judged with the winding number instead (it joins
+    ``WSOLID``, where it cancels the enclosing body's *w*).
+
+    Returns ``(faces, to_w (nb,) bool)``: the faces, flipped ones reversed, and the
+    cavities to judge by the winding number."""
     nb = len(closed)
-    neg = np.flatnonzero(closed & (vol < -1e-12 * scale ** 3))
+    to_w = np.zeros(nb, bool)
+    solid = closed | filled
+    neg = np.flatnonzero(solid & (vol < -1e-12 * scale ** 3))
     if not len(neg):
-        return faces
-    pos_faces = np.flatnonzero((closed & (vol > 0) | wsolid)[body])
-    cavity = np.zeros(len(neg), bool)
-    if len(pos_faces):
-        order = np.argsort(body, kind="stable")
-        starts = np.searchsorted(body[order], np.arange(nb + 1))
-        pts, owner = [], []
-        for i, b in enumerate(neg):
-            vb = np.unique(faces[order[starts[b]:starts[b + 1]]])
-            pick = vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]
-            pts.append(vertices[pick])
-            owner.append(np.full(len(pick), i))
-        w = CappedWinding(vertices, faces[pos_faces], step=1e-6 * scale)(np.concatenate(pts))
-        owner = np.concatenate(owner)
-        share = np.bincount(owner, weights=w > W_IN, minlength=len(neg)) / np.bincount(
-            owner, minlength=len(neg))
-        cavity = share >= 0.9
-    flip = neg[~cavity]
+        return faces, to_w
+    pos = solid & (vol > 0)
+    cavity = _inside_share(vertices, faces, body, neg, (pos | wsolid)[body], scale) >= 0.9
+    if cavity.any() and wsolid.any():
+        in_closed = _inside_share(vertices, faces, body, neg[cavity], pos[body], scale) >= 0.9
+        to_w[neg[cavity][~in_closed]] = True
+    flip = neg[~cavity & ~filled[neg]]
     info["cavities"] = int(cavity.sum())
     info["flipped"] = int(len(flip))
     if len(flip):
         faces = faces.copy()
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
-    return faces
+    return faces, to_w
+
+
+def _inside_share(vertices, faces, body, bodies, mask, scale):
+    """Per body of ``bodies``, the share of up to 16 of its vertices where the winding
+    number of the faces ``mask`` ((nf,) bool; :class:`render._inside.CappedWinding`)
+    exceeds ``W_IN``; 0 where ``mask`` holds no face. (len(bodies),) float."""
+    fidx = np.flatnonzero(mask)
+    if not len(fidx) or not len(bodies):
+        return np.zeros(len(bodies))
+    order = np.argsort(body, kind="stable")
+    starts = np.searchsorted(body[order], np.arange(int(body.max()) + 2))
+    pts, owner = [], []
+    for i, b in enumerate(bodies):
+        vb = np.unique(faces[order[starts[b]:starts[b + 1]]])
+        pick = vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]
+        pts.append(vertices[pick])
+        owner.append(np.full(len(pick), i))
+    owner = np.concatenate(owner)
+    w = CappedWinding(vertices, faces[fidx], step=1e-6 * scale)(np.concatenate(pts))
+    return np.bincount(owner, weights=w > W_IN, minlength=len(bodies)) / np.bincount(
+        owner, minlength=len(bodies))

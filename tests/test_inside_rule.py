@@ -115,6 +115,43 @@ def test_sphere_with_holes_of_several_sizes_keeps_its_volume(radius):
     _assert_no_raise(holed, tracer)
 
 
+def _holed_hollow_ball(n_outer, n_inner, seed=0, outer=0.5, inner=0.4):
+    """A hollow ball (icosphere of radius ``outer``, inward-facing icosphere of radius
+    ``inner``) with ``n_outer`` / ``n_inner`` single-face holes in its walls; and the
+    closed shell's volume."""
+    rng = np.random.default_rng(seed)
+    walls = []
+    for r, n in ((outer, n_outer), (inner, n_inner)):
+        s = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        keep = np.ones(len(s.faces), bool)
+        keep[rng.choice(len(s.faces), n, replace=False)] = False
+        walls.append((s, keep))
+    (o, ko), (i, ki) = walls
+    mesh = trimesh.Trimesh(np.concatenate([o.vertices, i.vertices]),
+                           np.concatenate([o.faces[ko], i.faces[ki][:, ::-1] + len(o.vertices)]),
+                           process=False)
+    return mesh, o.volume - i.volume
+
+
+@pytest.mark.parametrize("fill_holes", [0.25, 0.0])
+@pytest.mark.parametrize("n_outer,n_inner", [(0, 2), (2, 0), (1, 1), (3, 1), (1, 3)])
+def test_hollow_ball_with_one_face_holes_keeps_its_cavity(n_outer, n_inner, fill_holes):
+    """The inner wall of a holed hollow ball is a cavity whichever wall is holed and
+    however its body is closed (small holes filled, fans, or judged by the winding
+    number): volume within 2 %, no pixel thicker than the longest chord through the wall
+    (the one tangent to the inner wall's faces; corpus seed 24's shell was +12 … +16 %,
+    0.75 thick for a bounding diameter of 0.67)."""
+    mesh, volume = _holed_hollow_ball(n_outer, n_inner)
+    tracer = Tracer(mesh, TraceOptions(fill_holes=fill_holes))
+    inner_face = 0.4 * np.cos(np.arctan(1 / 4))  # below the inner faces' distance (sub 3)
+    chord = 2 * np.sqrt(0.5 ** 2 - inner_face ** 2)
+    for rot in _rotations(3, 1):
+        got, layers = _ortho_volume(tracer, mesh, rot)
+        assert got == pytest.approx(volume, rel=TOL), (got / volume - 1, tracer.info)
+        assert float(layers.thickness.max()) <= chord, tracer.info
+    assert tracer.info["cavities"] == 1 and tracer.info["solid_bodies"] == 2, tracer.info
+
+
 def test_holes_touching_each_other_non_simple_boundary():
     # two holes sharing one vertex: the boundary passes twice through it (not a simple loop)
     sphere = _sphere()
