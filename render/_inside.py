@@ -5,20 +5,18 @@ its base, walls modelled with thickness but open along a rim, a nearly closed fu
 judged once per model by the generalised winding number ``w`` (Jacobson et al. 2013) of
 all open bodies together (:func:`judge_open_bodies`):
 
-* **surface test**: at points just behind and just in front of area-sampled faces
-  (offset ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has
-  ``w`` close to an integer on both sides: 1 behind and 0 in front (2 and 1 on a face
-  inside another of overlapping parts; 0 / -1: the body is inside out and is flipped); a
-  sheet or a single-surface lamp shade has about +-1/2 on either side (samples with
-  integers on both sides but no jump of 1, where the offset crossed a thin part, are left
-  out);
+* **surface test**: at points just behind and just in front of area-sampled faces (offset
+  ``1e-3`` x the body's size along the face normal), a closed-in-intent surface has ``w``
+  close to an integer on both sides: 1 behind and 0 in front (2 and 1 on a face inside
+  another of overlapping parts; 0 / -1: the body is inside out and is flipped); a sheet
+  or a single-surface lamp shade has about +-1/2 on either side (samples with integers on
+  both sides but no jump of 1, where the offset crossed a thin part, are left out);
 * **opening test** (:func:`opening_depth`): on the fans that close each chain of boundary
   edges, the largest distance from the boundary at which ``w`` is still ambiguous
   (``1/4 < |w| < 3/4``), / the body's size, must be at most ``MAX_OPENING`` (0.095). A
-  hole of radius r, or the opening of a vase, is ambiguous across its whole span (depth
-  ~ r); a narrow gap between openings that face each other (a wall open along its rim,
-  a hole through both sides of a thin wall, parts with gaps) only in a band as wide as the
-  gap;
+  hole of radius r, or a vase's mouth, is ambiguous across its whole span (depth ~ r); a
+  narrow gap between openings that face each other (a wall open along its rim, a hole
+  through both sides of a thin wall, parts with gaps) only in a band as wide as the gap;
 * **mouth test** (:func:`rim_shape`): an opening whose ambiguous band no other opening
   bounds, whose rim is flat (``FLAT_RIM``) and where the surface turns by more than 75
   degrees (``RIM_TURN``: a wall ends there, as at the mouth of an open box, rather than
@@ -29,26 +27,26 @@ all open bodies together (:func:`judge_open_bodies`):
   mug, a bowl, a lamp shade) the body is a shell for sure.
 
 A body passing the surface, opening and mouth tests is **solid by winding number** unless
-its boundary passes close to that of a body that is not, of at least ``MAX_OPENING`` x its
-size (:func:`_demote_beside_shells`: its ``w`` was judged together with the other's). ``w`` is computed exactly from Embree rays
-(:class:`CappedWinding`: the faces plus fans closing their unbalanced edges are a closed
-surface, whose winding number is an integer ray count, minus the fans' own winding number).
-:func:`closing_fans` (called by :mod:`render._prepare`) then closes the openings of a solid
-body by fans where a fan fits them, or by a triangulation of the loop continuing the faces
-along it where the loop wraps around the edge of a part thinner than the hole
-(:mod:`render._holefill`) (the body becomes a closed solid:
-``winding_filled_bodies``); the others (``WSOLID``: coplanar openings of a wall open along a
-flat rim, cuts along two half-planes) keep their faces driving the winding counter like a
-closed solid's, and the rays whose crossings do not match (through a hole) get their
-intervals decided by ``w`` (:func:`resolve_rays`, with libigl's fast winding number, Barill
-et al. 2018). A body failing the surface test or the volume test is a thin shell; one in
-between is **uncertain** and also kept as a shell (never a flood).
+its boundary passes close to that of a body that is not, of ``MAX_OPENING`` x its size
+and ``FRAGMENT_AREA`` x its area (:func:`_demote_beside_shells`: its ``w`` was judged
+with the other's). ``w`` is computed exactly from Embree rays (:class:`CappedWinding`:
+the faces plus fans closing their unbalanced edges are a closed surface, whose winding
+number is an integer ray count, minus the fans' own winding number). :func:`closing_fans`
+(called by :mod:`render._prepare`) then closes the openings of a solid body by fans where
+a fan fits them, or by a triangulation of the loop continuing the faces along it where
+the loop wraps around the edge of a part thinner than the hole (:mod:`render._holefill`)
+(the body becomes a closed solid: ``winding_filled_bodies``); the others (``WSOLID``:
+coplanar openings of a wall open along a flat rim, cuts along two half-planes) keep their
+faces driving the winding counter like a closed solid's, and the rays whose crossings do
+not match (through a hole) get their intervals decided by ``w`` (:func:`resolve_rays`,
+with libigl's fast winding number, Barill et al. 2018). A body failing the surface or the
+volume test is a thin shell; one in between is **uncertain**, a shell too (no flood).
 
 Whatever their verdicts, open bodies whose flat boundary loops pair up across bodies (the
 outer and inner wall of a tube open at both rims: coplanar, nested, opposite loops) are
-bridged by strips (:func:`rim_bridges`) where the winding number of the open bodies
-calls the wall below the strips material and the hollow below the inner loop empty: they
-become closed solids (``winding_filled_bodies``).
+bridged by strips (:func:`rim_bridges`) where the winding number of the open bodies calls
+the wall below the strips material and the hollow below the inner loop empty: they become
+closed solids (``winding_filled_bodies``).
 """
 
 from __future__ import annotations
@@ -87,6 +85,7 @@ FILL_CONSISTENT = 0.95  # share of the area of a loop's triangulation that must 
 # the surface consistently (render._holefill; else the loop keeps its fan)
 NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to a
 # non-solid's: uncertain (a gap that narrow may have made it pass the opening test)
+FRAGMENT_AREA = 0.01  # area share (x the solid's): a fragment, no cause to be uncertain
 
 
 def _size(vertices) -> float:
@@ -219,7 +218,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING) & ~mouth
             & (~slit | (ambiguous <= SLIT_AMBIGUOUS))] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
-    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size)
+    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size, f)
     return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
 
 
@@ -308,27 +307,28 @@ def _surface_shares(behind, front):
     return good_in > good_out, np.maximum(good_out, good_in)
 
 
-def _demote_beside_shells(verdict, edges, vertices, owner, size):
-    """Bodies judged solid whose boundary passes within ``NEAR_OPENING`` x their size of
-    the boundary of a body that is not (the outer wall of a cup open along its rim whose
-    inner wall is not solid) become ``UNCERTAIN`` in place: their winding number was
-    judged together with the other body's, and alone it would fill what the other
-    closes (never a flood). Only a body of size at least ``MAX_OPENING`` x the solid's
-    can do that: a smaller one (a fragment of surface left inside a hole) cannot have
-    closed an opening deeper than the opening test allows."""
+def _demote_beside_shells(verdict, edges, vertices, owner, size, faces):
+    """Bodies judged solid whose boundary passes within ``NEAR_OPENING`` x their size of the
+    boundary of a body that is not (the outer wall of a cup open along its rim, its
+    inner wall not solid) become ``UNCERTAIN`` in place: their winding number was judged
+    with the other body's, alone it would fill what the other closes (no flood). Only a
+    body of ``MAX_OPENING`` x the solid's size and ``FRAGMENT_AREA`` x its area
+    (``faces``) can: a fragment left inside a hole cannot."""
     from scipy.spatial import cKDTree
 
-    if not len(edges):
-        return
-    bv = np.unique(edges.reshape(-1))
+    bv = np.unique(np.asarray(edges).reshape(-1))  # none: solid.all() below
     ob = owner[bv]
     solid = verdict[ob] == SOLID_W
     if solid.all() or not solid.any():
         return
     pts = np.asarray(vertices, np.float64)
     dist, idx = cKDTree(pts[bv[solid]]).query(pts[bv[~solid]])
-    near = ob[solid][idx]
-    hit = (dist <= NEAR_OPENING * size[near]) & (size[ob[~solid]] >= MAX_OPENING * size[near])
+    near, other = ob[solid][idx], ob[~solid]
+    hit = (dist <= NEAR_OPENING * size[near]) & (size[other] >= MAX_OPENING * size[near])
+    if hit.any():  # twice the bodies' areas
+        area = np.bincount(owner[faces[:, 0]], _cross_length(
+            *np.transpose(pts[faces], (1, 2, 0))), len(size))
+        hit &= area[other] >= FRAGMENT_AREA * area[near]
     verdict[np.unique(near[hit])] = UNCERTAIN
 
 
