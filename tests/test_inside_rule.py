@@ -505,6 +505,29 @@ def test_fragment_of_surface_left_in_a_hole_keeps_the_body_solid():
     assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["uncertain_bodies"] == 0
 
 
+def test_fragment_as_wide_as_its_hole_keeps_the_body_solid():
+    # a strip of surface left across a hole (as the cut of corpus seed 25's toy airplane
+    # left one, 0.43 % of the area, -66 ... -80 % when it made the body uncertain): wider
+    # than MAX_OPENING x the body's size, but of 0.16 % of its area, it cannot have closed
+    # an opening of the sphere
+    from render._inside import FRAGMENT_AREA, MAX_OPENING
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    c = sphere.vertices[0]
+    u = np.cross(c / np.linalg.norm(c), [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    tc = sphere.triangles_center - c
+    d = np.linalg.norm(tc, axis=1)
+    drop = (d < 0.1) & ~((np.abs(tc @ u) < 0.015) & (d < 0.085))
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[~drop], process=False)
+    parts = mesh.split(only_watertight=False)
+    strip = min(parts, key=lambda p: p.area)
+    assert len(parts) == 2 and strip.area < FRAGMENT_AREA * mesh.area
+    assert np.linalg.norm(strip.extents) > MAX_OPENING * np.linalg.norm(mesh.extents)
+    tracer = _assert_volume(mesh, sphere.volume)
+    assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["uncertain_bodies"] == 0
+
+
 def test_info_records_how_bodies_were_judged():
     sphere = _sphere()
     holed = _holed_sphere(0.08)
