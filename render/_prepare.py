@@ -727,7 +727,7 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
     up to 16 of its vertices (the inner wall of a hollow ball). An inverted hull of a convex
     decomposition has vertices on the outer surface (w <= 1/2 there) and is flipped.
     ``filled``: bodies closed by fans (:func:`_judge_open`), oriented by the winding
-    number: tested as cavities too, never flipped.
+    number: tested as cavities too when closed by themselves, never flipped.
 
     A cavity inside a body solid by winding number only (``wsolid``: open, e.g. the outer
     wall of a hollow ball with holes), not inside the closed ones, cannot be counted by
@@ -741,6 +741,9 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
     to_w = np.zeros(nb, bool)
     solid = closed | filled
     neg = np.flatnonzero(solid & (vol < -1e-12 * scale ** 3))
+    # a body closed only together with another (rim_bridges' strips) has no volume alone
+    neg = neg[[not filled[b] or edge_balance(faces[body == b], len(vertices))[0].all()
+               for b in neg]] if filled[neg].any() else neg
     if not len(neg):
         return faces, to_w
     pos = solid & (vol > 0)
