@@ -115,6 +115,43 @@ def test_sphere_with_holes_of_several_sizes_keeps_its_volume(radius):
     _assert_no_raise(holed, tracer)
 
 
+def _holed_hollow_ball(n_outer, n_inner, seed=0, outer=0.5, inner=0.4):
+    """A hollow ball (icosphere of radius ``outer``, inward-facing icosphere of radius
+    ``inner``) with ``n_outer`` / ``n_inner`` single-face holes in its walls; and the
+    closed shell's volume."""
+    rng = np.random.default_rng(seed)
+    walls = []
+    for r, n in ((outer, n_outer), (inner, n_inner)):
+        s = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        keep = np.ones(len(s.faces), bool)
+        keep[rng.choice(len(s.faces), n, replace=False)] = False
+        walls.append((s, keep))
+    (o, ko), (i, ki) = walls
+    mesh = trimesh.Trimesh(np.concatenate([o.vertices, i.vertices]),
+                           np.concatenate([o.faces[ko], i.faces[ki][:, ::-1] + len(o.vertices)]),
+                           process=False)
+    return mesh, o.volume - i.volume
+
+
+@pytest.mark.parametrize("fill_holes", [0.25, 0.0])
+@pytest.mark.parametrize("n_outer,n_inner", [(0, 2), (2, 0), (1, 1), (3, 1), (1, 3)])
+def test_hollow_ball_with_one_face_holes_keeps_its_cavity(n_outer, n_inner, fill_holes):
+    """The inner wall of a holed hollow ball is a cavity whichever wall is holed and
+    however its body is closed (small holes filled, fans, or judged by the winding
+    number): volume within 2 %, no pixel thicker than the longest chord through the wall
+    (the one tangent to the inner wall's faces; corpus seed 24's shell was +12 … +16 %,
+    0.75 thick for a bounding diameter of 0.67)."""
+    mesh, volume = _holed_hollow_ball(n_outer, n_inner)
+    tracer = Tracer(mesh, TraceOptions(fill_holes=fill_holes))
+    inner_face = 0.4 * np.cos(np.arctan(1 / 4))  # below the inner faces' distance (sub 3)
+    chord = 2 * np.sqrt(0.5 ** 2 - inner_face ** 2)
+    for rot in _rotations(3, 1):
+        got, layers = _ortho_volume(tracer, mesh, rot)
+        assert got == pytest.approx(volume, rel=TOL), (got / volume - 1, tracer.info)
+        assert float(layers.thickness.max()) <= chord, tracer.info
+    assert tracer.info["cavities"] == 1 and tracer.info["solid_bodies"] == 2, tracer.info
+
+
 def test_holes_touching_each_other_non_simple_boundary():
     # two holes sharing one vertex: the boundary passes twice through it (not a simple loop)
     sphere = _sphere()
@@ -470,6 +507,29 @@ def test_fragment_of_surface_left_in_a_hole_keeps_the_body_solid():
     drop = _hole_mask(sphere, centres, 0.1) & ~(d < 0.03)
     mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[~drop], process=False)
     assert len(mesh.split(only_watertight=False)) == 2
+    tracer = _assert_volume(mesh, sphere.volume)
+    assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["uncertain_bodies"] == 0
+
+
+def test_fragment_as_wide_as_its_hole_keeps_the_body_solid():
+    # a strip of surface left across a hole (as the cut of corpus seed 25's toy airplane
+    # left one, 0.43 % of the area, -66 ... -80 % when it made the body uncertain): wider
+    # than MAX_OPENING x the body's size, but of 0.16 % of its area, it cannot have closed
+    # an opening of the sphere
+    from render._inside import FRAGMENT_AREA, MAX_OPENING
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    c = sphere.vertices[0]
+    u = np.cross(c / np.linalg.norm(c), [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    tc = sphere.triangles_center - c
+    d = np.linalg.norm(tc, axis=1)
+    drop = (d < 0.1) & ~((np.abs(tc @ u) < 0.015) & (d < 0.085))
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[~drop], process=False)
+    parts = mesh.split(only_watertight=False)
+    strip = min(parts, key=lambda p: p.area)
+    assert len(parts) == 2 and strip.area < FRAGMENT_AREA * mesh.area
+    assert np.linalg.norm(strip.extents) > MAX_OPENING * np.linalg.norm(mesh.extents)
     tracer = _assert_volume(mesh, sphere.volume)
     assert tracer.info["winding_solid_bodies"] == 1 and tracer.info["uncertain_bodies"] == 0
 
