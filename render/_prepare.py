@@ -37,9 +37,9 @@ from ._embree import ExtendableScene
 from .cleaning import (_by_blocks, _cross, _norm, column_bounds, components,
                        duplicate_face_groups, edge_balance, edge_state, merge_by_position,
                        repeated_vertex_faces)
+from ._bridges import rim_bridges
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
-                      CappedWinding, closing_fans, half_edges, judge_open_bodies,
-                      rim_bridges)
+                      CappedWinding, closing_fans, half_edges, judge_open_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -674,7 +674,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclo
                           cap_edges=_known_cap_edges(faces, body, flat, cand, found))
     verdict[j.bodies] = j.verdict
     # rims of different bodies bounding one wall (a tube open at both rims): bridged by
-    # strips where the winding number says so (render._inside.rim_bridges)
+    # strips where the winding number says so (render._bridges.rim_bridges)
     bridged = np.zeros(0, np.int64)
     if len(cand) >= 2 and j.field is not None and len(j.field.cap_edges):
         sf, sb, bridged = rim_bridges(vertices, fk, bk, j.field)
