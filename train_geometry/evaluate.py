@@ -102,14 +102,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     :meth:`train_geometry.metrics.EvalReport.result`'s ``masks``, ``volume``, ``categories``,
     ``hollow``, ``thin``.
     """
-    if int(worst_k) < 0:
-        raise ValueError(f"worst_k must be >= 0, got {worst_k}")
-    if max_samples is not None and int(max_samples) < 1:
-        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
-    if int(batch_size) < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if tta not in (None, "median", "mean"):
-        raise ValueError(f"tta must be None, 'median' or 'mean', got {tta!r}")
+    _check_eval_args(worst_k, max_samples, batch_size, tta)
     if worst_k == 0:
         worst_png = None          # nothing to show
     model, config, fg_mean, dev, amp = _load_for_eval(checkpoint, device, fg_mean)
@@ -139,8 +132,8 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         "data": (os.path.abspath(dirs[0]) if len(dirs) == 1
                  else [os.path.abspath(d) for d in dirs]),
         "categories_filter": categories, "split": split, "grid": config.grid,
-        "backbone": config.backbone,
-        "input_size": config.input_size, "tta": tta, "num_samples": n, "foreground_threshold": FOREGROUND,
+        "backbone": config.backbone, "input_size": config.input_size, "tta": tta,
+        "num_samples": n, "foreground_threshold": FOREGROUND,
         "train_fg_mean": fg_mean,
         "model": metrics["model"].result(),
         "baselines": {"zeros": metrics["zeros"].result(),
@@ -150,6 +143,18 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
     }
     _write_outputs(result, worst_png, worst.items, report, out_json)
     return result
+
+
+def _check_eval_args(worst_k, max_samples, batch_size, tta) -> None:
+    """Refuse :func:`evaluate`'s bad arguments with a clear error."""
+    if int(worst_k) < 0:
+        raise ValueError(f"worst_k must be >= 0, got {worst_k}")
+    if max_samples is not None and int(max_samples) < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if tta not in (None, "median", "mean"):
+        raise ValueError(f"tta must be None, 'median' or 'mean', got {tta!r}")
 
 
 def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,
