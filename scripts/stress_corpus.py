@@ -28,7 +28,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.corpus import CLASSES, REL_TOL, corpus  # noqa: E402
-from tests.corpus_check import (check_case, held_failures,  # noqa: E402
+from tests.corpus_check import (add_corpus_arguments, check_case, held_failures,  # noqa: E402
                                  stated_bound_failures, summarize, table, view_rng)
 
 
@@ -36,10 +36,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("Examples\n--------\n")[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
-    ap.add_argument("--view-seed", type=int, default=1, help="seed of the views (default 1)")
-    ap.add_argument("--classes", nargs="+", choices=list(CLASSES), metavar="CLASS",
-                    help="run these classes only (default: all; see --list)")
+    add_corpus_arguments(ap, "run these classes only (default: all; see --list)")
     ap.add_argument("--limit", type=int, default=None,
                     help="at most this many meshes per class")
     ap.add_argument("--px", type=int, default=256, help="image size (default 256)")

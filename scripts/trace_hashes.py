@@ -31,8 +31,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from render import Tracer  # noqa: E402
-from tests.corpus import CLASSES, corpus  # noqa: E402
-from tests.corpus_check import random_views, view_rng  # noqa: E402
+from tests.corpus import corpus  # noqa: E402
+from tests.corpus_check import (add_corpus_arguments, bounding_sphere, random_views,  # noqa: E402
+                                 view_rng)
 
 
 def _digest(*arrays) -> str:
@@ -46,9 +47,7 @@ def _digest(*arrays) -> str:
 
 def hash_case(case, view_seed: int, px: int, n_views: int) -> dict:
     mesh = case.mesh
-    v = np.asarray(mesh.vertices, np.float64)
-    centre = 0.5 * (v.min(0) + v.max(0))
-    radius = float(np.sqrt(((v - centre) ** 2).sum(1).max()))
+    centre, radius = bounding_sphere(mesh)
     out = {"faces": int(len(mesh.faces))}
     try:
         tracer = Tracer(mesh)
@@ -91,10 +90,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("Examples\n--------\n")[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
-    ap.add_argument("--view-seed", type=int, default=1, help="seed of the views (default 1)")
-    ap.add_argument("--classes", nargs="+", choices=list(CLASSES), metavar="CLASS",
-                    help="these classes only (default: all)")
+    add_corpus_arguments(ap, "these classes only (default: all)")
     ap.add_argument("--limit", type=int, default=4, help="meshes per class (default 4)")
     ap.add_argument("--px", type=int, default=96, help="image size (default 96)")
     ap.add_argument("--views", type=int, default=3, help="views per mesh (default 3)")

@@ -82,6 +82,25 @@ def _unit(rng) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def bounding_sphere(mesh):
+    """``(centre (3,) float64, radius)``: the bounding box's centre and the largest vertex
+    distance from it (the sphere the random views stay outside of)."""
+    v = np.asarray(mesh.vertices, np.float64)
+    centre = 0.5 * (v.min(0) + v.max(0))
+    return centre, float(np.sqrt(((v - centre) ** 2).sum(1).max()))
+
+
+def add_corpus_arguments(ap, classes_help: str) -> None:
+    """The corpus draw's options shared by the scripts that run it (``--seed``,
+    ``--view-seed``, ``--classes``) on the ``argparse.ArgumentParser`` ``ap``."""
+    from tests.corpus import CLASSES
+
+    ap.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
+    ap.add_argument("--view-seed", type=int, default=1, help="seed of the views (default 1)")
+    ap.add_argument("--classes", nargs="+", choices=list(CLASSES), metavar="CLASS",
+                    help=classes_help)
+
+
 def random_views(centre, radius, rng, px=256, n_ortho=4, n_persp=1):
     """``[(kind, Camera)]``: orthographic cameras 3 radii away framing the bounding sphere
     (half-extent 1.01 radius) and perspective ones 1.1-3 radii away (all outside the
@@ -111,9 +130,7 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
     res = CaseResult(case.name, case.cls, case.expect, int(len(case.mesh.faces)),
                      beyond=beyond_stated_size(case))
     mesh = case.mesh
-    v = np.asarray(mesh.vertices, np.float64)
-    centre = 0.5 * (v.min(0) + v.max(0))
-    radius = float(np.sqrt(((v - centre) ** 2).sum(1).max()))
+    centre, radius = bounding_sphere(mesh)
     diameter = 2.0 * radius
     try:
         tracer = Tracer(mesh, options)
