@@ -381,8 +381,10 @@ def hole_radius(mesh, drop) -> float:
     ``mesh``, / its diagonal: per hole (removed faces connected through shared vertices,
     as :func:`render.cleaning.components` connects them: holes touching at a vertex leave
     one boundary loop), the farthest of its vertices from their mean; the largest. A hole
-    of one face touching no other leaves a triangle, which its fan closes exactly whatever
-    its size: 0 when every hole is one such face."""
+    of one face touching no other counts like any other (the face's own size): the rule
+    fills such a triangle only as far as it fills any hole of that size (a lone face
+    spanning half of a thin plate's side leaves the winding number ambiguous inside the
+    plate, which the rule takes for a shell; corpus seed 32's motor cover)."""
     from render.cleaning import components
 
     vertices, faces = _merged(mesh)
@@ -392,7 +394,7 @@ def hole_radius(mesh, drop) -> float:
     patch = np.repeat(components(faces, len(vertices)), 3)
     v = faces.reshape(-1)
     out = 0.0
-    for p in np.flatnonzero(np.bincount(patch) > 3):
+    for p in np.flatnonzero(np.bincount(patch)):
         pts = vertices[np.unique(v[patch == p])]
         out = max(out, float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max()))
     return out / float(mesh.scale)
@@ -558,13 +560,14 @@ def _nonmanifold(rng, n):
 
 
 def _simple(label, fn, note, min_faces=0):
-    """A class made by one damage function ``fn(mesh, rng) -> (mesh, note)``."""
+    """A class made by one damage function ``fn(mesh, rng) -> (mesh, note)`` or
+    ``(mesh, note, fields)`` (more :class:`Case` fields, e.g. the holes' ``reach``)."""
     def build(rng, n):
         for i in range(n):
             name, mesh, vol = _base(rng, min_faces=min_faces)
-            damaged, extra = fn(mesh, rng)
+            damaged, extra, *fields = fn(mesh, rng)
             yield Case(f"{label}/{i:03d}_{name}", label, damaged, vol, SOLID,
-                       note=f"{note}{extra}")
+                       note=f"{note}{extra}", **(fields[0] if fields else {}))
     return build
 
 
@@ -587,10 +590,11 @@ def soup(mesh, rng):
 
 
 def soup_flipped_holes(mesh, rng):
-    holed, hole = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))[:2]
+    holed, hole, reach, split, through = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))
     flipped, share = flip_share(holed, rng)
     s, _ = soup(flipped, rng)
-    return s, f"{share}, one-face holes (largest perimeter {hole:.3f} x diagonal)"
+    return (s, f"{share}, one-face holes (largest perimeter {hole:.3f} x diagonal)",
+            dict(hole=hole, reach=reach, split=split, through=through))
 
 
 def dup_faces(mesh, rng):

@@ -235,12 +235,20 @@ def test_hole_radius_is_the_holes_actual_size():
     # vertices' mean at z ~ 0.9; the box diagonal is 2 sqrt(3)
     r = hole_radius(ball, c[:, 2] > 0.8) * ball.scale
     assert 0.6 <= r <= 0.66, r
-    # one face touching no other hole leaves a triangle its fan closes: no size
+    # a face touching no other hole counts like any hole: its own size (the farthest of
+    # its vertices from their mean), the largest of the lone faces
     one = np.zeros(len(c), bool)
     one[[0, int(np.argmin(c[:, 2]))]] = True
-    assert hole_radius(ball, one) == 0.0
-    # a coarse box: two faces touching at a vertex are one hole as large as the box
+    tri = ball.vertices[ball.faces[one]]
+    own = np.linalg.norm(tri - tri.mean(axis=1, keepdims=True), axis=2).max()
+    assert np.isclose(hole_radius(ball, one) * ball.scale, own), (hole_radius(ball, one), own)
+    assert 0 < hole_radius(ball, one) < MAX_HOLE_RADIUS
+    # a lone face as large as the part: beyond the stated size
     box = trimesh.creation.box(extents=(1, 1, 1))
+    lone = np.zeros(12, bool)
+    lone[0] = True
+    assert hole_radius(box, lone) > MAX_HOLE_RADIUS
+    # a coarse box: two faces touching at a vertex are one hole as large as the box
     f = box.faces
     i, j = next((i, j) for i in range(12) for j in range(12)
                 if len(set(f[i]) & set(f[j])) == 1)
