@@ -117,7 +117,8 @@ def bodies_volume(mesh: trimesh.Trimesh) -> Optional[float]:
         return None
     solids, negative = [], []
     for b in bodies:
-        v = b.volume
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v = b.volume  # trimesh divides by it for the centre of mass: 0 for a fin
         if abs(v) <= 1e-12 * merged.scale ** 3:
             continue  # a zero-volume closed body (fins): no material
         (solids if v > 0 else negative).append(b)
