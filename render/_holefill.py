@@ -17,6 +17,13 @@ hole of radius 0.05 around its edge: -1.1 %, the fan -0.5 %, this weight 0.0 %; 
 narrower slab 1 x 0.1 x 0.03 of ``tests/test_inside_rule.py``, two such holes: the fan
 -3.6 %, -1.8 % with one, this weight 0.0 %).
 
+A chain that passes twice through a vertex (two holes touching at a vertex, a hole whose
+boundary touches itself around a fragment left in it) is split there into simple loops
+(:func:`chain_loops`, by the faces around the vertex), each triangulated on its own: left
+whole it kept the fan to its centroid, which for a hole across the inner corner of a cup
+(floor and inner wall) lies in the cup's hollow and fills a wedge of it
+(``holes_r10/011_cup48`` of the corpus draw of seed 23: +3.4 %; -0.05 % split).
+
 Cost: the programme takes about 0.09 ms x n + 0.017 us x n^3 of process CPU time for a
 loop of n half-edges (0.025 s at 100, 0.15 s at 200, measured at load 6 on 2 cores);
 loops of more than ``MAX_LOOP`` half-edges keep their fan, and the loops of one mesh are
@@ -69,6 +76,95 @@ def loop_order(u, v):
         if j == 0 and t < b - 1:
             return None  # more than one loop
     return u[order], order
+
+
+def chain_loops(u, v, faces=None):
+    """The simple loops of one closed chain of half-edges ``u -> v`` (each (b,) int64):
+    the chain itself when it is one simple loop (:func:`loop_order`); when it passes
+    twice through a vertex (holes touching at a vertex, or a hole whose boundary touches
+    itself: its faces around that vertex are two pieces, joined to each other by no edge
+    at it), the loops it falls into there; None when it cannot be split so (a vertex
+    used three times or more, faces not given, a half-edge ending where none starts).
+
+    At a vertex ``x`` passed twice, the faces around ``x`` (``faces``, oriented as the
+    half-edges) form two pieces, each from a half-edge ``x -> c`` leaving it to one
+    ``d -> x`` entering it, with a gap of the hole between them on either side; the
+    half-edge entering ``x`` from one piece goes on along the one leaving it into the
+    other, which bounds the same gap (the other pairing would walk around a piece).
+
+    Parameters
+    ----------
+    u, v : (b,) int64
+    faces : (m, 3) int64, optional
+        Faces holding the chain's half-edges and every other face at the vertices it
+        passes twice (more are allowed).
+
+    Returns
+    -------
+    list of (q, order), or None
+        Per loop, its vertices ``q`` (k,) int64 in order and ``order`` (k,) int64, the
+        index into ``u`` of the half-edge leaving ``q[j]`` (as :func:`loop_order`).
+    """
+    simple = loop_order(u, v)
+    if simple is not None:
+        return [simple]
+    b = len(u)
+    if faces is None or b < 3:
+        return None
+    su, sv = np.argsort(u, kind="stable"), np.argsort(v, kind="stable")
+    if not np.array_equal(u[su], v[sv]):
+        return None  # the chain does not enter each vertex as often as it leaves it
+    xs, first, count = np.unique(u[su], return_index=True, return_counts=True)
+    if count.max() > 2:
+        return None
+    nxt = np.empty(b, np.int64)
+    nxt[sv] = su  # the j-th half-edge entering a vertex goes on along the j-th leaving it
+    f = np.asarray(faces, np.int64)
+    for x, k in zip(xs[count == 2], first[count == 2]):
+        outs, ins = su[k:k + 2], sv[k:k + 2]
+        # the faces (x, c, d) at x, as the map c -> d (x -> c leaves, d -> x enters x)
+        at = f[(f == x).any(axis=1)]
+        r = np.argmax(at == x, axis=1)
+        rows = np.arange(len(at))
+        c, d = at[rows, (r + 1) % 3], at[rows, (r + 2) % 3]
+        if len(np.unique(c)) != len(c):
+            return None  # two faces leave x along one edge (non-manifold there)
+        step = dict(zip(c.tolist(), d.tolist()))
+        # the piece of the first half-edge leaving x: across the edges x -> d until the
+        # half-edge d -> x holds no face beyond (the boundary)
+        e, end = int(v[outs[0]]), None
+        for _ in range(len(at)):
+            d = step.get(e)
+            if d is None:
+                return None
+            if d not in step:
+                end = d
+                break
+            e = d
+        own = np.flatnonzero(u[ins] == end)
+        if len(own) != 1:
+            return None
+        nxt[ins[own[0]]] = outs[1]
+        nxt[ins[1 - own[0]]] = outs[0]
+    loops, seen = [], np.zeros(b, bool)
+    for s in range(b):
+        if seen[s]:
+            continue
+        order = [s]
+        seen[s] = True
+        j = int(nxt[s])
+        while j != s:
+            if seen[j]:
+                return None
+            seen[j] = True
+            order.append(j)
+            j = int(nxt[j])
+        order = np.array(order, np.int64)
+        q = u[order]
+        if len(order) < 3 or len(np.unique(q)) != len(q):
+            return None
+        loops.append((q, order))
+    return loops
 
 
 def _unit_normals(a, b, c):
@@ -157,11 +253,13 @@ def loop_cost(n):
     return n ** 3 + LOOP_WORK * n
 
 
-def loop_triangulations(vertices, edges, held, chain, chains, budget=None):
+def loop_triangulations(vertices, edges, held, chain, chains, budget=None, faces=None):
     """:func:`continued_triangulation` of each of the chains ``chains`` of half-edges
-    that is one simple loop of at most ``MAX_LOOP`` half-edges, in the order of
-    ``chains``, while the summed :func:`loop_cost` of the loops triangulated stays within
-    ``budget`` (a loop that would exceed it is skipped; later, smaller ones may still fit).
+    of at most ``MAX_LOOP`` half-edges that is one simple loop or, given ``faces``, falls
+    into simple loops at the vertices it passes twice (:func:`chain_loops`; each loop
+    triangulated on its own), in the order of ``chains``, while the summed
+    :func:`loop_cost` of the loops triangulated stays within ``budget`` (a chain that
+    would exceed it is skipped; later, smaller ones may still fit).
 
     Parameters
     ----------
@@ -176,6 +274,9 @@ def loop_triangulations(vertices, edges, held, chain, chains, budget=None):
         Chains to triangulate.
     budget : float, optional
         Bound on the summed :func:`loop_cost` (default ``LOOP_BUDGET``).
+    faces : (m, 3) int64, optional
+        The faces of the surface (those at the vertices a chain passes twice are used);
+        without them such chains are not triangulated.
 
     Returns
     -------
@@ -184,7 +285,7 @@ def loop_triangulations(vertices, edges, held, chain, chains, budget=None):
     tri_chain : (t,) int64
         Chain of each triangle.
     done : (j,) bool
-        Chains closed by ``tri`` (the others: not a simple loop, too long, or beyond the
+        Chains closed by ``tri`` (the others: not simple loops, too long, or beyond the
         budget).
     over : int
         Chains left to their fan by the budget alone.
@@ -199,29 +300,46 @@ def loop_triangulations(vertices, edges, held, chain, chains, budget=None):
     start = np.searchsorted(chain[order], np.arange(int(chain.max(initial=-1)) + 2))
     budget = LOOP_BUDGET if budget is None else float(budget)
     spent, over = 0.0, 0
+    around = None if faces is None else _faces_at_repeats(edges, chain, chains, faces)
     for t, c in enumerate(chains):
         if c + 1 >= len(start):
             continue
         sel = order[start[c]:start[c + 1]]
         if len(sel) > MAX_LOOP:
             continue
-        loop = loop_order(edges[sel, 0], edges[sel, 1])
-        if loop is None:
+        loops = chain_loops(edges[sel, 0], edges[sel, 1], around)
+        if loops is None:
             continue
-        q, order_ = loop
-        cost = float(loop_cost(len(q)))
+        cost = float(sum(loop_cost(len(q)) for q, _ in loops))
         if spent + cost > budget:
             over += 1
             continue
         spent += cost
-        f = held[sel[order_]]
-        normals = _unit_normals(pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]])[0]
-        fill = continued_triangulation(pts[q], normals)
-        if fill is None:
-            continue
-        tris.append(q[fill])
-        owner.append(np.full(len(q) - 2, c, np.int64))
-        done[t] = True
+        fills = []
+        for q, order_ in loops:
+            f = held[sel[order_]]
+            normals = _unit_normals(pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]])[0]
+            fill = continued_triangulation(pts[q], normals)
+            if fill is None:
+                break
+            fills.append(q[fill])
+        else:
+            tris += fills
+            owner += [np.full(len(x), c, np.int64) for x in fills]
+            done[t] = True
     if not tris:
         return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), done, over
     return np.concatenate(tris), np.concatenate(owner), done, over
+
+
+def _faces_at_repeats(edges, chain, chains, faces):
+    """The faces of ``faces`` (m, 3) at the vertices from which two or more half-edges
+    of ``edges`` (b, 2) in ``chains`` start (where :func:`chain_loops` splits a chain),
+    (k, 3) int64 (none: empty)."""
+    u = edges[np.isin(chain, chains), 0]
+    vals, count = np.unique(u, return_counts=True)
+    rep = vals[count > 1]
+    f = np.asarray(faces, np.int64)
+    if not len(rep):
+        return f[:0]
+    return f[np.isin(f, rep).any(axis=1)]

@@ -636,10 +636,13 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
     :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
     about 0 in a hole through a thin wall, both of whose sides are open). A chain that
-    is one simple loop far from flat (off its plane by more than ``WRAPPED`` x its mean
-    radius) whose faces' planes miss one point (a hole wrapping around the edge of a
-    part thinner than the hole: a knife blade) is closed instead by
-    :func:`render._holefill.continued_triangulation` of its own vertices, when it has at
+    is one simple loop, or falls into simple loops at the vertices it passes twice
+    (:func:`render._holefill.chain_loops`: holes touching at a vertex), far from flat
+    (off its plane by more than ``WRAPPED`` x its mean radius) whose faces' planes miss
+    one point (a hole wrapping around the edge of a part thinner than the hole: a knife
+    blade; a hole across the inner corner of a cup, whose centroid fan spans its hollow)
+    is closed instead by :func:`render._holefill.continued_triangulation` of its (each
+    loop's) own vertices, when it has at
     most ``render._holefill.MAX_LOOP`` half-edges, fits in what is left of the mesh's
     ``render._holefill.LOOP_BUDGET`` (loops taken in chain order) and its triangulation
     closes the surface consistently (:func:`_consistent_fills`, ``FILL_CONSISTENT``);
@@ -708,7 +711,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
         _, _, _, radius, off = chain_planes(vertices, he, ci, len(apex))
         wrap = wrap[off[wrap] > WRAPPED * radius[wrap]]
     if len(wrap):
-        tri, tri_chain, done, over = loop_triangulations(vertices, he, fm[held], ci, wrap)
+        tri, tri_chain, done, over = loop_triangulations(vertices, he, fm[held], ci, wrap,
+                                                         faces=fm)
         if over:
             log.info("%d of %d wrapped loops keep their fan (LOOP_BUDGET)", over,
                      len(wrap))

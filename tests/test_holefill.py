@@ -1,5 +1,6 @@
 """Triangulated boundary loops (render._holefill; docs/thickness.md, "Loops around an
-edge"): loop walking, the triangulation's topology and orientation, the limits under
+edge"): loop walking (and splitting a chain at a vertex it passes twice), the
+triangulation's topology and orientation, the limits under
 which a loop keeps its fan (MAX_LOOP, LOOP_BUDGET, the consistency test), through the
 tracer's face counts (a loop of n half-edges: n - 2 triangles; a fan: n and one apex)."""
 
@@ -160,3 +161,95 @@ def test_inconsistent_triangulation_of_a_thin_bowl_rim_keeps_its_fan(monkeypatch
     # its n-face fan
     monkeypatch.setattr(ins, "FILL_CONSISTENT", 0.0)
     assert Tracer(holed).info["faces"] == tracer.info["faces"] - 2
+
+
+def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_twice():
+    # two triangles of a sphere touching at a vertex x only: one chain of six
+    # half-edges passing twice through it, the two triangles' loops
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v, f = sphere.vertices, sphere.faces
+    x = int(np.flatnonzero(np.bincount(f.reshape(-1)) == 6)[0])
+    at = np.flatnonzero((f == x).any(axis=1))  # the six faces around x
+    assert len(at) == 6
+    # two faces at x sharing no edge (x alone), and a third sharing none with either
+    a, b, c = next((a, b, c) for a in at for b in at for c in at if a < b < c and all(
+        len(np.intersect1d(f[i], f[j])) == 1 for i, j in ((a, b), (b, c), (a, c))))
+    drop = np.zeros(len(f), bool)
+    drop[[a, b]] = True
+    he = ins.unbalanced_edges(f[~drop], len(v))
+    assert len(he) == 6 and hf.loop_order(he[:, 0], he[:, 1]) is None
+    rng = np.random.default_rng(0)
+    he = he[rng.permutation(6)]
+    loops = hf.chain_loops(he[:, 0], he[:, 1], f[~drop])
+    assert loops is not None and len(loops) == 2
+    got = sorted(tuple(sorted(q.tolist())) for q, _ in loops)
+    assert got == sorted(tuple(sorted(f[k].tolist())) for k in (a, b))
+    for q, order in loops:  # each loop walks the half-edges in order
+        assert np.array_equal(he[order, 0], q) and np.array_equal(he[order, 1], np.roll(q, -1))
+    # without the faces the chain is not split; a vertex passed three times is not either
+    assert hf.chain_loops(he[:, 0], he[:, 1]) is None
+    drop[c] = True
+    he = ins.unbalanced_edges(f[~drop], len(v))
+    assert len(he) == 9 and hf.chain_loops(he[:, 0], he[:, 1], f[~drop]) is None
+    # a simple loop is returned as it is
+    q = np.array([3, 8, 1, 6])
+    loops = hf.chain_loops(q, np.roll(q, -1))
+    assert len(loops) == 1 and np.array_equal(loops[0][0], q)
+
+
+def _corner_holed_cup():
+    """The cup of corpus draw 23's ``holes_r10/011_cup48`` (a thick-walled cup, 48
+    sections: radius 0.155, wall 0.0332, bottom 0.0631, height 0.549) with its three
+    holes of radius 0.1 x its diagonal, centred on faces: across the rim (inner wall, rim
+    and outer wall), in the outer wall, and across the inner corner (floor and inner
+    wall; it reaches through the base's underside too), whose boundary touches itself at
+    two vertices of the inner wall (a fragment of two faces is left in it). Returns the
+    closed cup and the holed one."""
+    from thickgen.solids import make_solid
+
+    solid = make_solid("cup", 0, resolution=48, radius=0.15496716234306349,
+                       thickness=0.03319940891803172, bottom=0.06311462848769184,
+                       height=0.5494434310205762).mesh
+    merged = trimesh.Trimesh(solid.vertices, solid.faces)  # one surface (no UV seams)
+    cup = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
+    c = cup.triangles_center
+    near = [[0.1212, 0.2545, 0.0106], [0.1079, -0.0495, 0.0562], [0.0286, -0.2116, 0.0759]]
+    centres = c[np.argmin(np.linalg.norm(c[:, None] - np.array(near)[None], axis=2), axis=0)]
+    drop = np.linalg.norm(c[:, None] - centres[None], axis=2).min(axis=1) <= 0.1 * cup.scale
+    return cup, trimesh.Trimesh(cup.vertices, cup.faces[~drop], process=False)
+
+
+def test_cup_hole_across_its_inner_corner_keeps_its_volume(monkeypatch):
+    # the hole across the inner corner: one chain of 48 half-edges, not a simple loop
+    # (its boundary passes twice through two vertices), wrapped (no point continues the
+    # floor and the inner wall); its fan to the centroid, a point in the cup's hollow
+    # 0.025 from the inner wall and 0.095 above the floor, filled a wedge of the hollow
+    # (+3.4 % in all, over the corpus's +3 % bound for such holes); split into its two
+    # loops, each triangulated, the cup keeps its volume (-0.05 %)
+    cup, holed = _corner_holed_cup()
+    assert cup.is_watertight and not holed.is_watertight
+    volume = float(cup.volume)
+    he = ins.unbalanced_edges(holed.faces, len(holed.vertices))
+    ci, _ = ins.fan_chains(holed.vertices, he)
+    n = np.bincount(ci)
+    assert sorted(n.tolist()) == [13, 20, 27, 48]
+    k = int(np.argmax(n))
+    u, v = he[ci == k, 0], he[ci == k, 1]
+    assert hf.loop_order(u, v) is None
+    loops = hf.chain_loops(u, v, holed.faces)
+    assert loops is not None and sorted(len(q) for q, _ in loops) == [22, 26]
+    rots = _rotations(4, 0)
+    tracer = Tracer(holed)
+    assert tracer.info["bodies"] == 1 and tracer.info["winding_filled_bodies"] == 1
+    # the chains across the rim (27) and the corner (48, two loops) triangulated (n - 2
+    # faces a loop), the two in the outer wall and the underside fanned (n faces)
+    assert tracer.info["faces"] == len(holed.faces) + 13 + 20 + (27 - 2) + (48 - 4)
+    got = [_ortho_volume(tracer, holed, r)[0] / volume - 1 for r in rots]
+    assert all(abs(g) < 0.005 for g in got), got
+    # the chain left whole (not split) keeps its fan: over the +3 % bound
+    orig = hf.chain_loops
+    monkeypatch.setattr(hf, "chain_loops", lambda u, v, faces=None: orig(u, v))
+    fan = Tracer(holed)
+    assert fan.info["faces"] == tracer.info["faces"] + 4
+    got = [_ortho_volume(fan, holed, r)[0] / volume - 1 for r in rots]
+    assert all(g > 0.03 for g in got), got
