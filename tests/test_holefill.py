@@ -13,6 +13,7 @@ import trimesh
 import render._holefill as hf
 import render._inside as ins
 from render.raycast import Tracer
+from tests.corpus import _edge_pieces
 from test_inside_rule import (_hole_mask, _holed_blade, _ortho_volume,  # tests/ on sys.path
                               _rotations)
 
@@ -195,6 +196,38 @@ def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_twice():
     q = np.array([3, 8, 1, 6])
     loops = hf.chain_loops(q, np.roll(q, -1))
     assert len(loops) == 1 and np.array_equal(loops[0][0], q)
+
+
+def test_chain_loops_are_the_boundaries_of_the_removed_regions():
+    # random faces of a sphere removed: the kept surface's boundary chains (faces joined
+    # through vertices) that pass twice through a vertex split into the boundaries of the
+    # removed regions (faces joined through edges), each a simple loop here
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v, f = sphere.vertices, sphere.faces
+    rng = np.random.default_rng(0)
+    split = 0
+    for _ in range(30):
+        drop = rng.random(len(f)) < rng.uniform(0.02, 0.15)
+        kept = f[~drop]
+        he = ins.unbalanced_edges(kept, len(v))
+        ci, _ = ins.fan_chains(v, he)
+        # the removed regions' boundaries, as the kept faces' half-edges
+        regions = _edge_pieces(f[drop])
+        want = set()
+        for k in np.unique(regions):
+            fd = f[drop][regions == k]
+            d = {tuple(e) for e in np.concatenate([fd[:, [0, 1]], fd[:, [1, 2]],
+                                                    fd[:, [2, 0]]]).tolist()}
+            want.add(frozenset((b, a) for a, b in d if (b, a) not in d))
+        for c in range(int(ci.max()) + 1):
+            u, w = he[ci == c, 0], he[ci == c, 1]
+            loops = hf.chain_loops(u, w, kept)
+            if hf.loop_order(u, w) is not None or loops is None:
+                continue  # simple, or a vertex passed three times (not split)
+            split += 1
+            got = {frozenset(zip(u[o].tolist(), w[o].tolist())) for _, o in loops}
+            assert got <= want and sum(len(g) for g in got) == len(u)
+    assert split > 100
 
 
 def _corner_holed_cup():
