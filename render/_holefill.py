@@ -17,9 +17,10 @@ hole of radius 0.05 around its edge: -1.1 %, the fan -0.5 %, this weight 0.0 %; 
 narrower slab 1 x 0.1 x 0.03 of ``tests/test_inside_rule.py``, two such holes: the fan
 -3.6 %, -1.8 % with one, this weight 0.0 %).
 
-A chain that passes twice through a vertex (two holes touching at a vertex, a hole whose
-boundary touches itself around a fragment left in it) is split there into simple loops
-(:func:`chain_loops`, by the faces around the vertex), each triangulated on its own: left
+A chain that passes more than once through a vertex (two holes touching at a vertex, a
+hole whose boundary touches itself around a fragment left in it) is split there into
+simple loops (:func:`chain_loops`, by the faces around the vertex), each triangulated on
+its own: left
 whole it kept the fan to its centroid, which for a hole across the inner corner of a cup
 (floor and inner wall) lies in the cup's hollow and fills a wedge of it
 (``holes_r10/011_cup48`` of the corpus draw of seed 23: +3.4 %; -0.05 % split).
@@ -78,26 +79,31 @@ def loop_order(u, v):
     return u[order], order
 
 
-def chain_loops(u, v, faces=None):
+def chain_loops(u, v, faces=None, vertices=None):
     """The simple loops of one closed chain of half-edges ``u -> v`` (each (b,) int64):
     the chain itself when it is one simple loop (:func:`loop_order`); when it passes
-    twice through a vertex (holes touching at a vertex, or a hole whose boundary touches
-    itself: its faces around that vertex are two pieces, joined to each other by no edge
-    at it), the loops it falls into there; None when it cannot be split so (a vertex
-    used three times or more, faces not given, a half-edge ending where none starts).
+    more than once through a vertex (holes touching at a vertex, or a hole whose boundary
+    touches itself: its faces around that vertex are several pieces, joined to each
+    other by no edge at it), the loops it falls into there; None when it cannot be split
+    so (faces not given, or vertices where a vertex is passed three times or more; a
+    half-edge ending where none starts; a piece that does not end in the chain).
 
-    At a vertex ``x`` passed twice, the faces around ``x`` (``faces``, oriented as the
-    half-edges) form two pieces, each from a half-edge ``x -> c`` leaving it to one
-    ``d -> x`` entering it, with a gap of the hole between them on either side; the
-    half-edge entering ``x`` from one piece goes on along the one leaving it into the
-    other, which bounds the same gap (the other pairing would walk around a piece).
+    At a vertex ``x`` passed m times, the faces around ``x`` (``faces``, oriented as the
+    half-edges) form m pieces, each from a half-edge ``x -> c`` leaving it to one
+    ``d -> x`` entering it, with gaps of the hole between them; the half-edge entering
+    ``x`` from one piece goes on along the one leaving it into the next piece around
+    ``x``, which bounds the same gap (:func:`_pairs_at`; pairing a piece's own would walk
+    around it). With two pieces the next is the other one; with more, the next
+    counter-clockwise about the faces' mean normal at ``x`` (``vertices``).
 
     Parameters
     ----------
     u, v : (b,) int64
     faces : (m, 3) int64, optional
         Faces holding the chain's half-edges and every other face at the vertices it
-        passes twice (more are allowed).
+        passes more than once (more are allowed).
+    vertices : (nv, 3) float64, optional
+        Needed where a vertex is passed three times or more.
 
     Returns
     -------
@@ -115,37 +121,16 @@ def chain_loops(u, v, faces=None):
     if not np.array_equal(u[su], v[sv]):
         return None  # the chain does not enter each vertex as often as it leaves it
     xs, first, count = np.unique(u[su], return_index=True, return_counts=True)
-    if count.max() > 2:
+    if count.max() > 2 and vertices is None:
         return None
     nxt = np.empty(b, np.int64)
     nxt[sv] = su  # the j-th half-edge entering a vertex goes on along the j-th leaving it
     f = np.asarray(faces, np.int64)
-    for x, k in zip(xs[count == 2], first[count == 2]):
-        outs, ins = su[k:k + 2], sv[k:k + 2]
-        # the faces (x, c, d) at x, as the map c -> d (x -> c leaves, d -> x enters x)
-        at = f[(f == x).any(axis=1)]
-        r = np.argmax(at == x, axis=1)
-        rows = np.arange(len(at))
-        c, d = at[rows, (r + 1) % 3], at[rows, (r + 2) % 3]
-        if len(np.unique(c)) != len(c):
-            return None  # two faces leave x along one edge (non-manifold there)
-        step = dict(zip(c.tolist(), d.tolist()))
-        # the piece of the first half-edge leaving x: across the edges x -> d until the
-        # half-edge d -> x holds no face beyond (the boundary)
-        e, end = int(v[outs[0]]), None
-        for _ in range(len(at)):
-            d = step.get(e)
-            if d is None:
-                return None
-            if d not in step:
-                end = d
-                break
-            e = d
-        own = np.flatnonzero(u[ins] == end)
-        if len(own) != 1:
+    for x, k, n in zip(xs[count > 1], first[count > 1], count[count > 1]):
+        pairs = _pairs_at(int(x), su[k:k + n], sv[k:k + n], u, v, f, vertices)
+        if pairs is None:
             return None
-        nxt[ins[own[0]]] = outs[1]
-        nxt[ins[1 - own[0]]] = outs[0]
+        nxt[pairs[:, 0]] = pairs[:, 1]
     loops, seen = [], np.zeros(b, bool)
     for s in range(b):
         if seen[s]:
@@ -165,6 +150,64 @@ def chain_loops(u, v, faces=None):
             return None
         loops.append((q, order))
     return loops
+
+
+def _pairs_at(x, outs, ins, u, v, faces, vertices):
+    """Which half-edge goes on along which at a vertex ``x`` that the chain ``u -> v``
+    passes m > 1 times (``outs``, ``ins``: (m,) indices of the half-edges leaving and
+    entering it): (m, 2) int64 rows (entering, leaving), or None (see
+    :func:`chain_loops`)."""
+    at = faces[(faces == x).any(axis=1)]
+    r = np.argmax(at == x, axis=1)
+    rows = np.arange(len(at))
+    c, d = at[rows, (r + 1) % 3], at[rows, (r + 2) % 3]  # faces (x, c, d)
+    if len(np.unique(c)) != len(c):
+        return None  # two faces leave x along one edge (non-manifold there)
+    step = dict(zip(c.tolist(), d.tolist()))
+    m = len(outs)
+    own = np.empty(m, np.int64)  # the half-edge entering x that ends each piece
+    for i, o in enumerate(outs):
+        # across the edges x -> d until the half-edge d -> x holds no face beyond
+        e, end = int(v[o]), None
+        for _ in range(len(at)):
+            dd = step.get(e)
+            if dd is None:
+                return None
+            if dd not in step:
+                end = dd
+                break
+            e = dd
+        hit = np.flatnonzero(u[ins] == end)
+        if len(hit) != 1:
+            return None
+        own[i] = ins[hit[0]]
+    if len(np.unique(own)) != m:
+        return None
+    if m == 2:
+        return np.array([[own[0], outs[1]], [own[1], outs[0]]], np.int64)
+    # the pieces' order counter-clockwise about the mean normal of the faces at x: each
+    # piece runs from the direction of its leaving half-edge to that of its entering one
+    p = np.asarray(vertices, np.float64)
+    nrm = np.cross(p[c] - p[x], p[d] - p[x]).sum(axis=0)
+    size = np.linalg.norm(nrm)
+    if size == 0:
+        return None
+    nrm /= size
+    e1 = np.cross(nrm, [1.0, 0.0, 0.0] if abs(nrm[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(nrm, e1)
+
+    def angle(y):
+        w = p[y] - p[x]
+        return np.arctan2(w @ e2, w @ e1)
+
+    start, end = angle(v[outs]), angle(u[own])
+    turn = np.mod(start[None, :] - end[:, None], 2 * np.pi)  # from piece i's end to j's start
+    turn[np.arange(m), np.arange(m)] = np.inf
+    nxt = np.argmin(turn, axis=1)
+    if len(np.unique(nxt)) != m:
+        return None
+    return np.stack([own, outs[nxt]], axis=1).astype(np.int64)
 
 
 def _unit_normals(a, b, c):
@@ -256,7 +299,7 @@ def loop_cost(n):
 def loop_triangulations(vertices, edges, held, chain, chains, budget=None, faces=None):
     """:func:`continued_triangulation` of each of the chains ``chains`` of half-edges
     of at most ``MAX_LOOP`` half-edges that is one simple loop or, given ``faces``, falls
-    into simple loops at the vertices it passes twice (:func:`chain_loops`; each loop
+    into simple loops at the vertices it passes more than once (:func:`chain_loops`; each loop
     triangulated on its own), in the order of ``chains``, while the summed
     :func:`loop_cost` of the loops triangulated stays within ``budget`` (a chain that
     would exceed it is skipped; later, smaller ones may still fit).
@@ -275,8 +318,8 @@ def loop_triangulations(vertices, edges, held, chain, chains, budget=None, faces
     budget : float, optional
         Bound on the summed :func:`loop_cost` (default ``LOOP_BUDGET``).
     faces : (m, 3) int64, optional
-        The faces of the surface (those at the vertices a chain passes twice are used);
-        without them such chains are not triangulated.
+        The faces of the surface (those at the vertices a chain passes more than once are
+        used); without them such chains are not triangulated.
 
     Returns
     -------
@@ -307,7 +350,7 @@ def loop_triangulations(vertices, edges, held, chain, chains, budget=None, faces
         sel = order[start[c]:start[c + 1]]
         if len(sel) > MAX_LOOP:
             continue
-        loops = chain_loops(edges[sel, 0], edges[sel, 1], around)
+        loops = chain_loops(edges[sel, 0], edges[sel, 1], around, pts)
         if loops is None:
             continue
         cost = float(sum(loop_cost(len(q)) for q, _ in loops))

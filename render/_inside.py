@@ -636,7 +636,7 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
     :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
     about 0 in a hole through a thin wall, both of whose sides are open). A chain that
-    is one simple loop, or falls into simple loops at the vertices it passes twice
+    is one simple loop, or falls into simple loops at the vertices it passes more than once
     (:func:`render._holefill.chain_loops`: holes touching at a vertex), far from flat
     (off its plane by more than ``WRAPPED`` x its mean radius) whose faces' planes miss
     one point (a hole wrapping around the edge of a part thinner than the hole: a knife

@@ -1,5 +1,5 @@
 """Triangulated boundary loops (render._holefill; docs/thickness.md, "Loops around an
-edge"): loop walking (and splitting a chain at a vertex it passes twice), the
+edge"): loop walking (and splitting a chain at a vertex it passes more than once), the
 triangulation's topology and orientation, the limits under
 which a loop keeps its fan (MAX_LOOP, LOOP_BUDGET, the consistency test), through the
 tracer's face counts (a loop of n half-edges: n - 2 triangles; a fan: n and one apex)."""
@@ -164,7 +164,7 @@ def test_inconsistent_triangulation_of_a_thin_bowl_rim_keeps_its_fan(monkeypatch
     assert Tracer(holed).info["faces"] == tracer.info["faces"] - 2
 
 
-def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_twice():
+def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_more_than_once():
     # two triangles of a sphere touching at a vertex x only: one chain of six
     # half-edges passing twice through it, the two triangles' loops
     sphere = trimesh.creation.icosphere(subdivisions=2)
@@ -187,11 +187,16 @@ def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_twice():
     assert got == sorted(tuple(sorted(f[k].tolist())) for k in (a, b))
     for q, order in loops:  # each loop walks the half-edges in order
         assert np.array_equal(he[order, 0], q) and np.array_equal(he[order, 1], np.roll(q, -1))
-    # without the faces the chain is not split; a vertex passed three times is not either
+    # without the faces the chain is not split
     assert hf.chain_loops(he[:, 0], he[:, 1]) is None
+    # three triangles touching at x: split by the pieces' order around x (the vertices
+    # needed)
     drop[c] = True
     he = ins.unbalanced_edges(f[~drop], len(v))
     assert len(he) == 9 and hf.chain_loops(he[:, 0], he[:, 1], f[~drop]) is None
+    loops = hf.chain_loops(he[:, 0], he[:, 1], f[~drop], v)
+    got = sorted(tuple(sorted(q.tolist())) for q, _ in loops)
+    assert got == sorted(tuple(sorted(f[k].tolist())) for k in (a, b, c))
     # a simple loop is returned as it is
     q = np.array([3, 8, 1, 6])
     loops = hf.chain_loops(q, np.roll(q, -1))
@@ -200,12 +205,13 @@ def test_chain_loops_splits_a_chain_at_a_vertex_it_passes_twice():
 
 def test_chain_loops_are_the_boundaries_of_the_removed_regions():
     # random faces of a sphere removed: the kept surface's boundary chains (faces joined
-    # through vertices) that pass twice through a vertex split into the boundaries of the
-    # removed regions (faces joined through edges), each a simple loop here
+    # through vertices) that pass more than once through a vertex split into the
+    # boundaries of the removed regions (faces joined through edges), each a simple loop
+    # here (3000 draws: 54625 chains split, 2370 of them at a vertex passed 3+ times)
     sphere = trimesh.creation.icosphere(subdivisions=3)
     v, f = sphere.vertices, sphere.faces
     rng = np.random.default_rng(0)
-    split = 0
+    split = many = 0
     for _ in range(30):
         drop = rng.random(len(f)) < rng.uniform(0.02, 0.15)
         kept = f[~drop]
@@ -221,13 +227,15 @@ def test_chain_loops_are_the_boundaries_of_the_removed_regions():
             want.add(frozenset((b, a) for a, b in d if (b, a) not in d))
         for c in range(int(ci.max()) + 1):
             u, w = he[ci == c, 0], he[ci == c, 1]
-            loops = hf.chain_loops(u, w, kept)
-            if hf.loop_order(u, w) is not None or loops is None:
-                continue  # simple, or a vertex passed three times (not split)
+            if hf.loop_order(u, w) is not None:
+                continue
+            loops = hf.chain_loops(u, w, kept, v)
+            assert loops is not None
             split += 1
+            many += bool(np.bincount(u).max() > 2)
             got = {frozenset(zip(u[o].tolist(), w[o].tolist())) for _, o in loops}
             assert got <= want and sum(len(g) for g in got) == len(u)
-    assert split > 100
+    assert split > 100 and many > 5, (split, many)
 
 
 def _corner_holed_cup():
@@ -281,7 +289,7 @@ def test_cup_hole_across_its_inner_corner_keeps_its_volume(monkeypatch):
     assert all(abs(g) < 0.005 for g in got), got
     # the chain left whole (not split) keeps its fan: over the +3 % bound
     orig = hf.chain_loops
-    monkeypatch.setattr(hf, "chain_loops", lambda u, v, faces=None: orig(u, v))
+    monkeypatch.setattr(hf, "chain_loops", lambda u, v, faces=None, vertices=None: orig(u, v))
     fan = Tracer(holed)
     assert fan.info["faces"] == tracer.info["faces"] + 4
     got = [_ortho_volume(fan, holed, r)[0] / volume - 1 for r in rots]
