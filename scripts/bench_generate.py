@@ -21,7 +21,8 @@ model's cost.
 
 Targets (issue 5): >= 10 samples/s per core at 256^2 RGB + 152^2 thickness on ~20k-face
 meshes, and >= 3x the naive pipeline; (issue 10) >= 5 samples/s per core on the heavy
-meshes with 10 views per model.
+meshes with 10 views per model, with a warm and with a cold mesh cache (a first pass). The
+renderer is warmed up on a mesh outside the run, so every model of a cold run loads cold.
 
 Every time is process CPU time (the machine may be shared), so "per core" holds under load;
 ``--e2e-workers N`` also times whole ``generate`` runs (YCB on a warm mesh cache; heavy on a
@@ -107,6 +108,17 @@ class TimedRenderer:
 CLOCK = time.process_time
 
 
+def warmup_mesh():
+    """A small mesh outside every run (an icosphere, prepared as a file's parts would be) that
+    warms the renderer: warming it on the run's first model would cache that model before the
+    timing, and a "cold" run would time one warm load."""
+    import trimesh
+
+    from thickgen.meshes import prepare_parts
+
+    return prepare_parts([trimesh.creation.icosphere(subdivisions=3)])
+
+
 def run_pipeline(source, records, views, cfg, out_dir, label, clock=CLOCK):
     """The worker's code path in this process; returns (samples, seconds, stage timings,
     warm-up seconds), timed with ``clock`` (the stage timings of make_sample are wall
@@ -118,9 +130,10 @@ def run_pipeline(source, records, views, cfg, out_dir, label, clock=CLOCK):
 
     scfg = cfg.sample
     renderer = RGBRenderer()
-    # warm the OpenGL context outside the timing (once per process in a real run)
+    # warm the OpenGL context outside the timing (once per process in a real run) on a mesh
+    # that is not in the run, so that every model of a cold-cache run is loaded cold
     t = clock()
-    loaded0 = source.load(records[0])
+    loaded0 = warmup_mesh()
     from render.renderers import render_rgb
     from render.scene_options import sample_scene_options
 
@@ -244,7 +257,7 @@ def heavy(args, cfg, tmp):
     src = open_source(f"meshes:{folder}", cache=cache)
     recs = src.records()
     n, s, t, _ = run_pipeline(src, recs, args.views, cfg, out, "heavy-cold")
-    line("thickgen, heavy, cold cache", n, s, t)
+    cold = line("thickgen, heavy, cold cache", n, s, t)
     src = open_source(f"meshes:{folder}", cache=cache)
     n, s, t, _ = run_pipeline(src, src.records(), args.views, cfg, out, "heavy-warm")
     rate = line("thickgen, heavy, warm cache", n, s, t)
@@ -255,7 +268,8 @@ def heavy(args, cfg, tmp):
           f"RGB {100 * rgb / s:.0f} % ({1e3 * (rgb - first) / max(n - m, 1):.0f} ms per view, "
           f"first view of a model {1e3 * first / m:.0f} ms with its mesh build + upload); "
           f"without RGB {n / (s - rgb):.2f} samples/s/core. Target >= 5 samples/s/core: "
-          f"{'met' if rate >= 5 else 'NOT met'}")
+          f"{'met' if rate >= 5 else 'NOT met'} warm, {'met' if cold >= 5 else 'NOT met'} cold "
+          f"({cold:.2f})")
     return folder, cache
 
 
@@ -344,10 +358,11 @@ def interleaved(args, cfg_dict, tmp):
               f"median {np.median(b):.2f} ({b.min():.2f}-{b.max():.2f}), this code median "
               f"{np.median(t):.2f} ({t.min():.2f}-{t.max():.2f}); per-round ratio median "
               f"{np.median(ratio):.2f}x ({ratio.min():.2f}-{ratio.max():.2f}x)")
-    warm = np.array(rates[("this", "warm")])
-    print(f"target >= 5 samples/s/core (heavy, warm cache): "
-          f"{'met' if np.median(warm) >= 5 else 'NOT met'} (median {np.median(warm):.2f}, "
-          f"{int((warm >= 5).sum())} of {len(warm)} rounds)")
+    for kind in ("warm", "cold"):
+        r = np.array(rates[("this", kind)])
+        print(f"target >= 5 samples/s/core (heavy, {kind} cache): "
+              f"{'met' if np.median(r) >= 5 else 'NOT met'} (median {np.median(r):.2f}, "
+              f"{int((r >= 5).sum())} of {len(r)} rounds)")
 
 
 def cpu_seconds():

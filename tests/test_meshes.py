@@ -352,6 +352,86 @@ def test_stats_agree_with_trimesh():
     assert dd["duplicate_faces_removed"] == 1 and dd["watertight"]
 
 
+def _shortcut_meshes():
+    """Meshes for the preparation's shortcuts: indexed and closed (both taken), inverted
+    (closed, inward: edge analysis run), open, a triangle soup (merged), near-duplicate
+    vertices (1e-10 apart: merged by trimesh's rounding), an unused vertex, a repeated-vertex
+    face, two bodies."""
+    s = trimesh.creation.icosphere(subdivisions=3)
+    inverted = s.copy()
+    inverted.invert()
+    soup = trimesh.Trimesh(s.vertices[s.faces].reshape(-1, 3),
+                           np.arange(3 * len(s.faces)).reshape(-1, 3), process=False)
+    near_v = np.vstack([s.vertices, s.vertices[:20] + 1e-10])
+    near_f = s.faces.copy()
+    near_f[:20, 0] = len(s.vertices) + np.arange(20)
+    return {"sphere": s, "inverted": inverted,
+            "open": trimesh.Trimesh(s.vertices, s.faces[5:], process=False), "soup": soup,
+            "near": trimesh.Trimesh(near_v, near_f, process=False),
+            "unused": trimesh.Trimesh(np.vstack([s.vertices, [[3.0, 0, 0]]]), s.faces,
+                                      process=False),
+            "repeated": trimesh.Trimesh(s.vertices, np.vstack([s.faces, [[0, 0, 1]]]),
+                                        process=False),
+            "two_bodies": trimesh.util.concatenate(
+                [s, trimesh.creation.box().apply_translation([3.0, 0, 0])])}
+
+
+def test_preparation_shortcuts_change_nothing(monkeypatch):
+    """The skipped vertex merge and the skipped edge analysis give the arrays and statistics
+    of the full work, and are taken where they should be."""
+    import thickgen.meshes as meshes
+
+    meshes_in = _shortcut_meshes()
+    taken = {}
+    keep, closed = meshes._merge_keeps_all, meshes._closed_like
+
+    def spy_keep(part):
+        taken.setdefault(name, []).append(("keep", keep(part)))
+        return taken[name][-1][1]
+
+    def spy_closed(render, trace):
+        taken.setdefault(name, []).append(("closed", closed(render, trace)))
+        return taken[name][-1][1]
+
+    fast = {}
+    for name, m in meshes_in.items():
+        monkeypatch.setattr(meshes, "_merge_keeps_all", spy_keep)
+        monkeypatch.setattr(meshes, "_closed_like", spy_closed)
+        fast[name] = prepare_parts([m.copy()])
+        monkeypatch.setattr(meshes, "_merge_keeps_all", lambda part: False)
+        monkeypatch.setattr(meshes, "_closed_like", lambda render, trace: False)
+        full = prepare_parts([m.copy()])
+        a, b = fast[name], full
+        assert a.stats == b.stats, name
+        for x, y in [(a.trace_mesh.vertices, b.trace_mesh.vertices),
+                     (a.trace_mesh.faces, b.trace_mesh.faces),
+                     (a.mesh.vertices, b.mesh.vertices), (a.mesh.faces, b.mesh.faces),
+                     (a.mesh.vertex_normals, b.mesh.vertex_normals)]:
+            x, y = np.asarray(x), np.asarray(y)
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+    assert taken["sphere"] == [("keep", True), ("closed", True)]
+    assert taken["inverted"] == [("keep", True), ("closed", False)]
+    assert taken["open"] == [("keep", True), ("closed", False)]
+    for name in ("soup", "near"):
+        assert taken[name][0] == ("keep", False), name
+    # an unused vertex (compacted before a part is built, so only seen here) would be dropped
+    assert not keep(meshes_in["unused"])
+    assert keep(meshes_in["sphere"])
+    assert len(fast["soup"].mesh.vertices) == len(meshes_in["sphere"].vertices)
+    assert len(fast["near"].mesh.vertices) == len(meshes_in["sphere"].vertices)
+    assert fast["sphere"].stats["watertight"] and fast["sphere"].stats["winding_consistent"]
+    assert fast["two_bodies"].stats["bodies"] == 2
+
+
+def test_mesh_stats_of_a_known_closed_mesh():
+    """``closed=True`` skips the edge analysis: the same statistics on a closed mesh."""
+    from thickgen.meshes import mesh_stats
+
+    s = trimesh.creation.icosphere(subdivisions=2)
+    assert mesh_stats(s, 2.0, closed=True) == mesh_stats(s, 2.0)
+    assert mesh_stats(s)["volume"] == pytest.approx(s.volume)
+
+
 def test_time_limit_restores_an_outer_timer_and_works_in_threads():
     import signal
     import threading

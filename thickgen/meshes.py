@@ -34,8 +34,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import trimesh
 
-from render.cleaning import (components, duplicate_faces, edge_uses, merge_by_position,
-                            repeated_vertex_faces)
+from render.cleaning import (_corners, _cross, _norm, components, duplicate_faces, edge_uses,
+                             merge_by_position, repeated_vertex_faces)
+from render.materials import is_closed_outward
 
 from .failures import MeshLoadError
 from .mesh_io import (MESH_EXTENSIONS, PrepareOptions, TextureResolver, _Timeout, axis_matrix,
@@ -127,8 +128,20 @@ def _edge_analysis(faces: np.ndarray, nverts: int) -> Tuple[int, int, bool]:
     return int(np.sum(uses == 1)), int(np.sum(uses > 2)), consistent
 
 
-def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
+def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0,
+               closed: bool = False) -> Dict[str, Any]:
     """Quality statistics of a position-merged mesh.
+
+    Parameters
+    ----------
+    trace : trimesh.Trimesh
+        Vertices (n, 3), faces (m, 3).
+    scale : float
+        Original units per unit of ``trace`` (for ``volume_original``).
+    closed : bool
+        Known to be closed and consistently wound (every edge in exactly two faces, which
+        walk it in opposite directions, and no face with a repeated vertex): the edge
+        analysis is skipped (its answer is known: no open or non-manifold edge, consistent).
 
     Returns a JSON-serialisable dict: ``faces``, ``vertices``,
     ``watertight`` (every edge shared by exactly two faces),
@@ -139,14 +152,23 @@ def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0) -> Dict[str, Any]:
     """
     faces = np.asarray(trace.faces, dtype=np.int64)
     v = np.asarray(trace.vertices, dtype=np.float64)
-    open_edges, nonmanifold, consistent = _edge_analysis(faces, len(v))
+    if closed and len(faces):
+        open_edges, nonmanifold, consistent = 0, 0, True
+    else:
+        open_edges, nonmanifold, consistent = _edge_analysis(faces, len(v))
     watertight = bool(len(faces) > 0 and open_edges == 0 and nonmanifold == 0)
-    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
-    cross = np.cross(b - a, c - a)
-    area = float(0.5 * np.sum(np.linalg.norm(cross, axis=1)))
+    # column by column (render.cleaning's face arithmetic: the bits of np.cross and
+    # np.linalg.norm on (m, 3) rows, ~40 % faster at 262k faces)
+    a, b, c = _corners(v, faces)
+    cross = _cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
+    area = float(0.5 * np.sum(_norm(cross)))
     volume = None
     if watertight and consistent:
-        volume = float(abs(np.sum(cross * a) / 6.0))
+        # summed as the (m, 3) rows of cross * a (the same order, hence the same bits)
+        rows = np.empty((len(faces), 3))
+        for k in range(3):
+            np.multiply(cross[k], a[k], out=rows[:, k])
+        volume = float(abs(np.sum(rows) / 6.0))
     return {
         "faces": int(len(faces)),
         "vertices": int(len(v)),
@@ -214,6 +236,17 @@ def _merge_positions(vertices: np.ndarray, faces: np.ndarray, dedupe: bool):
     v, f, _ = _compact(v, f, {})
     return (trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False),
             int(repeated.sum()), dup_removed)
+
+
+def _closed_like(render: Sequence[trimesh.Trimesh], trace: trimesh.Trimesh) -> bool:
+    """Whether the trace mesh is known to be closed and consistently wound: it has the faces
+    of a single render part (nothing merged or removed) and that part is closed outward
+    (:func:`render.materials.is_closed_outward`, which the cache entry and the renderer need
+    anyway and keep in the part's trimesh cache). The trace mesh has no face with a repeated
+    vertex, so the part's "every edge in two faces, walked in opposite directions" is
+    :func:`mesh_stats`' edge analysis with no open or non-manifold edge, consistent."""
+    return (len(render) == 1 and np.array_equal(render[0].faces, trace.faces)
+            and is_closed_outward(render[0]))
 
 
 def _relative_dependencies(path: str, files: Sequence[str]) -> List[str]:
@@ -292,7 +325,7 @@ def prepare_parts(parts: Sequence[trimesh.Trimesh], axes="y_up",
     if len(trace.faces) == 0:
         raise MeshLoadError(path, "no non-degenerate faces", stage="prepare")
     mesh = combine_parts(render)
-    stats.update(mesh_stats(trace, radius))
+    stats.update(mesh_stats(trace, radius, closed=_closed_like(render, trace)))
     if not stats["area"] > 0.0:  # e.g. collinear vertices: nothing a ray can hit
         raise MeshLoadError(path, f"all {len(trace.faces)} faces have zero area", stage="prepare")
     stats.update(_render_stats(render))
@@ -334,12 +367,43 @@ def _render_parts(raw, rot, centre, radius) -> List[trimesh.Trimesh]:
         vn = (v @ rot.T - centre) / radius
         nn = None if n is None else n @ rot.T
         part = build_part(vn, f, nn, kind, data)
-        if not data.get("per_face"):
+        if not data.get("per_face") and not _merge_keeps_all(part):
             # triangle soups (STL) and split OBJ vertices share positions: merge them
             # (UVs and file normals kept apart) so that pyrender shades smoothly
             part.merge_vertices()
         render.append(part)
     return render
+
+
+#: odd 64-bit multipliers of the row hash of :func:`_merge_keeps_all`
+_ROW_HASH = np.array([0xD6E8FEB86659FD93, 0xA0761D6478BD642F, 0xE7037ED1A0B428DB],
+                     dtype=np.uint64)
+
+
+def _merge_keeps_all(part: trimesh.Trimesh) -> bool:
+    """Whether ``part.merge_vertices()`` would keep every vertex in place (then it only copies
+    the arrays: ~55 ms at 131k vertices, against ~10 ms for this test).
+
+    trimesh merges referenced vertices whose positions, rounded to ``tol.merge``'s digits
+    (with UVs and normals, which only split groups further), are equal, and drops unreferenced
+    ones: when every vertex is referenced and no two rounded positions are equal it changes
+    nothing. The rounded rows are compared through a 64-bit hash (one sort): distinct hashes
+    are distinct rows; an equal pair (a shared position, or rarely two rows with one hash)
+    answers False, and the merge runs.
+    """
+    v = np.asarray(part.vertices, dtype=np.float64)
+    f = np.asarray(part.faces)
+    if len(v) == 0 or len(f) == 0:
+        return False
+    used = np.zeros(len(v), dtype=bool)
+    used[f.ravel()] = True
+    if not used.all():
+        return False
+    digits = trimesh.util.decimal_to_digits(trimesh.tol.merge)
+    rows = (v * 10 ** digits).round().astype(np.int64).view(np.uint64)  # trimesh's rounding
+    h = rows[:, 0] * _ROW_HASH[0] + rows[:, 1] * _ROW_HASH[1] + rows[:, 2] * _ROW_HASH[2]
+    h.sort()
+    return bool((h[1:] != h[:-1]).all())
 
 
 def _raw_part(p: trimesh.Trimesh, options: PrepareOptions, path: str, missing: List[str]):
