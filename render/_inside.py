@@ -59,7 +59,7 @@ import numpy as np
 
 from ._embree import embree_scene, extendable_scene
 from ._holefill import WRAPPED, loop_triangulations
-from .cleaning import column_bounds, radius_about
+from .cleaning import column_bounds, graph_labels, radius_about
 
 log = logging.getLogger(__name__)
 
@@ -88,10 +88,11 @@ NEAR_OPENING = 2 * MAX_OPENING  # a solid's boundary this close (x its size) to 
 FRAGMENT_AREA = 0.01  # area share (x the solid's): a fragment, no cause to be uncertain
 
 
-def _size(vertices) -> float:
+def _size(vertices, bounds=None) -> float:
     """Diagonal of the bounding box of (n, 3) ``vertices`` (``norm(ptp(v, axis=0))``,
-    column by column: the same values)."""
-    lo, hi = column_bounds(vertices)
+    column by column: the same values); ``bounds``: their :func:`column_bounds` when
+    known."""
+    lo, hi = column_bounds(vertices) if bounds is None else bounds
     return float(np.linalg.norm(hi - lo))
 
 
@@ -156,7 +157,7 @@ SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
 
 
 def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
-                      cap_edges=None) -> Judgement:
+                      cap_edges=None, bounds=None) -> Judgement:
     """Judge open bodies by the winding number of all of them together.
 
     Parameters
@@ -171,6 +172,8 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
         Seed of the sample points (fixed: same mesh, same decision).
     cap_edges : (b, 2) int64, optional
         :func:`unbalanced_edges` of the candidates' faces, when already known.
+    bounds : ((3,), (3,)) float64, optional
+        :func:`render.cleaning.column_bounds` of ``vertices``, when already known.
 
     Returns
     -------
@@ -187,7 +190,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     f = faces if len(fidx) == len(faces) else faces[fidx]
     # a scene the tracer casts into when no fan is added (render._prepare: Prepared.judged)
     field = CappedWinding(vertices, f, scene=extendable_scene(vertices, f),
-                          step=1e-6 * _size(vertices),
+                          step=1e-6 * _size(vertices, bounds),
                           cap_edges=cap_edges)
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
@@ -631,7 +634,7 @@ def fans_in_solid(field, vertices, edges, chain, apex, size, n_fan: int = 16):
     return np.bincount(qc, weights=w > W_IN, minlength=nc) / np.bincount(qc, minlength=nc)
 
 
-def closing_fans(vertices, faces, body, solid, field, edges=None):
+def closing_fans(vertices, faces, body, solid, field, edges=None, bounds=None):
     """Fans that close the openings of the bodies ``solid`` (judged solid by winding
     number): one fan per chain of unbalanced edges (:func:`unbalanced_edges`), to
     :func:`fill_apex`. A fan counts the wall across a hole in full (the winding number is
@@ -661,6 +664,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     edges : (b, 2) int64, optional
         :func:`unbalanced_edges` of the faces of ``solid``, when known (the field's
         ``cap_edges`` when it was built on exactly these faces).
+    bounds : ((3,), (3,)) float64, optional
+        :func:`render.cleaning.column_bounds` of ``vertices``, when already known.
 
     Returns
     -------
@@ -687,8 +692,8 @@ def closing_fans(vertices, faces, body, solid, field, edges=None):
     vbody[faces.reshape(-1)] = np.repeat(body, 3)
     cb = np.zeros(len(apex), np.int64)
     cb[ci] = vbody[he[:, 0]]
-    scale = _size(vertices)
-    apex, meet, held = fill_apex(vertices, fm, he, ci, apex)
+    scale = _size(vertices, bounds)
+    apex, meet, held = fill_apex(vertices, fm, he, ci, apex, bounds)
     # the samples are moved off the fans by 1e-3 x min(mesh size, 10 x the fan's reach)
     reach = np.zeros(len(apex))
     np.maximum.at(reach, ci, np.linalg.norm(vertices[he[:, 0]] - apex[ci], axis=1))
@@ -780,7 +785,7 @@ def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain,
     return share >= FILL_CONSISTENT
 
 
-def fill_apex(vertices, faces, edges, chain, centre):
+def fill_apex(vertices, faces, edges, chain, centre, bounds=None):
     """Apex of the fan closing each chain of boundary half-edges: the point nearest (in
     least squares) to the planes of the faces along the chain, the faces' surface
     continued across the opening (the tip of a cone, the corner of a box cut off by a
@@ -799,6 +804,8 @@ def fill_apex(vertices, faces, edges, chain, centre):
         Half-edges u -> v of ``faces`` that are unbalanced.
     chain : (b,) int64
     centre : (nc, 3) float64
+    bounds : ((3,), (3,)) float64, optional
+        :func:`render.cleaning.column_bounds` of ``vertices``, when already known.
 
     Returns
     -------
@@ -836,7 +843,7 @@ def fill_apex(vertices, faces, edges, chain, centre):
     far = np.linalg.norm(off, axis=1)
     x = centre + off * np.minimum(1.0, radius / np.maximum(far, 1e-300))[:, None]
     # inside the mesh's bounding sphere (no ray may find more material than its diameter)
-    lo, hi = column_bounds(vertices)
+    lo, hi = column_bounds(vertices) if bounds is None else bounds
     mid = 0.5 * (lo + hi)
     big = radius_about(vertices, mid)
     r = np.linalg.norm(x - mid, axis=1)
@@ -1033,32 +1040,12 @@ def fan_chains(vertices, edges, dome: float = 0.01, chain=None):
 
 def _chain_labels(e) -> np.ndarray:
     """Chain (connected component) of each of the half-edges ``e`` (b, 2), (b,) int64,
-    numbered in order of their lowest vertex.
-
-    Union-find on the chains' vertices (numbered in vertex order) by rounds of hooking and
-    pointer jumping: each round hooks the larger of the two roots of every edge that joins
-    two trees onto the smaller, so a root is its tree's lowest vertex and every tree with
-    an edge out merges (at most log2(vertices) rounds). The same labels as scipy's
-    ``connected_components`` (which numbers components in order of their lowest vertex),
-    without its graph validation (~0.3 ms, most of a few hundred edges' cost)."""
+    numbered in order of their lowest vertex: :func:`render.cleaning.graph_labels` on the
+    chains' vertices (numbered in vertex order; union-find, without scipy's graph
+    validation, ~0.3 ms, most of a few hundred edges' cost)."""
     used, local = np.unique(e, return_inverse=True)
     local = local.reshape(-1, 2)
-    a, b = local[:, 0], local[:, 1]
-    parent = np.arange(len(used))
-    while True:
-        pa, pb = parent[a], parent[b]  # roots: parent is fully compressed here
-        join = np.flatnonzero(pa != pb)
-        if not len(join):
-            break
-        pa, pb = pa[join], pb[join]
-        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
-        while True:
-            up = parent[parent]
-            if np.array_equal(up, parent):
-                break
-            parent = up
-    _, ci = np.unique(parent[a], return_inverse=True)
-    return ci.reshape(-1)
+    return graph_labels(local[:, 0], local[:, 1], len(used))[local[:, 0]]
 
 
 def coplanar_chains(vertices, chain, edges, tol):

@@ -19,7 +19,7 @@ from ._crossings import _advance, _dot
 from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
 from ._stacked import coincident_count
-from .cleaning import _in_sorted, _ranges
+from .cleaning import _in_sorted, _ranges, _rows_all
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -209,7 +209,7 @@ def hull_signs(p: Prepared, tol: float = 1e-7, parallel: float = 1e-9) -> np.nda
     indptr, facet_of = _csr(pt, fc, len(v))
     deg = np.diff(indptr)
     f = np.asarray(p.faces, dtype=np.int64)
-    fi = np.flatnonzero((deg[f] > 0).all(axis=1))  # all three corners on the hull
+    fi = np.flatnonzero(_rows_all(deg[f] > 0))  # all three corners on the hull
     if not len(fi):
         return out
     # candidate (face, facet) pairs: the facets of each of the three corners
@@ -582,11 +582,17 @@ def _plane_keys(vt, ft, tol_normal, tol_offset):
 
 def contact_scenes(vertices, faces, csign, robust: bool = True):
     """``(csign, scene of the +1 contact faces, scene of the -1 ones)`` for :func:`_cast`
-    (a scene is None when it has no face; primitive ids are not used)."""
+    (a scene is None when it has no face; primitive ids are not used). Each scene holds
+    the vertices of its faces only (the same triangles, in the same order, so the same
+    BVH and hits: not a copy of every vertex of the mesh, ~4.6 ms per scene at 890k)."""
     out = [csign]
     for s in (1, -1):
         f = np.asarray(faces)[csign == s]
-        out.append(embree_scene(vertices, f, robust) if len(f) else None)
+        if len(f):
+            used, inv = np.unique(f.reshape(-1), return_inverse=True)
+            out.append(embree_scene(np.asarray(vertices)[used], inv.reshape(-1, 3), robust))
+        else:
+            out.append(None)
     return tuple(out)
 
 

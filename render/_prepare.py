@@ -35,8 +35,8 @@ import numpy as np
 
 from ._embree import ExtendableScene
 from .cleaning import (_by_blocks, _cross, _norm, column_bounds, components,
-                       duplicate_face_groups, edge_balance, edge_state, merge_by_position,
-                       repeated_vertex_faces)
+                       duplicate_face_groups, edge_balance, edge_state, _merge_by_position,
+                       repeated_vertex_faces, _rows_any)
 from ._bridges import rim_bridges
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
                       CappedWinding, closing_fans, half_edges, judge_open_bodies)
@@ -141,6 +141,8 @@ def _drop_bad_faces(vertices, faces, scale):
         Faces that came with their reverse (same vertices, opposite orientation, equal
         numbers of each).
     n_repeated, n_duplicate : int
+    vol6 : (m,) float64
+        :func:`_volume6` of each face (computed in the same pass as the areas).
     """
     f = faces
     repeated = repeated_vertex_faces(f)
@@ -164,9 +166,9 @@ def _drop_bad_faces(vertices, faces, scale):
         # double-sided sheet): flagged, so that a body can drop them if that closes it
         cancel = ((net == 0) & (count > 1))[order]
         f = f[first]
-    area2 = _by_blocks(vertices, f, _double_area)
+    area2, vol6 = _by_blocks(vertices, f, _area_volume6, n_out=2)
     flat = area2 <= (1e-12 * scale * scale)
-    return f, flat, cancel, int(repeated.sum()), n_dup
+    return f, flat, cancel, int(repeated.sum()), n_dup, vol6
 
 
 def _rewind(vertices, faces, manifold, conflict):
@@ -186,7 +188,7 @@ def _fix_winding(vertices, faces):
     """Consistent winding of a manifold body by breadth-first propagation (trimesh)."""
     import trimesh
 
-    sub = trimesh.Trimesh(vertices, faces, process=False)
+    sub = trimesh.Trimesh(vertices, np.array(faces), process=False)  # (faces may be a view)
     trimesh.repair.fix_winding(sub)
     return np.asarray(sub.faces, dtype=np.int64)
 
@@ -324,7 +326,7 @@ def _balance_patches(out, patch, orientable, uniq, multi, nv):
 def _marked_edges(faces, mark):
     """The half-edges (0->1, 1->2, 2->0 of each face, in face order) of ``faces`` (m, 3)
     where ``mark`` (m, 3) bool is set, (k, 2); only the faces with a mark are gathered."""
-    rows = np.flatnonzero(mark.any(axis=1))
+    rows = np.flatnonzero(_rows_any(mark))
     return faces[rows][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[mark[rows].reshape(-1)]
 
 
@@ -375,8 +377,29 @@ def _fill_small_holes(vertices, fe, max_perimeter):
 
 
 def _signed_volumes(vertices, faces, body, nbodies):
-    vol6 = _by_blocks(vertices, faces, _volume6)
-    return np.bincount(body, weights=vol6, minlength=nbodies) / 6.0
+    return _volume6_sums(vertices, faces, body, nbodies) / 6.0
+
+
+def _volume6_sums(vertices, faces, body, nbodies, known=None, per_face=None):
+    """Per body, 6 x its signed volume: the (nbodies,) sums of :func:`_volume6` over its
+    faces in face order. ``known``: ``(faces0, sums0)``, these sums for faces that are
+    still the first ``len(faces0)`` rows of ``faces`` (rows appended since: fans, hole
+    fills), when known: only the appended rows are computed, added on in order to each
+    body's sum (``np.bincount`` adds the weights one after the other, so the sums are
+    the same bits as those of all rows); ignored when the first rows changed.
+    ``per_face``: ``(faces0, vol6)``, :func:`_volume6` of each of ``faces0``, used when
+    ``faces`` is ``faces0``."""
+    if per_face is not None and per_face[0] is faces:
+        return np.bincount(body, weights=per_face[1], minlength=nbodies)
+    if known is not None:
+        faces0, sums0 = known
+        n0 = len(faces0)
+        if len(faces) >= n0 and np.array_equal(faces[:n0], faces0):
+            tail = _by_blocks(vertices, faces[n0:], _volume6)
+            return np.bincount(np.concatenate([np.arange(len(sums0)), body[n0:]]),
+                               weights=np.concatenate([sums0, tail]), minlength=nbodies)
+    return np.bincount(body, weights=_by_blocks(vertices, faces, _volume6),
+                       minlength=nbodies)
 
 
 def _volume6(a, b, c):
@@ -392,10 +415,17 @@ def _double_area(a, b, c):
     return _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
 
 
+def _area_volume6(a, b, c):
+    """``(_double_area, _volume6)`` of the triangles (a, b, c), from corner columns."""
+    return _double_area(a, b, c), _volume6(a, b, c)
+
+
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     """Check, merge, clean and classify ``mesh``; see the module docstring."""
     name = _name(mesh)
-    vertices, faces, flat, cancel, bounds, scale, info = _clean(mesh, name)
+    vertices, faces, flat, cancel, bounds, scale, info, vol6f = _clean(mesh, name)
+    nv_clean = len(vertices)
+    per_face = (faces, vol6f)  # (the faces as cleaned and their _volume6)
     body = components(faces, len(vertices))
     nb = int(body.max()) + 1
     balanced, manifold, boundary, conflict, net0 = edge_state(faces, len(vertices))
@@ -408,19 +438,23 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
         (balanced, boundary, conflict), fill_holes, info, name)
 
     # --- closed bodies with zero volume (a double-sided sheet) are not solids
-    vol = _signed_volumes(vertices, faces, body, nb)
+    vol6 = _volume6_sums(vertices, faces, body, nb, per_face=per_face)
+    vol = vol6 / 6.0
     closed = body_balanced & (np.abs(vol) > 1e-12 * scale ** 3)
+    known = (faces, vol6)  # (the judgement only appends rows when it flips none)
     # --- open bodies: judged by the winding number of all open bodies together
     verdict = np.zeros(nb, np.int8)  # 0: closed solid or not judged
+    # (the bounds of the vertices as cleaned hold while no hole fill has added any)
     vertices, faces, body, flat, verdict, filled, judged = _judge_open(
-        vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale)
+        vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale,
+        (bounds[0], bounds[1]) if len(vertices) == nv_clean else None)
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
     # (the bodies closed by filling their openings were oriented by the winding number:
     # never flipped, but a cavity among them is one as a closed body's is)
     if filled.any():
-        vol = np.where(filled, _signed_volumes(vertices, faces, body, nb), vol)
+        vol = np.where(filled, _volume6_sums(vertices, faces, body, nb, known) / 6.0, vol)
     faces, to_w = _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale,
                                  info)
     closed = (closed | filled) & ~to_w
@@ -474,20 +508,23 @@ def _clean(mesh, name):
     scale : float
     info : dict
         ``faces_in``, ``degenerate_dropped``, ``duplicates_dropped``.
+    vol6 : (m,) float64
+        :func:`_volume6` of each face.
     """
     vertices, faces = check_mesh(mesh)
     n_in = len(faces)
-    vertices, faces = merge_by_position(vertices, faces)
-    bounds = np.array(column_bounds(vertices))
+    vertices, faces, bounds = _merge_by_position(vertices, faces)
+    bounds = np.array(column_bounds(vertices) if bounds is None else bounds)
     scale = float(np.linalg.norm(bounds[1] - bounds[0]))
     if not scale > 0:
         raise ValueError(f"{name} has zero size (all vertices coincide)")
-    faces, flat, cancel, n_repeated, n_duplicate = _drop_bad_faces(vertices, faces, scale)
+    faces, flat, cancel, n_repeated, n_duplicate, vol6 = _drop_bad_faces(vertices, faces,
+                                                                          scale)
     if len(faces) == 0 or flat.all():
         raise ValueError(f"{name}: all {n_in} faces are degenerate (zero area)")
     info = dict(faces_in=n_in, degenerate_dropped=n_repeated + int(flat.sum()),
                 duplicates_dropped=n_duplicate)
-    return vertices, faces, flat, cancel, bounds, scale, info
+    return vertices, faces, flat, cancel, bounds, scale, info, vol6
 
 
 def _bodies_to_repair(body, nb, body_balanced, body_manifold, name):
@@ -525,19 +562,21 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
         return vertices, faces, body, flat, open_edges
     nv = len(vertices)
     nv_total = nv
-    # (bodies numbered in face order, one body always: the stable sort is the identity)
-    order = np.arange(len(body)) if nb == 1 or bool((body[1:] >= body[:-1]).all()) \
-        else np.argsort(body, kind="stable")
-    starts = np.searchsorted(body[order], np.arange(nb + 1))
-    faces = faces.copy()
+    # (bodies numbered in face order, one body always: the stable sort is the identity,
+    # and a body's rows are a slice: views, no copies of its faces and marks)
+    in_order = nb == 1 or bool((body[1:] >= body[:-1]).all())
+    order = None if in_order else np.argsort(body, kind="stable")
+    starts = np.searchsorted(body if in_order else body[order], np.arange(nb + 1))
+    copied = False  # faces are copied before the first re-wound body is written
     extra_v, new_faces, new_body = [], [], []
     for b in todo:
-        fidx = order[starts[b]:starts[b + 1]]
+        fidx = slice(starts[b], starts[b + 1]) if in_order else order[starts[b]:starts[b + 1]]
         f = faces[fidx]
         c = cancel[fidx]
         if c.any() and not c.all() and edge_balance(f[~c], nv)[0].all():
             # the body is closed once its face/reverse-face fins are removed
-            flat[fidx[c]] = True
+            rows = np.arange(starts[b], starts[b + 1]) if in_order else fidx
+            flat[rows[c]] = True
             info["fins_dropped"] += int(c.sum())
             body_balanced[b] = True
             continue
@@ -549,6 +588,8 @@ def _repair_bodies(vertices, faces, body, flat, cancel, body_balanced, body_mani
         else:
             info["rewound"] += 1
             f = f2
+            if not copied:
+                faces, copied = faces.copy(), True
             faces[fidx] = f
             if body_balanced[b]:
                 continue
@@ -634,7 +675,8 @@ def _known_cap_edges(faces, body, flat, cand, found):
         return None
     a, b, net = net0
     if member.all():  # one judged body, the usual case: no subsets to take
-        return half_edges(a, b, net) if np.array_equal(faces, faces0) else None
+        same = faces is faces0 or np.array_equal(faces, faces0)
+        return half_edges(a, b, net) if same else None
     mine = member[:n0]
     f0 = faces0[mine]
     if not np.array_equal(faces[:n0][mine], f0):
@@ -645,13 +687,16 @@ def _known_cap_edges(faces, body, flat, cand, found):
     return half_edges(a[sel], b[sel], net[sel])
 
 
-def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclosing, scale):
+def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclosing, scale,
+                bounds=None):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
     bodies found inside out and closes the openings of those judged solid with fans where
     a fan fits (:func:`render._inside.closing_fans`). ``found``: see
     :func:`_known_cap_edges`; ``enclosing``: (nb,) bool, the closed bodies of positive
-    volume; ``scale``: the mesh's diagonal. Returns ``(vertices, faces, body, flat, verdict (nb,) int8,
-    filled (nb,) bool, judged)``, the fans appended; ``judged``: ``(scene, faces)``, the
+    volume; ``scale``: the mesh's diagonal; ``bounds``: the
+    :func:`render.cleaning.column_bounds` of ``vertices`` when known. Returns
+    ``(vertices, faces, body, flat, verdict (nb,) int8, filled (nb,) bool, judged)``,
+    the fans appended; ``judged``: ``(scene, faces)``, the
     judgement's :class:`render._embree.ExtendableScene` and the faces it holds when those
     are all the faces left once the zero-area ones are dropped, else None."""
     nb = len(verdict)
@@ -671,7 +716,8 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclo
     # the faces cast against (no copy when none has zero area)
     fk, bk = (faces, body) if not flat.any() else (faces[~flat], body[~flat])
     j = judge_open_bodies(vertices, fk, bk, cand,
-                          cap_edges=_known_cap_edges(faces, body, flat, cand, found))
+                          cap_edges=_known_cap_edges(faces, body, flat, cand, found),
+                          bounds=bounds)
     verdict[j.bodies] = j.verdict
     # rims of different bodies bounding one wall (a tube open at both rims): bridged by
     # strips where the winding number says so (render._bridges.rim_bridges)
@@ -699,7 +745,7 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclo
     same = (j.field is not None and len(solid) == len(j.bodies) and not len(flip)
             and not flat[np.isin(body, solid)].any())
     apex, ff, fb = closing_fans(vertices, faces, body, solid, j.field,
-                                j.field.cap_edges if same else None)
+                                j.field.cap_edges if same else None, bounds)
     if len(ff):
         vertices = np.concatenate([vertices, apex])
         faces = np.concatenate([faces, ff])

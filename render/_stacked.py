@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from .cleaning import _groups, _in_sorted, _ranges
+from .cleaning import _groups, _in_sorted, _ranges, graph_labels
 
 
 @dataclass(frozen=True)
@@ -226,13 +226,9 @@ def _joined(k0, k1):
     size = np.diff(np.r_[starts, k])
     first = np.minimum.reduceat(o, starts)  # lowest position of each class
     if cross.any():
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
         a, b = a[cross], b[cross]
-        ncomp, comp = connected_components(
-            coo_matrix((np.ones(len(a), bool), (a, b)), shape=(nc, nc)), directed=False)
-        comp = comp.astype(np.int64)
+        comp = graph_labels(a, b, nc)
+        ncomp = int(comp.max()) + 1
         csize = np.bincount(comp, weights=size, minlength=ncomp)
         cfirst = np.full(ncomp, k, np.int64)
         np.minimum.at(cfirst, comp, first)
@@ -269,9 +265,6 @@ def _patches(faces, idx, nv: int, grp):
     ``(sel (s,) int64, patch (s,) int64)`` or None (no group with two patches)
         Positions in ``idx`` and patch labels (numbered in order of their first face).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = len(idx)
     nv = np.int64(nv)
     # edges of one group used by two faces: consecutive in the order of (edge, face); the
@@ -301,10 +294,8 @@ def _patches(faces, idx, nv: int, grp):
         eq = np.flatnonzero(es[1:] == es[:-1])
         i, j = oo[eq], oo[eq + 1]
     same = grp[i] == grp[j]
-    i, j = i[same].astype(np.int32), j[same].astype(np.int32)
-    npatch, patch = connected_components(coo_matrix((np.ones(len(i), bool), (i, j)),
-                                                    shape=(n, n)), directed=False)
-    patch = patch.astype(np.int64)
+    patch = graph_labels(i[same], j[same], n)
+    npatch = int(patch.max()) + 1
     # groups with two patches or more (a patch lies in one group)
     group_of = np.empty(npatch, np.int64)
     group_of[patch] = grp

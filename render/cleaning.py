@@ -26,7 +26,7 @@ import numpy as np
 
 __all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
            "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "edge_state",
-           "components", "unique_rows"]
+           "components", "graph_labels", "unique_rows"]
 
 _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
@@ -48,6 +48,18 @@ def radius_about(vertices, centre) -> float:
         d = vertices[:, k].astype(np.float64) - centre[k]
         d2 = d * d if d2 is None else d2 + d * d
     return float(np.sqrt(d2.max()))
+
+
+def _rows_any(mask):
+    """``mask.any(axis=1)`` of an (n, 3) bool array, column by column (~13x faster:
+    numpy reduces a short last axis one row at a time, ~12 ms on 890k rows)."""
+    return mask[:, 0] | mask[:, 1] | mask[:, 2]
+
+
+def _rows_all(mask):
+    """``mask.all(axis=1)`` of an (n, 3) bool array, column by column (see
+    :func:`_rows_any`)."""
+    return mask[:, 0] & mask[:, 1] & mask[:, 2]
 
 
 def _all_distinct(key) -> bool:
@@ -127,8 +139,13 @@ def _in_sorted(key, values):
     """Whether each of ``key`` (n,) int64 is in ``values`` (k,) int64, sorted: a table
     of the values' low bits first (a few ms for a million keys, where a search of every
     key among the values costs ~45 ms and np.isin's sort more), then a search for the
-    keys it lets through only. Exact (a shared low-bit pattern only lets a key through)."""
-    bits = min(22, max(12, (8 * len(values)).bit_length()))
+    keys it lets through only. Exact (a shared low-bit pattern only lets a key through).
+
+    The table has at least 32 x as many slots as there are values and 1/8 as many as
+    keys (12 to 24 bits): a search costs ~60 ns per key let through, a table slot ~1 ns
+    (one core, the open 890k-face sphere's calls: 2.7M keys among 1,374 values 12.7 -> 7.2 ms,
+    445k among 445k 14.8 -> 8.7 ms, 891k among 60k 23.0 -> 18.9 ms)."""
+    bits = min(24, max(12, max(32 * len(values), len(key) // 8).bit_length()))
     low = np.int64((1 << bits) - 1)
     table = np.zeros(1 << bits, bool)
     table[values & low] = True
@@ -162,13 +179,20 @@ def merge_by_position(vertices, faces):
     faces : (m, 3) int64
         Re-indexed (the input array itself when nothing merges).
     """
+    return _merge_by_position(vertices, faces)[:2]
+
+
+def _merge_by_position(vertices, faces):
+    """:func:`merge_by_position`, and the :func:`column_bounds` of the vertices returned
+    when they are the input (computed for the scale), else None (a merged vertex keeps
+    the first position of its group: the bounds may move by the merge tolerance)."""
     lo, hi = column_bounds(vertices)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
     q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
     u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
     h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
     if _all_distinct(h):
-        return vertices, faces  # distinct hashes: no two vertices share a position
+        return vertices, faces, (lo, hi)  # distinct hashes: no two positions coincide
     order, new = _groups(h)
     srt = np.take(q, order, axis=0)
     same = ~new[1:]
@@ -180,7 +204,7 @@ def merge_by_position(vertices, faces):
     rank = np.argsort(first, kind="stable")
     remap = np.empty(len(first), dtype=np.int64)
     remap[rank] = np.arange(len(first))
-    return vertices[first[rank]], remap[inverse][faces]
+    return vertices[first[rank]], remap[inverse][faces], None
 
 
 # --------------------------------------------------------------------------- faces
@@ -206,11 +230,13 @@ def duplicate_face_groups(faces) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     f0, f1, f2 = np.ascontiguousarray(np.asarray(faces).T)
     lo = np.minimum(np.minimum(f0, f1), f2)
     hi = np.maximum(np.maximum(f0, f1), f2)
-    srt = np.stack([lo, f0 + f1 + f2 - lo - hi, hi], axis=1)  # the rows, sorted
-    key = _row_key(srt)
-    if key is not None and _all_distinct(key):
-        return None
-    return unique_rows(srt)
+    mid = f0 + f1 + f2 - lo - hi
+    # :func:`_row_key` of the sorted rows (lo, mid, hi), from the columns
+    if len(lo) and lo.min() >= 0:
+        base = int(hi.max()) + 1
+        if base ** 3 < 2 ** 63 and _all_distinct((lo * base + mid) * base + hi):
+            return None
+    return unique_rows(np.stack([lo, mid, hi], axis=1))  # the rows, sorted
 
 
 def duplicate_faces(faces) -> np.ndarray:
@@ -343,8 +369,8 @@ def _shared_state(fwd, rev, src, dst):
     inv, net, use, first = _edge_groups(fwd, rev, src, dst)
     net_e, use_e = net[inv].reshape(-1, 3), use[inv].reshape(-1, 3)
     balanced_edge = net_e == 0
-    return (balanced_edge.all(1), (use_e <= 2).all(1), use_e == 1,
-            ((use_e == 2) & ~balanced_edge).any(1), _net_edges(src, dst, net, first))
+    return (_rows_all(balanced_edge), _rows_all(use_e <= 2), use_e == 1,
+            _rows_any((use_e == 2) & ~balanced_edge), _net_edges(src, dst, net, first))
 
 
 def _open_state(fwd, rev, src, dst, nv, und=None, su=None):
@@ -380,7 +406,8 @@ def _open_state(fwd, rev, src, dst, nv, und=None, su=None):
     net[np.searchsorted(key, fwd[boundary & lo])] = 1
     net[np.searchsorted(key, rev[back])] = -1
     b3 = boundary.reshape(-1, 3)
-    return (~b3.any(1), np.ones(m, bool), b3, np.zeros(m, bool), (key // nv, key % nv, net))
+    return (~_rows_any(b3), np.ones(m, bool), b3, np.zeros(m, bool),
+            (key // nv, key % nv, net))
 
 
 def _net_edges(src, dst, net, first):
@@ -408,20 +435,64 @@ def components(faces, nv: int) -> np.ndarray:
     -----
     ``trimesh.graph.connected_component_labels`` gives the same labels but is about 18 %
     slower on 1.3M faces (0.41 s vs 0.35 s: it copies the edges into an (n, 2) int64 array
-    first), so the sparse graph is built here directly.
+    first), so the graph is labelled here directly (:func:`graph_labels`).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     # vertex-vertex adjacency through face edges (two edges per face connect all three)
-    g = coo_matrix((np.ones(2 * len(faces), dtype=np.int8),
-                    (faces[:, :2].ravel(), faces[:, 1:].ravel())), shape=(nv, nv))
-    n, labels = connected_components(g, directed=False)
+    labels = graph_labels(faces[:, :2].ravel(), faces[:, 1:].ravel(), nv)
     body = labels[faces[:, 0]]
     # number the bodies 0.. in label order (labels of unused vertices are skipped)
-    used = np.zeros(n, dtype=np.int64)
+    used = np.zeros(int(labels.max()) + 1 if len(labels) else 0, dtype=np.int64)
     used[body] = 1
     return (np.cumsum(used) - 1)[body]
+
+
+_UNION_FIND_EDGES = 32768  # graph_labels: up to this many edges by union-find rounds
+
+
+def graph_labels(a, b, n: int) -> np.ndarray:
+    """Connected components of the undirected graph of ``n`` nodes with edges
+    ``a[i] -- b[i]`` ((e,) int each).
+
+    Returns
+    -------
+    (n,) int64
+        Component of each node, numbered in order of the component's lowest node (an
+        isolated node is a component of its own): the labels of scipy's
+        ``connected_components(directed=False)``, which numbers them so.
+
+    Notes
+    -----
+    Up to ``_UNION_FIND_EDGES`` edges by rounds of union-find (each round hooks the larger
+    of the two roots of every edge that joins two trees onto the smaller, so a root is its
+    tree's lowest node, then pointer jumping; edges inside one tree are dropped; every
+    tree with an edge out merges, so at most log2(n) rounds): on a graph of a few
+    thousand edges scipy's graph validation and sparse conversions cost more than the
+    labelling (~0.25 ms of a 2k-face mesh's ~0.3 ms). Larger graphs go to scipy (faster
+    there: 5.0 against 7.5 ms on 100k faces).
+    """
+    a = np.asarray(a, dtype=np.int64).reshape(-1)
+    b = np.asarray(b, dtype=np.int64).reshape(-1)
+    if len(a) > _UNION_FIND_EDGES:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        g = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
+        return connected_components(g, directed=False)[1].astype(np.int64)
+    parent = np.arange(n, dtype=np.int64)
+    while len(a):
+        pa, pb = parent[a], parent[b]  # roots: parent is fully compressed here
+        join = np.flatnonzero(pa != pb)
+        if not len(join):
+            break
+        a, b, pa, pb = a[join], b[join], pa[join], pb[join]
+        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+        while True:
+            up = parent[parent]
+            if np.array_equal(up, parent):
+                break
+            parent = up
+    root = parent == np.arange(n)
+    return (np.cumsum(root) - 1)[parent]
 
 
 # face arithmetic column by column (shared by the preparation, the judgement and the
@@ -450,17 +521,21 @@ def _norm(x):
     return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
 
-def _by_blocks(vertices, faces, fn):
+def _by_blocks(vertices, faces, fn, n_out: int = 0):
     """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
     value per face) block by block: the same values as on whole columns, with the
-    temporaries kept in the CPU cache (about twice as fast on large meshes)."""
+    temporaries kept in the CPU cache (about twice as fast on large meshes). With
+    ``n_out`` > 0, ``fn`` returns a tuple of that many such values and so does this: one
+    pass (one transpose, one gather of the corners) for several per-face values."""
     vt = np.ascontiguousarray(vertices.T)
     ft = np.ascontiguousarray(faces.T)
-    out = np.empty(len(faces))
+    out = [np.empty(len(faces)) for _ in range(max(n_out, 1))]
     for i in range(0, len(faces), _BLOCK):
         fi = ft[:, i:i + _BLOCK]
-        out[i:i + _BLOCK] = fn(*([vt[k].take(fi[j]) for k in range(3)] for j in range(3)))
-    return out
+        r = fn(*([vt[k].take(fi[j]) for k in range(3)] for j in range(3)))
+        for o, x in zip(out, r if n_out else (r,)):
+            o[i:i + _BLOCK] = x
+    return tuple(out) if n_out else out[0]
 
 
 def _ranges(starts, counts):

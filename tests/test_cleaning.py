@@ -11,10 +11,10 @@ from PIL import Image
 sys.path.insert(0, os.path.dirname(__file__))
 from test_meshes import textured_obj  # noqa: E402
 
-from render.cleaning import (column_bounds, components, duplicate_face_groups,  # noqa: E402
-                             duplicate_faces, edge_balance, edge_net, edge_state, edge_uses,
-                             merge_by_position, radius_about, repeated_vertex_faces,
-                             unique_rows)
+from render.cleaning import (_UNION_FIND_EDGES, column_bounds, components,  # noqa: E402
+                             duplicate_face_groups, duplicate_faces, edge_balance, edge_net,
+                             edge_state, edge_uses, graph_labels, merge_by_position,
+                             radius_about, repeated_vertex_faces, unique_rows)
 from render.materials import MAX_TEXTURE_SIZE, part_look, shrink_texture  # noqa: E402
 from thickgen.meshes import PrepareOptions, load_mesh_file, prepare_parts  # noqa: E402
 
@@ -220,3 +220,38 @@ def test_bounds_and_radius_column_by_column_are_the_row_values_bit_for_bit():
         c = 0.5 * (lo.astype(np.float64) + hi)
         want = float(np.sqrt(((v.astype(np.float64) - c) ** 2).sum(axis=1).max()))
         assert radius_about(v, c) == want
+
+
+def test_graph_labels_are_scipys_components_numbered_by_lowest_node():
+    # graph_labels (union-find up to _UNION_FIND_EDGES edges, scipy above) replaces
+    # scipy's connected_components in components() and the stacked-face pass: the same
+    # labels, whatever the edge order, isolated nodes, self-loops or repeated edges
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    def scipy_labels(a, b, n):
+        g = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n, n))
+        return connected_components(g, directed=False)[1]
+
+    rng = np.random.default_rng(3)
+    for t in range(400):
+        n = int(rng.integers(1, 200))
+        a, b = rng.integers(0, n, (2, int(rng.integers(0, 3 * n))))
+        if t % 3 == 0:  # one path visiting the nodes in random order: the most rounds
+            p = rng.permutation(n)
+            a, b = p[:-1], p[1:]
+        got = graph_labels(a, b, n)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, scipy_labels(a, b, n))
+    assert graph_labels([], [], 3).tolist() == [0, 1, 2]
+    assert graph_labels([2, 2], [0, 2], 4).tolist() == [0, 1, 0, 2]
+    # a mesh on either side of the union-find limit: components() as before
+    for count in (40, 200):
+        m = trimesh.creation.uv_sphere(count=[count, count])
+        f = np.vstack([m.faces, m.faces + len(m.vertices)])
+        a, b = f[:, :2].ravel(), f[:, 1:].ravel()
+        assert (len(a) > _UNION_FIND_EDGES) == (count == 200)
+        np.testing.assert_array_equal(graph_labels(a, b, 2 * len(m.vertices)),
+                                      scipy_labels(a, b, 2 * len(m.vertices)))
+        assert components(f, 2 * len(m.vertices)).tolist() == \
+            [0] * len(m.faces) + [1] * len(m.faces)

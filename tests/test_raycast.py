@@ -430,3 +430,29 @@ def test_convexity_test_gives_trimesh_answer():
     ico = trimesh.creation.icosphere(subdivisions=2)
     extra = np.vstack([ico.vertices, [[0.0, 0.0, 0.0]]]).astype(np.float64)
     assert _convexity(extra, np.asarray(ico.faces, np.int64)) is False
+
+
+def test_volume_sums_continued_over_appended_rows_are_the_sums_of_all_rows():
+    # prepare adds the fans' volumes on to the sums it had (render._prepare._volume6_sums
+    # with ``known``) instead of summing every face again: the same bits, and a changed
+    # first row falls back to the full sum
+    from render._prepare import _volume6, _volume6_sums
+    from render.cleaning import _by_blocks
+
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(40000, 3))
+    f = rng.integers(0, len(v), (60000, 3))
+    body = np.sort(rng.integers(0, 7, len(f)))
+    tail = rng.integers(0, len(v), (900, 3))
+    tb = rng.integers(0, 9, len(tail))
+    sums0 = _volume6_sums(v, f, body, 7)
+    per_face = _by_blocks(v, f, _volume6)
+    assert np.array_equal(_volume6_sums(v, f, body, 7, per_face=(f, per_face)), sums0)
+    all_f, all_b = np.concatenate([f, tail]), np.concatenate([body, tb])
+    full = np.bincount(all_b, weights=_by_blocks(v, all_f, _volume6), minlength=9)
+    got = _volume6_sums(v, all_f, all_b, 9, known=(f, sums0))
+    assert got.tobytes() == full.tobytes()
+    flipped = all_f.copy()
+    flipped[0] = flipped[0, ::-1]
+    want = np.bincount(all_b, weights=_by_blocks(v, flipped, _volume6), minlength=9)
+    assert _volume6_sums(v, flipped, all_b, 9, known=(f, sums0)).tobytes() == want.tobytes()
