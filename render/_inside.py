@@ -157,7 +157,7 @@ SOLID_W, UNCERTAIN, SHELL_W = 1, 2, 3
 
 
 def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
-                      cap_edges=None, bounds=None) -> Judgement:
+                      cap_edges=None, bounds=None, area=None) -> Judgement:
     """Judge open bodies by the winding number of all of them together.
 
     Parameters
@@ -174,6 +174,8 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
         :func:`unbalanced_edges` of the candidates' faces, when already known.
     bounds : ((3,), (3,)) float64, optional
         :func:`render.cleaning.column_bounds` of ``vertices``, when already known.
+    area : (nf,) float64, optional
+        :func:`_cross_length` of each face (twice its area), when already known.
 
     Returns
     -------
@@ -195,7 +197,8 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
     queries = _judge_queries(vertices, f, fb, candidates, lo, hi, size,
-                             np.random.default_rng(seed))
+                             np.random.default_rng(seed),
+                             area if area is None or len(fidx) == len(faces) else area[fidx])
     # openings measured against the largest judged body whose box holds the body's (the
     # inner wall of a hollow ball with holes through both walls: the ball's size)
     inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
@@ -246,16 +249,18 @@ def _body_boxes(vertices, f, fb, candidates):
     return vb, lo, hi, np.linalg.norm(hi - lo, axis=1)
 
 
-def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng):
+def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area=None):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
-    the same in front, and N_VOLUME points uniform in its bounding box."""
+    the same in front, and N_VOLUME points uniform in its bounding box. ``area``: the
+    :func:`_cross_length` of each face of ``f``, when known."""
     from .cleaning import _by_blocks, _corners
 
     k = len(candidates)
     # the faces' cross products from contiguous corner columns (the bits of np.cross and
     # of einsum's sum of squares, (0 + 2) + 1, several times faster), block by block
-    area = _by_blocks(vertices, f, _cross_length)
+    if area is None:
+        area = _by_blocks(vertices, f, _cross_length)
     sorted_ = k == 1 or bool((fb[1:] >= fb[:-1]).all())
     order = np.arange(len(fb)) if sorted_ else np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)

@@ -34,7 +34,7 @@ from typing import Dict, Optional
 import numpy as np
 
 from ._embree import ExtendableScene
-from .cleaning import (_by_blocks, _cross, _norm, column_bounds, components,
+from .cleaning import (_by_blocks, _cross, column_bounds, components,
                        duplicate_face_groups, edge_balance, edge_state, _merge_by_position,
                        repeated_vertex_faces, _rows_any)
 from ._bridges import rim_bridges
@@ -141,8 +141,10 @@ def _drop_bad_faces(vertices, faces, scale):
         Faces that came with their reverse (same vertices, opposite orientation, equal
         numbers of each).
     n_repeated, n_duplicate : int
-    vol6 : (m,) float64
-        :func:`_volume6` of each face (computed in the same pass as the areas).
+    vol6, length : (m,) float64
+        :func:`_volume6` and :func:`render._inside._cross_length` of each face
+        (computed in the same pass as the areas: the judgement of open bodies samples
+        faces by ``length``).
     """
     f = faces
     repeated = repeated_vertex_faces(f)
@@ -166,9 +168,9 @@ def _drop_bad_faces(vertices, faces, scale):
         # double-sided sheet): flagged, so that a body can drop them if that closes it
         cancel = ((net == 0) & (count > 1))[order]
         f = f[first]
-    area2, vol6 = _by_blocks(vertices, f, _area_volume6, n_out=2)
+    area2, vol6, length = _by_blocks(vertices, f, _area_volume6, n_out=3)
     flat = area2 <= (1e-12 * scale * scale)
-    return f, flat, cancel, int(repeated.sum()), n_dup, vol6
+    return f, flat, cancel, int(repeated.sum()), n_dup, vol6, length
 
 
 def _rewind(vertices, faces, manifold, conflict):
@@ -410,20 +412,20 @@ def _volume6(a, b, c):
     return (a[0] * x[0] + a[2] * x[2]) + a[1] * x[1]
 
 
-def _double_area(a, b, c):
-    """Twice the area of the triangles (a, b, c), from corner columns."""
-    return _norm(_cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)]))
-
-
 def _area_volume6(a, b, c):
-    """``(_double_area, _volume6)`` of the triangles (a, b, c), from corner columns."""
-    return _double_area(a, b, c), _volume6(a, b, c)
+    """Twice the area of the triangles (a, b, c) (``render.cleaning._norm`` of the cross
+    product), :func:`_volume6` and :func:`render._inside._cross_length`, from corner
+    columns: one cross product for both lengths, whose squares are summed in their own
+    orders ((0 + 1) + 2 and (0 + 2) + 1: their bits)."""
+    x = _cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
+    s0, s1, s2 = x[0] * x[0], x[1] * x[1], x[2] * x[2]
+    return np.sqrt(s0 + s1 + s2), _volume6(a, b, c), np.sqrt((s0 + s2) + s1)
 
 
 def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     """Check, merge, clean and classify ``mesh``; see the module docstring."""
     name = _name(mesh)
-    vertices, faces, flat, cancel, bounds, scale, info, vol6f = _clean(mesh, name)
+    vertices, faces, flat, cancel, bounds, scale, info, vol6f, length = _clean(mesh, name)
     nv_clean = len(vertices)
     per_face = (faces, vol6f)  # (the faces as cleaned and their _volume6)
     body = components(faces, len(vertices))
@@ -447,7 +449,8 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     # (the bounds of the vertices as cleaned hold while no hole fill has added any)
     vertices, faces, body, flat, verdict, filled, judged = _judge_open(
         vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale,
-        (bounds[0], bounds[1]) if len(vertices) == nv_clean else None)
+        (bounds[0], bounds[1]) if len(vertices) == nv_clean else None,
+        length if faces is per_face[0] else None)
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
@@ -508,8 +511,8 @@ def _clean(mesh, name):
     scale : float
     info : dict
         ``faces_in``, ``degenerate_dropped``, ``duplicates_dropped``.
-    vol6 : (m,) float64
-        :func:`_volume6` of each face.
+    vol6, length : (m,) float64
+        :func:`_volume6` and :func:`render._inside._cross_length` of each face.
     """
     vertices, faces = check_mesh(mesh)
     n_in = len(faces)
@@ -518,13 +521,13 @@ def _clean(mesh, name):
     scale = float(np.linalg.norm(bounds[1] - bounds[0]))
     if not scale > 0:
         raise ValueError(f"{name} has zero size (all vertices coincide)")
-    faces, flat, cancel, n_repeated, n_duplicate, vol6 = _drop_bad_faces(vertices, faces,
-                                                                          scale)
+    faces, flat, cancel, n_repeated, n_duplicate, vol6, length = _drop_bad_faces(
+        vertices, faces, scale)
     if len(faces) == 0 or flat.all():
         raise ValueError(f"{name}: all {n_in} faces are degenerate (zero area)")
     info = dict(faces_in=n_in, degenerate_dropped=n_repeated + int(flat.sum()),
                 duplicates_dropped=n_duplicate)
-    return vertices, faces, flat, cancel, bounds, scale, info, vol6
+    return vertices, faces, flat, cancel, bounds, scale, info, vol6, length
 
 
 def _bodies_to_repair(body, nb, body_balanced, body_manifold, name):
@@ -688,13 +691,14 @@ def _known_cap_edges(faces, body, flat, cand, found):
 
 
 def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclosing, scale,
-                bounds=None):
+                bounds=None, length=None):
     """Winding-number verdicts for the open bodies (see :mod:`render._inside`); flips the
     bodies found inside out and closes the openings of those judged solid with fans where
     a fan fits (:func:`render._inside.closing_fans`). ``found``: see
     :func:`_known_cap_edges`; ``enclosing``: (nb,) bool, the closed bodies of positive
     volume; ``scale``: the mesh's diagonal; ``bounds``: the
-    :func:`render.cleaning.column_bounds` of ``vertices`` when known. Returns
+    :func:`render.cleaning.column_bounds` of ``vertices`` when known; ``length``: the
+    :func:`render._inside._cross_length` of each face when known. Returns
     ``(vertices, faces, body, flat, verdict (nb,) int8, filled (nb,) bool, judged)``,
     the fans appended; ``judged``: ``(scene, faces)``, the
     judgement's :class:`render._embree.ExtendableScene` and the faces it holds when those
@@ -717,7 +721,9 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclo
     fk, bk = (faces, body) if not flat.any() else (faces[~flat], body[~flat])
     j = judge_open_bodies(vertices, fk, bk, cand,
                           cap_edges=_known_cap_edges(faces, body, flat, cand, found),
-                          bounds=bounds)
+                          bounds=bounds,
+                          area=None if length is None else length if fk is faces
+                          else length[~flat])
     verdict[j.bodies] = j.verdict
     # rims of different bodies bounding one wall (a tube open at both rims): bridged by
     # strips where the winding number says so (render._bridges.rim_bridges)
