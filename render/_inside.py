@@ -570,8 +570,8 @@ def edge_faces(faces, edges, nv) -> np.ndarray:
     # the half-edges' start vertices: only those are searched
     at = np.zeros(nv, bool)
     at[edges[:, 0]] = True
-    ft = np.ascontiguousarray(faces.T)
-    near = np.flatnonzero(at[ft[0]] | at[ft[1]] | at[ft[2]])
+    near = at.take(faces)  # (a gather of the rows: no transposed copy of every face)
+    near = np.flatnonzero(near[:, 0] | near[:, 1] | near[:, 2])
     src, dst = _directed_edges(faces[near])
     key = src * nv + dst
     order = np.argsort(key, kind="stable")

@@ -34,9 +34,9 @@ from typing import Dict, Optional
 import numpy as np
 
 from ._embree import ExtendableScene
-from .cleaning import (_by_blocks, _cross, column_bounds, components,
-                       duplicate_face_groups, edge_balance, edge_state, _merge_by_position,
-                       repeated_vertex_faces, _rows_any)
+from .cleaning import (_by_blocks, _cross, _duplicate_groups, _merge_by_position,
+                       _repeated_vertex, _rows_any, column_bounds, components, edge_balance,
+                       edge_state)
 from ._bridges import rim_bridges
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
                       CappedWinding, closing_fans, half_edges, judge_open_bodies)
@@ -147,12 +147,14 @@ def _drop_bad_faces(vertices, faces, scale):
         faces by ``length``).
     """
     f = faces
-    repeated = repeated_vertex_faces(f)
+    cols = np.ascontiguousarray(f.T)  # (one transposed copy for both tests)
+    repeated = _repeated_vertex(*cols)
     if repeated.any():
         f = f[~repeated]
+        cols = cols[:, ~repeated]
     n_dup = 0
     cancel = np.zeros(len(f), dtype=bool)
-    groups = duplicate_face_groups(f)
+    groups = _duplicate_groups(*cols)
     if groups is not None:
         first, inverse = groups
         n_dup = int(len(f) - len(first))
@@ -168,7 +170,8 @@ def _drop_bad_faces(vertices, faces, scale):
         # double-sided sheet): flagged, so that a body can drop them if that closes it
         cancel = ((net == 0) & (count > 1))[order]
         f = f[first]
-    area2, vol6, length = _by_blocks(vertices, f, _area_volume6, n_out=3)
+        cols = cols[:, first]
+    area2, vol6, length = _by_blocks(vertices, f, _area_volume6, n_out=3, ft=cols)
     flat = area2 <= (1e-12 * scale * scale)
     return f, flat, cancel, int(repeated.sum()), n_dup, vol6, length
 

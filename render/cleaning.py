@@ -210,7 +210,11 @@ def _merge_by_position(vertices, faces):
 # --------------------------------------------------------------------------- faces
 def repeated_vertex_faces(faces) -> np.ndarray:
     """(m,) bool: faces that use one vertex twice (index-degenerate)."""
-    f0, f1, f2 = np.ascontiguousarray(np.asarray(faces).T)
+    return _repeated_vertex(*np.ascontiguousarray(np.asarray(faces).T))
+
+
+def _repeated_vertex(f0, f1, f2):
+    """:func:`repeated_vertex_faces` of the faces' columns."""
     return (f0 == f1) | (f1 == f2) | (f0 == f2)
 
 
@@ -227,7 +231,11 @@ def duplicate_face_groups(faces) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     else ``(first, inverse)`` as :func:`unique_rows` of the faces' sorted rows: ``first``
     (g,) the first face of each group, ``inverse`` (m,) the group of each face.
     """
-    f0, f1, f2 = np.ascontiguousarray(np.asarray(faces).T)
+    return _duplicate_groups(*np.ascontiguousarray(np.asarray(faces).T))
+
+
+def _duplicate_groups(f0, f1, f2):
+    """:func:`duplicate_face_groups` of the faces' columns ((m,) int64 each)."""
     lo = np.minimum(np.minimum(f0, f1), f2)
     hi = np.maximum(np.maximum(f0, f1), f2)
     mid = f0 + f1 + f2 - lo - hi
@@ -521,14 +529,15 @@ def _norm(x):
     return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
 
-def _by_blocks(vertices, faces, fn, n_out: int = 0):
+def _by_blocks(vertices, faces, fn, n_out: int = 0, ft=None):
     """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
     value per face) block by block: the same values as on whole columns, with the
     temporaries kept in the CPU cache (about twice as fast on large meshes). With
     ``n_out`` > 0, ``fn`` returns a tuple of that many such values and so does this: one
-    pass (one transpose, one gather of the corners) for several per-face values."""
+    pass (one transpose, one gather of the corners) for several per-face values. ``ft``:
+    the faces transposed, (3, m) contiguous rows, when at hand."""
     vt = np.ascontiguousarray(vertices.T)
-    ft = np.ascontiguousarray(faces.T)
+    ft = np.ascontiguousarray(faces.T) if ft is None else ft
     out = [np.empty(len(faces)) for _ in range(max(n_out, 1))]
     for i in range(0, len(faces), _BLOCK):
         fi = ft[:, i:i + _BLOCK]
