@@ -254,7 +254,7 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area=None):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box. ``area``: the
     :func:`_cross_length` of each face of ``f``, when known."""
-    from .cleaning import _by_blocks, _corners
+    from .cleaning import _by_blocks, corner_columns
 
     k = len(candidates)
     # the faces' cross products from contiguous corner columns (the bits of np.cross and
@@ -274,7 +274,7 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area=None):
         sel[j] = loc[pick]
     sel = sel.reshape(-1)
     tri = vertices[f[sel]]
-    cross = _corner_cross(*_corners(vertices, f[sel]))  # of the sampled faces only
+    cross = _corner_cross(*corner_columns(vertices, f[sel]))  # of the sampled faces only
     normal = np.stack(cross, axis=1) / np.maximum(area[sel], 1e-300)[:, None]
     off = normal * (1e-3 * np.repeat(size, N_SURFACE))[:, None]
     c = tri.mean(axis=1)
@@ -286,9 +286,9 @@ def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area=None):
 def _corner_cross(a, b, c):
     """Cross products (b - a) x (c - a) of faces given as corner columns (three (m,)
     arrays each): the bits of ``np.cross``."""
-    from .cleaning import _cross
+    from .cleaning import cross_columns
 
-    return _cross([b[j] - a[j] for j in range(3)], [c[j] - a[j] for j in range(3)])
+    return cross_columns([b[j] - a[j] for j in range(3)], [c[j] - a[j] for j in range(3)])
 
 
 def _cross_length(a, b, c):

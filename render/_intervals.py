@@ -248,7 +248,7 @@ def _convexity(v, f, connected: bool = False):
     1e-5 x scale above the first's plane. Both orders of every pair are evaluated, so a
     clear answer here is trimesh's answer whichever order it takes.
     """
-    from .cleaning import _corners, _cross, _norm
+    from .cleaning import corner_columns, cross_columns, norm_columns
 
     nv = len(v)
     vt = np.ascontiguousarray(v.T)  # columns: much faster reductions and gathers
@@ -262,9 +262,10 @@ def _convexity(v, f, connected: bool = False):
         return False  # an unused vertex is a body of its own for trimesh
     thr = 1e-5 * scale
     margin = 1e-9 * scale
-    c = _corners(v, f)
-    nrm = _cross([c[1][k] - c[0][k] for k in range(3)], [c[2][k] - c[0][k] for k in range(3)])
-    area = _norm(nrm) / 2.0
+    c = corner_columns(v, f)
+    nrm = cross_columns([c[1][k] - c[0][k] for k in range(3)],
+                        [c[2][k] - c[0][k] for k in range(3)])
+    area = norm_columns(nrm) / 2.0
     unit = [x / np.maximum(2.0 * area, 1e-300) for x in nrm]
 
     def above(face, base, other):  # height of vertex `other` over the plane of `face`
@@ -546,11 +547,11 @@ def _plane_keys(vt, ft, tol_normal, tol_offset):
     normal (``ok``): the sign of the canonical orientation and one int64 hash of the
     rounded plane (wrapping; a collision only adds contact faces) per grid (shifted by
     0 and by half a cell)."""
-    from .cleaning import _cross, _norm
+    from .cleaning import cross_columns, norm_columns
 
     c0, c1, c2 = ([vt[k].take(ft[i]) for k in range(3)] for i in range(3))
-    nrm = _cross([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])
-    length = _norm(nrm)
+    nrm = cross_columns([c1[k] - c0[k] for k in range(3)], [c2[k] - c0[k] for k in range(3)])
+    length = norm_columns(nrm)
     ok = length > 0
     if not ok.all():
         length, nrm, c0 = length[ok], [x[ok] for x in nrm], [x[ok] for x in c0]

@@ -34,7 +34,7 @@ from typing import Dict, Optional
 import numpy as np
 
 from ._embree import ExtendableScene
-from .cleaning import (_by_blocks, _cross, _duplicate_groups, _merge_by_position,
+from .cleaning import (_by_blocks, cross_columns, _duplicate_groups, _merge_by_position,
                        _repeated_vertex, _rows_any, column_bounds, components, edge_balance,
                        edge_state)
 from ._bridges import rim_bridges
@@ -411,16 +411,16 @@ def _volume6(a, b, c):
     """6 x the signed volume of the tetrahedra (origin, a, b, c), from corner columns;
     summed in the order of the np.einsum("ij,ij->i") this replaces, (0 + 2) + 1: the same
     bits."""
-    x = _cross(b, c)
+    x = cross_columns(b, c)
     return (a[0] * x[0] + a[2] * x[2]) + a[1] * x[1]
 
 
 def _area_volume6(a, b, c):
-    """Twice the area of the triangles (a, b, c) (``render.cleaning._norm`` of the cross
+    """Twice the area of the triangles (a, b, c) (``render.cleaning.norm_columns`` of the cross
     product), :func:`_volume6` and :func:`render._inside._cross_length`, from corner
     columns: one cross product for both lengths, whose squares are summed in their own
     orders ((0 + 1) + 2 and (0 + 2) + 1: their bits)."""
-    x = _cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
+    x = cross_columns([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
     s0, s1, s2 = x[0] * x[0], x[1] * x[1], x[2] * x[2]
     return np.sqrt(s0 + s1 + s2), _volume6(a, b, c), np.sqrt((s0 + s2) + s1)
 

@@ -26,7 +26,8 @@ import numpy as np
 
 __all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
            "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "edge_state",
-           "components", "graph_labels", "unique_rows"]
+           "components", "graph_labels", "unique_rows", "corner_columns", "cross_columns",
+           "norm_columns"]
 
 _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
@@ -508,7 +509,7 @@ def graph_labels(a, b, n: int) -> np.ndarray:
 _BLOCK = 16384  # faces per block of _by_blocks
 
 
-def _corners(vertices, faces):
+def corner_columns(vertices, faces):
     """Coordinates of the faces' corners, column by column: ``c[i][k]`` (m,) is
     coordinate k of corner i (contiguous arrays: much faster arithmetic than on the
     columns of (m, 3) arrays)."""
@@ -517,20 +518,20 @@ def _corners(vertices, faces):
     return [[vt[k].take(ft[i]) for k in range(3)] for i in range(3)]
 
 
-def _cross(a, b):
+def cross_columns(a, b):
     """Cross product of vectors given as three (m,) coordinate arrays, as a list of three
     (m,) arrays: the same operations, hence the same bits, as ``np.cross``."""
     return [a[j] * b[k] - a[k] * b[j] for j, k in ((1, 2), (2, 0), (0, 1))]
 
 
-def _norm(x):
+def norm_columns(x):
     """Length of vectors given as three (m,) coordinate arrays (the same bits as
     ``np.linalg.norm(..., axis=1)``: squares summed in order)."""
     return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
 
 def _by_blocks(vertices, faces, fn, n_out: int = 0, ft=None):
-    """``fn(*corners)`` (an elementwise function of :func:`_corners`' columns, one float64
+    """``fn(*corners)`` (an elementwise function of :func:`corner_columns`' columns, one float64
     value per face) block by block: the same values as on whole columns, with the
     temporaries kept in the CPU cache (about twice as fast on large meshes). With
     ``n_out`` > 0, ``fn`` returns a tuple of that many such values and so does this: one

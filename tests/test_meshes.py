@@ -180,6 +180,9 @@ def test_seamed_texture_cube_is_closed_for_the_tracer(tmp_path):
 
 
 def test_multi_material_obj_keeps_one_part_per_material(tmp_path):
+    from render.gl import setup_headless_gl
+
+    setup_headless_gl()  # before pyrender imports OpenGL (or later renders in this run fail)
     pyrender = pytest.importorskip("pyrender")
     loaded = load_mesh_file(two_material_obj(tmp_path))
     assert len(loaded.render_meshes) == 2 and loaded.stats["parts"] == 2

@@ -34,8 +34,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import trimesh
 
-from render.cleaning import (_corners, _cross, _norm, components, duplicate_faces, edge_uses,
-                             merge_by_position, repeated_vertex_faces)
+from render.cleaning import (components, corner_columns, cross_columns, duplicate_faces,
+                             edge_uses, merge_by_position, norm_columns, repeated_vertex_faces)
 from render.materials import is_closed_outward
 
 from .failures import MeshLoadError
@@ -159,9 +159,9 @@ def mesh_stats(trace: trimesh.Trimesh, scale: float = 1.0,
     watertight = bool(len(faces) > 0 and open_edges == 0 and nonmanifold == 0)
     # column by column (render.cleaning's face arithmetic: the bits of np.cross and
     # np.linalg.norm on (m, 3) rows, ~40 % faster at 262k faces)
-    a, b, c = _corners(v, faces)
-    cross = _cross([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
-    area = float(0.5 * np.sum(_norm(cross)))
+    a, b, c = corner_columns(v, faces)
+    cross = cross_columns([b[k] - a[k] for k in range(3)], [c[k] - a[k] for k in range(3)])
+    area = float(0.5 * np.sum(norm_columns(cross)))
     volume = None
     if watertight and consistent:
         # summed as the (m, 3) rows of cross * a (the same order, hence the same bits)
