@@ -4,6 +4,7 @@ local pretrained weights."""
 from __future__ import annotations
 
 import logging
+import math
 
 import pytest
 import timm
@@ -155,3 +156,59 @@ def test_pretrained_file_missing_a_kept_tensor_is_refused_whatever_timm_logs(tmp
                               pretrained_file=str(tmp_path / "deep.pth"))
     torch.testing.assert_close(m.backbone.state_dict()["stages_0.blocks.0.gamma"],
                                sd["stages.0.blocks.0.gamma"])
+
+
+def test_peak_shape_head_is_the_peak_times_a_shape_in_0_1(tmp_path):
+    torch.manual_seed(2)
+    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16,
+                              head="peak_shape").eval()
+    assert m.config.head == "peak_shape"
+    x = torch.randn(3, 3, 64, 64)
+    with torch.no_grad():
+        y, peak = m(x, with_peak=True)
+        y0 = m(x)
+    assert y.shape == (3, 19, 19) and peak.shape == (3,) and (y >= 0).all()
+    torch.testing.assert_close(y0, y)
+    # initialised as the dense head starts: peak 0.14, shape 0.5, 0.07 image widths everywhere
+    torch.testing.assert_close(peak, torch.full((3,), 0.14), atol=2e-3, rtol=0)
+    torch.testing.assert_close(y, torch.full_like(y, 0.07), atol=2e-3, rtol=0)
+    assert (y <= peak[:, None, None] + 1e-7).all()   # shape <= 1: never above the peak
+    # a shape that reaches 1 (saturated sigmoid) gives the peak M in every cell
+    with torch.no_grad():
+        m.head.out.weight.zero_()
+        m.head.out.bias.fill_(4.0)            # sigmoid(10 * 4) = 1
+        y, peak = m(x, with_peak=True)
+    torch.testing.assert_close(y.amax(dim=(1, 2)), peak)
+    torch.testing.assert_close(y, peak[:, None, None].expand_as(y))
+    # ... and a peak of 0.5 (softplus, beta 10: pre-activation log(expm1(5)) / 10)
+    with torch.no_grad():
+        m.head.peak.weight.zero_()
+        m.head.peak.bias.fill_(math.log(math.expm1(5.0)) / 10)
+        y, peak = m(x, with_peak=True)
+    torch.testing.assert_close(peak, torch.full((3,), 0.5))
+    torch.testing.assert_close(y.amax(dim=(1, 2)), torch.full((3,), 0.5))
+    # checkpoint round trip: the head kind and its peak layer come back
+    path = save_checkpoint(tmp_path / "ps.pt", m, extra={})
+    m2, cfg, _ = load_checkpoint(path)
+    assert cfg.head == "peak_shape" and "head.peak.weight" in m2.state_dict()
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(m2(x, with_peak=True), m(x, with_peak=True))
+    with pytest.raises(ValueError, match="head must be one of"):
+        create_geometry_model("resnet18", input_size=64, head="split")
+
+
+def test_checkpoint_without_head_field_loads_the_dense_head(tmp_path):
+    torch.manual_seed(3)
+    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16).eval()
+    path = save_checkpoint(tmp_path / "c.pt", m)
+    ck = torch.load(path, weights_only=True)
+    del ck["model_config"]["head"]             # as written before the field existed
+    torch.save(ck, tmp_path / "old.pt")
+    m2, cfg, _ = load_checkpoint(tmp_path / "old.pt")
+    assert cfg.head == "dense" and cfg == m.config
+    x = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(m2(x), m(x))
+        y, peak = m2(x, with_peak=True)             # the dense head's peak: the grid's maximum
+    torch.testing.assert_close(peak, y.amax(dim=(1, 2)))

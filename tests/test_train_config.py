@@ -60,7 +60,7 @@ def legacy_shards(tmp_path_factory):
 ADDED_AUG = {"whiten": 0.0, "background": 0.0}
 #: TrainConfig fields added after the legacy run was written, at their defaults (they follow
 #: the legacy keys)
-ADDED = {"sum_weight": 0.0, "sum_kind": "o1"}
+ADDED = {"sum_weight": 0.0, "sum_kind": "o1", "head": "dense", "peak_weight": 0.0}
 
 
 def test_old_config_yaml_and_checkpoint_load_to_the_same_flat_form():

@@ -181,3 +181,36 @@ def test_volume_term_o1_fg_reads_the_prediction_on_the_true_foreground():
     zero = torch.zeros(1, 19, 19, requires_grad=True)
     e0, ok0 = volume_log_error(zero, target, "o1_fg")
     assert ok0.tolist() == [True] and torch.isfinite(e0).all()
+
+
+def test_peak_term_is_the_log_error_of_the_peak_on_images_with_a_mask(tmp_path):
+    from train_geometry.train import TrainConfig, peak_log_error
+
+    target = torch.zeros(3, 4, 4)
+    target[0, 1, 1] = 0.4                        # peak 0.4
+    target[1, 2, 2] = 0.02                       # below 1/32: no foreground, does not count
+    target[2, 0, 0], target[2, 3, 3] = 0.1, 0.2  # peak 0.2
+    peak = torch.tensor([0.2, 0.5, 0.2])
+    err, ok = peak_log_error(peak, target)
+    assert ok.tolist() == [True, False, True]
+    assert err.tolist() == pytest.approx([math.log(2.0), 0.0, 0.0], abs=1e-6)
+    pred = torch.full_like(target, 0.1)
+    base = grid_loss(pred, target, "l1").item()
+    # mean over the two images that count: ln 2 / 2
+    assert grid_loss(pred, target, "l1", peak=peak, peak_weight=0.5).item() == pytest.approx(
+        base + 0.5 * math.log(2.0) / 2, rel=1e-6)
+    # without a head's peak, the grid's maximum (0.1 against 0.4 and 0.2: ln 4 and ln 2)
+    assert grid_loss(pred, target, "l1", peak_weight=1.0).item() == pytest.approx(
+        base + (math.log(4.0) + math.log(2.0)) / 2, rel=1e-6)
+    # the gradient raises a low peak and lowers a high one
+    p = torch.tensor([0.2, 0.5, 0.4], requires_grad=True)
+    grid_loss(pred, target, "l1", peak=p, peak_weight=1.0).backward()
+    assert p.grad[0] < 0 and p.grad[1] == 0 and p.grad[2] > 0
+    kw = dict(data_dir=str(tmp_path), out_dir=str(tmp_path / "r"))
+    with pytest.raises(ValueError, match="peak_weight must be finite and >= 0"):
+        TrainConfig(**kw, peak_weight=-0.1)
+    with pytest.raises(ValueError, match="head must be one of"):
+        TrainConfig(**kw, head="split")
+    c = TrainConfig(**kw, head="peak_shape", peak_weight=0.25)
+    assert TrainConfig.from_dict(c.to_dict()) == c
+    assert (TrainConfig(**kw).head, TrainConfig(**kw).peak_weight) == ("dense", 0.0)

@@ -6,6 +6,8 @@ Public API (kept stable; ``train_geometry.predict`` relies on it)::
     model = create_geometry_model("xception41", grid=19)          # -> GeometryModel
     y = model(x)            # x: (B, 3, S, S) float, normalised with model.config.mean/std
                             # y: (B, grid, grid) float, >= 0
+    y, peak = model(x, with_peak=True)  # peak: (B,) the head's peak (dense: the grid's max)
+    create_geometry_model("resnet18", head="peak_shape")  # grid = peak M * shape in [0, 1]
     save_checkpoint(path, model, extra={...})
     model, config, extra = load_checkpoint(path, map_location="cpu")
 
@@ -43,6 +45,9 @@ __all__ = [
     "resolve_device",
     "GeometryConfig",
     "GeometryModel",
+    "GeometryHead",
+    "PeakShapeHead",
+    "HEADS",
     "create_geometry_model",
     "save_checkpoint",
     "load_checkpoint",
@@ -54,6 +59,9 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "thickgen.geometry/1"
 _ACTIVATIONS = ("softplus", "relu")
+#: head kinds: ``dense`` (one non-negative value per cell) or ``peak_shape`` (a per-image peak
+#: times a per-cell shape in [0, 1]; :class:`PeakShapeHead`)
+HEADS = ("dense", "peak_shape")
 
 
 @dataclass(frozen=True)
@@ -112,6 +120,8 @@ class GeometryConfig:
         changes (beta = 1 needs the last bias to travel ~5 units, thousands of Adam steps).
     mean, std : per-channel normalisation of ``[0, 1]`` RGB input (timm's data config).
     interpolation : timm's resize interpolation name (informational).
+    head : ``"dense"`` (:class:`GeometryHead`) or ``"peak_shape"`` (:class:`PeakShapeHead`);
+        checkpoints saved before the field existed load as ``"dense"``.
     """
 
     backbone: str = "xception41"
@@ -126,6 +136,7 @@ class GeometryConfig:
     mean: Tuple[float, float, float] = (0.5, 0.5, 0.5)
     std: Tuple[float, float, float] = (0.5, 0.5, 0.5)
     interpolation: str = "bicubic"
+    head: str = "dense"
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -179,9 +190,9 @@ class GeometryHead(nn.Module):
         # start near 0.07 image widths everywhere (softplus: log(2) / beta)
         nn.init.constant_(self.out.bias, 0.0 if activation == "softplus" else 0.07)
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        y = self.out(self.body(feat)).float()
-        y = F.softplus(y, beta=self.beta) if self.activation == "softplus" else F.relu(y)
+    def _to_grid(self, y: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) non-negative map -> (B, grid, grid): area pooling, or bilinear
+        upsampling (clamped at 0) when the map is smaller than the grid."""
         h, w = y.shape[-2:]
         if (h, w) != (self.grid, self.grid):
             if h >= self.grid and w >= self.grid:
@@ -190,6 +201,53 @@ class GeometryHead(nn.Module):
                 y = F.interpolate(y, size=(self.grid, self.grid), mode="bilinear",
                                   align_corners=False).clamp_min(0)
         return y[:, 0]
+
+    def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(grid, peak)``: the (B, grid, grid) thickness and its (B,) peak, here the grid's
+        maximum (:class:`PeakShapeHead` predicts the peak itself)."""
+        y = self.out(self.body(feat)).float()
+        y = F.softplus(y, beta=self.beta) if self.activation == "softplus" else F.relu(y)
+        g = self._to_grid(y)
+        return g, g.amax(dim=(1, 2))
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.forward_parts(feat)[0]
+
+
+class PeakShapeHead(GeometryHead):
+    """The peak and the shape apart: ``grid = M * shape``.
+
+    The body of :class:`GeometryHead` feeds two outputs: the per-image peak ``M`` (B,) >= 0,
+    a linear layer on the spatially averaged body features through the head's activation
+    (softplus with ``beta`` / ReLU), and the per-cell ``shape`` (B, grid, grid) in [0, 1],
+    ``sigmoid(beta * z)`` of the 1x1 output ``z`` pooled to the grid (``beta`` as for the
+    softplus: with a plain sigmoid an output cell moves ``M / 4`` per unit of ``z``, 14 x
+    slower than the dense head's softplus, and the masks learn far slower). The grid's
+    maximum is ``M * max(shape)``:
+    ``M`` where the shape reaches 1. At initialisation ``M`` = 0.14 and the shape 0.5
+    everywhere, so the grid starts near 0.07 image widths as the dense head does.
+    """
+
+    #: initial peak in image widths (with the initial shape 0.5: 0.07 everywhere)
+    INIT_PEAK = 0.14
+
+    def __init__(self, in_channels: int, grid: int, hidden: int = 256,
+                 activation: str = "softplus", beta: float = 10.0):
+        super().__init__(in_channels, grid, hidden, activation, beta)
+        nn.init.constant_(self.out.bias, 0.0)
+        self.peak = nn.Linear(hidden, 1)
+        nn.init.normal_(self.peak.weight, std=1e-3)
+        m0 = self.INIT_PEAK   # softplus^-1(m0) = log(expm1(beta m0)) / beta
+        nn.init.constant_(self.peak.bias, math.log(math.expm1(beta * m0)) / beta
+                          if activation == "softplus" else m0)
+
+    def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(grid, peak)``: (B, grid, grid) ``peak * shape`` and the (B,) peak ``M``."""
+        h = self.body(feat)
+        m = self.peak(h.float().mean(dim=(2, 3)))[:, 0]
+        m = F.softplus(m, beta=self.beta) if self.activation == "softplus" else F.relu(m)
+        shape = self._to_grid(torch.sigmoid(self.beta * self.out(h).float()))
+        return m[:, None, None] * shape, m
 
 
 class GeometryModel(nn.Module):
@@ -206,15 +264,20 @@ class GeometryModel(nn.Module):
         # timm's feature wrappers say how their maps are laid out (NCHW unless told otherwise)
         self._nhwc = str(getattr(getattr(backbone, "output_fmt", "NCHW"), "value",
                                  getattr(backbone, "output_fmt", "NCHW"))).upper() == "NHWC"
-        self.head = GeometryHead(config.feature_channels, config.grid, config.head_channels,
-                                 config.activation, config.softplus_beta)
+        if config.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {config.head!r}")
+        cls = PeakShapeHead if config.head == "peak_shape" else GeometryHead
+        self.head = cls(config.feature_channels, config.grid, config.head_channels,
+                        config.activation, config.softplus_beta)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, with_peak: bool = False):
+        """(B, grid, grid) thickness of ``x`` (B, 3, S, S); with ``with_peak`` the pair
+        ``(grid, peak)``, ``peak`` (B,) the head's peak (:meth:`GeometryHead.forward_parts`)."""
         feats = self.backbone(x)
         f = feats[-1]
         if self._nhwc:  # e.g. swin, mambaout, sequencer: timm returns (B, H, W, C) maps
             f = f.permute(0, 3, 1, 2)
-        return self.head(f)
+        return self.head.forward_parts(f) if with_peak else self.head(f)
 
     @property
     def data_config(self) -> Dict[str, Any]:
@@ -252,6 +315,7 @@ def create_geometry_model(
     head_channels: int = ModelOptions.head_channels,
     activation: str = "softplus",
     config: Optional[GeometryConfig] = None,
+    head: str = "dense",
     **kw,
 ) -> GeometryModel:
     """Build the geometry module.
@@ -268,6 +332,7 @@ def create_geometry_model(
     feature_index : feature level for the head; default the level whose map is nearest ``grid``
         at ``input_size`` (xception41 at 299: level 3, stride 16, 1024 x 19 x 19).
     head_channels, activation : head options (see :class:`GeometryHead`).
+    head : ``"dense"`` (:class:`GeometryHead`) or ``"peak_shape"`` (:class:`PeakShapeHead`).
     config : rebuild exactly from a saved :class:`GeometryConfig` (other options ignored).
     **kw : passed to ``timm.create_model`` (e.g. ``drop_path_rate``).
 
@@ -284,6 +349,8 @@ def create_geometry_model(
         raise ValueError(f"pretrained file {pretrained_file!r} does not exist")
     if activation not in _ACTIVATIONS:
         raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
+    if head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {head!r}")
     if not timm.is_model(backbone):
         raise ValueError(f"unknown timm backbone {backbone!r}")
     # a randomly initialised features model tells us the levels and the data config
@@ -312,7 +379,7 @@ def create_geometry_model(
         feature_reduction=int(reductions[feature_index]), head_channels=int(head_channels),
         activation=activation, mean=tuple(float(v) for v in data_cfg["mean"]),
         std=tuple(float(v) for v in data_cfg["std"]),
-        interpolation=str(data_cfg.get("interpolation", "bilinear")),
+        interpolation=str(data_cfg.get("interpolation", "bilinear")), head=head,
     )
     return _build(config, pretrained=pretrained, pretrained_file=pretrained_file, **kw)
 

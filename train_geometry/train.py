@@ -4,6 +4,7 @@ Loss (on the G x G grid, thickness in image-width units)::
 
     loss = L(pred, target) + fg_weight * L(pred, target | target cell > 1/32)
            + sum_weight * mean over images |ln o1(pred) - ln o1(target)|
+           + peak_weight * mean over images |ln peak(pred) - ln max(target)|
 
 ``L`` is the mean absolute error by default (``loss="l1"``: robust, in the units the metrics
 report; ``"mse"`` and ``"smooth_l1"`` are available). Background cells are most of the grid, so
@@ -12,6 +13,9 @@ from being traded for a clean background. The optional volume term (``sum_weight
 default; :func:`volume_log_error`) scores each image's mask as a whole, by what the image2mass
 volume feature reads from it: ``o1`` (``sum_kind="o1"``, the occupied share of the mask's box,
 :func:`train_geometry.features.geometric_features`) or the plain grid sum (``sum_kind="sum"``).
+The optional peak term (``peak_weight``, off by default; :func:`peak_log_error`) compares the
+peak the head predicts (``head="peak_shape"``, :class:`train_geometry.model.PeakShapeHead`;
+the grid's maximum with the dense head) with the true grid's maximum.
 
 Optimisation: AdamW (default) with linear warmup and cosine decay to ``min_lr_ratio * lr``, or
 Adadelta (the paper's choice, ``optimizer="adadelta"``, ``lr=1``), gradient clipping, optional
@@ -64,12 +68,12 @@ from .data import FOREGROUND, LoaderConfig, LoaderOptions, eval_loader
 from .data import normalize_images, split_info
 from .evaluate import GridMetrics
 from .features import fit_rect
-from .model import GeometryModel, ModelOptions, create_geometry_model, read_checkpoint
-from .model import resolve_device, save_checkpoint
+from .model import HEADS, GeometryConfig, GeometryModel, ModelOptions, create_geometry_model
+from .model import read_checkpoint, resolve_device, save_checkpoint
 from .skips import BadSampleBudget
 
 __all__ = ["TrainConfig", "FitResult", "fit", "grid_loss", "log_l1", "volume_log_error",
-           "lr_lambda", "RUN_FILES"]
+           "peak_log_error", "lr_lambda", "RUN_FILES"]
 
 log = logging.getLogger(__name__)
 
@@ -163,21 +167,31 @@ class TrainConfig:
                               "o1*L*W*H), o1_fg (the same read on the true mask's "
                               "foreground cells: no gradient outside them) or sum (the sum "
                               "of all cells)", choices=SUM_KINDS)
+    # the model's head and its peak term, added after sum_kind (a model option, kept here so
+    # that the flat keys of older runs keep their order)
+    head: str = opt("dense", "dense (one value per cell) or peak_shape (a per-image peak "
+                             "times a per-cell shape in [0, 1])", choices=HEADS)
+    peak_weight: float = opt(0.0, "weight of the peak term: mean over the images with a "
+                                  "non-empty true mask of |ln peak - ln max(target)|, peak "
+                                  "the head's (peak_shape) or the grid's maximum (dense); "
+                                  "0 = off")
 
     def __post_init__(self):
         if isinstance(self.data_dir, (list, tuple)):
             object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
         mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
         for name, allowed in (("optimizer", OPTIMIZERS), ("loss", LOSSES), ("amp", AMP_MODES),
-                              ("sum_kind", SUM_KINDS),
+                              ("sum_kind", SUM_KINDS), ("head", HEADS),
                               ("val_metric", VAL_METRICS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got "
                                  f"{getattr(self, name)!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
-        if not (math.isfinite(self.sum_weight) and self.sum_weight >= 0):
-            raise ValueError(f"sum_weight must be finite and >= 0, got {self.sum_weight}")
+        for name in ("sum_weight", "peak_weight"):
+            w = getattr(self, name)
+            if not (math.isfinite(w) and w >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {w}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("steps_per_epoch", "val_every", "save_every", "stop_after", "log_every",
@@ -249,10 +263,13 @@ class FitResult:
 
 def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
               fg_weight: float = 0.0, sum_weight: float = 0.0,
-              sum_kind: str = "o1") -> torch.Tensor:
+              sum_kind: str = "o1", peak: Optional[torch.Tensor] = None,
+              peak_weight: float = 0.0) -> torch.Tensor:
     """Loss on (B, G, G) grids (see the module docstring); ``sum_weight`` adds
     ``sum_weight * mean(volume_log_error(pred, target, sum_kind))`` over the images where that
-    error is defined (none: the term is 0)."""
+    error is defined (none: the term is 0); ``peak_weight`` adds ``peak_weight *
+    mean(peak_log_error(peak, target))`` likewise (``peak`` (B,): the head's peak, default
+    the grid's maximum)."""
     if kind == "l1":
         e = (pred - target).abs()
     elif kind == "log_l1":
@@ -268,7 +285,25 @@ def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
     if sum_weight > 0:
         err, ok = volume_log_error(pred, target, sum_kind)
         loss = loss + sum_weight * (err * ok).sum() / ok.sum().clamp_min(1)
+    if peak_weight > 0:
+        err, ok = peak_log_error(pred.amax(dim=(1, 2)) if peak is None else peak, target)
+        loss = loss + peak_weight * (err * ok).sum() / ok.sum().clamp_min(1)
     return loss
+
+
+def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Per-image ``|ln peak - ln max(target)|`` of a (B,) predicted peak against (B, G, G)
+    target grids, the peak term of :func:`grid_loss`.
+
+    Returns
+    -------
+    err : (B,) float, 0 where the target has no foreground cell (``> 1/32``); ok : (B,) bool.
+    """
+    m = target.amax(dim=(1, 2))
+    ok = m > FOREGROUND
+    tiny = torch.finfo(peak.dtype).tiny
+    err = (torch.log(peak.float().clamp_min(tiny)) - torch.log(m.float().clamp_min(tiny))).abs()
+    return torch.where(ok, err, torch.zeros_like(err)), ok
 
 
 def _log_o1(grid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -520,10 +555,12 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
             x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
                                  config.channels_last)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                pred = model(x).float()
+                pred, peak = model(x, with_peak=True)
+            pred = pred.float()
             t = batch["target"].to(device)
             loss_sum += torch.tensor([grid_loss(pred, t, config.loss, config.fg_weight,
-                                                config.sum_weight, config.sum_kind).item()
+                                                config.sum_weight, config.sum_kind,
+                                                peak.float(), config.peak_weight).item()
                                       * len(t), len(t)], dtype=torch.float64)
             m.update(pred, t)
     m.state = _all_reduce(m.state, world, device)
@@ -621,7 +658,12 @@ def _check_resumable(config: TrainConfig, ck: Dict[str, Any], path: str, model_c
     """Refuse a ``last.pt`` of another model, schedule or optimizer; warn (rank 0) about
     changed options and another data mix."""
     ex = ck["extra"]
-    if ck.get("model_config") != model_config.to_dict():
+    saved_model = ck.get("model_config")
+    try:   # a config saved before a field existed (e.g. head) reads with its default
+        saved_model = GeometryConfig.from_dict(saved_model).to_dict()
+    except (ValueError, TypeError):
+        pass
+    if saved_model != model_config.to_dict():
         raise ValueError(f"{path}: saved model {ck.get('model_config')} differs from "
                          f"this run's {model_config.to_dict()}")
     if ex.get("steps_per_epoch") != plan.steps_per_epoch:
@@ -704,7 +746,7 @@ class _Trainer:
             pretrained=m.pretrained and not resuming,
             pretrained_file=None if resuming else m.pretrained_file,
             input_size=m.input_size, feature_index=m.feature_index,
-            head_channels=m.head_channels)
+            head_channels=m.head_channels, head=c.head)
         model.to(self.device)
         if c.channels_last:
             model.to(memory_format=torch.channels_last)
@@ -803,8 +845,9 @@ class _Trainer:
         t = batch["target"].to(self.device, non_blocking=True)
         with torch.autocast(self.device.type, dtype=self.amp_dtype,
                             enabled=self.amp_dtype is not None):
-            pred = self.train_model(x)
-        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight, c.sum_weight, c.sum_kind)
+            pred, peak = self.train_model(x, with_peak=True)
+        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight, c.sum_weight, c.sum_kind,
+                         peak.float(), c.peak_weight)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:
