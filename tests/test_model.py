@@ -198,6 +198,27 @@ def test_peak_shape_head_is_the_peak_times_a_shape_in_0_1(tmp_path):
         create_geometry_model("resnet18", input_size=64, head="split")
 
 
+def test_peak_norm_head_peak_is_the_grid_maximum(tmp_path):
+    torch.manual_seed(4)
+    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16,
+                              head="peak_norm")
+    x = torch.randn(3, 3, 64, 64)
+    with torch.no_grad():
+        m.head.out.weight.normal_(std=0.1)       # a shape that varies over the grid
+        y, peak = m.eval()(x, with_peak=True)
+    assert y.shape == (3, 19, 19) and (y >= 0).all() and y.std() > 0
+    torch.testing.assert_close(y.amax(dim=(1, 2)), peak)   # the shape's maximum is 1
+    m2, cfg, _ = load_checkpoint(save_checkpoint(tmp_path / "pn.pt", m))
+    assert cfg.head == "peak_norm" and m2.head.normalise
+    with torch.no_grad():
+        torch.testing.assert_close(m2(x), y)
+    # initialised at 0.07 everywhere, as the dense head
+    fresh = create_geometry_model("resnet18", input_size=64, head_channels=16,
+                                  head="peak_norm").eval()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(x), torch.full_like(y, 0.07), atol=2e-3, rtol=0)
+
+
 def test_checkpoint_without_head_field_loads_the_dense_head(tmp_path):
     torch.manual_seed(3)
     m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16).eval()

@@ -246,9 +246,10 @@ def test_fit_progress_in_a_log_is_lines_not_frames(shards, tmp_path):
     assert 1 <= len(lines) <= 20 and "steps (100%)" in lines[-1], p.stderr[-2000:]
 
 
-def test_peak_shape_head_trains_saves_and_resumes(shards, tmp_path):
+@pytest.mark.parametrize("head", ["peak_shape", "peak_norm"])
+def test_peak_shape_head_trains_saves_and_resumes(shards, tmp_path, head):
     out = str(tmp_path / "ps")
-    kw = dict(head="peak_shape", peak_weight=0.25, epochs=1, steps_per_epoch=24,
+    kw = dict(head=head, peak_weight=0.25, epochs=1, steps_per_epoch=24,
               tensorboard=False, log_every=4)
     first = fit(small_config(shards, out, stop_after=12, **kw))
     second = fit(small_config(shards, out, resume=True, **kw))
@@ -256,7 +257,7 @@ def test_peak_shape_head_trains_saves_and_resumes(shards, tmp_path):
     rows = [h for h in second.history if h["split"] == "train"]
     assert rows[-1]["loss"] < 0.7 * rows[0]["loss"]
     model, cfg, extra = load_checkpoint(second.best_checkpoint)
-    assert cfg.head == "peak_shape" and extra["train_config"]["peak_weight"] == 0.25
+    assert cfg.head == head and extra["train_config"]["peak_weight"] == 0.25
     x = torch.zeros(2, 3, cfg.input_size, cfg.input_size)
     with torch.no_grad():
         y, peak = model(x, with_peak=True)

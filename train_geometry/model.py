@@ -59,9 +59,10 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "thickgen.geometry/1"
 _ACTIVATIONS = ("softplus", "relu")
-#: head kinds: ``dense`` (one non-negative value per cell) or ``peak_shape`` (a per-image peak
-#: times a per-cell shape in [0, 1]; :class:`PeakShapeHead`)
-HEADS = ("dense", "peak_shape")
+#: head kinds: ``dense`` (one non-negative value per cell), ``peak_shape`` (a per-image peak
+#: times a per-cell shape in [0, 1]; :class:`PeakShapeHead`) or ``peak_norm`` (the same with the
+#: shape divided by its maximum: the grid's maximum is the peak)
+HEADS = ("dense", "peak_shape", "peak_norm")
 
 
 @dataclass(frozen=True)
@@ -120,8 +121,8 @@ class GeometryConfig:
         changes (beta = 1 needs the last bias to travel ~5 units, thousands of Adam steps).
     mean, std : per-channel normalisation of ``[0, 1]`` RGB input (timm's data config).
     interpolation : timm's resize interpolation name (informational).
-    head : ``"dense"`` (:class:`GeometryHead`) or ``"peak_shape"`` (:class:`PeakShapeHead`);
-        checkpoints saved before the field existed load as ``"dense"``.
+    head : ``"dense"`` (:class:`GeometryHead`), ``"peak_shape"`` or ``"peak_norm"``
+        (:class:`PeakShapeHead`); checkpoints saved before the field existed load as ``"dense"``.
     """
 
     backbone: str = "xception41"
@@ -226,18 +227,20 @@ class PeakShapeHead(GeometryHead):
     maximum is ``M * max(shape)``:
     ``M`` where the shape reaches 1. At initialisation ``M`` = 0.14 and the shape 0.5
     everywhere, so the grid starts near 0.07 image widths as the dense head does.
+
+    With ``normalise`` (``head="peak_norm"``) the shape is divided by its maximum over the
+    grid, so it always reaches 1 and the grid's maximum is exactly ``M`` (initial ``M`` 0.07).
     """
 
-    #: initial peak in image widths (with the initial shape 0.5: 0.07 everywhere)
-    INIT_PEAK = 0.14
-
     def __init__(self, in_channels: int, grid: int, hidden: int = 256,
-                 activation: str = "softplus", beta: float = 10.0):
+                 activation: str = "softplus", beta: float = 10.0, normalise: bool = False):
         super().__init__(in_channels, grid, hidden, activation, beta)
+        self.normalise = bool(normalise)
         nn.init.constant_(self.out.bias, 0.0)
         self.peak = nn.Linear(hidden, 1)
         nn.init.normal_(self.peak.weight, std=1e-3)
-        m0 = self.INIT_PEAK   # softplus^-1(m0) = log(expm1(beta m0)) / beta
+        # initial peak in image widths: the grid starts at 0.07 everywhere (shape 0.5 or 1)
+        m0 = 0.07 if self.normalise else 0.14  # softplus^-1(m0) = log(expm1(beta m0)) / beta
         nn.init.constant_(self.peak.bias, math.log(math.expm1(beta * m0)) / beta
                           if activation == "softplus" else m0)
 
@@ -247,6 +250,8 @@ class PeakShapeHead(GeometryHead):
         m = self.peak(h.float().mean(dim=(2, 3)))[:, 0]
         m = F.softplus(m, beta=self.beta) if self.activation == "softplus" else F.relu(m)
         shape = self._to_grid(torch.sigmoid(self.beta * self.out(h).float()))
+        if self.normalise:
+            shape = shape / shape.amax(dim=(1, 2), keepdim=True).clamp_min(1e-6)
         return m[:, None, None] * shape, m
 
 
@@ -266,9 +271,10 @@ class GeometryModel(nn.Module):
                                  getattr(backbone, "output_fmt", "NCHW"))).upper() == "NHWC"
         if config.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {config.head!r}")
-        cls = PeakShapeHead if config.head == "peak_shape" else GeometryHead
-        self.head = cls(config.feature_channels, config.grid, config.head_channels,
-                        config.activation, config.softplus_beta)
+        args = (config.feature_channels, config.grid, config.head_channels,
+                config.activation, config.softplus_beta)
+        self.head = (GeometryHead(*args) if config.head == "dense"
+                     else PeakShapeHead(*args, normalise=config.head == "peak_norm"))
 
     def forward(self, x: torch.Tensor, with_peak: bool = False):
         """(B, grid, grid) thickness of ``x`` (B, 3, S, S); with ``with_peak`` the pair
@@ -332,7 +338,8 @@ def create_geometry_model(
     feature_index : feature level for the head; default the level whose map is nearest ``grid``
         at ``input_size`` (xception41 at 299: level 3, stride 16, 1024 x 19 x 19).
     head_channels, activation : head options (see :class:`GeometryHead`).
-    head : ``"dense"`` (:class:`GeometryHead`) or ``"peak_shape"`` (:class:`PeakShapeHead`).
+    head : ``"dense"`` (:class:`GeometryHead`), ``"peak_shape"`` or ``"peak_norm"``
+        (:class:`PeakShapeHead`).
     config : rebuild exactly from a saved :class:`GeometryConfig` (other options ignored).
     **kw : passed to ``timm.create_model`` (e.g. ``drop_path_rate``).
 

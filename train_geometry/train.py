@@ -169,11 +169,13 @@ class TrainConfig:
                               "of all cells)", choices=SUM_KINDS)
     # the model's head and its peak term, added after sum_kind (a model option, kept here so
     # that the flat keys of older runs keep their order)
-    head: str = opt("dense", "dense (one value per cell) or peak_shape (a per-image peak "
-                             "times a per-cell shape in [0, 1])", choices=HEADS)
+    head: str = opt("dense", "dense (one value per cell), peak_shape (a per-image peak "
+                             "times a per-cell shape in [0, 1]) or peak_norm (the same, the "
+                             "shape divided by its maximum)", choices=HEADS)
     peak_weight: float = opt(0.0, "weight of the peak term: mean over the images with a "
                                   "non-empty true mask of |ln peak - ln max(target)|, peak "
-                                  "the head's (peak_shape) or the grid's maximum (dense); "
+                                  "the head's (peak_shape, peak_norm) or the grid's maximum "
+                                  "(dense); "
                                   "0 = off")
 
     def __post_init__(self):
