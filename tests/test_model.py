@@ -219,6 +219,42 @@ def test_peak_norm_head_peak_is_the_grid_maximum(tmp_path):
         torch.testing.assert_close(fresh(x), torch.full_like(y, 0.07), atol=2e-3, rtol=0)
 
 
+def test_dense_peak_head_is_the_dense_grid_rescaled_to_the_peak(tmp_path):
+    torch.manual_seed(5)
+    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16,
+                              head="dense_peak")
+    x = torch.randn(3, 3, 64, 64)
+    # initialised at 0.07 everywhere, as the dense head (softplus(0) / 10 = 0.0693, M = 0.07)
+    with torch.no_grad():
+        y, peak = m.eval()(x, with_peak=True)
+    torch.testing.assert_close(peak, torch.full((3,), 0.07), atol=5e-4, rtol=0)
+    torch.testing.assert_close(y, torch.full_like(y, 0.07), atol=2e-3, rtol=0)
+    with torch.no_grad():
+        m.head.out.weight.normal_(std=0.1)       # a dense grid that varies over the cells
+        m.head.peak.weight.zero_()
+        m.head.peak.bias.fill_(math.log(math.expm1(5.0)) / 10)   # M = 0.5 (softplus, beta 10)
+        y, peak = m(x, with_peak=True)
+        h = m.head.body(m.backbone(x)[-1])
+        dense = m.head._dense(h)                 # the dense head's own grid of the same layers
+    assert y.shape == (3, 19, 19) and peak.shape == (3,) and (y >= 0).all() and y.std() > 0
+    torch.testing.assert_close(peak, torch.full((3,), 0.5))
+    torch.testing.assert_close(y.amax(dim=(1, 2)), peak)        # the grid's maximum is M
+    # the profile is the dense grid's: y = dense * 0.5 / max(dense), cell for cell
+    torch.testing.assert_close(y, dense * 0.5 / dense.amax(dim=(1, 2), keepdim=True))
+    # the gradient reaches both the dense grid's layer and the peak's
+    m.train()
+    y, peak = m(x, with_peak=True)
+    (y - 0.1).square().mean().backward()
+    assert m.head.out.weight.grad.abs().sum() > 0 and m.head.peak.weight.grad.abs().sum() > 0
+    m.eval()
+    # checkpoint round trip: the head kind and its peak layer come back
+    m2, cfg, _ = load_checkpoint(save_checkpoint(tmp_path / "dp.pt", m))
+    assert cfg.head == "dense_peak" and type(m2.head).__name__ == "DensePeakHead"
+    assert "head.peak.weight" in m2.state_dict()
+    with torch.no_grad():
+        torch.testing.assert_close(m2(x, with_peak=True), m(x, with_peak=True))
+
+
 def test_checkpoint_without_head_field_loads_the_dense_head(tmp_path):
     torch.manual_seed(3)
     m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16).eval()

@@ -246,7 +246,7 @@ def test_fit_progress_in_a_log_is_lines_not_frames(shards, tmp_path):
     assert 1 <= len(lines) <= 20 and "steps (100%)" in lines[-1], p.stderr[-2000:]
 
 
-@pytest.mark.parametrize("head", ["peak_shape", "peak_norm"])
+@pytest.mark.parametrize("head", ["peak_shape", "peak_norm", "dense_peak"])
 def test_peak_shape_head_trains_saves_and_resumes(shards, tmp_path, head):
     out = str(tmp_path / "ps")
     kw = dict(head=head, peak_weight=0.25, epochs=1, steps_per_epoch=24,

@@ -8,6 +8,7 @@ Public API (kept stable; ``train_geometry.predict`` relies on it)::
                             # y: (B, grid, grid) float, >= 0
     y, peak = model(x, with_peak=True)  # peak: (B,) the head's peak (dense: the grid's max)
     create_geometry_model("resnet18", head="peak_shape")  # grid = peak M * shape in [0, 1]
+    create_geometry_model("resnet18", head="dense_peak")  # grid = M * dense / max(dense)
     save_checkpoint(path, model, extra={...})
     model, config, extra = load_checkpoint(path, map_location="cpu")
 
@@ -47,6 +48,7 @@ __all__ = [
     "GeometryModel",
     "GeometryHead",
     "PeakShapeHead",
+    "DensePeakHead",
     "HEADS",
     "create_geometry_model",
     "save_checkpoint",
@@ -61,8 +63,9 @@ CHECKPOINT_FORMAT = "thickgen.geometry/1"
 _ACTIVATIONS = ("softplus", "relu")
 #: head kinds: ``dense`` (one non-negative value per cell), ``peak_shape`` (a per-image peak
 #: times a per-cell shape in [0, 1]; :class:`PeakShapeHead`) or ``peak_norm`` (the same with the
-#: shape divided by its maximum: the grid's maximum is the peak)
-HEADS = ("dense", "peak_shape", "peak_norm")
+#: shape divided by its maximum: the grid's maximum is the peak) or ``dense_peak`` (the dense
+#: head's grid rescaled so that its maximum is a per-image peak; :class:`DensePeakHead`)
+HEADS = ("dense", "peak_shape", "peak_norm", "dense_peak")
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,8 @@ class GeometryConfig:
     mean, std : per-channel normalisation of ``[0, 1]`` RGB input (timm's data config).
     interpolation : timm's resize interpolation name (informational).
     head : ``"dense"`` (:class:`GeometryHead`), ``"peak_shape"`` or ``"peak_norm"``
-        (:class:`PeakShapeHead`); checkpoints saved before the field existed load as ``"dense"``.
+        (:class:`PeakShapeHead`) or ``"dense_peak"`` (:class:`DensePeakHead`); checkpoints
+        saved before the field existed load as ``"dense"``.
     """
 
     backbone: str = "xception41"
@@ -203,12 +207,19 @@ class GeometryHead(nn.Module):
                                   align_corners=False).clamp_min(0)
         return y[:, 0]
 
+    def _act(self, y: torch.Tensor) -> torch.Tensor:
+        """The head's non-negative activation (softplus with ``beta`` or ReLU), in float32."""
+        y = y.float()
+        return F.softplus(y, beta=self.beta) if self.activation == "softplus" else F.relu(y)
+
+    def _dense(self, h: torch.Tensor) -> torch.Tensor:
+        """(B, grid, grid) dense grid of the (B, hidden, H, W) body features ``h``."""
+        return self._to_grid(self._act(self.out(h)))
+
     def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """``(grid, peak)``: the (B, grid, grid) thickness and its (B,) peak, here the grid's
         maximum (:class:`PeakShapeHead` predicts the peak itself)."""
-        y = self.out(self.body(feat)).float()
-        y = F.softplus(y, beta=self.beta) if self.activation == "softplus" else F.relu(y)
-        g = self._to_grid(y)
+        g = self._dense(self.body(feat))
         return g, g.amax(dim=(1, 2))
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
@@ -247,12 +258,41 @@ class PeakShapeHead(GeometryHead):
     def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """``(grid, peak)``: (B, grid, grid) ``peak * shape`` and the (B,) peak ``M``."""
         h = self.body(feat)
-        m = self.peak(h.float().mean(dim=(2, 3)))[:, 0]
-        m = F.softplus(m, beta=self.beta) if self.activation == "softplus" else F.relu(m)
+        m = self._peak(h)
         shape = self._to_grid(torch.sigmoid(self.beta * self.out(h).float()))
         if self.normalise:
             shape = shape / shape.amax(dim=(1, 2), keepdim=True).clamp_min(1e-6)
         return m[:, None, None] * shape, m
+
+    def _peak(self, h: torch.Tensor) -> torch.Tensor:
+        """(B,) peak ``M`` >= 0 of the (B, hidden, H, W) body features ``h``: the linear layer on
+        their spatial mean through the head's activation."""
+        return self._act(self.peak(h.float().mean(dim=(2, 3)))[:, 0])
+
+
+class DensePeakHead(PeakShapeHead):
+    """The dense head's grid with its scale from a predicted peak: ``grid = M * D / max(D)``.
+
+    ``D`` (B, grid, grid) is :class:`GeometryHead`'s own grid (its support and profile, same
+    layers and initialisation) and ``M`` (B,) the peak of :class:`PeakShapeHead` (linear layer on
+    the pooled body features, through the activation). The grid's maximum is exactly ``M``;
+    the gradient reaches both ``D`` (its profile; its overall scale cancels) and ``M``. At
+    initialisation ``D`` is near-constant and ``M`` = 0.07, so the grid starts near 0.07 image
+    widths everywhere as the dense head does. ``head="dense_peak"``.
+    """
+
+    def __init__(self, in_channels: int, grid: int, hidden: int = 256,
+                 activation: str = "softplus", beta: float = 10.0):
+        super().__init__(in_channels, grid, hidden, activation, beta, normalise=True)
+        # the dense head's start (PeakShapeHead zeroes it for its sigmoid)
+        nn.init.constant_(self.out.bias, 0.0 if activation == "softplus" else 0.07)
+
+    def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(grid, peak)``: (B, grid, grid) ``M * D / max(D)`` and the (B,) peak ``M``."""
+        h = self.body(feat)
+        m = self._peak(h)
+        d = self._dense(h)
+        return d * (m / d.amax(dim=(1, 2)).clamp_min(1e-6))[:, None, None], m
 
 
 class GeometryModel(nn.Module):
@@ -273,8 +313,12 @@ class GeometryModel(nn.Module):
             raise ValueError(f"head must be one of {HEADS}, got {config.head!r}")
         args = (config.feature_channels, config.grid, config.head_channels,
                 config.activation, config.softplus_beta)
-        self.head = (GeometryHead(*args) if config.head == "dense"
-                     else PeakShapeHead(*args, normalise=config.head == "peak_norm"))
+        if config.head == "dense":
+            self.head = GeometryHead(*args)
+        elif config.head == "dense_peak":
+            self.head = DensePeakHead(*args)
+        else:
+            self.head = PeakShapeHead(*args, normalise=config.head == "peak_norm")
 
     def forward(self, x: torch.Tensor, with_peak: bool = False):
         """(B, grid, grid) thickness of ``x`` (B, 3, S, S); with ``with_peak`` the pair
@@ -339,7 +383,7 @@ def create_geometry_model(
         at ``input_size`` (xception41 at 299: level 3, stride 16, 1024 x 19 x 19).
     head_channels, activation : head options (see :class:`GeometryHead`).
     head : ``"dense"`` (:class:`GeometryHead`), ``"peak_shape"`` or ``"peak_norm"``
-        (:class:`PeakShapeHead`).
+        (:class:`PeakShapeHead`) or ``"dense_peak"`` (:class:`DensePeakHead`).
     config : rebuild exactly from a saved :class:`GeometryConfig` (other options ignored).
     **kw : passed to ``timm.create_model`` (e.g. ``drop_path_rate``).
 

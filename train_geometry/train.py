@@ -170,13 +170,14 @@ class TrainConfig:
     # the model's head and its peak term, added after sum_kind (a model option, kept here so
     # that the flat keys of older runs keep their order)
     head: str = opt("dense", "dense (one value per cell), peak_shape (a per-image peak "
-                             "times a per-cell shape in [0, 1]) or peak_norm (the same, the "
-                             "shape divided by its maximum)", choices=HEADS)
+                             "times a per-cell shape in [0, 1]), peak_norm (the same, the "
+                             "shape divided by its maximum) or dense_peak (the dense "
+                             "grid rescaled so its maximum is a per-image peak)",
+                    choices=HEADS)
     peak_weight: float = opt(0.0, "weight of the peak term: mean over the images with a "
                                   "non-empty true mask of |ln peak - ln max(target)|, peak "
-                                  "the head's (peak_shape, peak_norm) or the grid's maximum "
-                                  "(dense); "
-                                  "0 = off")
+                                  "the head's (peak_shape, peak_norm, dense_peak) or the "
+                                  "grid's maximum (dense); 0 = off")
 
     def __post_init__(self):
         if isinstance(self.data_dir, (list, tuple)):
