@@ -198,11 +198,16 @@ def test_peak_shape_head_is_the_peak_times_a_shape_in_0_1(tmp_path):
         create_geometry_model("resnet18", input_size=64, head="split")
 
 
+def _small_head_model(head, seed):
+    """A resnet18 geometry model at 64 px with a 16-channel head ``head`` and a batch of 3
+    random images, seeded."""
+    torch.manual_seed(seed)
+    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16, head=head)
+    return m, torch.randn(3, 3, 64, 64)
+
+
 def test_peak_norm_head_peak_is_the_grid_maximum(tmp_path):
-    torch.manual_seed(4)
-    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16,
-                              head="peak_norm")
-    x = torch.randn(3, 3, 64, 64)
+    m, x = _small_head_model("peak_norm", 4)
     with torch.no_grad():
         m.head.out.weight.normal_(std=0.1)       # a shape that varies over the grid
         y, peak = m.eval()(x, with_peak=True)
@@ -220,10 +225,7 @@ def test_peak_norm_head_peak_is_the_grid_maximum(tmp_path):
 
 
 def test_dense_peak_head_is_the_dense_grid_rescaled_to_the_peak(tmp_path):
-    torch.manual_seed(5)
-    m = create_geometry_model("resnet18", grid=19, input_size=64, head_channels=16,
-                              head="dense_peak")
-    x = torch.randn(3, 3, 64, 64)
+    m, x = _small_head_model("dense_peak", 5)
     # initialised at 0.07 everywhere, as the dense head (softplus(0) / 10 = 0.0693, M = 0.07)
     with torch.no_grad():
         y, peak = m.eval()(x, with_peak=True)
