@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._holefill import loop_order
 from ._inside import FLAT_RIM, W_OUT, WindingField, chain_planes, unbalanced_edges
 
 
@@ -135,19 +136,14 @@ def _complete(strips, cb):
 
 
 def _loop(edges):
-    """Vertex ids of a simple cycle of half-edges u -> v (b, 2), in order; None when the
-    half-edges do not form one simple cycle."""
-    u, v = edges[:, 0], edges[:, 1]
-    if len(np.unique(u)) != len(u) or len(np.unique(v)) != len(v):
+    """Vertex ids of a simple cycle of half-edges u -> v (b, 2), in order from its lowest
+    vertex (:func:`render._holefill.loop_order`, rolled); None when the half-edges do not
+    form one simple cycle of three or more."""
+    loop = loop_order(edges[:, 0], edges[:, 1])
+    if loop is None:
         return None
-    order = np.argsort(u)
-    nxt = dict(zip(u.tolist(), v.tolist()))
-    out = [int(u[order[0]])]
-    for _ in range(len(u) - 1):
-        out.append(nxt[out[-1]])
-    if nxt[out[-1]] != out[0] or len(set(out)) != len(u):
-        return None
-    return np.asarray(out, np.int64)
+    q = loop[0]
+    return np.roll(q, -int(np.argmin(q)))
 
 
 def _zipper(pts, outer, inner, normal):

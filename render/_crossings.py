@@ -80,9 +80,7 @@ def collect_crossings(scene, org, dirs, step, max_hits):
                 d = np.take(d, keep, axis=0)
             prim, tf, ng = prim[keep], tf[keep], np.take(ng, keep, axis=0)
         prim = prim.astype(np.int64)
-        # (the normals of hits only: no garbage, no need for _dot's error state)
-        dd = d[0] if shared else d.T
-        enter = (ng[:, 0] * dd[0] + ng[:, 1] * dd[1] + ng[:, 2] * dd[2]) < 0
+        enter = _dot(ng, d) < 0  # (the normals of hits only)
         t = tb + tf.astype(np.float64)
         dup = None if lastp is None else prim == lastp
         if dup is not None and dup.any():

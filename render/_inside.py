@@ -59,7 +59,7 @@ import numpy as np
 
 from ._embree import embree_scene, extendable_scene
 from ._holefill import WRAPPED, loop_triangulations
-from .cleaning import column_bounds, graph_labels, radius_about
+from .cleaning import _by_blocks, column_bounds, graph_labels, radius_about
 
 log = logging.getLogger(__name__)
 
@@ -196,9 +196,15 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
                           cap_edges=cap_edges)
     fb = body[fidx]
     vb, lo, hi, size = _body_boxes(vertices, f, fb, candidates)
+    # twice the faces' areas, once (the queries' sampling and _demote_beside_shells), from
+    # contiguous corner columns (the bits of np.cross and of einsum's sum of squares,
+    # (0 + 2) + 1, several times faster), block by block
+    if area is None:
+        area = _by_blocks(vertices, f, _cross_length)
+    elif len(fidx) != len(faces):
+        area = area[fidx]
     queries = _judge_queries(vertices, f, fb, candidates, lo, hi, size,
-                             np.random.default_rng(seed),
-                             area if area is None or len(fidx) == len(faces) else area[fidx])
+                             np.random.default_rng(seed), area)
     # openings measured against the largest judged body whose box holds the body's (the
     # inner wall of a hollow ball with holes through both walls: the ball's size)
     inside = (lo[:, None, :] >= lo[None, :, :]).all(axis=2) & \
@@ -224,7 +230,7 @@ def judge_open_bodies(vertices, faces, body, candidates, seed: int = 0,
     verdict[(surface >= SOLID_SURFACE) & (opening <= MAX_OPENING) & ~mouth
             & (~slit | (ambiguous <= SLIT_AMBIGUOUS))] = SOLID_W
     verdict[(surface < SHELL_SURFACE) | (ambiguous > SHELL_AMBIGUOUS)] = SHELL_W
-    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size, f)
+    _demote_beside_shells(verdict, field.cap_edges, vertices, vb, size, f, area)
     return Judgement(candidates, verdict, flip, surface, ambiguous, field, opening)
 
 
@@ -249,18 +255,14 @@ def _body_boxes(vertices, f, fb, candidates):
     return vb, lo, hi, np.linalg.norm(hi - lo, axis=1)
 
 
-def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area=None):
+def _judge_queries(vertices, f, fb, candidates, lo, hi, size, rng, area):
     """The sample points of :func:`judge_open_bodies`, (k, 2 * N_SURFACE + N_VOLUME, 3):
     per body, N_SURFACE area-sampled face centres moved 1e-3 x its size behind its face,
     the same in front, and N_VOLUME points uniform in its bounding box. ``area``: the
-    :func:`_cross_length` of each face of ``f``, when known."""
-    from .cleaning import _by_blocks, corner_columns
+    :func:`_cross_length` of each face of ``f``."""
+    from .cleaning import corner_columns
 
     k = len(candidates)
-    # the faces' cross products from contiguous corner columns (the bits of np.cross and
-    # of einsum's sum of squares, (0 + 2) + 1, several times faster), block by block
-    if area is None:
-        area = _by_blocks(vertices, f, _cross_length)
     sorted_ = k == 1 or bool((fb[1:] >= fb[:-1]).all())
     order = np.arange(len(fb)) if sorted_ else np.argsort(fb, kind="stable")
     starts = np.searchsorted(fb[order], candidates)
@@ -315,13 +317,14 @@ def _surface_shares(behind, front):
     return good_in > good_out, np.maximum(good_out, good_in)
 
 
-def _demote_beside_shells(verdict, edges, vertices, owner, size, faces):
+def _demote_beside_shells(verdict, edges, vertices, owner, size, faces, area):
     """Bodies judged solid whose boundary passes within ``NEAR_OPENING`` x their size of the
     boundary of a body that is not (the outer wall of a cup open along its rim, its
     inner wall not solid) become ``UNCERTAIN`` in place: their winding number was judged
     with the other body's, alone it would fill what the other closes (no flood). Only a
     body of ``MAX_OPENING`` x the solid's size and ``FRAGMENT_AREA`` x its area
-    (``faces``) can: a fragment left inside a hole cannot."""
+    (``faces``; ``area``: their :func:`_cross_length`) can: a fragment left
+    inside a hole cannot."""
     from scipy.spatial import cKDTree
 
     bv = np.unique(np.asarray(edges).reshape(-1))  # none: solid.all() below
@@ -334,8 +337,7 @@ def _demote_beside_shells(verdict, edges, vertices, owner, size, faces):
     near, other = ob[solid][idx], ob[~solid]
     hit = (dist <= NEAR_OPENING * size[near]) & (size[other] >= MAX_OPENING * size[near])
     if hit.any():  # twice the bodies' areas
-        area = np.bincount(owner[faces[:, 0]], _cross_length(
-            *np.transpose(pts[faces], (1, 2, 0))), len(size))
+        area = np.bincount(owner[faces[:, 0]], area, len(size))
         hit &= area[other] >= FRAGMENT_AREA * area[near]
     verdict[np.unique(near[hit])] = UNCERTAIN
 
