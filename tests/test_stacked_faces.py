@@ -68,14 +68,21 @@ def test_overlapping_hulls_sharing_end_planes_keep_the_union_volume(seed):
     np.testing.assert_array_equal(_ortho_volume(tracer, mesh, axis)[1].thickness, got1)
 
 
-def test_coplanar_faces_of_separate_closed_surfaces_count_once():
-    # two separate boxes standing on one plane, the second turned by 45 degrees, so that
-    # the boxes of their bottoms meet although the bottoms do not: stacked, but each
-    # crossing meets one of them; boxes apart along the plane are not even stacked
+def _floor_boxes():
+    """A unit box on the plane z = 0 and a box of side 0.5 on it turned by 45 degrees, the
+    boxes of whose bottoms meet although the bottoms do not."""
     a = trimesh.creation.box(bounds=[[0, 0, 0], [1, 1, 1]]).subdivide()
     b = trimesh.creation.box(extents=(0.5, 0.5, 0.5)).subdivide().subdivide()
     b.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 4, [0, 0, 1]))
     b.apply_translation([1.3, 1.3, 0.25])
+    return a, b
+
+
+def test_coplanar_faces_of_separate_closed_surfaces_count_once():
+    # two separate boxes standing on one plane, the second turned by 45 degrees, so that
+    # the boxes of their bottoms meet although the bottoms do not: stacked, but each
+    # crossing meets one of them; boxes apart along the plane are not even stacked
+    a, b = _floor_boxes()
     far = trimesh.creation.box(bounds=[[1.5, 0, 0], [2.5, 1, 0.7]]).subdivide()
     for parts, volume, stacked in (([a, b], 1.125, True), ([a, far], 1.7, False)):
         mesh = trimesh.util.concatenate(parts)
@@ -182,3 +189,34 @@ def test_patches_are_the_faces_of_a_group_joined_across_an_edge():
         # the same partition, patches numbered in order of their first face
         np.testing.assert_array_equal(np.unique(patch, return_inverse=True)[1],
                                       np.unique(root[want], return_inverse=True)[1])
+
+
+def test_kept_patches_are_what_build_gives_for_their_faces():
+    # two boxes stacked on one floor (their bottoms' boxes meet) and a third on it far
+    # away (its bottom, a patch of the same group, meets neither): stacked_faces keeps the
+    # first two patches by _kept, which must give what _build gives for their faces
+    from render._stacked import _build
+
+    a, b = _floor_boxes()
+    far = trimesh.creation.box(bounds=[[4.0, 0, 0], [5.0, 1, 0.7]]).subdivide()
+    mesh = trimesh.util.concatenate([a, b, far])
+    v, f = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
+    keys = plane_keys(v, f, np.ones(len(f), bool))
+    st = stacked_faces(v, f, keys)
+    # the whole construction, then the faces of the patches kept
+    idx, sign, *grids = keys
+    at, grp = _plane_groups(*(key * np.int64(2) + (sign > 0) for key in grids))
+    sel, patch = _patches(f, idx[at], len(v), grp)
+    idx, grp = idx[at][sel], grp[sel]
+    whole = _build(v, f, idx, grp, patch)
+    # (the boxes' sides in the planes y = 0 and y = 1 are groups too)
+    assert st is not None and 0 < len(st.patch_group) < len(whole.patch_group)
+    keep = st.face_patch[idx] >= 0
+    want = _build(v, f, idx[keep], grp[keep], patch[keep])
+    for name in want.__dataclass_fields__:
+        assert np.array_equal(getattr(st, name), getattr(want, name)), name
+    # the far box's bottom is dropped, the other two kept
+    bottom = (v[f][..., 2] == 0).all(axis=1)
+    far_bottom = bottom & (v[f][..., 0] >= 4.0).all(axis=1)
+    assert (whole.face_patch[far_bottom] >= 0).all() and (st.face_patch[far_bottom] < 0).all()
+    assert (st.face_patch[bottom & ~far_bottom] >= 0).all()
