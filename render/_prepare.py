@@ -36,7 +36,7 @@ import numpy as np
 from ._embree import ExtendableScene
 from .cleaning import (_by_blocks, cross_columns, _duplicate_groups, _merge_by_position,
                        _repeated_vertex, _rows_any, column_bounds, components, edge_balance,
-                       edge_state)
+                       edge_state, graph_labels)
 from ._bridges import rim_bridges
 from ._inside import (MIN_FACES, MAX_JUDGED, SOLID_W, UNCERTAIN, SHELL_W, W_IN,
                       CappedWinding, closing_fans, half_edges, judge_open_bodies)
@@ -246,9 +246,6 @@ def _wind_patches(faces, nv):
     cnt : (e,) int64
         Faces using each edge.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     m = len(faces)
     d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     lo = np.minimum(d[:, 0], d[:, 1])
@@ -263,8 +260,7 @@ def _wind_patches(faces, nv):
     same = (d[h1, 0] < d[h1, 1]) == (d[h2, 0] < d[h2, 1])  # same direction: one must flip
     a = np.concatenate([f1, f1 + m])
     b = np.concatenate([np.where(same, f2 + m, f2), np.where(same, f2, f2 + m)])
-    g = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(2 * m, 2 * m))
-    _, lab = connected_components(g, directed=False)
+    lab = graph_labels(a, b, 2 * m)  # (scipy's labels: numbered by lowest node)
     lp, lm = lab[:m], lab[m:]
     orientable = lp != lm
     patch = np.minimum(lp, lm)
