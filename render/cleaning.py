@@ -26,8 +26,8 @@ import numpy as np
 
 __all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
            "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "edge_state",
-           "components", "graph_labels", "unique_rows", "corner_columns", "cross_columns",
-           "norm_columns"]
+           "components", "graph_labels", "unique_rows", "rows_distinct", "corner_columns",
+           "cross_columns", "norm_columns"]
 
 _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
@@ -67,6 +67,19 @@ def _all_distinct(key) -> bool:
     """Whether the 1-d integer ``key`` has no repeated value (one sort, no permutation)."""
     s = np.sort(key)
     return bool((s[1:] != s[:-1]).all())
+
+
+def _row_hash(q) -> np.ndarray:
+    """(n,) uint64 hash (wrapping) of the rows of an (n, 3) int64 array ``q``."""
+    u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
+    return ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
+
+
+def rows_distinct(q) -> bool:
+    """Whether the rows of the (n, 3) int64 array ``q`` have distinct hashes (one sort):
+    True proves the rows pairwise distinct; False means two rows are equal or, rarely,
+    share a hash."""
+    return _all_distinct(_row_hash(np.asarray(q, dtype=np.int64)))
 
 
 def _groups(key, stable=True):
@@ -190,8 +203,7 @@ def _merge_by_position(vertices, faces):
     lo, hi = column_bounds(vertices)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
     q = np.ascontiguousarray(np.round(vertices / (scale * 1e-9)).astype(np.int64))
-    u = q.view(np.uint64)  # two's complement; the arithmetic below wraps modulo 2**64
-    h = ((u[:, 0] * _MUL[0] + u[:, 1]) * _MUL[1] + u[:, 2]) * _MUL[2]
+    h = _row_hash(q)
     if _all_distinct(h):
         return vertices, faces, (lo, hi)  # distinct hashes: no two positions coincide
     order, new = _groups(h)

@@ -35,7 +35,8 @@ import numpy as np
 import trimesh
 
 from render.cleaning import (components, corner_columns, cross_columns, duplicate_faces,
-                             edge_uses, merge_by_position, norm_columns, repeated_vertex_faces)
+                             edge_uses, merge_by_position, norm_columns, repeated_vertex_faces,
+                             rows_distinct)
 from render.materials import is_closed_outward
 
 from .failures import MeshLoadError
@@ -375,11 +376,6 @@ def _render_parts(raw, rot, centre, radius) -> List[trimesh.Trimesh]:
     return render
 
 
-#: odd 64-bit multipliers of the row hash of :func:`_merge_keeps_all`
-_ROW_HASH = np.array([0xD6E8FEB86659FD93, 0xA0761D6478BD642F, 0xE7037ED1A0B428DB],
-                     dtype=np.uint64)
-
-
 def _merge_keeps_all(part: trimesh.Trimesh) -> bool:
     """Whether ``part.merge_vertices()`` would keep every vertex in place (then it only copies
     the arrays: ~55 ms at 131k vertices, against ~10 ms for this test).
@@ -387,7 +383,8 @@ def _merge_keeps_all(part: trimesh.Trimesh) -> bool:
     trimesh merges referenced vertices whose positions, rounded to ``tol.merge``'s digits
     (with UVs and normals, which only split groups further), are equal, and drops unreferenced
     ones: when every vertex is referenced and no two rounded positions are equal it changes
-    nothing. The rounded rows are compared through a 64-bit hash (one sort): distinct hashes
+    nothing. The rounded rows are compared through a 64-bit hash
+    (:func:`render.cleaning.rows_distinct`, one sort): distinct hashes
     are distinct rows; an equal pair (a shared position, or rarely two rows with one hash)
     answers False, and the merge runs.
     """
@@ -400,10 +397,7 @@ def _merge_keeps_all(part: trimesh.Trimesh) -> bool:
     if not used.all():
         return False
     digits = trimesh.util.decimal_to_digits(trimesh.tol.merge)
-    rows = (v * 10 ** digits).round().astype(np.int64).view(np.uint64)  # trimesh's rounding
-    h = rows[:, 0] * _ROW_HASH[0] + rows[:, 1] * _ROW_HASH[1] + rows[:, 2] * _ROW_HASH[2]
-    h.sort()
-    return bool((h[1:] != h[:-1]).all())
+    return rows_distinct((v * 10 ** digits).round().astype(np.int64))  # trimesh's rounding
 
 
 def _raw_part(p: trimesh.Trimesh, options: PrepareOptions, path: str, missing: List[str]):
