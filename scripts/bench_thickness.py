@@ -245,19 +245,26 @@ def bench_model(name, mesh, views, px, repeats):
     rays = [c.rays() for c in cams]
     one_o, one_d = np.float64([[0, 0, 10]]), np.float64([[0, 0, -1]])
     t = {k: np.inf for k in ("setup", "view", "build", "ours", "trimesh")}
-    for _ in range(repeats):
+
+    def setup():  # (tracer, seconds): a fresh tracer's setup and Embree BVH build
         fresh = trimesh.Trimesh(V, F, process=False)
         t0 = _clock()
         tracer = Tracer(fresh)
         tracer.trace_rays(one_o, one_d)  # builds the Embree BVH, as the first image would
-        t1 = _clock()
-        tracer.trace(cams[0])
-        t2 = _clock()
-        t["setup"], t["view"] = min(t["setup"], t1 - t0), min(t["view"], t2 - t1)
+        return tracer, _clock() - t0
+
+    def build():  # seconds: trimesh's intersector on a fresh mesh, its first ray
         fresh = trimesh.Trimesh(V, F, process=False)
         t0 = _clock()
         RayMeshIntersector(fresh).intersects_location(one_o, one_d, multiple_hits=True)
-        t["build"] = min(t["build"], _clock() - t0)
+        return _clock() - t0
+
+    for _ in range(repeats):
+        tracer, s = setup()
+        t1 = _clock()
+        tracer.trace(cams[0])
+        t["setup"], t["view"] = min(t["setup"], s), min(t["view"], _clock() - t1)
+        t["build"] = min(t["build"], build())
         fresh = trimesh.Trimesh(V, F, process=False)
         t0 = _clock()
         tracer = Tracer(fresh)
@@ -275,14 +282,8 @@ def bench_model(name, mesh, views, px, repeats):
     # (both sides alike; at most SETUP_REPEATS pairs in all)
     extra = min(SETUP_REPEATS, int(SETUP_BUDGET / (t["setup"] + t["build"]))) - repeats
     for _ in range(max(0, extra)):
-        fresh = trimesh.Trimesh(V, F, process=False)
-        t0 = _clock()
-        Tracer(fresh).trace_rays(one_o, one_d)
-        t["setup"] = min(t["setup"], _clock() - t0)
-        fresh = trimesh.Trimesh(V, F, process=False)
-        t0 = _clock()
-        RayMeshIntersector(fresh).intersects_location(one_o, one_d, multiple_hits=True)
-        t["build"] = min(t["build"], _clock() - t0)
+        t["setup"] = min(t["setup"], setup()[1])
+        t["build"] = min(t["build"], build())
     setup = t["setup"]
     return dict(mesh=name, faces=len(F), setup_ms=setup * 1e3, view_ms=t["view"] * 1e3,
                 trimesh_build_ms=t["build"] * 1e3,
