@@ -354,20 +354,24 @@ def cut_holes(mesh, rng, radius: float, count: int):
 MIN_PIECE = 0.01  # share of a body's area below which a piece the cut left is a fragment
 
 
+def _edge_keys(faces):
+    """The undirected edges of the (m, 3) faces ``faces``: the distinct edges (e, 2) int64,
+    sorted, and the index among them of each (3m,) half-edge ``faces[:, [0, 1, 1, 2, 2, 0]]``."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    nv = int(e.max()) + 1
+    code, key = np.unique(e[:, 0] * nv + e[:, 1], return_inverse=True)
+    return np.stack([code // nv, code % nv], axis=1), key.reshape(-1)
+
+
 def _edge_pieces(faces):
     """Body of each (m, 3) face of ``faces`` connected through shared edges (not through a
     vertex alone: pieces a cut leaves joined at a vertex are apart), (m,) int64."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from render.cleaning import graph_labels
 
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
-    _, key = np.unique(e[:, 0] * (int(e.max()) + 1) + e[:, 1], return_inverse=True)
-    key = key.reshape(-1)
-    fi = np.repeat(np.arange(len(faces)), 3)
+    uniq, key = _edge_keys(faces)
     m = len(faces)
     # faces and edges as nodes of one graph: face f -- edge k for each of its edges
-    g = coo_matrix((np.ones(len(fi)), (fi, m + key)), shape=(m + key.max() + 1,) * 2)
-    return connected_components(g, directed=False)[1][:m]
+    return graph_labels(np.repeat(np.arange(m), 3), m + key, m + len(uniq))[:m]
 
 
 def _merged(mesh):
@@ -444,8 +448,7 @@ def cut_through(mesh, drop, cut=None) -> bool:
     or a link cut open, a handle cut through, every cut that leaves a body in pieces. A
     hole in a surface, also one wrapping around an edge, leaves one loop. ``cut``:
     ``_pieces(mesh, drop)`` when already known."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from render.cleaning import graph_labels
 
     cut = _pieces(mesh, drop) if cut is None else cut
     if cut is None:
@@ -454,11 +457,7 @@ def cut_through(mesh, drop, cut=None) -> bool:
     patch = np.full(len(faces), -1)
     patch[~keep] = _edge_pieces(faces[~keep])
     # the edges between a removed face and a kept face of a piece, in loops
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
-    nv = int(faces.max()) + 1
-    code, key = np.unique(e[:, 0] * nv + e[:, 1], return_inverse=True)
-    uniq = np.stack([code // nv, code % nv], axis=1)
-    key = key.reshape(-1)
+    uniq, key = _edge_keys(faces)
     fi = np.repeat(np.arange(len(faces)), 3)
     gone = np.full(len(uniq), -1)
     kept = np.full(len(uniq), -1)
@@ -469,8 +468,7 @@ def cut_through(mesh, drop, cut=None) -> bool:
     if not len(rim):
         return False
     ev = uniq[rim]
-    loop = connected_components(coo_matrix((np.ones(len(ev)), (ev[:, 0], ev[:, 1])),
-                                           shape=(nv, nv)), directed=False)[1][ev[:, 0]]
+    loop = graph_labels(ev[:, 0], ev[:, 1], int(faces.max()) + 1)[ev[:, 0]]
     pairs = np.unique(np.stack([patch[gone[rim]], loop], axis=1), axis=0)
     return bool(np.bincount(pairs[:, 0]).max() >= 2)
 
