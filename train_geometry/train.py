@@ -284,14 +284,26 @@ def grid_loss(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1",
     loss = e.mean()
     if fg_weight > 0:
         fg = target > FOREGROUND
-        loss = loss + fg_weight * (e * fg).sum() / fg.sum().clamp_min(1)
+        loss = loss + fg_weight * _masked_mean(e, fg)
     if sum_weight > 0:
-        err, ok = volume_log_error(pred, target, sum_kind)
-        loss = loss + sum_weight * (err * ok).sum() / ok.sum().clamp_min(1)
+        loss = loss + sum_weight * _masked_mean(*volume_log_error(pred, target, sum_kind))
     if peak_weight > 0:
-        err, ok = peak_log_error(pred.amax(dim=(1, 2)) if peak is None else peak, target)
-        loss = loss + peak_weight * (err * ok).sum() / ok.sum().clamp_min(1)
+        loss = loss + peak_weight * _masked_mean(*peak_log_error(
+            pred.amax(dim=(1, 2)) if peak is None else peak, target))
     return loss
+
+
+def _masked_mean(e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``e`` over the True entries of the bool ``mask`` (same shape); 0 where none."""
+    return (e * mask).sum() / mask.sum().clamp_min(1)
+
+
+def _config_loss(pred: torch.Tensor, target: torch.Tensor, peak: torch.Tensor,
+                 config: "TrainConfig") -> torch.Tensor:
+    """:func:`grid_loss` of (B, G, G) ``pred`` against ``target`` with the (B,) head's
+    ``peak`` and ``config``'s loss options (the training step's and validation's loss)."""
+    return grid_loss(pred, target, config.loss, config.fg_weight, config.sum_weight,
+                     config.sum_kind, peak, config.peak_weight)
 
 
 def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -561,9 +573,7 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
                 pred, peak = model(x, with_peak=True)
             pred = pred.float()
             t = batch["target"].to(device)
-            loss_sum += torch.tensor([grid_loss(pred, t, config.loss, config.fg_weight,
-                                                config.sum_weight, config.sum_kind,
-                                                peak.float(), config.peak_weight).item()
+            loss_sum += torch.tensor([_config_loss(pred, t, peak.float(), config).item()
                                       * len(t), len(t)], dtype=torch.float64)
             m.update(pred, t)
     m.state = _all_reduce(m.state, world, device)
@@ -849,8 +859,7 @@ class _Trainer:
         with torch.autocast(self.device.type, dtype=self.amp_dtype,
                             enabled=self.amp_dtype is not None):
             pred, peak = self.train_model(x, with_peak=True)
-        loss = grid_loss(pred.float(), t, c.loss, c.fg_weight, c.sum_weight, c.sum_kind,
-                         peak.float(), c.peak_weight)
+        loss = _config_loss(pred.float(), t, peak.float(), c)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:
