@@ -356,13 +356,17 @@ def edge_state(faces, nv):
     consistently wound in trimesh's sense (``Trimesh.is_winding_consistent``, which looks
     at the edges used exactly twice only), and :func:`edge_net`'s ``(a, b, net)`` (None when
     every edge is balanced: the two-sort case)."""
-    fwd, rev, src, dst = _edge_keys(faces, nv)
+    src, dst = directed_edges(np.asarray(faces, dtype=np.int64))
     m = len(faces)
     if m and not (src == dst).any() and (int(nv) ** 2).bit_length() < 62:
         # one plain sort of the undirected codes tagged with the direction: the directed
         # edges are distinct when the tagged codes are; then (no loop a -> a) the surface
-        # is closed when every undirected code is held twice (once each way)
-        und = np.minimum(fwd, rev)
+        # is closed when every undirected code is held twice (once each way). The codes
+        # min(src, dst) * nv + max(src, dst) are min(fwd, rev) of _edge_keys, built in
+        # place (no forward and reversed code arrays: 2 x 8 bytes per edge less touched)
+        und = np.minimum(src, dst)
+        und *= nv
+        und += np.maximum(src, dst)
         tagged = und << 1
         tagged |= src > dst
         tagged.sort()
@@ -371,8 +375,12 @@ def edge_state(faces, nv):
             if len(tagged) % 2 == 0 and (tagged[0::2] == tagged[1::2]).all():
                 return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
                         np.zeros(m, bool), None)
-            return _open_state(fwd, rev, src, dst, nv, und, tagged)
-        return _shared_state(fwd, rev, src, dst)
+            codes = [und, tagged]  # (handed over: _open_state frees them once used)
+            del und, tagged
+            return _open_state(src, dst, nv, codes)
+        del und, tagged
+        return _shared_state(src * nv + dst, dst * nv + src, src, dst)
+    fwd, rev = src * nv + dst, dst * nv + src
     sf = np.sort(fwd)
     if (sf[1:] != sf[:-1]).all():
         # the reversed codes are the same set only if their (wrapping int64) sums of
@@ -381,7 +389,9 @@ def edge_state(faces, nv):
         if np.dot(fwd, fwd) == np.dot(rev, rev) and np.array_equal(sf, np.sort(rev)):
             return (np.ones(m, bool), np.ones(m, bool), np.zeros((m, 3), bool),
                     np.zeros(m, bool), None)
-        return _open_state(fwd, rev, src, dst, nv)
+        codes = [np.minimum(fwd, rev), None]
+        del sf, fwd, rev
+        return _open_state(src, dst, nv, codes)
     return _shared_state(fwd, rev, src, dst)
 
 
@@ -394,17 +404,21 @@ def _shared_state(fwd, rev, src, dst):
             _rows_any((use_e == 2) & ~balanced_edge), _net_edges(src, dst, net, first))
 
 
-def _open_state(fwd, rev, src, dst, nv, und=None, su=None):
-    """:func:`edge_state` of faces whose directed edges are all distinct but not all matched by their reverse (a consistently wound open surface):
-    every edge is used once (boundary) or twice in opposite directions, so none is
-    non-manifold or a conflict; no grouping of the edges is needed."""
-    m = len(fwd) // 3
+def _open_state(src, dst, nv, codes):
+    """:func:`edge_state` of faces whose directed edges ``src -> dst`` are all distinct but
+    not all matched by their reverse (a consistently wound open surface): every edge is
+    used once (boundary) or twice in opposite directions, so none is non-manifold or a
+    conflict; no grouping of the edges is needed. ``codes``: a list ``[und, su]``, the
+    undirected codes ``min * nv + max`` of the directed edges and the same sorted (None
+    when not known), emptied here so that each is freed once used."""
+    m = len(src) // 3
+    und, su = codes
+    codes.clear()
     # undirected codes min * nv + max, sorted: with distinct directed edges, a code held
     # once is a boundary edge (its reverse is not used) and one held twice an edge used in
     # both directions; a search among the few boundary codes (not of every reverse code
     # among all edges, ~4x the cost of this sort)
-    if su is None:  # (und and its sorted copy may be given)
-        und = np.minimum(fwd, rev)
+    if su is None:
         su = np.sort(und)
     first = np.ones(len(su), bool)
     np.not_equal(su[1:], su[:-1], out=first[1:])
@@ -413,19 +427,23 @@ def _open_state(fwd, rev, src, dst, nv, und=None, su=None):
     single = su[once]
     loop = src == dst  # (a repeated vertex) its own reverse: used, not a boundary
     boundary = _in_sorted(und, single)  # (a low-bit table first: ~4x less than a search)
+    del und
     if loop.any():
         boundary &= ~loop
     # undirected edges a < b in order of a * nv + b (each code once, loops a -> a left
     # out): each edge used a -> b (net 0 when its reverse is used too, else +1), and the
-    # boundary edges used b -> a only (net -1)
+    # boundary edges used b -> a only (net -1); the codes of those few directed edges from
+    # their ends (src * nv + dst forward, dst * nv + src reversed)
     lo = src < dst
-    back = boundary & ~lo
+    ahead = np.flatnonzero(boundary & lo)
+    back = np.flatnonzero(boundary & ~lo)
     key = su[first]
+    del su, first
     if loop.any():
         key = key[key // nv != key % nv]
     net = np.zeros(len(key), np.int64)
-    net[np.searchsorted(key, fwd[boundary & lo])] = 1
-    net[np.searchsorted(key, rev[back])] = -1
+    net[np.searchsorted(key, src[ahead] * nv + dst[ahead])] = 1
+    net[np.searchsorted(key, dst[back] * nv + src[back])] = -1
     b3 = boundary.reshape(-1, 3)
     return (~_rows_any(b3), np.ones(m, bool), b3, np.zeros(m, bool),
             (key // nv, key % nv, net))
@@ -459,7 +477,11 @@ def components(faces, nv: int) -> np.ndarray:
     first), so the graph is labelled here directly (:func:`graph_labels`).
     """
     # vertex-vertex adjacency through face edges (two edges per face connect all three)
-    labels = graph_labels(faces[:, :2].ravel(), faces[:, 1:].ravel(), nv)
+    # (int32 node numbers where they fit: the sparse matrix of a large graph takes them
+    # as they are, where int64 ones are copied to int32)
+    idx = np.int32 if nv < 2 ** 31 else np.int64
+    labels = graph_labels(faces[:, :2].astype(idx).ravel(), faces[:, 1:].astype(idx).ravel(),
+                          nv)
     body = labels[faces[:, 0]]
     # number the bodies 0.. in label order (labels of unused vertices are skipped)
     used = np.zeros(int(labels.max()) + 1 if len(labels) else 0, dtype=np.int64)
@@ -491,14 +513,18 @@ def graph_labels(a, b, n: int) -> np.ndarray:
     labelling (~0.25 ms of a 2k-face mesh's ~0.3 ms). Larger graphs go to scipy (faster
     there: 5.0 against 7.5 ms on 100k faces).
     """
-    a = np.asarray(a, dtype=np.int64).reshape(-1)
-    b = np.asarray(b, dtype=np.int64).reshape(-1)
-    if len(a) > _UNION_FIND_EDGES:
+    if np.size(a) > _UNION_FIND_EDGES:
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
+        # (scipy keeps int32 indices as given, and copies others to int32 where n fits)
+        idx = np.int32 if n < 2 ** 31 else np.int64
+        a = np.asarray(a, dtype=idx).reshape(-1)
+        b = np.asarray(b, dtype=idx).reshape(-1)
         g = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
         return connected_components(g, directed=False)[1].astype(np.int64)
+    a = np.asarray(a, dtype=np.int64).reshape(-1)
+    b = np.asarray(b, dtype=np.int64).reshape(-1)
     parent = np.arange(n, dtype=np.int64)
     while len(a):
         pa, pb = parent[a], parent[b]  # roots: parent is fully compressed here
