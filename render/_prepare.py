@@ -430,13 +430,17 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     body = components(faces, len(vertices))
     nb = int(body.max()) + 1
     balanced, manifold, boundary, conflict, net0 = edge_state(faces, len(vertices))
-    found = (faces, net0)  # the faces and edge counts as found
+    # the faces and edge counts as found (the unbalanced edges only: all that
+    # _known_cap_edges reads, in order; not 3 x 8 bytes per edge held through the judgement)
+    found = (faces, None if net0 is None else _unbalanced_only(*net0))
+    del net0
     body_balanced = np.bincount(body, weights=~balanced, minlength=nb) == 0
     body_manifold = np.bincount(body, weights=~manifold, minlength=nb) == 0
     info.update(bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
     vertices, faces, body, flat, open_edges = _repair_bodies(
         vertices, faces, body, flat, cancel, body_balanced, body_manifold,
         (balanced, boundary, conflict), fill_holes, info, name)
+    del balanced, manifold, boundary, conflict, cancel
 
     # --- closed bodies with zero volume (a double-sided sheet) are not solids
     vol6 = _volume6_sums(vertices, faces, body, nb, per_face=per_face)
@@ -450,6 +454,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
         vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale,
         (bounds[0], bounds[1]) if len(vertices) == nv_clean else None,
         length if faces is per_face[0] else None)
+    del found, length
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
@@ -469,9 +474,20 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid & ~filled) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
+    # (what the judgement and the orientation needed is freed before the float32 / int32
+    # copies are made)
+    del per_face, known, vol6f, flat
+    judged = _judged_scene(judged, vertices, faces)
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings, judged=_judged_scene(judged, vertices, faces))
+                    info=info, openings=openings, judged=judged)
+
+
+def _unbalanced_only(a, b, net):
+    """The entries of :func:`render.cleaning.edge_net`'s ``(a, b, net)`` with ``net != 0``,
+    in order: what :func:`render._inside.half_edges` reads of them (of any subset too)."""
+    bad = np.flatnonzero(net != 0)
+    return a[bad], b[bad], net[bad]
 
 
 def _judged_scene(judged, vertices, faces):
