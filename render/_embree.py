@@ -37,6 +37,8 @@ import threading
 
 import numpy as np
 
+from .cleaning import used_vertices
+
 log = logging.getLogger(__name__)
 
 __all__ = ["embree_scene", "ExtendableScene", "extendable_scene"]
@@ -117,9 +119,8 @@ class ExtendableScene:
         vertices, faces = _checked(vertices, faces)
         if not len(faces):
             return True
-        used, inv = np.unique(faces.reshape(-1), return_inverse=True)
-        if not _fill(_library(), *self._handles, np.ascontiguousarray(vertices[used]),
-                     inv.reshape(-1, 3).astype(np.int32)):
+        v, f = used_vertices(vertices, faces)
+        if not _fill(_library(), *self._handles, np.ascontiguousarray(v), f.astype(np.int32)):
             return False
         self._offsets = np.append(self._offsets, np.int32(self.num_faces))
         self.num_faces += len(faces)

@@ -11,7 +11,7 @@ all open bodies together (:func:`judge_open_bodies`):
   another of overlapping parts; 0 / -1: the body is inside out and is flipped); a sheet
   or a single-surface lamp shade has about +-1/2 on either side (samples with integers on
   both sides but no jump of 1, where the offset crossed a thin part, are left out);
-* **opening test** (:func:`opening_depth`): on the fans that close each chain of boundary
+* **opening test** (:func:`opening_samples`): on the fans that close each chain of boundary
   edges, the largest distance from the boundary at which ``w`` is still ambiguous
   (``1/4 < |w| < 3/4``), / the body's size, must be at most ``MAX_OPENING`` (0.095). A
   hole of radius r, or a vase's mouth, is ambiguous across its whole span (depth ~ r); a
@@ -59,7 +59,7 @@ import numpy as np
 
 from ._embree import embree_scene, extendable_scene
 from ._holefill import WRAPPED, loop_triangulations
-from .cleaning import _by_blocks, column_bounds, graph_labels, radius_about
+from .cleaning import _by_blocks, column_bounds, graph_labels, radius_about, used_vertices
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ class Judgement:
     field : CappedWinding or None
         The winding number of the judged bodies (as found, before any flip).
     opening : (k,) float64 or None
-        Depth of the openings (:func:`opening_depth`) / body size.
+        Depth of the openings (:func:`opening_samples`) / body size.
     """
 
     bodies: np.ndarray
@@ -342,8 +342,14 @@ def _demote_beside_shells(verdict, edges, vertices, owner, size, faces, area):
     verdict[np.unique(near[hit])] = UNCERTAIN
 
 
-def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, faces=None):
-    """How deep the openings of open bodies are: per body, the largest distance from the
+def opening_samples(field, vertices, owner, size, min_depth, n_fan: int = 48):
+    """The opening test, first half: the points of the closing fans at which ``w`` is
+    needed and what :func:`opening_verdict` needs with them: ``(points (p, 3), ...)``, or
+    None (no chain to sample). The points are ``field``'s queries, so they can be cast
+    together with others (:meth:`CappedWinding.many`); :func:`opening_verdict` then gives
+    ``(depth, slit, mouth)`` from ``w`` at them.
+
+    How deep the openings of open bodies are: per body, the largest distance from the
     body's boundary of a point of its closing fans where ``w`` is ambiguous
     (1/4 < |w| < 3/4), / the body's size.
 
@@ -375,30 +381,12 @@ def opening_depth(field, vertices, owner, size, min_depth, n_fan: int = 48, face
     n_fan : int
         Fan triangles sampled per chain (at the apex and 1/4, 1/2, 3/4 of the way to the
         middle of the triangle's boundary edge).
-    faces : (nf, 3) int64, optional
-        The faces of the field (their normals along the rims tell mouths); without them no
-        body has a mouth.
 
     Returns
     -------
-    depth : (k,) float64
-    slit : (k,) bool
-        Bodies with a slit: a chain with ambiguous points that no other chain bounds within
-        ``2 * MAX_OPENING`` x size, of mean radius above ``MAX_SLIT`` x size.
-    mouth : (k,) bool
-        Bodies with a mouth: such a lone chain (of any radius) that is flat to
-        ``FLAT_RIM`` x its mean radius, its faces' normals at a mean ``|cos|`` below
-        ``RIM_TURN`` to its fan's normal.
+    tuple or None
+        ``(points (p, 3), ...)``: the plan :func:`opening_verdict` takes.
     """
-    plan = opening_samples(field, vertices, owner, size, min_depth, n_fan)
-    return opening_verdict(plan, None if plan is None else field(plan[0]), size, faces)
-
-
-def opening_samples(field, vertices, owner, size, min_depth, n_fan: int = 48):
-    """The points of the closing fans at which :func:`opening_depth` needs ``w`` and what
-    :func:`opening_verdict` needs with them: ``(points (p, 3), ...)``, or None (no chain to
-    sample). Arguments as :func:`opening_depth`; the points are its ``field``'s queries, so
-    they can be cast together with others (:meth:`CappedWinding.many`)."""
     from scipy.spatial import cKDTree
 
     e = field.cap_edges
@@ -426,9 +414,32 @@ def opening_samples(field, vertices, owner, size, min_depth, n_fan: int = 48):
 
 
 def opening_verdict(plan, w, size, faces=None):
-    """:func:`opening_depth`'s ``(depth, slit, mouth)`` from :func:`opening_samples`'
-    ``plan`` and the winding number ``w`` (p,) at its points (both None: no chain
-    sampled)."""
+    """The opening test, second half: ``(depth, slit, mouth)`` from
+    :func:`opening_samples`' ``plan`` and the winding number ``w`` (p,) at its points (both
+    None: no chain sampled).
+
+    Parameters
+    ----------
+    plan : tuple or None
+        :func:`opening_samples`' result.
+    w : (p,) float or None
+    size : (k,) float64
+        Bounding-box diagonal of each body.
+    faces : (nf, 3) int64, optional
+        The faces of the field (their normals along the rims tell mouths); without them no
+        body has a mouth.
+
+    Returns
+    -------
+    depth : (k,) float64
+    slit : (k,) bool
+        Bodies with a slit: a chain with ambiguous points that no other chain bounds within
+        ``2 * MAX_OPENING`` x size, of mean radius above ``MAX_SLIT`` x size.
+    mouth : (k,) bool
+        Bodies with a mouth: such a lone chain (of any radius) that is flat to
+        ``FLAT_RIM`` x its mean radius, its faces' normals at a mean ``|cos|`` below
+        ``RIM_TURN`` to its fan's normal.
+    """
     k = len(size)
     out = np.zeros(k)
     slit = np.zeros(k, bool)
@@ -447,7 +458,7 @@ def opening_verdict(plan, w, size, faces=None):
 
 
 def _ambiguous_reach(tree, seg, ci, cb, a, apex, qa, own, size, out, slit):
-    """:func:`opening_depth` from its ambiguous samples ``qa`` (of chains ``own``): per
+    """:func:`opening_samples` from its ambiguous samples ``qa`` (of chains ``own``): per
     body (``out``, in place) the largest distance / size of one from the boundary polyline
     points in ``tree`` (of edges ``seg``, chains ``ci``, bodies ``cb`` per chain, edge
     starts ``a``); ``slit`` (in place) where a chain of mean radius above ``MAX_SLIT`` x
@@ -783,8 +794,7 @@ def _consistent_fills(vertices, faces, edges, chain, apex, fill, tri, tri_chain,
     centre = (a + b + c)[good] / 3.0
     q = np.concatenate([centre - off, centre + off])
     if same is not None:
-        used, inv = np.unique(added.reshape(-1), return_inverse=True)
-        w = same(q) + WindingField(pts[used], inv.reshape(-1, 3))(q)
+        w = same(q) + WindingField(*used_vertices(pts, added))(q)
     else:
         w = CappedWinding(pts, np.concatenate([faces, added]), step=1e-6 * scale)(q)
     k = len(centre)
@@ -1145,7 +1155,7 @@ class CappedWinding:
         faces = np.asarray(faces, dtype=np.int64)
         self.cap_edges = unbalanced_edges(faces, len(vertices)) if cap_edges is None \
             else cap_edges
-        # the chains of the caps (opening_depth takes them from here)
+        # the chains of the caps (opening_samples takes them from here)
         self.chains = fan_chains(vertices, self.cap_edges) if len(self.cap_edges) else None
         self.caps = fans(vertices, self.cap_edges, chains=self.chains)
         self.scene = scene if scene is not None else embree_scene(vertices, faces)

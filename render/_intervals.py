@@ -19,7 +19,7 @@ from ._crossings import _advance, _dot
 from ._embree import embree_scene
 from ._prepare import SOLID, Prepared
 from ._stacked import coincident_count
-from .cleaning import _in_sorted, _ranges, _rows_all
+from .cleaning import _in_sorted, _ranges, _rows_all, used_vertices
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -590,8 +590,7 @@ def contact_scenes(vertices, faces, csign, robust: bool = True):
     for s in (1, -1):
         f = np.asarray(faces)[csign == s]
         if len(f):
-            used, inv = np.unique(f.reshape(-1), return_inverse=True)
-            out.append(embree_scene(np.asarray(vertices)[used], inv.reshape(-1, 3), robust))
+            out.append(embree_scene(*used_vertices(vertices, f), robust))
         else:
             out.append(None)
     return tuple(out)

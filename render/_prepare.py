@@ -381,26 +381,29 @@ def _signed_volumes(vertices, faces, body, nbodies):
     return _volume6_sums(vertices, faces, body, nbodies) / 6.0
 
 
-def _volume6_sums(vertices, faces, body, nbodies, known=None, per_face=None):
+def _volume6_sums(vertices, faces, body, nbodies, per_face=None):
     """Per body, 6 x its signed volume: the (nbodies,) sums of :func:`_volume6` over its
-    faces in face order. ``known``: ``(faces0, sums0)``, these sums for faces that are
-    still the first ``len(faces0)`` rows of ``faces`` (rows appended since: fans, hole
-    fills), when known: only the appended rows are computed, added on in order to each
-    body's sum (``np.bincount`` adds the weights one after the other, so the sums are
-    the same bits as those of all rows); ignored when the first rows changed.
-    ``per_face``: ``(faces0, vol6)``, :func:`_volume6` of each of ``faces0``, used when
-    ``faces`` is ``faces0``."""
+    faces in face order. ``per_face``: ``(faces0, vol6)``, :func:`_volume6` of each of
+    ``faces0``, used when ``faces`` is ``faces0``."""
     if per_face is not None and per_face[0] is faces:
         return np.bincount(body, weights=per_face[1], minlength=nbodies)
-    if known is not None:
-        faces0, sums0 = known
-        n0 = len(faces0)
-        if len(faces) >= n0 and np.array_equal(faces[:n0], faces0):
-            tail = _by_blocks(vertices, faces[n0:], _volume6)
-            return np.bincount(np.concatenate([np.arange(len(sums0)), body[n0:]]),
-                               weights=np.concatenate([sums0, tail]), minlength=nbodies)
     return np.bincount(body, weights=_by_blocks(vertices, faces, _volume6),
                        minlength=nbodies)
+
+
+def _volume6_sums_continued(vertices, faces, body, nbodies, known):
+    """:func:`_volume6_sums` of ``faces`` whose first ``len(faces0)`` rows are still
+    ``faces0`` (``known``: ``(faces0, sums0)``, its sums; rows appended since: fans, hole
+    fills): only the appended rows are computed, added on in order to each body's sum
+    (``np.bincount`` adds the weights one after the other, so the sums are the same bits
+    as those of all rows); the full sum when the first rows changed."""
+    faces0, sums0 = known
+    n0 = len(faces0)
+    if len(faces) >= n0 and np.array_equal(faces[:n0], faces0):
+        tail = _by_blocks(vertices, faces[n0:], _volume6)
+        return np.bincount(np.concatenate([np.arange(len(sums0)), body[n0:]]),
+                           weights=np.concatenate([sums0, tail]), minlength=nbodies)
+    return _volume6_sums(vertices, faces, body, nbodies)
 
 
 def _volume6(a, b, c):
@@ -440,7 +443,6 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     vertices, faces, body, flat, open_edges = _repair_bodies(
         vertices, faces, body, flat, cancel, body_balanced, body_manifold,
         (balanced, boundary, conflict), fill_holes, info, name)
-    del balanced, manifold, boundary, conflict, cancel
 
     # --- closed bodies with zero volume (a double-sided sheet) are not solids
     vol6 = _volume6_sums(vertices, faces, body, nb, per_face=per_face)
@@ -454,14 +456,14 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
         vertices, faces, body, flat, closed, verdict, info, found, closed & (vol > 0), scale,
         (bounds[0], bounds[1]) if len(vertices) == nv_clean else None,
         length if faces is per_face[0] else None)
-    del found, length
     wsolid = (verdict == SOLID_W) & ~filled
 
     # --- orientation of closed bodies: negative volume = inverted, unless it is a cavity
     # (the bodies closed by filling their openings were oriented by the winding number:
     # never flipped, but a cavity among them is one as a closed body's is)
     if filled.any():
-        vol = np.where(filled, _volume6_sums(vertices, faces, body, nb, known) / 6.0, vol)
+        vol = np.where(filled, _volume6_sums_continued(vertices, faces, body, nb, known) / 6.0,
+                       vol)
     faces, to_w = _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale,
                                  info)
     closed = (closed | filled) & ~to_w
@@ -474,13 +476,9 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     info["faces"] = int(len(faces))
     ws = [open_edges[b] for b in np.flatnonzero(wsolid & ~filled) if b in open_edges]
     openings = np.concatenate(ws) if ws else np.zeros((0, 2), np.int64)
-    # (what the judgement and the orientation needed is freed before the float32 / int32
-    # copies are made)
-    del per_face, known, vol6f, flat
-    judged = _judged_scene(judged, vertices, faces)
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
-                    info=info, openings=openings, judged=judged)
+                    info=info, openings=openings, judged=_judged_scene(judged, vertices, faces))
 
 
 def _unbalanced_only(a, b, net):
@@ -779,8 +777,8 @@ def _judge_open(vertices, faces, body, flat, closed, verdict, info, found, enclo
         # as one (_orient_closed)
         back = flip[filled[flip]]
         if len(back) and enclosing.any():
-            back = back[_inside_share(vertices, faces, body, back, enclosing[body],
-                                      scale) >= 0.9]
+            back = back[_inside_share(vertices, faces, _body_samples(vertices, faces, body, back),
+                                      enclosing[body], scale) >= 0.9]
             if len(back):
                 m = np.isin(body, back)
                 faces[m] = faces[m][:, ::-1]
@@ -814,9 +812,11 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
     if not len(neg):
         return faces, to_w
     pos = solid & (vol > 0)
-    cavity = _inside_share(vertices, faces, body, neg, (pos | wsolid)[body], scale) >= 0.9
+    samples = _body_samples(vertices, faces, body, neg)  # (taken once for both tests)
+    cavity = _inside_share(vertices, faces, samples, (pos | wsolid)[body], scale) >= 0.9
     if cavity.any() and wsolid.any():
-        in_closed = _inside_share(vertices, faces, body, neg[cavity], pos[body], scale) >= 0.9
+        in_closed = _inside_share(vertices, faces, [samples[i] for i in np.flatnonzero(cavity)],
+                                  pos[body], scale) >= 0.9
         to_w[neg[cavity][~in_closed]] = True
     flip = neg[~cavity & ~filled[neg]]
     info["cavities"] = int(cavity.sum())
@@ -828,22 +828,27 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
     return faces, to_w
 
 
-def _inside_share(vertices, faces, body, bodies, mask, scale):
-    """Per body of ``bodies``, the share of up to 16 of its vertices where the winding
-    number of the faces ``mask`` ((nf,) bool; :class:`render._inside.CappedWinding`)
-    exceeds ``W_IN``; 0 where ``mask`` holds no face. (len(bodies),) float."""
-    fidx = np.flatnonzero(mask)
-    if not len(fidx) or not len(bodies):
-        return np.zeros(len(bodies))
+def _body_samples(vertices, faces, body, bodies):
+    """Up to 16 vertices of each body of ``bodies`` (evenly spaced among its vertices in
+    index order): a list of (k_i, 3) arrays, one per body, for :func:`_inside_share`."""
     order = np.argsort(body, kind="stable")
     starts = np.searchsorted(body[order], np.arange(int(body.max()) + 2))
-    pts, owner = [], []
-    for i, b in enumerate(bodies):
+    pts = []
+    for b in bodies:
         vb = np.unique(faces[order[starts[b]:starts[b + 1]]])
-        pick = vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]
-        pts.append(vertices[pick])
-        owner.append(np.full(len(pick), i))
-    owner = np.concatenate(owner)
-    w = CappedWinding(vertices, faces[fidx], step=1e-6 * scale)(np.concatenate(pts))
-    return np.bincount(owner, weights=w > W_IN, minlength=len(bodies)) / np.bincount(
-        owner, minlength=len(bodies))
+        pts.append(vertices[vb[np.linspace(0, len(vb) - 1, min(16, len(vb))).astype(np.int64)]])
+    return pts
+
+
+def _inside_share(vertices, faces, samples, mask, scale):
+    """Per body, the share of its sample vertices (``samples``: :func:`_body_samples`, one
+    array per body) where the winding number of the faces ``mask`` ((nf,) bool;
+    :class:`render._inside.CappedWinding`) exceeds ``W_IN``; 0 where ``mask`` holds no
+    face. (len(samples),) float."""
+    fidx = np.flatnonzero(mask)
+    k = len(samples)
+    if not len(fidx) or not k:
+        return np.zeros(k)
+    owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(samples)])
+    w = CappedWinding(vertices, faces[fidx], step=1e-6 * scale)(np.concatenate(samples))
+    return np.bincount(owner, weights=w > W_IN, minlength=k) / np.bincount(owner, minlength=k)

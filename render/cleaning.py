@@ -27,7 +27,7 @@ import numpy as np
 __all__ = ["merge_by_position", "repeated_vertex_faces", "duplicate_face_groups",
            "duplicate_faces", "directed_edges", "edge_uses", "edge_balance", "edge_state",
            "components", "graph_labels", "unique_rows", "rows_distinct", "corner_columns",
-           "cross_columns", "norm_columns"]
+           "cross_columns", "norm_columns", "used_vertices"]
 
 _MUL = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
@@ -276,6 +276,26 @@ def duplicate_faces(faces) -> np.ndarray:
         dup[:] = True
         dup[groups[0]] = False
     return dup
+
+
+def used_vertices(vertices, faces):
+    """The vertices that ``faces`` use and the faces renumbered into them: the same
+    triangles in the same order, without a copy of every vertex of the mesh.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    vertices : (k, 3)
+        ``vertices`` of the k distinct indices of ``faces``, in index order.
+    faces : (m, 3) int64
+    """
+    faces = np.asarray(faces)
+    used, inv = np.unique(faces.reshape(-1), return_inverse=True)
+    return np.asarray(vertices)[used], inv.reshape(faces.shape)
 
 
 # --------------------------------------------------------------------------- edges

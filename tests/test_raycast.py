@@ -433,10 +433,10 @@ def test_convexity_test_gives_trimesh_answer():
 
 
 def test_volume_sums_continued_over_appended_rows_are_the_sums_of_all_rows():
-    # prepare adds the fans' volumes on to the sums it had (render._prepare._volume6_sums
-    # with ``known``) instead of summing every face again: the same bits, and a changed
+    # prepare adds the fans' volumes on to the sums it had
+    # (render._prepare._volume6_sums_continued) instead of summing every face again: the same bits, and a changed
     # first row falls back to the full sum
-    from render._prepare import _volume6, _volume6_sums
+    from render._prepare import _volume6, _volume6_sums, _volume6_sums_continued
     from render.cleaning import _by_blocks
 
     rng = np.random.default_rng(4)
@@ -450,9 +450,10 @@ def test_volume_sums_continued_over_appended_rows_are_the_sums_of_all_rows():
     assert np.array_equal(_volume6_sums(v, f, body, 7, per_face=(f, per_face)), sums0)
     all_f, all_b = np.concatenate([f, tail]), np.concatenate([body, tb])
     full = np.bincount(all_b, weights=_by_blocks(v, all_f, _volume6), minlength=9)
-    got = _volume6_sums(v, all_f, all_b, 9, known=(f, sums0))
+    got = _volume6_sums_continued(v, all_f, all_b, 9, (f, sums0))
     assert got.tobytes() == full.tobytes()
     flipped = all_f.copy()
     flipped[0] = flipped[0, ::-1]
     want = np.bincount(all_b, weights=_by_blocks(v, flipped, _volume6), minlength=9)
-    assert _volume6_sums(v, flipped, all_b, 9, known=(f, sums0)).tobytes() == want.tobytes()
+    assert _volume6_sums_continued(v, flipped, all_b, 9, (f, sums0)).tobytes() == \
+        want.tobytes()
