@@ -433,10 +433,7 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     body = components(faces, len(vertices))
     nb = int(body.max()) + 1
     balanced, manifold, boundary, conflict, net0 = edge_state(faces, len(vertices))
-    # the faces and edge counts as found (the unbalanced edges only: all that
-    # _known_cap_edges reads, in order; not 3 x 8 bytes per edge held through the judgement)
-    found = (faces, None if net0 is None else _unbalanced_only(*net0))
-    del net0
+    found = (faces, net0)  # the faces and edge counts as found
     body_balanced = np.bincount(body, weights=~balanced, minlength=nb) == 0
     body_manifold = np.bincount(body, weights=~manifold, minlength=nb) == 0
     info.update(bodies=nb, rewound=0, holes_filled=0, flipped=0, cavities=0, fins_dropped=0)
@@ -479,13 +476,6 @@ def prepare(mesh, fill_holes: float = 0.25) -> Prepared:
     return Prepared(vertices=vertices.astype(np.float32), faces=faces.astype(np.int32),
                     kind=kind, body=body.astype(np.int32), scale=scale, bounds=bounds,
                     info=info, openings=openings, judged=_judged_scene(judged, vertices, faces))
-
-
-def _unbalanced_only(a, b, net):
-    """The entries of :func:`render.cleaning.edge_net`'s ``(a, b, net)`` with ``net != 0``,
-    in order: what :func:`render._inside.half_edges` reads of them (of any subset too)."""
-    bad = np.flatnonzero(net != 0)
-    return a[bad], b[bad], net[bad]
 
 
 def _judged_scene(judged, vertices, faces):
