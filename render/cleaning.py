@@ -7,7 +7,8 @@
   vertices as another (in any order);
 * :func:`edge_uses`, :func:`edge_balance` and :func:`edge_state` -- how often each edge is
   used, in which directions (open, non-manifold, consistently wound);
-* :func:`components` -- faces grouped into bodies connected through shared vertices.
+* :func:`components` -- faces grouped into bodies connected through shared vertices;
+* :func:`used_vertices` -- the vertices a face set uses, the faces renumbered into them.
 
 Kept hand-written where trimesh's helpers are slower on 1M-face meshes (same results;
 numbers in :func:`unique_rows` and :func:`components`).
