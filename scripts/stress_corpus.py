@@ -93,6 +93,7 @@ def main(argv=None) -> int:
                             info=r.info, failures=r.failures, seconds=r.seconds,
                             beyond=r.beyond, reach=cases[r.name].reach,
                             split=cases[r.name].split, through=cases[r.name].through,
+                            bulge=cases[r.name].bulge,
                             views=[v.__dict__ for v in r.views]) for r in results], fh,
                       indent=1)
     return 1 if failed else 0

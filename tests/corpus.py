@@ -73,6 +73,10 @@ class Case:
     through : bool
         The holes cut through a whole cross-section of a body of the closed original
         (:func:`cut_through`: left it in pieces, or a ring, link or handle cut open).
+    bulge : float or None
+        What no fill of the holes' loops can know (:func:`hole_bulge`: the volume the
+        removed faces enclose beyond the convex hull of their loops) / the closed
+        original's volume, where ``reach`` is recorded.
     """
 
     name: str
@@ -85,6 +89,7 @@ class Case:
     reach: Optional[float] = None
     split: bool = False
     through: bool = False
+    bulge: Optional[float] = None
 
 
 # --------------------------------------------------------------------------- volumes
@@ -329,14 +334,13 @@ def cut_holes(mesh, rng, radius: float, count: int):
     Returns
     -------
     holed : trimesh.Trimesh
-    hole : float
-        Largest hole perimeter / diagonal.
-    reach : float
-        The holes' actual radius / diagonal (:func:`hole_radius`; a coarse mesh's long
-        faces make it far larger than ``radius``).
-    split, through : bool
-        The cut left a body of the closed original in pieces (:func:`cut_apart`); it cut
-        through a whole cross-section of one (:func:`cut_through`: also a ring cut open).
+    fields : dict
+        The holes' :class:`Case` fields: ``hole``, the largest hole perimeter / diagonal;
+        ``reach``, their actual radius / diagonal (:func:`hole_radius`; a coarse mesh's
+        long faces make it far larger than ``radius``); ``split``, the cut left a body of
+        the closed original in pieces (:func:`cut_apart`); ``through``, it cut through a
+        whole cross-section of one (:func:`cut_through`: also a ring cut open);
+        ``bulge``, what no fill of the loops can know (:func:`hole_bulge`).
     """
     centres = mesh.triangles_center
     area = mesh.area_faces
@@ -346,9 +350,10 @@ def cut_holes(mesh, rng, radius: float, count: int):
         drop[i] = True
     holed = _mk(mesh.vertices, mesh.faces[~drop])
     cut = _pieces(mesh, drop)
-    return (holed, _largest_hole(holed), hole_radius(mesh, drop),
-            cut is not None and cut_apart(mesh, drop, cut),
-            cut is not None and cut_through(mesh, drop, cut))
+    return holed, dict(hole=_largest_hole(holed), reach=hole_radius(mesh, drop),
+                       split=cut is not None and cut_apart(mesh, drop, cut),
+                       through=cut is not None and cut_through(mesh, drop, cut),
+                       bulge=hole_bulge(mesh, drop))
 
 
 MIN_PIECE = 0.01  # share of a body's area below which a piece the cut left is a fragment
@@ -404,6 +409,130 @@ def hole_radius(mesh, drop) -> float:
         out = max(out, float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max()))
     return out / float(mesh.scale)
 
+
+def _clip_below(tri, plane, eps):
+    """The closed triangle surface ``tri`` ((m, 3, 3) float64, oriented) cut to the
+    half-space ``plane[:3] @ x + plane[3] <= 0`` (``plane[:3]`` a unit normal) and closed
+    again by a fan over the cut (from a point of the plane): (m', 3, 3), the same winding
+    number inside the half-space, 0 outside it. Vertices within ``eps`` of the plane lie
+    on it (faces in the plane are kept whole, not cut through by round-off)."""
+    n, off = plane[:3], plane[3]
+    s = tri @ n + off
+    s[np.abs(s) <= eps] = 0.0
+    inside = s <= 0
+    k = inside.sum(axis=1)
+    out = [tri[k == 3]]
+    cut = []  # directed segments (a, b) on the plane, as the kept faces run them
+    for want in (1, 2):
+        t, ss, ins = tri[k == want], s[k == want], inside[k == want]
+        if not len(t):
+            continue
+        # rotate each face (keeping its orientation) so that vertex 0 is the odd one out
+        first = np.argmax(ins if want == 1 else ~ins, axis=1)
+        idx = (first[:, None] + np.arange(3)) % 3
+        t = np.take_along_axis(t, idx[:, :, None], axis=1)
+        ss = np.take_along_axis(ss, idx, axis=1)
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        # the odd vertex is on the other side of both its edges: no division by zero
+        pab = a + (ss[:, 0] / (ss[:, 0] - ss[:, 1]))[:, None] * (b - a)
+        pca = c + (ss[:, 2] / (ss[:, 2] - ss[:, 0]))[:, None] * (a - c)
+        if want == 1:  # a kept: the face a, pab, pca, cut along pab -> pca
+            out.append(np.stack([a, pab, pca], axis=1))
+            cut.append(np.stack([pab, pca], axis=1))
+        else:  # a removed: the quad pab, b, c, pca, cut along pca -> pab
+            out += [np.stack([pab, b, c], axis=1), np.stack([pab, c, pca], axis=1)]
+            cut.append(np.stack([pca, pab], axis=1))
+    if cut:
+        seg = np.concatenate(cut)
+        p = seg.reshape(-1, 3).mean(axis=0)
+        p = p - (p @ n + off) * n / (n @ n)
+        out.append(np.stack([np.broadcast_to(p, seg[:, 0].shape), seg[:, 1], seg[:, 0]],
+                            axis=1))
+    return np.concatenate(out)
+
+
+def _signed_volume(tri) -> float:
+    """Signed volume enclosed by the closed triangle surface ``tri`` ((m, 3, 3))."""
+    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6
+
+
+def _hole_volumes(mesh, drop):
+    """Per hole left by removing ``drop`` ((nf,) bool) of the closed ``mesh`` (removed
+    faces connected through shared vertices): the signed volume enclosed by the removed
+    patch and the fan from each of its boundary loops' centroid, and the part of it outside
+    the convex hull of the loops' vertices, (h,) float64 each (see :func:`hole_bulge`)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    from render.cleaning import components, graph_labels
+
+    vertices, faces = _merged(mesh)
+    faces = faces[np.asarray(drop, bool)]
+    nv = len(vertices)
+    fan_vol, outside = [], []
+    patch = components(faces, nv) if len(faces) else np.zeros(0, np.int64)
+    for p in np.unique(patch):
+        f = faces[patch == p]
+        # the patch's boundary: half-edges whose reverse is not in the patch (net count)
+        he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        code, key = np.unique(he.min(axis=1) * nv + he.max(axis=1), return_inverse=True)
+        net = np.bincount(key.reshape(-1), weights=np.where(he[:, 0] < he[:, 1], 1, -1))
+        rim = np.stack([code // nv, code % nv], axis=1)[net != 0]
+        w = net[net != 0]
+        rim = np.where((w > 0)[:, None], rim, rim[:, ::-1])  # as the patch runs it
+        rim = np.repeat(rim, np.abs(w).astype(np.int64), axis=0)
+        if not len(rim):
+            continue  # a whole closed body removed: no loop, nothing a fill could span
+        loop = graph_labels(rim[:, 0], rim[:, 1], nv)[rim[:, 0]]
+        ring = np.unique(rim)
+        v = vertices - vertices[ring].mean(axis=0)
+        fan = []
+        for q in np.unique(loop):
+            e = rim[loop == q]
+            c = v[np.unique(e)].mean(axis=0)
+            fan.append(np.stack([np.broadcast_to(c, (len(e), 3)), v[e[:, 1]], v[e[:, 0]]],
+                                axis=1))
+        closed = np.concatenate([v[f]] + fan)
+        vol = _signed_volume(closed)
+        fan_vol.append(vol)
+        try:
+            hull = ConvexHull(v[ring])
+        except (QhullError, ValueError):
+            hull = None  # flat (or too few) loop vertices: the hull holds no volume
+        size = float(np.ptp(v[ring], axis=0).max())
+        if hull is not None and hull.volume > 1e-12 * size ** 3:
+            for plane in hull.equations:
+                closed = _clip_below(closed, plane, 1e-9 * size)
+                if not len(closed):
+                    break
+            vol -= _signed_volume(closed) if len(closed) else 0.0
+        outside.append(vol)
+    return np.asarray(fan_vol, np.float64), np.asarray(outside, np.float64)
+
+
+def hole_bulge(mesh, drop) -> float:
+    """What no fill of the holes' boundary loops can know, left by removing the faces
+    ``drop`` ((nf,) bool) of the closed ``mesh``, / its volume.
+
+    Per hole (removed faces connected through shared vertices, as :func:`hole_radius`):
+    the signed volume enclosed by the removed patch and a fill of its boundary loop(s)
+    that lies **outside the convex hull of the loops' vertices**. Every fill made of
+    triangles on the loops' vertices (a fan, a triangulation, any refinement of one
+    whose new vertices stay in that hull) lies inside the hull, so the winding number of
+    patch + fill outside it, and this volume, is the same for all of them: material the
+    patch took beyond the loops (a part's end, a stretch of a convex edge beyond its
+    chords, a cap of a curved wall) that the loops alone do not show. It is computed with
+    the fan from each loop's centroid (any such fill gives the same) clipped to the hull
+    (a flat hull, a planar loop: the whole fan-closed volume, the patch against its flat
+    disk). The mesh's figure: the sum of the holes' |volumes| (the volume error is the
+    sum of the holes'; what one fill cannot know does not cancel another's).
+
+    Returns
+    -------
+    float
+        Sum over the holes of |volume| / |the closed mesh's signed volume|; 0 when
+        nothing is removed.
+    """
+    return float(np.abs(_hole_volumes(mesh, drop)[1]).sum()) / abs(float(mesh.volume))
 
 def _pieces(mesh, drop):
     """What removing ``drop`` ((nf,) bool) leaves of the closed ``mesh``: ``(faces, keep,
@@ -497,11 +626,9 @@ def _holes(radius, label):
         for i in range(n):
             name, mesh, vol = _base(rng, min_faces=500)
             count = int(rng.integers(1, 4)) if radius > 0 else int(rng.integers(1, 21))
-            holed, hole, reach, split, through = cut_holes(mesh, rng, radius, count)
+            holed, fields = cut_holes(mesh, rng, radius, count)
             yield Case(f"{label}/{i:03d}_{name}", label, holed, vol, SOLID,
-                       note=f"{count} holes of radius {radius:g} x diagonal",
-                       hole=hole, reach=reach, split=split,
-                       through=through)
+                       note=f"{count} holes of radius {radius:g} x diagonal", **fields)
     return build
 
 
@@ -589,11 +716,11 @@ def soup(mesh, rng):
 
 
 def soup_flipped_holes(mesh, rng):
-    holed, hole, reach, split, through = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))
+    holed, fields = cut_holes(mesh, rng, 0.0, int(rng.integers(1, 6)))
     flipped, share = flip_share(holed, rng)
     s, _ = soup(flipped, rng)
-    return (s, f"{share}, one-face holes (largest perimeter {hole:.3f} x diagonal)",
-            dict(hole=hole, reach=reach, split=split, through=through))
+    return (s, f"{share}, one-face holes (largest perimeter {fields['hole']:.3f} x diagonal)",
+            fields)
 
 
 def dup_faces(mesh, rng):

@@ -8,7 +8,8 @@ views also give the volume identity V = sum(thickness) x pixel area:
 * ``expect="solid"``: |V / known volume - 1| <= :data:`tests.corpus.REL_TOL` (2 %); meshes
   with holes beyond the stated size (:func:`beyond_stated_size`: the class ``holes_r10``,
   an actual hole radius above ``MAX_HOLE_RADIUS``, holes that cut the part apart or
-  through a cross-section) are held
+  through a cross-section, holes that took more than ``MAX_BULGE`` of the volume beyond
+  their loops) are held
   to the stated bound instead (:func:`stated_bound_failures`, :func:`held_failures`);
 * ``expect="shell"``: no flood, V <= 1.05 x surface area x shell thickness (every crossing
   counts one shell; the sum of the crossings over the image is at most the area), and on
@@ -196,13 +197,17 @@ def check_case(case: Case, rng: np.random.Generator, px: int = 256, n_ortho: int
 # long faces reach far beyond the cut's radius) is above MAX_HOLE_RADIUS x the diagonal,
 # or holes that cut a body of the closed original apart or through a whole cross-section
 # (tests.corpus.cut_apart, cut_through: a chain link or a handle cut open; the material in
-# the cut lies between separate pieces or ends, which the fans close each on its own).
+# the cut lies between separate pieces or ends, which the fans close each on its own),
+# or holes that took more than MAX_BULGE x the volume beyond their loops (tests.corpus.
+# hole_bulge: a part's end, a stretch of a convex edge beyond its chords: what no fill of
+# the loops alone can know).
 # What is guaranteed there instead: no exception, finite thickness no larger than the
 # bounding diameter, never more volume than the closed original's + OVERFILL_BEYOND, and,
 # where the mesh is one body judged solid (not uncertain or a shell), at most
 # UNDERFILL_SOLID short of it (measured: -20.8 % at most on seeds 0, 1, 2, 6-9)
 BEYOND_LIMIT = {"holes_r10"}
 MAX_HOLE_RADIUS = 0.1
+MAX_BULGE = 0.01
 OVERFILL_BEYOND = 0.03
 UNDERFILL_SOLID = 0.25
 
@@ -216,6 +221,9 @@ def beyond_stated_size(case: Case) -> List[str]:
         out.append(f"hole radius {case.reach:.3f} x diagonal > {MAX_HOLE_RADIUS:g}")
     if case.split or case.through:
         out.append("holes cut the part apart" if case.split else "holes cut through the part")
+    if case.bulge is not None and case.bulge > MAX_BULGE:
+        out.append(f"holes took {100 * case.bulge:.2f} % of the volume beyond their loops "
+                   f"> {100 * MAX_BULGE:g} %")
     return out
 
 
