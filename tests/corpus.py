@@ -534,6 +534,7 @@ def hole_bulge(mesh, drop) -> float:
     """
     return float(np.abs(_hole_volumes(mesh, drop)[1]).sum()) / abs(float(mesh.volume))
 
+
 def _pieces(mesh, drop):
     """What removing ``drop`` ((nf,) bool) leaves of the closed ``mesh``: ``(faces, keep,
     piece, big, owner)``: the faces on merged vertices, (nf, 3); the faces kept, (nf,)
