@@ -321,26 +321,38 @@ def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tens
     return torch.where(ok, err, torch.zeros_like(err)), ok
 
 
-def _log_o1(grid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def _rect_areas(grids: torch.Tensor) -> torch.Tensor:
+    """Area ``A`` of the minimum-area rectangle around each grid's foreground cells
+    (:func:`train_geometry.features.fit_rect`, cells^2), 0 where there is none.
+
+    ``grids`` (N, G, G) -> (N,) float64 on ``grids``' device. ``A`` is OpenCV's
+    ``minAreaRect`` (rotating calipers on the hull of the cell corners): it runs on the CPU,
+    so the grids cross to the host in one copy (one device sync) and the areas come back in
+    one. A device version would not give ``fit_rect``'s numbers to the bit, and ``A`` depends
+    only on which cells cross the threshold.
+    """
+    host = grids.detach().float().cpu().numpy()
+    area = [(r.area if r is not None else 0.0) for r in map(fit_rect, host)]
+    return torch.tensor(area, dtype=torch.float64).to(grids.device)
+
+
+def _log_o1(grid: torch.Tensor, area: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """``ln o1`` of each (G, G) grid of ``grid`` (B, G, G) and whether it is defined (B,) bool.
 
     ``o1 = S / (A * M)`` as in :func:`train_geometry.features.geometric_features`: ``S`` the
-    sum of the foreground cells (``> 1/32``), ``M`` the maximum, both in cells (x G), ``A`` the
-    area of the minimum-area rectangle around the foreground cells
-    (:func:`train_geometry.features.fit_rect`). ``A`` depends on which cells cross the
-    threshold, not smoothly on their values: it is computed on the CPU and enters as a
-    constant, so the gradient flows through ``S`` (up on every foreground cell) and ``M``
-    (down on the maximum cell). Undefined (False, value 0) where no cell is foreground.
+    sum of the foreground cells (``> 1/32``), ``M`` the maximum, both in cells (x G), ``A``
+    (``area`` (B,), :func:`_rect_areas`) the area of the minimum-area rectangle around the
+    foreground cells. ``A`` depends on which cells cross the threshold, not smoothly on their
+    values: it enters as a constant, so the gradient flows through ``S`` (up on every
+    foreground cell) and ``M`` (down on the maximum cell). Undefined (False, value 0) where no
+    cell is foreground.
     """
     g = grid.shape[-1]
     fg = grid > FOREGROUND
     ok = fg.flatten(1).any(dim=1)
     s = (grid * fg).sum(dim=(1, 2)) * g
     m = grid.amax(dim=(1, 2)) * g
-    host = grid.detach().float().cpu().numpy()
-    area = [(r.area if r is not None else 0.0) for r in
-            (fit_rect(host[i]) if bool(ok[i]) else None for i in range(len(host)))]
-    a = torch.tensor(area, dtype=grid.dtype, device=grid.device)
+    a = area.to(grid.dtype)
     tiny = torch.finfo(grid.dtype).tiny
     lo = torch.log(s.clamp_min(tiny)) - torch.log(a.clamp_min(tiny)) - torch.log(m.clamp_min(tiny))
     return torch.where(ok, lo, torch.zeros_like(lo)), ok
@@ -367,9 +379,11 @@ def volume_log_error(pred: torch.Tensor, target: torch.Tensor,
     """
     t_ok = (target > FOREGROUND).flatten(1).any(dim=1)
     if kind == "o1":
-        lp, p_ok = _log_o1(pred)
+        b = len(pred)   # both rectangles in one host round trip per call
+        area = _rect_areas(torch.cat([pred.detach().float(), target.detach().float()]))
+        lp, p_ok = _log_o1(pred, area[:b])
         with torch.no_grad():
-            lt, _ = _log_o1(target)
+            lt, _ = _log_o1(target, area[b:])
         ok = t_ok & p_ok
     elif kind == "o1_fg":
         # o1 of pred with the target's foreground as its own: the rectangle is the target's
