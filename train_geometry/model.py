@@ -216,6 +216,13 @@ class GeometryHead(nn.Module):
         """(B, grid, grid) dense grid of the (B, hidden, H, W) body features ``h``."""
         return self._to_grid(self._act(self.out(h)))
 
+    def _peak(self, h: torch.Tensor) -> torch.Tensor:
+        """(B,) peak ``M`` >= 0 of the (B, hidden, H, W) body features ``h``, for the heads
+        that predict one (:class:`PeakShapeHead`, :class:`DensePeakHead`: their ``peak``
+        layer, :func:`_peak_layer`): the linear layer on their spatial mean through the
+        head's activation."""
+        return self._act(self.peak(h.float().mean(dim=(2, 3)))[:, 0])
+
     def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """``(grid, peak)``: the (B, grid, grid) thickness and its (B,) peak, here the grid's
         maximum (:class:`PeakShapeHead` predicts the peak itself)."""
@@ -226,12 +233,25 @@ class GeometryHead(nn.Module):
         return self.forward_parts(feat)[0]
 
 
+def _peak_layer(hidden: int, activation: str, beta: float, m0: float) -> nn.Linear:
+    """The linear layer of a head's per-image peak (:meth:`GeometryHead._peak`): ``hidden``
+    pooled body features -> 1, near-zero weights and the bias that makes the peak start at
+    ``m0`` image widths through the head's activation (softplus with ``beta``: its inverse,
+    ``log(expm1(beta m0)) / beta``; ReLU: ``m0``)."""
+    peak = nn.Linear(hidden, 1)
+    nn.init.normal_(peak.weight, std=1e-3)
+    nn.init.constant_(peak.bias, math.log(math.expm1(beta * m0)) / beta
+                      if activation == "softplus" else m0)
+    return peak
+
+
 class PeakShapeHead(GeometryHead):
     """The peak and the shape apart: ``grid = M * shape``.
 
     The body of :class:`GeometryHead` feeds two outputs: the per-image peak ``M`` (B,) >= 0,
     a linear layer on the spatially averaged body features through the head's activation
-    (softplus with ``beta`` / ReLU), and the per-cell ``shape`` (B, grid, grid) in [0, 1],
+    (softplus with ``beta`` / ReLU; :meth:`GeometryHead._peak`), and the per-cell ``shape``
+    (B, grid, grid) in [0, 1],
     ``sigmoid(beta * z)`` of the 1x1 output ``z`` pooled to the grid (``beta`` as for the
     softplus: with a plain sigmoid an output cell moves ``M / 4`` per unit of ``z``, 14 x
     slower than the dense head's softplus, and the masks learn far slower). The grid's
@@ -247,13 +267,9 @@ class PeakShapeHead(GeometryHead):
                  activation: str = "softplus", beta: float = 10.0, normalise: bool = False):
         super().__init__(in_channels, grid, hidden, activation, beta)
         self.normalise = bool(normalise)
-        nn.init.constant_(self.out.bias, 0.0)
-        self.peak = nn.Linear(hidden, 1)
-        nn.init.normal_(self.peak.weight, std=1e-3)
+        nn.init.constant_(self.out.bias, 0.0)   # sigmoid(0) = 0.5: the shape starts at 0.5
         # initial peak in image widths: the grid starts at 0.07 everywhere (shape 0.5 or 1)
-        m0 = 0.07 if self.normalise else 0.14  # softplus^-1(m0) = log(expm1(beta m0)) / beta
-        nn.init.constant_(self.peak.bias, math.log(math.expm1(beta * m0)) / beta
-                          if activation == "softplus" else m0)
+        self.peak = _peak_layer(hidden, activation, beta, 0.07 if self.normalise else 0.14)
 
     def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """``(grid, peak)``: (B, grid, grid) ``peak * shape`` and the (B,) peak ``M``."""
@@ -264,18 +280,14 @@ class PeakShapeHead(GeometryHead):
             shape = shape / shape.amax(dim=(1, 2), keepdim=True).clamp_min(1e-6)
         return m[:, None, None] * shape, m
 
-    def _peak(self, h: torch.Tensor) -> torch.Tensor:
-        """(B,) peak ``M`` >= 0 of the (B, hidden, H, W) body features ``h``: the linear layer on
-        their spatial mean through the head's activation."""
-        return self._act(self.peak(h.float().mean(dim=(2, 3)))[:, 0])
 
-
-class DensePeakHead(PeakShapeHead):
+class DensePeakHead(GeometryHead):
     """The dense head's grid with its scale from a predicted peak: ``grid = M * D / max(D)``.
 
     ``D`` (B, grid, grid) is :class:`GeometryHead`'s own grid (its support and profile, same
-    layers and initialisation) and ``M`` (B,) the peak of :class:`PeakShapeHead` (linear layer on
-    the pooled body features, through the activation). The grid's maximum is exactly ``M``;
+    layers and initialisation) and ``M`` (B,) the peak of :class:`PeakShapeHead` (the same
+    linear layer on the pooled body features, through the activation, :func:`_peak_layer`).
+    The grid's maximum is exactly ``M``;
     the gradient reaches both ``D`` (its profile; its overall scale cancels) and ``M``. At
     initialisation ``D`` is near-constant and ``M`` = 0.07, so the grid starts near 0.07 image
     widths everywhere as the dense head does. ``head="dense_peak"``.
@@ -283,9 +295,8 @@ class DensePeakHead(PeakShapeHead):
 
     def __init__(self, in_channels: int, grid: int, hidden: int = 256,
                  activation: str = "softplus", beta: float = 10.0):
-        super().__init__(in_channels, grid, hidden, activation, beta, normalise=True)
-        # the dense head's start (PeakShapeHead zeroes it for its sigmoid)
-        nn.init.constant_(self.out.bias, 0.0 if activation == "softplus" else 0.07)
+        super().__init__(in_channels, grid, hidden, activation, beta)
+        self.peak = _peak_layer(hidden, activation, beta, 0.07)
 
     def forward_parts(self, feat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """``(grid, peak)``: (B, grid, grid) ``M * D / max(D)`` and the (B,) peak ``M``."""
