@@ -35,7 +35,7 @@ import torch  # noqa: E402
 from shards.objects import read_object  # noqa: E402
 from train_geometry.data import FOREGROUND, LoaderConfig, make_eval_loader  # noqa: E402
 from train_geometry.evaluate import predict_batches  # noqa: E402
-from train_geometry.features import fit_rect  # noqa: E402
+from train_geometry.features import geometric_features  # noqa: E402
 from train_geometry.metrics import volume_errors  # noqa: E402
 from train_geometry.model import load_checkpoint, resolve_device  # noqa: E402
 
@@ -46,14 +46,16 @@ VARIANTS = (("model", "SAM"), ("true", ""), ("model A", "A"), ("model M", "M"),
 
 def factors(pred: np.ndarray, target: np.ndarray):
     """``(S, A, M)`` of ``pred`` and of ``target`` ((G, G) thickness grids; S and M in image
-    widths, A in cells^2), and ``(S, M)`` of ``pred`` over ``target``'s foreground cells;
-    None when either mask has no foreground cell."""
+    widths, A in cells^2; :func:`train_geometry.features.geometric_features`' ``mask_sum``,
+    ``rect_area`` and ``depth``, which it counts in cells), and ``(S, M)`` of ``pred`` over
+    ``target``'s foreground cells; None when either mask has no foreground cell."""
+    g = target.shape[-1]
     out = []
     for m in (pred, target):
-        fg = m > FOREGROUND
-        if not fg.any():
+        f = geometric_features(m)
+        if not f["nonzero"]:
             return None
-        out.append((float(m[fg].sum()), fit_rect(m).area, float(m.max())))
+        out.append((f["mask_sum"] / g, f["rect_area"], f["depth"] / g))
     tf = target > FOREGROUND
     return out[0], out[1], (float(pred[tf].sum()), float(pred[tf].max()))
 
