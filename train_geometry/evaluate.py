@@ -42,7 +42,7 @@ from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, 
 from .metrics import EvalReport, GridMetrics, WorstCases
 from .model import load_checkpoint, resolve_device
 from .skips import describe
-from .tta import tta_predict
+from .tta import check_reduce, tta_predict
 
 __all__ = ["GridMetrics", "evaluate", "predict_batches", "save_worst_cases", "METRICS"]
 
@@ -153,8 +153,7 @@ def _check_eval_args(worst_k, max_samples, batch_size, tta) -> None:
         raise ValueError(f"max_samples must be >= 1, got {max_samples}")
     if int(batch_size) < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if tta not in (None, "median", "mean"):
-        raise ValueError(f"tta must be None, 'median' or 'mean', got {tta!r}")
+    check_reduce(tta, "tta", allow_none=True)
 
 
 def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,

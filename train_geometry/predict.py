@@ -43,7 +43,7 @@ import numpy as np
 from train_geometry.features import (
     FOREGROUND_THRESHOLD, Rect, fit_rect, geometric_features, image2mass_vector,
 )
-from train_geometry.tta import N_TRANSFORMS, tta_predict
+from train_geometry.tta import N_TRANSFORMS, check_reduce, tta_predict
 
 __all__ = [
     "Framing", "DEFAULT_FRAMING", "Prediction", "Predictor", "load_image", "find_foreground",
@@ -423,8 +423,7 @@ class Predictor:
 
         from train_geometry.model import GeometryModel, load_checkpoint, resolve_device
 
-        if reduce not in ("median", "mean"):
-            raise ValueError(f"reduce must be 'median' or 'mean', got {reduce!r}")
+        check_reduce(reduce)
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
         self.device = resolve_device(device)

@@ -17,9 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["N_TRANSFORMS", "dihedral", "dihedral_inverse", "reduce_stack", "tta_predict"]
+__all__ = ["N_TRANSFORMS", "REDUCTIONS", "dihedral", "dihedral_inverse", "reduce_stack",
+           "tta_predict", "check_reduce"]
 
 N_TRANSFORMS = 8
+#: how the aligned predictions are combined (:func:`reduce_stack`), the default first
+REDUCTIONS = ("median", "mean")
 
 
 def _is_torch(x) -> bool:
@@ -71,6 +74,15 @@ def dihedral_inverse(x, k: int):
     return np.rot90(y, -rot, axes=(-2, -1)) if rot else y
 
 
+def check_reduce(reduce, what: str = "reduce", allow_none: bool = False) -> None:
+    """``ValueError`` naming ``what`` unless ``reduce`` is one of :data:`REDUCTIONS` (or
+    ``None`` with ``allow_none``)."""
+    if reduce in REDUCTIONS or (allow_none and reduce is None):
+        return
+    names = [repr(r) for r in ((None,) if allow_none else ()) + REDUCTIONS]
+    raise ValueError(f"{what} must be {', '.join(names[:-1])} or {names[-1]}, got {reduce!r}")
+
+
 def reduce_stack(stack, reduce: str = "median", dim: int = 0):
     """Reduce a stack of aligned predictions along ``dim``.
 
@@ -78,8 +90,7 @@ def reduce_stack(stack, reduce: str = "median", dim: int = 0):
     8 predictions, the mean of the 4th and 5th), not ``torch.median``'s lower middle value.
     ``"mean"`` is the arithmetic mean.
     """
-    if reduce not in ("median", "mean"):
-        raise ValueError(f"reduce must be 'median' or 'mean', got {reduce!r}")
+    check_reduce(reduce)
     if _is_torch(stack):
         if reduce == "mean":
             return stack.mean(dim=dim)

@@ -7,6 +7,8 @@ import json
 import logging
 import os
 
+from train_geometry.tta import REDUCTIONS
+
 log = logging.getLogger(__name__)
 
 HELP = ("evaluate a geometry checkpoint on shard splits (MAE, IoU, per category, volume "
@@ -45,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fg-mean", type=float, default=None,
                    help="silhouette baseline thickness (default: the checkpoint's train_fg_mean)")
     p.add_argument("--max-samples", type=int, default=None)
-    p.add_argument("--tta", nargs="?", const="median", choices=("median", "mean"),
+    p.add_argument("--tta", nargs="?", const=REDUCTIONS[0], choices=REDUCTIONS,
                    default=None,
                    help="score the paper's test-time augmentation: the median (or mean) of "
                         "the predictions on the 8 flips/rotations of each image, as "

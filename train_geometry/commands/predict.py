@@ -10,6 +10,8 @@ import sys
 
 import numpy as np
 
+from train_geometry.tta import REDUCTIONS
+
 HELP = "predict the thickness grid (and geometric features) of objects in photos"
 
 EXAMPLES = """\
@@ -38,7 +40,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     parser.add_argument("--no-tta", action="store_true",
                         help="disable the 8-way flip/rotation test-time augmentation")
-    parser.add_argument("--reduce", choices=("median", "mean"), default="median",
+    parser.add_argument("--reduce", choices=REDUCTIONS, default=REDUCTIONS[0],
                         help="how the 8 TTA predictions are combined (default median)")
     parser.add_argument("--batch-size", type=int, default=16, help="images per forward pass")
     parser.add_argument("--keep-background", action="store_true",
