@@ -356,7 +356,7 @@ def _timm():
     return timm
 
 
-def _nearest_level(reductions, channels, input_size: int, grid: int) -> int:
+def _nearest_level(reductions, input_size: int, grid: int) -> int:
     """Index of the feature level whose map side is nearest ``grid`` (ties: the deeper level)."""
     best, best_d = 0, None
     for i, r in enumerate(reductions):
@@ -431,7 +431,7 @@ def create_geometry_model(
     if size < 8:
         raise ValueError(f"input_size must be >= 8, got {size}")
     if feature_index is None:
-        feature_index = _nearest_level(reductions, channels, size, int(grid))
+        feature_index = _nearest_level(reductions, size, int(grid))
     if not 0 <= feature_index < len(reductions):
         raise ValueError(f"feature_index {feature_index} out of range for {backbone} "
                          f"({len(reductions)} levels)")
