@@ -66,6 +66,7 @@ from shards.grid import area_average
 from shards.cli import opt
 
 from .backgrounds import composite, over_white, random_background
+from .features import FOREGROUND_THRESHOLD
 
 
 __all__ = [
@@ -94,8 +95,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 cv2.setNumThreads(1)  # one core per loader worker
 
-#: thickness above which a grid cell is foreground (image-width units), as in image2mass
-FOREGROUND = 1.0 / 32.0
+#: thickness above which a grid cell is foreground (image-width units), as in image2mass:
+#: :data:`train_geometry.features.FOREGROUND_THRESHOLD`, the one definition
+FOREGROUND = FOREGROUND_THRESHOLD
 
 RGB_FIELDS = tuple(_schema.RGB_FIELDS)
 THICK_KEY = _schema.THICK_FIELD
