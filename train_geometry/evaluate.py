@@ -39,7 +39,7 @@ import torch
 from shards.atomic import atomic_write
 
 from .data import FOREGROUND, LoaderConfig, make_eval_loader, normalize_images, split_info
-from .metrics import EvalReport, GridMetrics, WorstCases
+from .metrics import EvalReport, GridMetrics, ModelAndBaselines, WorstCases
 from .model import load_checkpoint, resolve_device
 from .skips import describe
 from .tta import check_reduce, tta_predict
@@ -115,7 +115,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
             raise ValueError("categories: give at least one category (or None for all)")
     loader = make_eval_loader(dirs, split, lcfg, with_silhouette=True, categories=categories,
                               with_meta=True)
-    metrics = {name: GridMetrics() for name in ("model", "zeros", "silhouette")}
+    metrics = ModelAndBaselines()
     report = EvalReport(worst_k if worst_png else 0)
     worst = WorstCases(worst_k if worst_png else 0)
     skips = _SkipTally(dirs, split, skip_bad)
@@ -135,9 +135,7 @@ def evaluate(checkpoint: str, data_dir: Union[str, Sequence[str]], split: str = 
         "backbone": config.backbone, "input_size": config.input_size, "tta": tta,
         "num_samples": n, "foreground_threshold": FOREGROUND,
         "train_fg_mean": fg_mean,
-        "model": metrics["model"].result(),
-        "baselines": {"zeros": metrics["zeros"].result(),
-                      "silhouette": metrics["silhouette"].result()},
+        **metrics.result(),
         **report.result(),
         **skips.summary(),
     }
@@ -167,11 +165,8 @@ def _score(batches, fg_mean: float, max_samples: Optional[int], metrics, report,
             keep = max_samples - n
             batch = {k: v[:keep] for k, v in batch.items()}
             pred, t = pred[:keep], t[:keep]
-        per = metrics["model"].update(pred, t)
-        metrics["zeros"].update(torch.zeros_like(t), t)
         sil = batch["silhouette"] * fg_mean
-        per = per.tolist()
-        metrics["silhouette"].update(sil, t)
+        per = metrics.update(pred, t, sil).tolist()
         report.update(batch, pred, sil, per)
         for i, e in enumerate(per):
             worst.push(e, lambda: (batch["key"][i], batch["image"][i].numpy(), t[i].numpy(),

@@ -51,8 +51,8 @@ from shards.objects import read_object
 from .data import FOREGROUND
 from .features import geometric_features
 
-__all__ = ["ESTIMATORS", "GridMetrics", "EvalReport", "WorstCases", "occupancy",
-           "volume_errors"]
+__all__ = ["ESTIMATORS", "GridMetrics", "ModelAndBaselines", "EvalReport", "WorstCases",
+           "occupancy", "volume_errors"]
 
 #: Volume estimators, in report order.
 ESTIMATORS = ("model", "true", "silhouette", "lwh")
@@ -112,6 +112,29 @@ class GridMetrics:
         }
 
 
+class ModelAndBaselines:
+    """The :class:`GridMetrics` of one set of views for the model and the two baselines:
+    ``zeros`` (predict nothing) and ``silhouette`` (see :mod:`train_geometry.evaluate`)."""
+
+    def __init__(self):
+        self.metrics = {k: GridMetrics() for k in ("model", "zeros", "silhouette")}
+
+    def update(self, pred, target, silhouette) -> torch.Tensor:
+        """Add a batch: (B, G, G) ``pred``, ``target`` and the silhouette baseline's grids;
+        returns the model's per-sample MAE (B,)."""
+        per = self.metrics["model"].update(pred, target)
+        self.metrics["zeros"].update(torch.zeros_like(target), target)
+        self.metrics["silhouette"].update(silhouette, target)
+        return per
+
+    def result(self) -> Dict[str, Any]:
+        """``{"model": metrics, "baselines": {"zeros": metrics, "silhouette": metrics}}``."""
+        m = self.metrics
+        return {"model": m["model"].result(),
+                "baselines": {"zeros": m["zeros"].result(),
+                              "silhouette": m["silhouette"].result()}}
+
+
 def occupancy(mask: np.ndarray) -> float:
     """o1 of a (G, G) thickness grid (0 for an empty mask)."""
     return float(geometric_features(mask)["o1"])
@@ -161,15 +184,14 @@ class EvalReport:
     """
 
     def __init__(self, worst_k: int = 0):
-        self._new = GridMetrics
         self.worst_k = int(worst_k)
-        self.groups: Dict[str, Dict[str, Any]] = {}
+        self.groups: Dict[str, ModelAndBaselines] = {}
         self.rows: List[Dict[str, Any]] = []
         self.worst: Dict[str, WorstCases] = {}
 
-    def _group(self, name: str):
+    def _group(self, name: str) -> ModelAndBaselines:
         if name not in self.groups:
-            self.groups[name] = {k: self._new() for k in ("model", "zeros", "silhouette")}
+            self.groups[name] = ModelAndBaselines()
         return self.groups[name]
 
     def update(self, batch: Dict[str, Any], pred: torch.Tensor, silhouette: torch.Tensor,
@@ -208,11 +230,8 @@ class EvalReport:
                     float(per_sample_mae[i]),
                     lambda: (batch["key"][i], img.numpy(), ti, pi))
         for name, idx in members.items():
-            g = self._group(name)
             ix = torch.as_tensor(idx)
-            g["model"].update(pred[ix], t[ix])
-            g["zeros"].update(torch.zeros_like(t[ix]), t[ix])
-            g["silhouette"].update(silhouette[ix], t[ix])
+            self._group(name).update(pred[ix], t[ix], silhouette[ix])
 
     # ------------------------------------------------------------------ results
 
@@ -262,10 +281,7 @@ class EvalReport:
         return off
 
     def _summary(self, name: str, rows, keep_ids, offsets) -> Dict[str, Any]:
-        g = self.groups[name]
-        return {"num_samples": len(rows), "model": g["model"].result(),
-                "baselines": {"zeros": g["zeros"].result(),
-                              "silhouette": g["silhouette"].result()},
+        return {"num_samples": len(rows), **self.groups[name].result(),
                 "masks": self._masks(rows),
                 "volume": (self._volume([r for r in rows if id(r) in keep_ids], offsets)
                            if offsets is not None else None)}
