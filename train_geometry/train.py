@@ -183,12 +183,11 @@ class TrainConfig:
         if isinstance(self.data_dir, (list, tuple)):
             object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
         mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
-        for name, allowed in (("optimizer", OPTIMIZERS), ("loss", LOSSES), ("amp", AMP_MODES),
-                              ("sum_kind", SUM_KINDS), ("head", HEADS),
-                              ("val_metric", VAL_METRICS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got "
-                                 f"{getattr(self, name)!r}")
+        for f in dataclasses.fields(self):   # the choices the fields declare (opt(choices=))
+            allowed = f.metadata.get("choices")
+            if allowed and getattr(self, f.name) not in allowed:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(repr, allowed))}, "
+                                 f"got {getattr(self, f.name)!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
         for name in ("sum_weight", "peak_weight"):
