@@ -305,6 +305,22 @@ def _config_loss(pred: torch.Tensor, target: torch.Tensor, peak: torch.Tensor,
                      config.sum_kind, peak, config.peak_weight)
 
 
+def _forward(model: torch.nn.Module, model_config: GeometryConfig, batch: Dict[str, Any],
+             config: "TrainConfig", device: torch.device, amp_dtype
+             ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(pred, target, loss)`` of a batch (the training step's and validation's forward):
+    the batch's images normalised with ``model_config``'s mean/std, ``model`` (the module to
+    call: the DDP / compiled wrapper while training) under autocast with ``amp_dtype``,
+    ``pred`` (B, G, G) float32, ``target`` (B, G, G) on ``device``, :func:`_config_loss`."""
+    x = normalize_images(batch["image"], model_config.mean, model_config.std, device,
+                         config.channels_last)
+    t = batch["target"].to(device, non_blocking=True)
+    with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+        pred, peak = model(x, with_peak=True)
+    pred = pred.float()
+    return pred, t, _config_loss(pred, t, peak.float(), config)
+
+
 def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per-image ``|ln peak - ln max(target)|`` of a (B,) predicted peak against (B, G, G)
     target grids, the peak term of :func:`grid_loss`.
@@ -580,14 +596,8 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
                 budget.add(batch["skipped"], len(batch["key"]), "validation")
             if not batch["key"]:
                 continue
-            x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
-                                 config.channels_last)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                pred, peak = model(x, with_peak=True)
-            pred = pred.float()
-            t = batch["target"].to(device)
-            loss_sum += torch.tensor([_config_loss(pred, t, peak.float(), config).item()
-                                      * len(t), len(t)], dtype=torch.float64)
+            pred, t, loss = _forward(model, model.config, batch, config, device, amp_dtype)
+            loss_sum += torch.tensor([loss.item() * len(t), len(t)], dtype=torch.float64)
             m.update(pred, t)
     m.state = _all_reduce(m.state, world, device)
     loss_sum = _all_reduce(loss_sum, world, device)
@@ -866,13 +876,9 @@ class _Trainer:
     # ------------------------------------------------------------------------------ steps
     def train_step(self, batch: Dict[str, Any]) -> torch.Tensor:
         """One optimizer step on ``batch``; returns the (detached) loss."""
-        c, mcfg = self.config, self.model.config
-        x = normalize_images(batch["image"], mcfg.mean, mcfg.std, self.device, c.channels_last)
-        t = batch["target"].to(self.device, non_blocking=True)
-        with torch.autocast(self.device.type, dtype=self.amp_dtype,
-                            enabled=self.amp_dtype is not None):
-            pred, peak = self.train_model(x, with_peak=True)
-        loss = _config_loss(pred.float(), t, peak.float(), c)
+        c = self.config
+        _, _, loss = _forward(self.train_model, self.model.config, batch, c, self.device,
+                              self.amp_dtype)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:
