@@ -783,8 +783,12 @@ class _Trainer:
             pretrained_file=None if resuming else m.pretrained_file,
             input_size=m.input_size, feature_index=m.feature_index,
             head_channels=m.head_channels, head=c.head)
+        return self._place(model)
+
+    def _place(self, model: GeometryModel) -> GeometryModel:
+        """``model`` moved to the device, in NHWC memory when ``channels_last``."""
         model.to(self.device)
-        if c.channels_last:
+        if self.config.channels_last:
             model.to(memory_format=torch.channels_last)
         return model
 
@@ -867,9 +871,7 @@ class _Trainer:
         """The weights to validate: the EMA weights when EMA is on."""
         if self.ema is None:
             return self.model
-        m = create_geometry_model(config=self.model.config).to(self.device)
-        if self.config.channels_last:
-            m.to(memory_format=torch.channels_last)
+        m = self._place(create_geometry_model(config=self.model.config))
         m.load_state_dict(self.ema.shadow)
         return m
 
