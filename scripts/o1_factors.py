@@ -88,8 +88,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dev = resolve_device(args.device)
-    model, config, _ = load_checkpoint(args.checkpoint, map_location=dev)
-    model.to(dev).eval()
+    model, config, _ = load_checkpoint(args.checkpoint, map_location=dev)  # on dev, eval mode
     lcfg = LoaderConfig(input_size=config.input_size, grid=config.grid, batch_size=32,
                         num_workers=1, augment=False, shuffle_buffer=0)
     loader = make_eval_loader(args.data, args.split, lcfg, with_silhouette=False,
