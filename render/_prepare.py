@@ -179,23 +179,17 @@ def _drop_bad_faces(vertices, faces, scale):
 def _rewind(vertices, faces, manifold, conflict):
     """Consistently wound faces of one body: ``faces`` itself when nothing changes.
 
-    A manifold body goes to trimesh's breadth-first re-winding (:func:`_fix_winding`),
-    except when no edge is used twice in one direction (``conflict`` False): trimesh
-    leaves such a body as it is (``is_winding_consistent``), so it is not asked. Other
-    bodies are re-wound by patches (:func:`_orient_patches`)."""
+    Every body is re-wound by patches (:func:`_orient_patches`), which keeps the
+    orientation of the majority of each patch's faces, except a manifold body in which no
+    edge is used twice in one direction (``conflict`` False): it is consistent as found.
+    (trimesh's breadth-first ``fix_winding``, used here for manifold bodies until the sixth
+    round, keeps the orientation of whichever face it starts from: with a share of the faces
+    flipped, the inner wall of a hollow ball came out facing outwards about as often as
+    not, and the hollow was filled.)"""
     if manifold and not conflict:
         return faces
-    f2 = _fix_winding(vertices, faces) if manifold else _orient_patches(vertices, faces)
+    f2 = _orient_patches(vertices, faces)
     return faces if np.array_equal(f2, faces) else f2
-
-
-def _fix_winding(vertices, faces):
-    """Consistent winding of a manifold body by breadth-first propagation (trimesh)."""
-    import trimesh
-
-    sub = trimesh.Trimesh(vertices, np.array(faces), process=False)  # (faces may be a view)
-    trimesh.repair.fix_winding(sub)
-    return np.asarray(sub.faces, dtype=np.int64)
 
 
 def _orient_patches(vertices, faces):
@@ -786,6 +780,12 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
     cavity's far wall on); it is judged with the winding number instead (it joins
     ``WSOLID``, where it cancels the enclosing body's *w*).
 
+    A closed body of negative volume inside no solid is an inverted wall (a whole mesh,
+    or a part, turned inside out): flipped, it takes the closed bodies inside it along
+    (:func:`_nested_in`), so that orientations relative to it hold: the inner wall of an
+    inverted hollow ball (outwards, positive) becomes its cavity again, a ball inside that
+    cavity a solid.
+
     Returns ``(faces, to_w (nb,) bool)``: the faces, flipped ones reversed, and the
     cavities to judge by the winding number."""
     nb = len(closed)
@@ -803,13 +803,36 @@ def _orient_closed(vertices, faces, body, closed, wsolid, filled, vol, scale, in
         in_closed = _inside_share(vertices, faces, body, neg[cavity], pos[body], scale) >= 0.9
         to_w[neg[cavity][~in_closed]] = True
     flip = neg[~cavity & ~filled[neg]]
-    info["cavities"] = int(cavity.sum())
-    info["flipped"] = int(len(flip))
+    n_cavities = int(cavity.sum())
     if len(flip):
         faces = faces.copy()
         m = np.isin(body, flip)
         faces[m] = faces[m][:, ::-1]
+        inner = _nested_in(vertices, faces, body, flip, solid & ~filled, vol, m, scale)
+        if len(inner):
+            # inside an inverted wall, bodies keep their orientation relative to it (the
+            # winding number's |w| is unchanged): turned with it, the ones that faced
+            # outwards are its cavities, the ones that faced inwards solids inside it
+            n_cavities += int((vol[inner] > 0).sum()) - int(np.isin(inner, neg[cavity]).sum())
+            to_w[inner] = False
+            g = np.isin(body, inner)
+            faces[g] = faces[g][:, ::-1]
+            flip = np.concatenate([flip, inner])
+    info["cavities"] = n_cavities
+    info["flipped"] = int(len(flip))
     return faces, to_w
+
+
+def _nested_in(vertices, faces, body, turned, candidates, vol, mask, scale):
+    """The closed bodies among ``candidates`` ((nb,) bool; not those of ``turned``) that lie
+    inside the bodies ``turned`` (inverted walls just flipped, ``mask`` (nf,) bool their
+    faces in ``faces``): the winding number of those faces exceeds ``W_IN`` at 90 % of
+    their vertices (:func:`_inside_share`). (k,) int64 body indices."""
+    others = np.flatnonzero(candidates & (vol != 0))
+    others = others[~np.isin(others, turned)]
+    if not len(others):
+        return others
+    return others[_inside_share(vertices, faces, body, others, mask, scale) >= 0.9]
 
 
 def _inside_share(vertices, faces, body, bodies, mask, scale):

@@ -152,6 +152,56 @@ def test_hollow_ball_with_one_face_holes_keeps_its_cavity(n_outer, n_inner, fill
     assert tracer.info["cavities"] == 1 and tracer.info["solid_bodies"] == 2, tracer.info
 
 
+def _hollow_ball(r_out=0.5, r_in=0.4, ball=None):
+    """A closed hollow ball (outer wall outwards, inner wall inwards), optionally with a
+    solid ball of radius ``ball`` in its cavity; its volume (of the exact spheres'
+    polyhedra)."""
+    o, i = _sphere(r_out, 3), _sphere(r_in, 3)
+    parts = [(o.vertices, o.faces), (i.vertices, i.faces[:, ::-1])]
+    volume = o.volume - i.volume
+    if ball is not None:
+        b = _sphere(ball, 3)
+        parts.append((b.vertices, b.faces))
+        volume += b.volume
+    off = np.cumsum([0] + [len(v) for v, _ in parts])
+    return trimesh.Trimesh(np.concatenate([v for v, _ in parts]),
+                           np.concatenate([f + k for (_, f), k in zip(parts, off)]),
+                           process=False), volume
+
+
+@pytest.mark.parametrize("ball", [None, 0.25])
+def test_inverted_hollow_ball_keeps_its_cavity(ball):
+    """Every face of a hollow ball (and of a ball in its cavity) reversed: the outer wall
+    is turned and takes the bodies inside it along, so the inner wall stays a cavity and
+    the ball a solid (corpus seeds 38/39's inverted shells were +98 / +164 %: the outer
+    wall flipped alone, the inner one, now facing outwards, taken as a solid)."""
+    mesh, volume = _hollow_ball(ball=ball)
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)
+    tracer = _assert_volume(mesh, volume, views=3)
+    assert tracer.info["cavities"] == 1, tracer.info
+    assert tracer.info["flipped"] == (2 if ball is None else 3), tracer.info
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_hollow_ball_with_a_share_of_faces_flipped_keeps_its_cavity(seed):
+    """A random 30-45 % of a hollow ball's faces reversed: each wall is re-wound to the
+    orientation of the majority of its faces, so the inner wall faces inwards again
+    (trimesh's fix_winding keeps the orientation of the face it starts from: corpus seeds
+    37/39's flipped shells were +130 … +193 %), also as an STL soup."""
+    rng = np.random.default_rng(seed)
+    mesh, volume = _hollow_ball()
+    f = np.array(mesh.faces)
+    sel = rng.random(len(f)) < rng.uniform(0.3, 0.45)
+    f[sel] = f[sel][:, ::-1]
+    if seed % 2:  # every vertex split (float32), as an STL file stores it
+        v = mesh.vertices[f].reshape(-1, 3).astype(np.float32)
+        mesh = trimesh.Trimesh(v, np.arange(len(v)).reshape(-1, 3), process=False)
+    else:
+        mesh = trimesh.Trimesh(mesh.vertices, f, process=False)
+    tracer = _assert_volume(mesh, volume, views=2, seed=seed)
+    assert tracer.info["cavities"] == 1, tracer.info
+
+
 def test_holes_touching_each_other_non_simple_boundary():
     # two holes sharing one vertex: the boundary passes twice through it (not a simple loop)
     sphere = _sphere()
