@@ -152,6 +152,65 @@ def test_hollow_ball_with_one_face_holes_keeps_its_cavity(n_outer, n_inner, fill
     assert tracer.info["cavities"] == 1 and tracer.info["solid_bodies"] == 2, tracer.info
 
 
+def _damaged_hollow_ball(damage, seed, radii=(0.5, 0.35)):
+    """An icosphere hollow ball (subdivision 4; spheres of ``radii``, alternately facing
+    out and in: a third is a ball in the cavity) damaged as corpus class ``soup_mixed``
+    does, on every wall: ``"inverted"`` (every face reversed), ``"flipped"`` (20-50 % of
+    the faces reversed, the walls re-wound by the repair), ``"soup_mixed"`` (1-3
+    single-face holes in each wall, 20-50 % flipped, every vertex split as in an STL
+    file)."""
+    rng = np.random.default_rng(seed)
+    walls = [trimesh.creation.icosphere(subdivisions=4, radius=r) for r in radii]
+    n = len(walls[0].faces)
+    keep = np.ones(n * len(walls), bool)
+    if damage == "soup_mixed":
+        for k in range(len(walls)):
+            keep[k * n + rng.choice(n, int(rng.integers(1, 4)), replace=False)] = False
+    v = np.concatenate([w.vertices for w in walls])
+    f = np.concatenate([w.faces[:, ::(-1) ** k] + k * len(w.vertices)
+                        for k, w in enumerate(walls)])[keep]
+    if damage == "inverted":
+        f = f[:, ::-1]
+    else:
+        sel = rng.random(len(f)) < rng.uniform(0.2, 0.5)
+        f[sel] = f[sel][:, ::-1]
+    if damage == "soup_mixed":
+        v, f = v[f].reshape(-1, 3).astype(np.float32), np.arange(3 * len(f)).reshape(-1, 3)
+    return trimesh.Trimesh(v, f, process=False)
+
+
+@pytest.mark.parametrize("damage,seed,radii", [("inverted", 0, (0.5, 0.35))]
+                         + [("flipped", s, (0.5, 0.35)) for s in range(3)]
+                         + [("soup_mixed", s, (0.5, 0.35)) for s in range(6)]
+                         + [(d, 0, (0.5, 0.35, 0.2)) for d in ("inverted", "flipped")])
+def test_damaged_hollow_ball_keeps_its_cavity(damage, seed, radii):
+    """The walls of a hollow ball whose orientation the file does not give (re-wound by
+    the repair, whole walls inside out) are oriented by their nesting: the inner wall is a
+    cavity (a ball in it a solid), volume 4/3 pi (R^3 - r^3 (+ r_ball^3)) within 2 %
+    (corpus seeds 19, 20 and 32, class ``soup_mixed``: +43 … +400 %, the inner wall
+    counted as a solid ball)."""
+    mesh = _damaged_hollow_ball(damage, seed, radii)
+    volume = 4.0 / 3.0 * np.pi * sum((-1) ** k * r ** 3 for k, r in enumerate(radii))
+    tracer = Tracer(mesh)
+    for rot in _rotations(2, seed):
+        got, _ = _ortho_volume(tracer, mesh, rot)
+        assert got == pytest.approx(volume, rel=TOL), (got / volume - 1, tracer.info)
+    assert tracer.info["solid_bodies"] == len(radii) and tracer.info["shell_bodies"] == 0, \
+        tracer.info
+    assert tracer.info["cavities"] == 1, tracer.info
+
+
+def test_ball_inside_a_ball_as_found_stays_solid():
+    """A closed ball inside another, both facing out as found (a part sunk in another):
+    not a cavity, the union's volume; inside out as a whole, the same."""
+    o = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    i = trimesh.creation.icosphere(subdivisions=4, radius=0.3)
+    f = np.concatenate([o.faces, i.faces + len(o.vertices)])
+    for faces in (f, f[:, ::-1]):
+        mesh = trimesh.Trimesh(np.concatenate([o.vertices, i.vertices]), faces, process=False)
+        _assert_volume(mesh, o.volume, views=2)
+
+
 def _hollow_ball(r_out=0.5, r_in=0.4, ball=None):
     """A closed hollow ball (outer wall outwards, inner wall inwards), optionally with a
     solid ball of radius ``ball`` in its cavity; its volume (of the exact spheres'
