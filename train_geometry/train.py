@@ -183,12 +183,11 @@ class TrainConfig:
         if isinstance(self.data_dir, (list, tuple)):
             object.__setattr__(self, "data_dir", tuple(os.fspath(d) for d in self.data_dir))
         mixing.parse_sources(self.data_dir)  # clear errors on bad PATH:WEIGHT specs
-        for name, allowed in (("optimizer", OPTIMIZERS), ("loss", LOSSES), ("amp", AMP_MODES),
-                              ("sum_kind", SUM_KINDS), ("head", HEADS),
-                              ("val_metric", VAL_METRICS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got "
-                                 f"{getattr(self, name)!r}")
+        for f in dataclasses.fields(self):   # the choices the fields declare (opt(choices=))
+            allowed = f.metadata.get("choices")
+            if allowed and getattr(self, f.name) not in allowed:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(repr, allowed))}, "
+                                 f"got {getattr(self, f.name)!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
         for name in ("sum_weight", "peak_weight"):
@@ -306,6 +305,22 @@ def _config_loss(pred: torch.Tensor, target: torch.Tensor, peak: torch.Tensor,
                      config.sum_kind, peak, config.peak_weight)
 
 
+def _forward(model: torch.nn.Module, model_config: GeometryConfig, batch: Dict[str, Any],
+             config: "TrainConfig", device: torch.device, amp_dtype
+             ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(pred, target, loss)`` of a batch (the training step's and validation's forward):
+    the batch's images normalised with ``model_config``'s mean/std, ``model`` (the module to
+    call: the DDP / compiled wrapper while training) under autocast with ``amp_dtype``,
+    ``pred`` (B, G, G) float32, ``target`` (B, G, G) on ``device``, :func:`_config_loss`."""
+    x = normalize_images(batch["image"], model_config.mean, model_config.std, device,
+                         config.channels_last)
+    t = batch["target"].to(device, non_blocking=True)
+    with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+        pred, peak = model(x, with_peak=True)
+    pred = pred.float()
+    return pred, t, _config_loss(pred, t, peak.float(), config)
+
+
 def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per-image ``|ln peak - ln max(target)|`` of a (B,) predicted peak against (B, G, G)
     target grids, the peak term of :func:`grid_loss`.
@@ -321,26 +336,38 @@ def peak_log_error(peak: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tens
     return torch.where(ok, err, torch.zeros_like(err)), ok
 
 
-def _log_o1(grid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def _rect_areas(grids: torch.Tensor) -> torch.Tensor:
+    """Area ``A`` of the minimum-area rectangle around each grid's foreground cells
+    (:func:`train_geometry.features.fit_rect`, cells^2), 0 where there is none.
+
+    ``grids`` (N, G, G) -> (N,) float64 on ``grids``' device. ``A`` is OpenCV's
+    ``minAreaRect`` (rotating calipers on the hull of the cell corners): it runs on the CPU,
+    so the grids cross to the host in one copy (one device sync) and the areas come back in
+    one. A device version would not give ``fit_rect``'s numbers to the bit, and ``A`` depends
+    only on which cells cross the threshold.
+    """
+    host = grids.detach().float().cpu().numpy()
+    area = [(r.area if r is not None else 0.0) for r in map(fit_rect, host)]
+    return torch.tensor(area, dtype=torch.float64).to(grids.device)
+
+
+def _log_o1(grid: torch.Tensor, area: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """``ln o1`` of each (G, G) grid of ``grid`` (B, G, G) and whether it is defined (B,) bool.
 
     ``o1 = S / (A * M)`` as in :func:`train_geometry.features.geometric_features`: ``S`` the
-    sum of the foreground cells (``> 1/32``), ``M`` the maximum, both in cells (x G), ``A`` the
-    area of the minimum-area rectangle around the foreground cells
-    (:func:`train_geometry.features.fit_rect`). ``A`` depends on which cells cross the
-    threshold, not smoothly on their values: it is computed on the CPU and enters as a
-    constant, so the gradient flows through ``S`` (up on every foreground cell) and ``M``
-    (down on the maximum cell). Undefined (False, value 0) where no cell is foreground.
+    sum of the foreground cells (``> 1/32``), ``M`` the maximum, both in cells (x G), ``A``
+    (``area`` (B,), :func:`_rect_areas`) the area of the minimum-area rectangle around the
+    foreground cells. ``A`` depends on which cells cross the threshold, not smoothly on their
+    values: it enters as a constant, so the gradient flows through ``S`` (up on every
+    foreground cell) and ``M`` (down on the maximum cell). Undefined (False, value 0) where no
+    cell is foreground.
     """
     g = grid.shape[-1]
     fg = grid > FOREGROUND
     ok = fg.flatten(1).any(dim=1)
     s = (grid * fg).sum(dim=(1, 2)) * g
     m = grid.amax(dim=(1, 2)) * g
-    host = grid.detach().float().cpu().numpy()
-    area = [(r.area if r is not None else 0.0) for r in
-            (fit_rect(host[i]) if bool(ok[i]) else None for i in range(len(host)))]
-    a = torch.tensor(area, dtype=grid.dtype, device=grid.device)
+    a = area.to(grid.dtype)
     tiny = torch.finfo(grid.dtype).tiny
     lo = torch.log(s.clamp_min(tiny)) - torch.log(a.clamp_min(tiny)) - torch.log(m.clamp_min(tiny))
     return torch.where(ok, lo, torch.zeros_like(lo)), ok
@@ -367,9 +394,11 @@ def volume_log_error(pred: torch.Tensor, target: torch.Tensor,
     """
     t_ok = (target > FOREGROUND).flatten(1).any(dim=1)
     if kind == "o1":
-        lp, p_ok = _log_o1(pred)
+        b = len(pred)   # both rectangles in one host round trip per call
+        area = _rect_areas(torch.cat([pred.detach().float(), target.detach().float()]))
+        lp, p_ok = _log_o1(pred, area[:b])
         with torch.no_grad():
-            lt, _ = _log_o1(target)
+            lt, _ = _log_o1(target, area[b:])
         ok = t_ok & p_ok
     elif kind == "o1_fg":
         # o1 of pred with the target's foreground as its own: the rectangle is the target's
@@ -567,14 +596,8 @@ def validate(model: GeometryModel, config: TrainConfig, lcfg: LoaderConfig, rank
                 budget.add(batch["skipped"], len(batch["key"]), "validation")
             if not batch["key"]:
                 continue
-            x = normalize_images(batch["image"], model.config.mean, model.config.std, device,
-                                 config.channels_last)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                pred, peak = model(x, with_peak=True)
-            pred = pred.float()
-            t = batch["target"].to(device)
-            loss_sum += torch.tensor([_config_loss(pred, t, peak.float(), config).item()
-                                      * len(t), len(t)], dtype=torch.float64)
+            pred, t, loss = _forward(model, model.config, batch, config, device, amp_dtype)
+            loss_sum += torch.tensor([loss.item() * len(t), len(t)], dtype=torch.float64)
             m.update(pred, t)
     m.state = _all_reduce(m.state, world, device)
     loss_sum = _all_reduce(loss_sum, world, device)
@@ -760,8 +783,12 @@ class _Trainer:
             pretrained_file=None if resuming else m.pretrained_file,
             input_size=m.input_size, feature_index=m.feature_index,
             head_channels=m.head_channels, head=c.head)
+        return self._place(model)
+
+    def _place(self, model: GeometryModel) -> GeometryModel:
+        """``model`` moved to the device, in NHWC memory when ``channels_last``."""
         model.to(self.device)
-        if c.channels_last:
+        if self.config.channels_last:
             model.to(memory_format=torch.channels_last)
         return model
 
@@ -844,22 +871,16 @@ class _Trainer:
         """The weights to validate: the EMA weights when EMA is on."""
         if self.ema is None:
             return self.model
-        m = create_geometry_model(config=self.model.config).to(self.device)
-        if self.config.channels_last:
-            m.to(memory_format=torch.channels_last)
+        m = self._place(create_geometry_model(config=self.model.config))
         m.load_state_dict(self.ema.shadow)
         return m
 
     # ------------------------------------------------------------------------------ steps
     def train_step(self, batch: Dict[str, Any]) -> torch.Tensor:
         """One optimizer step on ``batch``; returns the (detached) loss."""
-        c, mcfg = self.config, self.model.config
-        x = normalize_images(batch["image"], mcfg.mean, mcfg.std, self.device, c.channels_last)
-        t = batch["target"].to(self.device, non_blocking=True)
-        with torch.autocast(self.device.type, dtype=self.amp_dtype,
-                            enabled=self.amp_dtype is not None):
-            pred, peak = self.train_model(x, with_peak=True)
-        loss = _config_loss(pred.float(), t, peak.float(), c)
+        c = self.config
+        _, _, loss = _forward(self.train_model, self.model.config, batch, c, self.device,
+                              self.amp_dtype)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:
