@@ -8,8 +8,11 @@ or a ``with`` block.
 
 Each view takes two passes over the same uploaded geometry:
 
-* a colour pass, multisampled (4x MSAA on EGL): anti-aliased ``rgb`` and the coverage
-  ``mask`` (the alpha channel, 0..255; 64/128/191 are partial coverage);
+* a colour pass, anti-aliased as :attr:`SceneOptions.antialias` says: ``'ssaa2'`` (the
+  default) renders 2W x 2H pixels without multisampling and averages each 2 x 2 block,
+  ``'msaa4'`` renders W x H with pyrender's 4x MSAA; both give ``rgb`` and the coverage
+  ``mask`` (the alpha channel, 0..255; 64/128/191 are partial coverage). Only the colour
+  buffer is read back (pyrender also reads and linearises the depth buffer, unused here);
 * a single-sample depth pass (pyrender's segmentation pass, which disables
   multisampling) giving ``depth`` sampled at pixel **centres** -- the same rays as
   :meth:`render.camera.Camera.rays`, so ``depth > 0`` equals the ray caster's hit mask.
@@ -260,6 +263,69 @@ def _delete_offscreen(offscreen) -> None:
     offscreen._platform = None
 
 
+#: Samples of pyrender's multisampled main framebuffer (hard-coded in
+#: ``Renderer._configure_main_framebuffer``).
+PYRENDER_MSAA_SAMPLES = 4
+
+
+def _install_framebuffer_hooks(renderer) -> None:
+    """Two per-instance hooks on the ``pyrender.Renderer`` of an :class:`RGBRenderer`.
+
+    * ``renderer._thickgen_samples`` (set before each render) is the sample count of the
+      main framebuffer: pyrender's is always 4; 0 (no multisampling, for ``'ssaa2'``)
+      re-specifies the storage of its two multisampled renderbuffers after pyrender has
+      configured them (the framebuffer keeps its attachments).
+    * The colour pass reads the colour buffer only: pyrender's ``_read_main_framebuffer``
+      also blits, reads and linearises the depth buffer, which the colour pass discards
+      (``SEG`` and depth-only passes keep pyrender's own read).
+    """
+    from OpenGL import GL
+    from pyrender.constants import RenderFlags
+
+    cls = type(renderer)
+    renderer._thickgen_samples = PYRENDER_MSAA_SAMPLES
+    renderer._thickgen_fb = (None, PYRENDER_MSAA_SAMPLES)  # (framebuffer, dims), samples
+
+    def configure_main_framebuffer():
+        cls._configure_main_framebuffer(renderer)
+        fb = (renderer._main_fb_ms, renderer._main_fb_dims)
+        have = renderer._thickgen_fb[1] if renderer._thickgen_fb[0] == fb else PYRENDER_MSAA_SAMPLES
+        want = renderer._thickgen_samples
+        if have != want:
+            w, h = renderer._main_fb_dims
+            for rb, fmt in ((renderer._main_cb_ms, GL.GL_RGBA),
+                            (renderer._main_db_ms, GL.GL_DEPTH_COMPONENT24)):
+                GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+                GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, want, fmt, w, h)
+        renderer._thickgen_fb = (fb, want)
+
+    def read_main_framebuffer(scene, flags):
+        if flags & (RenderFlags.SEG | RenderFlags.DEPTH_ONLY) or not flags & RenderFlags.RGBA:
+            return cls._read_main_framebuffer(renderer, scene, flags)
+        w, h = renderer._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb_ms)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, renderer._main_fb)
+        GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_LINEAR)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb)
+        buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
+        return np.flip(np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 4), axis=0), None
+
+    renderer._configure_main_framebuffer = configure_main_framebuffer
+    renderer._read_main_framebuffer = read_main_framebuffer
+
+
+def _box_average(color: np.ndarray, s: int) -> np.ndarray:
+    """(s H, s W, C) uint8 -> (H, W, C) uint8: the mean of each s x s block, rounded half up
+    (for s = 2 a coverage mask of 0/255 sub-samples becomes 0, 64, 128, 191 or 255, the levels
+    of 4x MSAA). A sum of s * s strided views in uint16 (5x faster than a reduction over
+    the block axes at 512^2)."""
+    c = np.asarray(color, dtype=np.uint16)
+    total = sum(c[i::s, j::s] for i in range(s) for j in range(s))
+    total += (s * s) // 2
+    total //= s * s
+    return total.astype(np.uint8)
+
+
 class _CacheEntry:
     __slots__ = ("color_mesh", "depth_mesh", "bounds", "looks")
 
@@ -348,6 +414,7 @@ class RGBRenderer:
             shader_dir = _patched_shader_dir()
             if shader_dir is not None:
                 self._offscreen._renderer._program_cache = ShaderProgramCache(shader_dir)
+            _install_framebuffer_hooks(self._offscreen._renderer)
             log.debug("created pyrender OffscreenRenderer (%s)", self._platform)
         self._offscreen.viewport_width = width
         self._offscreen.viewport_height = height
@@ -420,9 +487,10 @@ class RGBRenderer:
             raise ValueError(f"pyrender draws at most {MAX_N_LIGHTS} directional lights, "
                              f"got {n_lights} (SceneOptions.light_intensities > 0)")
         W, H = camera.width, camera.height
+        ss = 2 if options.antialias == "ssaa2" else 1
         self._recycle_if_needed()
         entry = self._meshes(mesh, options)
-        r = self._ensure(W, H)
+        r = self._ensure(W * ss, H * ss)
 
         near, far = _clip_range(entry.bounds, camera)
         gains = np.asarray(options.color_gains) * options.exposure
@@ -440,9 +508,14 @@ class RGBRenderer:
 
         entry.depth_mesh.is_visible = False
         entry.color_mesh.is_visible = True
+        r._renderer._thickgen_samples = 0 if ss > 1 else PYRENDER_MSAA_SAMPLES
         color, _ = r.render(scene, pyrender.RenderFlags.RGBA)
+        if ss > 1:
+            color = _box_average(color, ss)
         depth = None
         if want_depth:
+            r._renderer._thickgen_samples = PYRENDER_MSAA_SAMPLES
+            r.viewport_width, r.viewport_height = W, H
             entry.depth_mesh.is_visible = True
             _, depth = r.render(scene, pyrender.RenderFlags.SEG,
                                 seg_node_map={depth_node: (255, 255, 255)})

@@ -15,7 +15,8 @@ import numpy as np
 
 from .materials import SHADINGS
 
-__all__ = ["SceneOptions", "sample_scene_options", "kelvin_to_rgb", "DEFAULT_RANGES"]
+__all__ = ["SceneOptions", "sample_scene_options", "kelvin_to_rgb", "DEFAULT_RANGES",
+           "ANTIALIAS"]
 
 
 def kelvin_to_rgb(kelvin: float) -> np.ndarray:
@@ -84,6 +85,16 @@ class SceneOptions:
     shading : {'auto', 'smooth', 'flat'}
         'auto' is smooth except across creases sharper than ~35 degrees.
     light_frame : {'camera', 'world'}
+    antialias : {'ssaa2', 'msaa4'}
+        How the pyrender backend anti-aliases (:data:`ANTIALIAS`): ``'ssaa2'`` renders
+        2 x 2 sub-pixels per pixel without multisampling and box-averages them (every
+        sub-sample shaded, like the ray-cast backend's 2 x 2 rays); ``'msaa4'`` is
+        pyrender's 4x MSAA, the renderer's behaviour before ``'ssaa2'``. Both give a
+        coverage ``mask`` in quarters (0, 64, 128, 191, 255). On llvmpipe at 256^2
+        ``'ssaa2'`` is 1.75x faster on meshes with many triangles per pixel (262k faces:
+        99 -> 57 ms per view), as fast at ~16k faces and 0.74x as fast on the ~4k-face
+        built-in solids (11 -> 14 ms; docs/rgb.md, "Anti-aliasing: ssaa2 and msaa4"). The
+        ray-cast backend ignores it (its own ``samples``).
     """
 
     light_directions: Tuple[Tuple[float, float, float], ...] = (
@@ -100,6 +111,7 @@ class SceneOptions:
     two_sided: bool = True
     shading: str = "auto"
     light_frame: str = "camera"
+    antialias: str = "ssaa2"
 
     def __post_init__(self):
         dirs = tuple(_tuple3(d, "light direction") for d in self.light_directions)
@@ -135,6 +147,8 @@ class SceneOptions:
             raise ValueError("roughness and metallic must be in [0, 1]")
         if self.shading not in SHADINGS:
             raise ValueError(f"shading must be one of {SHADINGS}, got {self.shading!r}")
+        if self.antialias not in ANTIALIAS:
+            raise ValueError(f"antialias must be one of {ANTIALIAS}, got {self.antialias!r}")
         if self.light_frame not in ("camera", "world"):
             raise ValueError(f"light_frame must be 'camera' or 'world', got {self.light_frame!r}")
         for name, value in (("light_directions", dirs), ("light_intensities", inten),
@@ -176,6 +190,10 @@ class SceneOptions:
         return (self.two_sided, self.shading)
 
 
+#: :attr:`SceneOptions.antialias` values: 2 x 2 supersampling (the default), pyrender's 4x MSAA.
+ANTIALIAS = ("ssaa2", "msaa4")
+
+
 #: Default sampling ranges of :func:`sample_scene_options` (``(low, high)`` uniform).
 DEFAULT_RANGES: Dict[str, Any] = {
     "n_lights": (1, 3),              # directional lights (integers, inclusive)
@@ -200,6 +218,7 @@ DEFAULT_RANGES: Dict[str, Any] = {
     "background": (1.0, 1.0, 1.0),
     "two_sided": True,
     "shading": "auto",
+    "antialias": "ssaa2",            # fixed, not drawn (SceneOptions.antialias)
 }
 
 
@@ -282,4 +301,5 @@ def sample_scene_options(rng: np.random.Generator, **ranges) -> SceneOptions:
                         light_temperatures=tuple(temps), ambient=ambient,
                         background=r["background"], exposure=exposure, color_gains=gains,
                         palette_color=pal, roughness=roughness, metallic=metallic,
-                        two_sided=bool(r["two_sided"]), shading=r["shading"])
+                        two_sided=bool(r["two_sided"]), shading=r["shading"],
+                        antialias=r["antialias"])

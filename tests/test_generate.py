@@ -915,9 +915,15 @@ def test_config_nests_sample_settings_with_a_stable_flat_form():
     cfg = GenerateConfig.from_dict(flat)
     assert isinstance(cfg.sample, SampleConfig) and cfg.sample.rgb_size == 64
     assert cfg.sample.view.fov_range == (30.0, 40.0) and not hasattr(cfg, "rgb_size")
-    assert cfg.fingerprint() == "d2f594cd90ef0b8b74fcfbdeb6cff8f3c578287fa1e7d26df59e9c10805e1c92"
-    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+    # configs of before the antialias key rendered msaa4: with it they keep their fingerprints
+    # (and their folders resume); the default ssaa2 renders other images, other fingerprints
+    assert cfg.with_(antialias="msaa4").fingerprint() == \
+        "d2f594cd90ef0b8b74fcfbdeb6cff8f3c578287fa1e7d26df59e9c10805e1c92"
+    assert GenerateConfig(source="solids", out="/x").with_(antialias="msaa4").fingerprint() == \
         "4ebe0061dc2c74e0350998149ce2f1073f79c3d257aa2a8204c91117c360827a"
+    assert cfg.fingerprint() == "52ea924bd87f0c89434af1c007eba7572e2836d6ca008e7dbaba077b54d563ff"
+    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+        "53fe5ac0351ca6595450fdc7a687ab52cc402cbcf447a26946c152072b20e5b8"
     d = cfg.to_dict()
     assert "sample" not in d and d["rgb_size"] == 64 and d["view"]["fov_range"] == [30.0, 40.0]
     assert GenerateConfig.from_dict(d) == cfg
@@ -958,11 +964,48 @@ def test_plan_fingerprints_are_stable():
     from thickgen.plan import plan_shards, resolve_source, select_records
 
     cfg = GenerateConfig.from_dict(dict(source="solids", out="/x", num_samples=40,
-                                        samples_per_shard=10, seed=3))
+                                        samples_per_shard=10, seed=3, antialias="msaa4"))
     plans = plan_shards(cfg, select_records(resolve_source(cfg.source), cfg))
     assert cfg.fingerprint() == "5d5c29c8ad75bfc6283679ffd70bc01b1bd17e43cd02d1e24501e4a47e835974"
     assert [p.fingerprint[:16] for p in plans] == [
         "05900a7472b1269f", "f71a5c5657d5c763", "4f8922f9f46a8125", "a65506bec3fa00ce"]
+    # integ's code rendered msaa4 (the key did not exist); the default ssaa2 rebuilds
+    new = cfg.with_(antialias="ssaa2")
+    assert new.fingerprint() != cfg.fingerprint()
+    assert all(p.fingerprint != q.fingerprint for p, q in
+               zip(plans, plan_shards(new, select_records(resolve_source(new.source), new))))
+
+
+def test_a_folder_saved_before_antialias_resumes_with_msaa4_only(tmp_path):
+    """A ``config-{split}.json`` written before the ``antialias`` key (its shards rendered with
+    4x MSAA) reads back as ``msaa4``: ``--antialias msaa4`` resumes the folder, the default
+    ``ssaa2`` (other images) is refused naming the key, also when the old file is given as
+    ``--config``."""
+    from shards.cli import build_parser
+    from thickgen import cli, runstate as rs
+    from thickgen.commands.generate import config_from_args
+
+    parse = build_parser(cli.COMMANDS, "thickgen", "t").parse_args
+    out = str(tmp_path)
+    cfg = GenerateConfig.from_dict(dict(source="solids", out=out, num_samples=4,
+                                        samples_per_shard=2))
+    old = cfg.with_(antialias="msaa4")
+    flat = old.to_dict()
+    del flat["antialias"]  # what the code before wrote
+    os.makedirs(rs.state_dir(out))
+    with open(rs.config_path(out, "train"), "w") as f:
+        json.dump(dict(flat, config_sha256=old.fingerprint()), f)
+    assert rs.load_saved_config(out, "train") == old
+    assert rs.save_config(old) == rs.config_path(out, "train")
+    with pytest.raises(ValueError, match=r"different configuration \(differs in \['antialias'\]\)"):
+        rs.save_config(cfg)
+    args = parse(["generate", "--config", rs.config_path(out, "train")])
+    assert config_from_args(args).sample.antialias == "msaa4"
+    # a plain config file without the key gets the default
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps(flat))
+    args = parse(["generate", "--config", str(plain)])
+    assert config_from_args(args).sample.antialias == "ssaa2"
 
 
 def test_runstate_is_one_api_for_driver_and_workers(tmp_path):

@@ -42,7 +42,8 @@ def test_every_config_field_has_a_flag_with_the_dataclass_default(capsys):
                  "--view-distribution", "--azimuth LO,HI", "--elevation LO,HI", "--roll LO,HI",
                  "--fov LO,HI", "--orthographic-prob", "--fill LO,HI", "--allow-cutoff",
                  "--up X,Y,Z", "--source-option KEY=VALUE", "--strict-materials", "--workers",
-                 "--shard-range", "--dry-run", "--no-progress", "examples:"):
+                 "--shard-range", "--dry-run", "--no-progress", "--antialias {ssaa2,msaa4}",
+                 "examples:"):
         assert flag in text, flag
     lo, hi = ViewConfig().fov_range
     assert f"vertical field of view, degrees (default: {lo},{hi})" in text
@@ -51,14 +52,21 @@ def test_every_config_field_has_a_flag_with_the_dataclass_default(capsys):
 
 
 def test_flags_give_the_configs_the_hand_written_parser_gave():
-    """Fingerprints computed with the hand-written parser (before the bridge)."""
-    c = config_from_args(_parse("solids:5", "--out", "/o", "--num-samples", "30", "--seed", "2",
-                                "--rgb-size", "64", "--thickness-size", "38"))
+    """Fingerprints computed with the hand-written parser (before the bridge), which rendered
+    with pyrender's 4x MSAA: ``--antialias msaa4`` gives them (the default ``ssaa2`` renders
+    other images, so its fingerprints differ)."""
+    args = ("solids:5", "--out", "/o", "--num-samples", "30", "--seed", "2", "--rgb-size", "64",
+            "--thickness-size", "38")
+    c = config_from_args(_parse(*args, "--antialias", "msaa4"))
     assert c.to_dict() == dict(GenerateConfig().to_dict(), source="solids:5", out="/o",
-                               num_samples=30, seed=2, rgb_size=64, thickness_size=38)
+                               num_samples=30, seed=2, rgb_size=64, thickness_size=38,
+                               antialias="msaa4")
     assert c.fingerprint() == "0b3d0ceaaea9fe1e637b1eb56ccafaf077776e2a94caf7ea5e20e5b5d35bae05"
+    default = config_from_args(_parse(*args))
+    assert default.sample.antialias == "ssaa2" and default.fingerprint() != c.fingerprint()
     c = config_from_args(_parse(
-        "meshes:/m", "--out", "/o", "--views-per-model", "3", "--max-models", "7", "--split",
+        "meshes:/m", "--out", "/o", "--antialias", "msaa4", "--views-per-model", "3",
+        "--max-models", "7", "--split",
         "val", "--source-split", "all", "--source-option", "n=5", "--strict-materials",
         "--image-format", "jpg", "--jpeg-quality", "80", "--samples-per-shard", "50",
         "--model-timeout", "12.5", "--view-distribution", "sphere", "--azimuth", "0,90",
@@ -71,7 +79,8 @@ def test_flags_give_the_configs_the_hand_written_parser_gave():
         GenerateConfig().to_dict(), source="meshes:/m", out="/o", views_per_model=3,
         max_models=7, split="val", source_split=None,
         source_options={"n": 5, "prepare": {"strict_materials": True}}, image_format="jpg",
-        jpeg_quality=80, samples_per_shard=50, model_timeout_s=12.5, view=view)
+        jpeg_quality=80, samples_per_shard=50, model_timeout_s=12.5, view=view,
+        antialias="msaa4")
     assert c.fingerprint() == "7ad887c7ae2f6bdec5f72d11c9d605fe59c644c2973eeafa4263a81aaa93420f"
 
 

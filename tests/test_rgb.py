@@ -7,6 +7,7 @@ texture/colour means for materials. Images are small (48-97 px) to keep this fas
 import gc
 import json
 import os
+from dataclasses import replace as dataclass_replace
 
 import numpy as np
 import pytest
@@ -765,3 +766,94 @@ def test_cull_test_is_kept_on_the_part_until_its_geometry_changes():
     sheet = trimesh.creation.box()
     sheet.update_faces(np.arange(12) != 0)
     assert is_closed_outward(sheet) is False
+
+
+def test_ssaa2_coverage_is_the_share_of_2x2_sub_pixel_centres():
+    """``antialias='ssaa2'`` (the default): the mask of an L of two axis-aligned rectangles
+    whose edges lie at known sub-pixel positions is exactly the share of each pixel's 2 x 2
+    sub-pixel centres (at 1/4 and 3/4 of the pixel) inside the L, in quarters 0/64/128/191/255;
+    the colour is the flat colour of the ambient-lit L where covered (the same as with
+    ``'msaa4'``) and the sub-sample mean with the white background on the edges."""
+    n = 16
+    cam = Camera.orthographic(n, n, 0.5, 0.5, look_at([0, 0, 2.0]))  # 1/16 world per pixel
+    # rectangles (x0, x1, y0, y1) in pixels from the left / top: an L with a concave corner
+    rects = [(3.4, 11.6, 5.6, 9.9), (7.6, 11.6, 2.6, 5.6)]
+    verts, faces = [], []
+    for x0, x1, y0, y1 in rects:
+        w = lambda x, y: (-0.5 + x / n, 0.5 - y / n, 0.0)  # noqa: E731
+        k = len(verts)
+        verts += [w(x0, y1), w(x1, y1), w(x1, y0), w(x0, y0)]
+        faces += [[k, k + 1, k + 2], [k, k + 2, k + 3]]
+    shape = trimesh.Trimesh(np.array(verts), np.array(faces), process=False)
+    shape.visual.face_colors = [200, 60, 30, 255]
+    sub = (np.arange(2 * n) + 0.5) / 2  # sub-pixel centres in pixels
+    inside = np.zeros((2 * n, 2 * n), bool)
+    for x0, x1, y0, y1 in rects:
+        inside |= ((sub > y0) & (sub < y1))[:, None] & ((sub > x0) & (sub < x1))[None, :]
+    share = inside.reshape(n, 2, n, 2).mean(axis=(1, 3))
+    want = np.round(share * 255).astype(np.uint8)
+    opts = dataclass_replace(AMBIENT_ONLY, antialias="ssaa2")
+    assert SceneOptions().antialias == "ssaa2" == DEFAULT_RANGES["antialias"]
+    with RGBRenderer() as r:
+        ss = r.render(shape, cam, opts)
+        ms = r.render(shape, cam, dataclass_replace(opts, antialias="msaa4"))
+    np.testing.assert_array_equal(ss.mask, want)
+    assert set(np.unique(want)) == {0, 64, 128, 191, 255}  # every level was tested
+    full = want == 255
+    np.testing.assert_array_equal(ss.rgb[full], np.tile([200, 60, 30], (full.sum(), 1)))
+    np.testing.assert_array_equal(ms.rgb[full], ss.rgb[full])
+    np.testing.assert_array_equal(ss.rgb[want == 0], np.full(((want == 0).sum(), 3), 255))
+    # partial pixels: the sub-sample mean of square colour and white background, rounded
+    part = (want > 0) & (want < 255)
+    mix = np.round(share[part, None] * [200, 60, 30] + (1 - share[part, None]) * 255)
+    assert np.abs(ss.rgb[part].astype(int) - mix).max() <= 1
+    assert ss.depth.shape == (n, n) and ((ss.depth > 0) == (ms.depth > 0)).all()
+
+
+def test_ssaa2_matches_the_raycast_backends_2x2_rays_and_msaa4_on_average():
+    """'ssaa2' samples the sub-pixel centres the ray-cast backend's 2 x 2 rays use: the masks
+    agree on nearly every pixel of real scans. Against 'msaa4' (a rotated sample
+    grid) the covered area and the mean colour agree; single pixels differ on
+    edges."""
+    from render.raycast_shading import RaycastRGBRenderer
+
+    rng = np.random.default_rng(21)
+    with RGBRenderer() as r, RaycastRGBRenderer(samples=2) as rc:
+        for name in YCB[:3]:
+            mesh = _ycb(name)
+            cam = random_camera(rng, 96, 80, "perspective")
+            opts = sample_scene_options(rng)
+            ss = r.render(mesh, cam, dataclass_replace(opts, antialias="ssaa2"), depth=False)
+            ms = r.render(mesh, cam, dataclass_replace(opts, antialias="msaa4"), depth=False)
+            ray = rc.render(mesh, cam, opts, depth=False)
+            assert (ss.mask != ray.mask).mean() < 0.002, name
+            assert abs(ss.mask.sum() / ms.mask.sum() - 1) < 0.01, name
+            # the sample patterns differ on every edge, the silhouette's and the creases' and
+            # occlusions' inside it (measured: mean 0.4-1.0 levels, single pixels up to ~40)
+            diff = np.abs(ss.rgb.astype(int) - ms.rgb.astype(int))
+            assert diff.mean() < 1.5, (name, diff.mean())
+            inner = (ss.mask == 255) & (ms.mask == 255)
+            assert np.abs(ss.rgb[inner].mean(0) - ms.rgb[inner].mean(0)).max() < 1.0, name
+
+
+def test_msaa4_and_ssaa2_share_the_renderer_and_its_meshes():
+    """Switching anti-aliasing between views re-specifies the framebuffer's samples (no new
+    context, no new upload), and each mode gives the same bytes as in a renderer of its own."""
+    mesh = _ycb("024_bowl.stl")
+    rng = np.random.default_rng(5)
+    cams = [random_camera(rng, 64, 64, "perspective") for _ in range(2)]
+    opts = sample_scene_options(rng)
+    modes = ["msaa4", "ssaa2", "msaa4", "ssaa2"]
+    with RGBRenderer() as shared:
+        mixed = [shared.render(mesh, cams[i % 2], dataclass_replace(opts, antialias=m))
+                 for i, m in enumerate(modes)]
+        assert len(shared._cache) == 1
+    for i, m in enumerate(modes):
+        with RGBRenderer() as alone:
+            ref = alone.render(mesh, cams[i % 2], dataclass_replace(opts, antialias=m))
+        np.testing.assert_array_equal(mixed[i].rgb, ref.rgb, err_msg=m)
+        np.testing.assert_array_equal(mixed[i].mask, ref.mask, err_msg=m)
+        np.testing.assert_array_equal(mixed[i].depth, ref.depth, err_msg=m)
+    assert set(np.unique(mixed[0].mask)) != {0, 255} and set(np.unique(mixed[1].mask)) != {0, 255}
+    with pytest.raises(ValueError, match="antialias"):
+        SceneOptions(antialias="fxaa")

@@ -172,8 +172,21 @@ class GenerateConfig:
 
 _SAMPLE_KEYS = tuple(f.name for f in fields(SampleConfig))
 #: flat keys added after shards were written with the configs that lacked them, with the
-#: default (flat form) that reproduces those shards' bytes
-_ADDED_KEYS: Dict[str, Any] = {"exposure": list(SampleConfig().exposure)}
+#: value (flat form) that reproduces those shards' bytes: a config holding it has the
+#: fingerprint it had before the key existed, so those folders resume
+_ADDED_KEYS: Dict[str, Any] = {"exposure": list(SampleConfig().exposure), "antialias": "msaa4"}
+
+
+def saved_config_dict(d: Dict[str, Any]) -> Dict[str, Any]:
+    """The flat form of a run's saved config (``config-{split}.json``, which has
+    ``config_sha256``) with the keys it lacks because it was written before they existed set
+    to what it was generated with (:data:`_ADDED_KEYS`; e.g. ``antialias='msaa4'``: the
+    default became ``'ssaa2'`` later). Other mappings are returned as they are."""
+    d = dict(d)
+    if "config_sha256" in d:
+        for key, value in _ADDED_KEYS.items():
+            d.setdefault(key, value)
+    return d
 
 
 def _pop_sample(d: Dict[str, Any]) -> Dict[str, Any]:

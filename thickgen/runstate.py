@@ -33,7 +33,7 @@ from shards.atomic import write_json
 from shards.cli import load_config_file
 from shards.manifest import parse_shard_name
 from shards.writer import sha256_file
-from thickgen.plan import GenerateConfig
+from thickgen.plan import GenerateConfig, saved_config_dict
 
 __all__ = ["STATE_DIR", "FAILURES_NAME", "state_dir", "progress_path", "done_path",
            "failures_path", "config_path", "save_config", "load_saved_config", "write_done",
@@ -92,7 +92,7 @@ def load_saved_config(out: str, split: str) -> Optional[GenerateConfig]:
     path = config_path(out, split)
     if not os.path.isfile(path):
         return None
-    d = load_config_file(path)
+    d = saved_config_dict(load_config_file(path))
     d.pop("config_sha256", None)
     d["out"] = out
     return GenerateConfig.from_dict(d)

@@ -20,7 +20,7 @@ import numpy as np
 
 from shards import schema
 from shards.cli import check_field_types, opt
-from render.scene_options import DEFAULT_RANGES as SCENE_RANGES
+from render.scene_options import ANTIALIAS as SCENE_ANTIALIAS, DEFAULT_RANGES as SCENE_RANGES
 from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
@@ -43,6 +43,9 @@ class SampleConfig:
         Side of the target grid (``thick{grid}.npy``).
     image_format : {'png', 'jpg'}
     jpeg_quality, png_compression : int
+    exposure : (2,) float
+    antialias : {'ssaa2', 'msaa4'}
+        :attr:`render.scene_options.SceneOptions.antialias` of every view.
     view : ViewConfig
     """
 
@@ -57,6 +60,10 @@ class SampleConfig:
         SCENE_RANGES["exposure"], "range of the scene exposure that multiplies every light "
         "(e.g. 0.6,0.7 keeps white objects from clipping to the white background)",
         flag="--exposure", comma=True)
+    antialias: str = opt(
+        "ssaa2", "RGB anti-aliasing of the pyrender backend: ssaa2 (2x2 supersampling) or "
+        "msaa4 (pyrender's 4x MSAA, the images before ssaa2; slower on heavy meshes)",
+        choices=SCENE_ANTIALIAS)
     view: ViewConfig = opt(default_factory=ViewConfig)
 
     def __post_init__(self):
@@ -70,6 +77,8 @@ class SampleConfig:
                              f"of the grid {self.grid} (e.g. {self.grid * max(1, round(self.thickness_size / self.grid))})")
         if self.image_format not in ("png", "jpg"):
             raise ValueError(f"image_format must be 'png' or 'jpg', got {self.image_format!r}")
+        if self.antialias not in SCENE_ANTIALIAS:
+            raise ValueError(f"antialias must be one of {SCENE_ANTIALIAS}, got {self.antialias!r}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if not 0 <= self.png_compression <= 9:
@@ -204,7 +213,8 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     t1 = time.perf_counter()
     timings["thickness"] = timings.get("thickness", 0.0) + (t1 - t0)
 
-    options, rgb, mask, used = _render(loaded, cam, seed, renderer, config.exposure)
+    options, rgb, mask, used = _render(loaded, cam, seed, renderer, config.exposure,
+                                       config.antialias)
     t2 = time.perf_counter()
     timings["rgb"] = timings.get("rgb", 0.0) + (t2 - t1)
 
@@ -239,13 +249,16 @@ def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
     return _Thickness(thick, thick_world, target, layers)
 
 
-def _render(loaded, cam, seed: int, renderer, exposure: Tuple[float, float]):
-    """The scene drawn from :func:`scene_rng` (``exposure``: its exposure range), the RGB
-    image and coverage mask (uint8) and the renderer's ``{backend, platform}`` for the JSON."""
+def _render(loaded, cam, seed: int, renderer, exposure: Tuple[float, float],
+            antialias: str = SCENE_RANGES["antialias"]):
+    """The scene drawn from :func:`scene_rng` (``exposure``: its exposure range;
+    ``antialias``: :attr:`render.scene_options.SceneOptions.antialias`), the RGB image and
+    coverage mask (uint8) and the renderer's ``{backend, platform}`` for the JSON."""
     from render.renderers import render_rgb
     from render.scene_options import sample_scene_options
 
-    options = sample_scene_options(scene_rng(seed), exposure=tuple(exposure))
+    options = sample_scene_options(scene_rng(seed), exposure=tuple(exposure),
+                                   antialias=antialias)
     # one part per material keeps every texture (LoadedMesh.mesh merges multi-material models)
     parts = getattr(loaded, "render_meshes", None)
     res = render_rgb(list(parts) if parts else loaded.mesh, cam, options, renderer=renderer,

@@ -79,10 +79,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args):
     """Defaults < --config file < explicit flags."""
     from shards.cli import dataclass_kwargs, load_config_file, merge_flat
-    from thickgen.plan import GenerateConfig
+    from thickgen.plan import GenerateConfig, saved_config_dict
 
-    d = load_config_file(args.config) if args.config else {}
-    d.pop("config_sha256", None)   # a run's own config-{split}.json is a config file too
+    # a run's own config-{split}.json is a config file too (keys it predates: as it was made)
+    d = saved_config_dict(load_config_file(args.config)) if args.config else {}
+    d.pop("config_sha256", None)
     flags = dataclass_kwargs(args, GenerateConfig)
     if args.source is not None:
         flags["source"] = args.source
