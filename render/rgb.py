@@ -8,9 +8,11 @@ or a ``with`` block.
 
 Each view takes two passes over the same uploaded geometry:
 
-* a colour pass, anti-aliased as :attr:`SceneOptions.antialias` says: ``'ssaa2'`` (the
-  default) renders 2W x 2H pixels without multisampling and averages each 2 x 2 block,
-  ``'msaa4'`` renders W x H with pyrender's 4x MSAA; both give ``rgb`` and the coverage
+* a colour pass, anti-aliased as :attr:`SceneOptions.antialias` says: ``'ssaa2'``
+  renders 2W x 2H pixels without multisampling and averages each 2 x 2 block, ``'msaa4'``
+  renders W x H with pyrender's 4x MSAA, ``'auto'`` (the default) is the cheaper of the two
+  for the mesh's triangle count and W x H
+  (:func:`render.scene_options.resolve_antialias`); both give ``rgb`` and the coverage
   ``mask`` (the alpha channel, 0..255; 64/128/191 are partial coverage). Only the colour
   buffer is read back (pyrender also reads and linearises the depth buffer, unused here);
 * a single-sample depth pass (pyrender's segmentation pass, which disables
@@ -30,6 +32,7 @@ import logging
 import os
 import shutil
 import tempfile
+from dataclasses import replace
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
@@ -38,7 +41,8 @@ from .camera import Camera, look_at
 from .gl import setup_headless_gl
 from .materials import build_pyrender_meshes, srgb_to_shader_linear
 from .rgb_base import MeshCache, RGBResult, check_view_args, scene_lights
-from .scene_options import DEFAULT_RANGES, SceneOptions, kelvin_to_rgb, sample_scene_options
+from .scene_options import (DEFAULT_RANGES, SceneOptions, kelvin_to_rgb, resolve_antialias,
+                            sample_scene_options)
 
 log = logging.getLogger(__name__)
 
@@ -327,11 +331,11 @@ def _box_average(color: np.ndarray, s: int) -> np.ndarray:
 
 
 class _CacheEntry:
-    __slots__ = ("color_mesh", "depth_mesh", "bounds", "looks")
+    __slots__ = ("color_mesh", "depth_mesh", "bounds", "looks", "n_faces")
 
-    def __init__(self, color_mesh, depth_mesh, bounds, looks):
+    def __init__(self, color_mesh, depth_mesh, bounds, looks, n_faces):
         self.color_mesh, self.depth_mesh = color_mesh, depth_mesh
-        self.bounds, self.looks = bounds, looks
+        self.bounds, self.looks, self.n_faces = bounds, looks, n_faces
 
 
 def _set_material_factors(entry: _CacheEntry, options: SceneOptions) -> None:
@@ -450,7 +454,8 @@ class RGBRenderer:
                 shading=options.shading, roughness=options.roughness, metallic=options.metallic)
             lo = np.min([p.bounds[0] for p in parts], axis=0)
             hi = np.max([p.bounds[1] for p in parts], axis=0)
-            return _CacheEntry(color_mesh, depth_mesh, np.stack([lo, hi]), looks)
+            n_faces = sum(len(p.faces) for p in parts)  # input triangles ('auto' antialias)
+            return _CacheEntry(color_mesh, depth_mesh, np.stack([lo, hi]), looks, n_faces)
 
         entry, _ = self._cache.get(mesh, options.geometry_key(), build)
         _set_material_factors(entry, options)
@@ -487,9 +492,12 @@ class RGBRenderer:
             raise ValueError(f"pyrender draws at most {MAX_N_LIGHTS} directional lights, "
                              f"got {n_lights} (SceneOptions.light_intensities > 0)")
         W, H = camera.width, camera.height
-        ss = 2 if options.antialias == "ssaa2" else 1
         self._recycle_if_needed()
         entry = self._meshes(mesh, options)
+        if options.antialias == "auto":  # the result records the mode it was rendered with
+            options = replace(options, antialias=resolve_antialias(
+                options.antialias, entry.n_faces, W, H))
+        ss = 2 if options.antialias == "ssaa2" else 1
         r = self._ensure(W * ss, H * ss)
 
         near, far = _clip_range(entry.bounds, camera)

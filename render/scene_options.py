@@ -16,7 +16,7 @@ import numpy as np
 from .materials import SHADINGS
 
 __all__ = ["SceneOptions", "sample_scene_options", "kelvin_to_rgb", "DEFAULT_RANGES",
-           "ANTIALIAS"]
+           "ANTIALIAS", "AUTO_SSAA2_FACES_PER_PIXEL", "resolve_antialias"]
 
 
 def kelvin_to_rgb(kelvin: float) -> np.ndarray:
@@ -85,16 +85,18 @@ class SceneOptions:
     shading : {'auto', 'smooth', 'flat'}
         'auto' is smooth except across creases sharper than ~35 degrees.
     light_frame : {'camera', 'world'}
-    antialias : {'ssaa2', 'msaa4'}
+    antialias : {'auto', 'ssaa2', 'msaa4'}
         How the pyrender backend anti-aliases (:data:`ANTIALIAS`): ``'ssaa2'`` renders
         2 x 2 sub-pixels per pixel without multisampling and box-averages them (every
         sub-sample shaded, like the ray-cast backend's 2 x 2 rays); ``'msaa4'`` is
         pyrender's 4x MSAA, the renderer's behaviour before ``'ssaa2'``. Both give a
-        coverage ``mask`` in quarters (0, 64, 128, 191, 255). On llvmpipe at 256^2
-        ``'ssaa2'`` is 1.75x faster on meshes with many triangles per pixel (262k faces:
-        99 -> 57 ms per view), as fast at ~16k faces and 0.74x as fast on the ~4k-face
-        built-in solids (11 -> 14 ms; docs/rgb.md, "Anti-aliasing: ssaa2 and msaa4"). The
-        ray-cast backend ignores it (its own ``samples``).
+        coverage ``mask`` in quarters (0, 64, 128, 191, 255). ``'auto'`` (the default)
+        is the cheaper of the two for the mesh and image size, by a fixed rule
+        (:func:`resolve_antialias`: ``'ssaa2'`` when the mesh has more than
+        :data:`AUTO_SSAA2_FACES_PER_PIXEL` triangles per output pixel, else ``'msaa4'``):
+        MSAA's cost grows with the triangles, supersampling's with the pixels (llvmpipe).
+        The renderer returns the resolved mode in ``RGBResult.options``. The ray-cast
+        backend ignores it (its own ``samples``).
     """
 
     light_directions: Tuple[Tuple[float, float, float], ...] = (
@@ -111,7 +113,7 @@ class SceneOptions:
     two_sided: bool = True
     shading: str = "auto"
     light_frame: str = "camera"
-    antialias: str = "ssaa2"
+    antialias: str = "auto"
 
     def __post_init__(self):
         dirs = tuple(_tuple3(d, "light direction") for d in self.light_directions)
@@ -190,8 +192,43 @@ class SceneOptions:
         return (self.two_sided, self.shading)
 
 
-#: :attr:`SceneOptions.antialias` values: 2 x 2 supersampling (the default), pyrender's 4x MSAA.
-ANTIALIAS = ("ssaa2", "msaa4")
+#: :attr:`SceneOptions.antialias` values: the cheaper of the two modes per mesh and image size
+#: (the default), 2 x 2 supersampling, pyrender's 4x MSAA.
+ANTIALIAS = ("auto", "ssaa2", "msaa4")
+
+#: ``'auto'`` picks ``'ssaa2'`` above this many mesh triangles per output pixel (W * H), else
+#: ``'msaa4'``. Measured on llvmpipe (process CPU, msaa4 and ssaa2 interleaved; icospheres,
+#: built-in solids, YCB scans and subdivided scans of 320..1.3M faces at 128..520 px, 96
+#: mesh/size pairs; docs/rgb.md, "Anti-aliasing"): the two cost the same at 0.3-0.5
+#: triangles per pixel (scans lower, spheres higher); 0.4 costs 0.6 % over the cheaper mode
+#: on average, 11 % at worst (at 256^2: ssaa2 above 26,214 faces).
+AUTO_SSAA2_FACES_PER_PIXEL = 0.4
+
+
+def resolve_antialias(mode: str, n_faces: int, width: int, height: int) -> str:
+    """The anti-aliasing mode a view is rendered with: ``mode`` itself unless it is
+    ``'auto'``, which is ``'ssaa2'`` when ``n_faces > AUTO_SSAA2_FACES_PER_PIXEL * width *
+    height`` and ``'msaa4'`` otherwise (a function of the mesh and the size only, never of
+    timings: the same mesh and size always get the same mode and bytes).
+
+    Parameters
+    ----------
+    mode : {'auto', 'ssaa2', 'msaa4'}
+    n_faces : int
+        Triangles of the mesh drawn (all parts).
+    width, height : int
+        Output image size in pixels.
+
+    Returns
+    -------
+    str
+        ``'ssaa2'`` or ``'msaa4'``.
+    """
+    if mode not in ANTIALIAS:
+        raise ValueError(f"antialias must be one of {ANTIALIAS}, got {mode!r}")
+    if mode != "auto":
+        return mode
+    return "ssaa2" if n_faces > AUTO_SSAA2_FACES_PER_PIXEL * width * height else "msaa4"
 
 
 #: Default sampling ranges of :func:`sample_scene_options` (``(low, high)`` uniform).
@@ -218,7 +255,7 @@ DEFAULT_RANGES: Dict[str, Any] = {
     "background": (1.0, 1.0, 1.0),
     "two_sided": True,
     "shading": "auto",
-    "antialias": "ssaa2",            # fixed, not drawn (SceneOptions.antialias)
+    "antialias": "auto",             # fixed, not drawn (SceneOptions.antialias)
 }
 
 

@@ -916,14 +916,21 @@ def test_config_nests_sample_settings_with_a_stable_flat_form():
     assert isinstance(cfg.sample, SampleConfig) and cfg.sample.rgb_size == 64
     assert cfg.sample.view.fov_range == (30.0, 40.0) and not hasattr(cfg, "rgb_size")
     # configs of before the antialias key rendered msaa4: with it they keep their fingerprints
-    # (and their folders resume); the default ssaa2 renders other images, other fingerprints
+    # (and their folders resume); ssaa2 and the default auto render other images, other
+    # fingerprints
     assert cfg.with_(antialias="msaa4").fingerprint() == \
         "d2f594cd90ef0b8b74fcfbdeb6cff8f3c578287fa1e7d26df59e9c10805e1c92"
     assert GenerateConfig(source="solids", out="/x").with_(antialias="msaa4").fingerprint() == \
         "4ebe0061dc2c74e0350998149ce2f1073f79c3d257aa2a8204c91117c360827a"
-    assert cfg.fingerprint() == "52ea924bd87f0c89434af1c007eba7572e2836d6ca008e7dbaba077b54d563ff"
-    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+    assert cfg.with_(antialias="ssaa2").fingerprint() == \
+        "52ea924bd87f0c89434af1c007eba7572e2836d6ca008e7dbaba077b54d563ff"
+    assert GenerateConfig(source="solids", out="/x").with_(antialias="ssaa2").fingerprint() == \
         "53fe5ac0351ca6595450fdc7a687ab52cc402cbcf447a26946c152072b20e5b8"
+    # 'auto' also hashes the rule's threshold (render.scene_options.AUTO_SSAA2_FACES_PER_PIXEL)
+    assert cfg.fingerprint() == "566747a21c03bbf0f36338d95f491c69a40844c410bdfdb42c1d3e0b3a4e4dba"
+    assert cfg.fingerprint_dict()["antialias_auto_faces_per_pixel"] == 0.4
+    assert GenerateConfig(source="solids", out="/x").fingerprint() == \
+        "a73c22d3fdf45394563fa05bff506c94c27c8525ddd349a070646a1bcafefe8e"
     d = cfg.to_dict()
     assert "sample" not in d and d["rgb_size"] == 64 and d["view"]["fov_range"] == [30.0, 40.0]
     assert GenerateConfig.from_dict(d) == cfg
@@ -969,17 +976,18 @@ def test_plan_fingerprints_are_stable():
     assert cfg.fingerprint() == "5d5c29c8ad75bfc6283679ffd70bc01b1bd17e43cd02d1e24501e4a47e835974"
     assert [p.fingerprint[:16] for p in plans] == [
         "05900a7472b1269f", "f71a5c5657d5c763", "4f8922f9f46a8125", "a65506bec3fa00ce"]
-    # integ's code rendered msaa4 (the key did not exist); the default ssaa2 rebuilds
-    new = cfg.with_(antialias="ssaa2")
-    assert new.fingerprint() != cfg.fingerprint()
-    assert all(p.fingerprint != q.fingerprint for p, q in
-               zip(plans, plan_shards(new, select_records(resolve_source(new.source), new))))
+    # integ's code rendered msaa4 (the key did not exist); ssaa2 and the default auto rebuild
+    for mode in ("ssaa2", "auto"):
+        new = cfg.with_(antialias=mode)
+        assert new.fingerprint() != cfg.fingerprint()
+        assert all(p.fingerprint != q.fingerprint for p, q in
+                   zip(plans, plan_shards(new, select_records(resolve_source(new.source), new))))
 
 
 def test_a_folder_saved_before_antialias_resumes_with_msaa4_only(tmp_path):
     """A ``config-{split}.json`` written before the ``antialias`` key (its shards rendered with
     4x MSAA) reads back as ``msaa4``: ``--antialias msaa4`` resumes the folder, the default
-    ``ssaa2`` (other images) is refused naming the key, also when the old file is given as
+    ``auto`` (other images) is refused naming the key, also when the old file is given as
     ``--config``."""
     from shards.cli import build_parser
     from thickgen import cli, runstate as rs
@@ -997,7 +1005,7 @@ def test_a_folder_saved_before_antialias_resumes_with_msaa4_only(tmp_path):
         json.dump(dict(flat, config_sha256=old.fingerprint()), f)
     assert rs.load_saved_config(out, "train") == old
     assert rs.save_config(old) == rs.config_path(out, "train")
-    with pytest.raises(ValueError, match=r"different configuration \(differs in \['antialias'\]\)"):
+    with pytest.raises(ValueError, match=r"different configuration \(differs in \['antialias'"):
         rs.save_config(cfg)
     args = parse(["generate", "--config", rs.config_path(out, "train")])
     assert config_from_args(args).sample.antialias == "msaa4"
@@ -1005,7 +1013,7 @@ def test_a_folder_saved_before_antialias_resumes_with_msaa4_only(tmp_path):
     plain = tmp_path / "plain.json"
     plain.write_text(json.dumps(flat))
     args = parse(["generate", "--config", str(plain)])
-    assert config_from_args(args).sample.antialias == "ssaa2"
+    assert config_from_args(args).sample.antialias == "auto"
 
 
 def test_runstate_is_one_api_for_driver_and_workers(tmp_path):
@@ -1095,3 +1103,37 @@ def test_a_kill_between_a_shards_record_and_its_tar_leaves_no_unlisted_shard(ref
         assert json.loads(rec_path.read_text())["size"] == os.path.getsize(tar)
     generate(cfg.with_(out=str(out)), workers=1, progress=False)
     _assert_same(_tree_bytes(out), _tree_bytes(ref_out))
+
+
+def test_auto_antialias_is_resolved_per_mesh_and_recorded(tmp_path):
+    """The default ``antialias='auto'``: at 256^2 a built-in solid (a few thousand triangles)
+    is drawn with ``msaa4``, a 81,920-face sphere with ``ssaa2`` (above
+    ``AUTO_SSAA2_FACES_PER_PIXEL * 256 * 256`` triangles); each sample's JSON records the mode
+    used (``scene.antialias``) and the config's ``'auto'`` (``scene.antialias_config``), and
+    its RGB bytes are those of a run with that mode given explicitly."""
+    import trimesh
+
+    from render.scene_options import AUTO_SSAA2_FACES_PER_PIXEL
+
+    sphere = trimesh.creation.icosphere(subdivisions=6)
+    assert len(sphere.faces) > AUTO_SSAA2_FACES_PER_PIXEL * 256 * 256
+    os.makedirs(tmp_path / "m" / "ball")
+    sphere.export(tmp_path / "m" / "ball" / "ball.ply")
+    size = dict(SMALL, rgb_size=256)
+    runs = {}
+    for name, source, mode in (("solid", "solids:1", "msaa4"),
+                               ("heavy", f"meshes:{tmp_path / 'm'}", "ssaa2")):
+        for aa in ("auto", mode):
+            cfg = GenerateConfig.from_dict(dict(source=source, source_split=None,
+                                                out=str(tmp_path / f"{name}_{aa}"), num_samples=1,
+                                                samples_per_shard=1, antialias=aa, **size))
+            generate(cfg, workers=1, progress=False)
+            (raw,) = [r for url in split_urls(cfg.out, "train") for r in iter_raw_samples(url)]
+            runs[name, aa] = raw
+        meta = json.loads(runs[name, "auto"]["json"])
+        assert meta["scene"]["antialias"] == mode, name
+        assert meta["scene"]["antialias_config"] == "auto"
+        explicit = json.loads(runs[name, mode]["json"])["scene"]
+        assert explicit["antialias"] == explicit["antialias_config"] == mode
+        for field in ("rgb.png", "mask.png", "thick.npy"):
+            assert runs[name, "auto"][field] == runs[name, mode][field], (name, field)

@@ -42,7 +42,7 @@ def test_every_config_field_has_a_flag_with_the_dataclass_default(capsys):
                  "--view-distribution", "--azimuth LO,HI", "--elevation LO,HI", "--roll LO,HI",
                  "--fov LO,HI", "--orthographic-prob", "--fill LO,HI", "--allow-cutoff",
                  "--up X,Y,Z", "--source-option KEY=VALUE", "--strict-materials", "--workers",
-                 "--shard-range", "--dry-run", "--no-progress", "--antialias {ssaa2,msaa4}",
+                 "--shard-range", "--dry-run", "--no-progress", "--antialias {auto,ssaa2,msaa4}",
                  "examples:"):
         assert flag in text, flag
     lo, hi = ViewConfig().fov_range
@@ -53,7 +53,7 @@ def test_every_config_field_has_a_flag_with_the_dataclass_default(capsys):
 
 def test_flags_give_the_configs_the_hand_written_parser_gave():
     """Fingerprints computed with the hand-written parser (before the bridge), which rendered
-    with pyrender's 4x MSAA: ``--antialias msaa4`` gives them (the default ``ssaa2`` renders
+    with pyrender's 4x MSAA: ``--antialias msaa4`` gives them (the default ``auto`` renders
     other images, so its fingerprints differ)."""
     args = ("solids:5", "--out", "/o", "--num-samples", "30", "--seed", "2", "--rgb-size", "64",
             "--thickness-size", "38")
@@ -63,7 +63,7 @@ def test_flags_give_the_configs_the_hand_written_parser_gave():
                                antialias="msaa4")
     assert c.fingerprint() == "0b3d0ceaaea9fe1e637b1eb56ccafaf077776e2a94caf7ea5e20e5b5d35bae05"
     default = config_from_args(_parse(*args))
-    assert default.sample.antialias == "ssaa2" and default.fingerprint() != c.fingerprint()
+    assert default.sample.antialias == "auto" and default.fingerprint() != c.fingerprint()
     c = config_from_args(_parse(
         "meshes:/m", "--out", "/o", "--antialias", "msaa4", "--views-per-model", "3",
         "--max-models", "7", "--split",

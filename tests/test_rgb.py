@@ -769,7 +769,7 @@ def test_cull_test_is_kept_on_the_part_until_its_geometry_changes():
 
 
 def test_ssaa2_coverage_is_the_share_of_2x2_sub_pixel_centres():
-    """``antialias='ssaa2'`` (the default): the mask of an L of two axis-aligned rectangles
+    """``antialias='ssaa2'``: the mask of an L of two axis-aligned rectangles
     whose edges lie at known sub-pixel positions is exactly the share of each pixel's 2 x 2
     sub-pixel centres (at 1/4 and 3/4 of the pixel) inside the L, in quarters 0/64/128/191/255;
     the colour is the flat colour of the ambient-lit L where covered (the same as with
@@ -793,7 +793,7 @@ def test_ssaa2_coverage_is_the_share_of_2x2_sub_pixel_centres():
     share = inside.reshape(n, 2, n, 2).mean(axis=(1, 3))
     want = np.round(share * 255).astype(np.uint8)
     opts = dataclass_replace(AMBIENT_ONLY, antialias="ssaa2")
-    assert SceneOptions().antialias == "ssaa2" == DEFAULT_RANGES["antialias"]
+    assert SceneOptions().antialias == "auto" == DEFAULT_RANGES["antialias"]
     with RGBRenderer() as r:
         ss = r.render(shape, cam, opts)
         ms = r.render(shape, cam, dataclass_replace(opts, antialias="msaa4"))
@@ -857,3 +857,38 @@ def test_msaa4_and_ssaa2_share_the_renderer_and_its_meshes():
     assert set(np.unique(mixed[0].mask)) != {0, 255} and set(np.unique(mixed[1].mask)) != {0, 255}
     with pytest.raises(ValueError, match="antialias"):
         SceneOptions(antialias="fxaa")
+
+
+def test_auto_antialias_picks_msaa4_for_few_triangles_per_pixel_and_ssaa2_for_many():
+    """``antialias='auto'`` (the default) is a fixed rule of the triangle count and the
+    pixels: at 256^2 a built-in solid (a few thousand triangles) gets ``'msaa4'``, a
+    327,680-face sphere ``'ssaa2'``; the same mesh at 64^2 (16x fewer pixels) may switch. The
+    result's options name the mode used and its bytes are those of that mode given
+    explicitly."""
+    from render.scene_options import AUTO_SSAA2_FACES_PER_PIXEL, resolve_antialias
+    from thickgen.solids import make_solid
+
+    k = AUTO_SSAA2_FACES_PER_PIXEL
+    assert resolve_antialias("auto", int(k * 256 * 256), 256, 256) == "msaa4"
+    assert resolve_antialias("auto", int(k * 256 * 256) + 1, 256, 256) == "ssaa2"
+    assert resolve_antialias("msaa4", 10 ** 7, 256, 256) == "msaa4"
+    assert resolve_antialias("ssaa2", 1, 256, 256) == "ssaa2"
+    with pytest.raises(ValueError, match="antialias"):
+        resolve_antialias("fxaa", 1, 8, 8)
+    solid = make_solid("sphere", np.random.default_rng(0))
+    sphere = trimesh.creation.icosphere(subdivisions=7)
+    sphere.visual.face_colors = [90, 140, 200, 255]
+    assert len(solid.mesh.faces) < k * 256 * 256 < len(sphere.faces)
+    rng = np.random.default_rng(3)
+    opts = sample_scene_options(rng)
+    assert opts.antialias == "auto"
+    cam = Camera.perspective(256, 256, 0.6, look_at([0.4, 0.3, 3.0]))
+    with RGBRenderer() as r:
+        for mesh, want in ((solid, "msaa4"), (sphere, "ssaa2")):
+            auto = r.render(mesh, cam, opts, depth=False)
+            ref = r.render(mesh, cam, dataclass_replace(opts, antialias=want), depth=False)
+            assert auto.options.antialias == want
+            assert auto.options == dataclass_replace(opts, antialias=want)
+            np.testing.assert_array_equal(auto.rgb, ref.rgb, err_msg=want)
+            np.testing.assert_array_equal(auto.mask, ref.mask, err_msg=want)
+            assert 0 < (auto.mask == 255).mean() < 1

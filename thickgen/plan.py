@@ -35,6 +35,7 @@ import numpy as np
 from shards.cli import FLAT, check_field_types, fingerprint, flat_names, flatten, opt
 from shards.manifest import shard_name
 from shards.schema import make_key
+from render.scene_options import AUTO_SSAA2_FACES_PER_PIXEL
 from thickgen.sample import SampleConfig, sample_seed
 from thickgen.views import ViewConfig
 
@@ -156,6 +157,8 @@ class GenerateConfig:
         for key, default in _ADDED_KEYS.items():
             if fp.get(key) == default:
                 del fp[key]
+        if fp.get("antialias") == "auto":  # the rule's threshold shapes the bytes too
+            fp["antialias_auto_faces_per_pixel"] = AUTO_SSAA2_FACES_PER_PIXEL
         return fp
 
     def fingerprint(self) -> str:

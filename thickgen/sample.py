@@ -20,7 +20,9 @@ import numpy as np
 
 from shards import schema
 from shards.cli import check_field_types, opt
-from render.scene_options import ANTIALIAS as SCENE_ANTIALIAS, DEFAULT_RANGES as SCENE_RANGES
+from render.scene_options import (ANTIALIAS as SCENE_ANTIALIAS,
+                                  AUTO_SSAA2_FACES_PER_PIXEL as SCENE_AUTO_FACES,
+                                  DEFAULT_RANGES as SCENE_RANGES)
 from shards.grid import area_average
 from thickgen.object_info import object_fields
 from thickgen.views import View, ViewConfig, sample_view
@@ -44,8 +46,10 @@ class SampleConfig:
     image_format : {'png', 'jpg'}
     jpeg_quality, png_compression : int
     exposure : (2,) float
-    antialias : {'ssaa2', 'msaa4'}
-        :attr:`render.scene_options.SceneOptions.antialias` of every view.
+    antialias : {'auto', 'ssaa2', 'msaa4'}
+        :attr:`render.scene_options.SceneOptions.antialias` of every view; ``'auto'`` is
+        resolved per mesh and size (the JSON's ``scene.antialias`` is the mode used,
+        ``scene.antialias_config`` this value).
     view : ViewConfig
     """
 
@@ -61,8 +65,10 @@ class SampleConfig:
         "(e.g. 0.6,0.7 keeps white objects from clipping to the white background)",
         flag="--exposure", comma=True)
     antialias: str = opt(
-        "ssaa2", "RGB anti-aliasing of the pyrender backend: ssaa2 (2x2 supersampling) or "
-        "msaa4 (pyrender's 4x MSAA, the images before ssaa2; slower on heavy meshes)",
+        "auto", "RGB anti-aliasing of the pyrender backend: ssaa2 (2x2 supersampling), "
+        "msaa4 (pyrender's 4x MSAA, the images before ssaa2; slower on heavy meshes) or "
+        "auto (per mesh and size the cheaper: ssaa2 above "
+        f"{SCENE_AUTO_FACES} triangles per pixel, else msaa4)",
         choices=SCENE_ANTIALIAS)
     view: ViewConfig = opt(default_factory=ViewConfig)
 
@@ -221,6 +227,7 @@ def make_sample(loaded, view: View, tracer, renderer, config: SampleConfig, seed
     key = schema.make_key(loaded.record.category, loaded.record.id, view_index)
     meta = _metadata(loaded, view, cam, tcam, tracer, th, options, used, mask, key, seed,
                      view_index, run_seed)
+    meta["scene"]["antialias_config"] = config.antialias  # 'auto' where the config says so
     out = _encode(key, config, rgb, mask, th, meta)
     timings["encode"] = timings.get("encode", 0.0) + (time.perf_counter() - t2)
     return out
@@ -252,8 +259,9 @@ def _trace_thickness(tracer, tcam, depth: float, grid: int) -> _Thickness:
 def _render(loaded, cam, seed: int, renderer, exposure: Tuple[float, float],
             antialias: str = SCENE_RANGES["antialias"]):
     """The scene drawn from :func:`scene_rng` (``exposure``: its exposure range;
-    ``antialias``: :attr:`render.scene_options.SceneOptions.antialias`), the RGB image and
-    coverage mask (uint8) and the renderer's ``{backend, platform}`` for the JSON."""
+    ``antialias``: :attr:`render.scene_options.SceneOptions.antialias`) as rendered (the
+    pyrender backend resolves ``'auto'`` to the mode it used), the RGB image and coverage
+    mask (uint8) and the renderer's ``{backend, platform}`` for the JSON."""
     from render.renderers import render_rgb
     from render.scene_options import sample_scene_options
 
@@ -265,7 +273,7 @@ def _render(loaded, cam, seed: int, renderer, exposure: Tuple[float, float],
                      depth=False)
     rgb = np.ascontiguousarray(res.rgb, dtype=np.uint8)
     mask = np.ascontiguousarray(res.mask, dtype=np.uint8)
-    return options, rgb, mask, {"backend": res.backend, "platform": res.platform}
+    return res.options, rgb, mask, {"backend": res.backend, "platform": res.platform}
 
 
 def _metadata(loaded, view: View, cam, tcam, tracer, th: _Thickness, options, renderer_used,
