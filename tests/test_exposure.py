@@ -92,10 +92,13 @@ def test_bad_exposure():
 
 
 def test_fingerprint_unchanged_at_the_default_exposure():
-    # folders generated before the option existed keep their hash (and resume)
-    base = GenerateConfig(source="solids", out="/x")
+    # folders generated before the option existed keep their hash (and resume); they were
+    # rendered with 4x MSAA, before the antialias key (whose default is now 'auto')
+    base = GenerateConfig(source="solids", out="/x").with_(antialias="msaa4")
     assert base.fingerprint() == \
         "4ebe0061dc2c74e0350998149ce2f1073f79c3d257aa2a8204c91117c360827a"
     assert base.with_(exposure=(0.9, 1.1)).fingerprint() == base.fingerprint()
     assert base.with_(exposure=(0.6, 0.7)).fingerprint() != base.fingerprint()
     assert base.to_dict()["exposure"] == [0.9, 1.1]
+    auto = GenerateConfig(source="solids", out="/x")
+    assert auto.with_(exposure=(0.9, 1.1)).fingerprint() == auto.fingerprint()
