@@ -471,6 +471,47 @@ def test_model_timeout_on_a_loaded_node_is_retried_alone(reference, tmp_path, ba
     _assert_same(_tar_bytes(tmp_path / "o"), _tar_bytes(ref_out))
 
 
+_RENDER_THEN_GENERATE = """
+import sys
+import trimesh
+from render.camera import Camera, look_at
+from render.renderers import render_rgb
+from test_generate import _config
+from thickgen.generate import generate
+
+# a preview rendered in this process first: llvmpipe's (and Embree's) threads now exist here
+render_rgb(trimesh.creation.icosphere(2), Camera.perspective(32, 32, 0.8, look_at([0, 0, 3.0])))
+s = generate(_config(sys.argv[1]), workers=2, backend="multiprocessing", progress=False)
+print("written", s.written_samples, "failed", s.failed_models)
+"""
+
+
+def test_multiprocessing_backend_after_a_render_in_the_parent(reference, tmp_path):
+    """A process that rendered before it calls the multiprocessing backend (a notebook's
+    preview) must not hang: forked workers would wait forever in llvmpipe on a rasteriser
+    thread that exists only in the parent; the backend's workers are spawned instead. Run
+    in a child process (own session) that is killed after 150 s, so a regression fails
+    instead of hanging the suite."""
+    cfg, summary, ref_out = reference
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([ROOT, os.path.join(ROOT, "tests"),
+                                         os.environ.get("PYTHONPATH", "")])
+    env.pop("JOBLIB_START_METHOD", None)
+    out = str(tmp_path / "o")
+    proc = subprocess.Popen([sys.executable, "-c", _RENDER_THEN_GENERATE, out], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=150)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers
+        proc.communicate()
+        pytest.fail("generate(backend='multiprocessing') hung after a render in the parent")
+    assert proc.returncode == 0, stderr[-3000:]
+    assert f"written {summary.written_samples} failed 0" in stdout, (stdout, stderr[-3000:])
+    _assert_same(_tar_bytes(out), _tar_bytes(ref_out))
+
+
 def test_hard_timeout_kills_a_stuck_worker(reference, bad_run, tmp_path):
     cfg, _, ref_out = reference
     victim = _victim(cfg)

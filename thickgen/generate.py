@@ -395,7 +395,7 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
             as_ = ("generator_unordered" if getattr(active, "supports_return_generator", False)
                    else "list")
             try:
-                gen = joblib.Parallel(return_as=as_)(
+                gen = joblib.Parallel(return_as=as_, **_fresh_processes(backend, workers))(
                     joblib.delayed(build_shard_or_retry)(t) for t in tasks)
                 for rec in gen:
                     t = left.pop(rec["name"])
@@ -413,6 +413,24 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
         if cluster is not None:
             cluster.close()
     return retry
+
+
+def _fresh_processes(backend: str, workers: int) -> Dict[str, Any]:
+    """``joblib.Parallel`` arguments that start the ``multiprocessing`` backend's workers as
+    fresh interpreters (``spawn``) instead of forks of this process (joblib's default on
+    Linux, unless ``JOBLIB_START_METHOD`` says otherwise).
+
+    A fork copies only the calling thread: after this process has rendered (Mesa llvmpipe's
+    rasteriser threads, Embree's TBB pool, OpenMP), a child's first render waits forever on
+    a thread that does not exist in it, in native code where neither the model timeout
+    (``SIGALRM``) nor the hard timeout (loky only) can stop it. loky and dask workers are
+    fresh interpreters already. Like any ``spawn`` user, a script must guard its call with
+    ``if __name__ == "__main__":``."""
+    if backend != "multiprocessing" or os.environ.get("JOBLIB_START_METHOD", "").strip():
+        return {}
+    import multiprocessing
+
+    return {"backend": multiprocessing.get_context("spawn"), "n_jobs": max(1, workers)}
 
 
 @dataclass
@@ -476,7 +494,8 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         Parallel workers (default: the CPUs in this process's affinity mask); never more
         than the shards to build.
     backend : str
-        ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...).
+        ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...);
+        ``'multiprocessing'`` workers are spawned, not forked (:func:`_fresh_processes`).
     shard_range : str, optional
         ``'A:B'``: only shards A (inclusive) to B (exclusive) of the plan.
     dask_scheduler : str, optional
