@@ -235,6 +235,16 @@ def _patched_shader_dir() -> Optional[str]:
 
 # ---------------------------------------------------------------------------- renderer
 _live_contexts = [0]  # OffscreenRenderers alive in this process
+_gl_pid = [None]  # the process that created a GL context (its driver's threads live there)
+
+
+def gl_started_in_process() -> bool:
+    """Whether this process has created a GL context (an ``RGBRenderer`` rendered here).
+
+    Mesa's llvmpipe keeps rasteriser threads for the rest of the process; a ``fork`` copies
+    only the calling thread, so a forked child's first render would wait forever on a thread
+    that does not exist in it. Process pools use this to start fresh interpreters instead."""
+    return _gl_pid[0] == os.getpid()
 
 
 def _delete_offscreen(offscreen) -> None:
@@ -411,6 +421,7 @@ class RGBRenderer:
 
             self._offscreen = pyrender.OffscreenRenderer(width, height)
             _live_contexts[0] += 1
+            _gl_pid[0] = os.getpid()
             if self._platform == "osmesa":
                 # pyrender renders OSMesa into the window buffer (RGB only, no MSAA, a new
                 # context per size); Mesa supports framebuffer objects, so use them.

@@ -418,15 +418,19 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
 def _fresh_processes(backend: str, workers: int) -> Dict[str, Any]:
     """``joblib.Parallel`` arguments that start the ``multiprocessing`` backend's workers as
     fresh interpreters (``spawn``) instead of forks of this process (joblib's default on
-    Linux, unless ``JOBLIB_START_METHOD`` says otherwise).
+    Linux) when this process has rendered (:func:`render.rgb.gl_started_in_process`), unless
+    ``JOBLIB_START_METHOD`` says how to start them.
 
-    A fork copies only the calling thread: after this process has rendered (Mesa llvmpipe's
-    rasteriser threads, Embree's TBB pool, OpenMP), a child's first render waits forever on
-    a thread that does not exist in it, in native code where neither the model timeout
-    (``SIGALRM``) nor the hard timeout (loky only) can stop it. loky and dask workers are
-    fresh interpreters already. Like any ``spawn`` user, a script must guard its call with
-    ``if __name__ == "__main__":``."""
-    if backend != "multiprocessing" or os.environ.get("JOBLIB_START_METHOD", "").strip():
+    A fork copies only the calling thread: after a render here, Mesa llvmpipe's rasteriser
+    threads are missing in the child, whose first render waits forever on one, in native
+    code where neither the model timeout (``SIGALRM``) nor the hard timeout (loky only) can
+    stop it. loky and dask workers are fresh interpreters already. Spawned workers import
+    the calling script again: a script that renders before such a run must guard its call
+    with ``if __name__ == "__main__":`` (one that does not render keeps forked workers)."""
+    from render.rgb import gl_started_in_process
+
+    if (backend != "multiprocessing" or os.environ.get("JOBLIB_START_METHOD", "").strip()
+            or not gl_started_in_process()):
         return {}
     import multiprocessing
 
@@ -495,7 +499,8 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         than the shards to build.
     backend : str
         ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...);
-        ``'multiprocessing'`` workers are spawned, not forked (:func:`_fresh_processes`).
+        ``'multiprocessing'`` workers are spawned, not forked, once this process has rendered
+        (:func:`_fresh_processes`).
     shard_range : str, optional
         ``'A:B'``: only shards A (inclusive) to B (exclusive) of the plan.
     dask_scheduler : str, optional
