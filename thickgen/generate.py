@@ -395,7 +395,7 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
             as_ = ("generator_unordered" if getattr(active, "supports_return_generator", False)
                    else "list")
             try:
-                gen = joblib.Parallel(return_as=as_)(
+                gen = joblib.Parallel(return_as=as_, **_fresh_processes(backend, workers))(
                     joblib.delayed(build_shard_or_retry)(t) for t in tasks)
                 for rec in gen:
                     t = left.pop(rec["name"])
@@ -413,6 +413,28 @@ def _run_joblib(run: _Run, tasks: List[ShardTask], workers: int, backend: str,
         if cluster is not None:
             cluster.close()
     return retry
+
+
+def _fresh_processes(backend: str, workers: int) -> Dict[str, Any]:
+    """``joblib.Parallel`` arguments that start the ``multiprocessing`` backend's workers as
+    fresh interpreters (``spawn``) instead of forks of this process (joblib's default on
+    Linux) when this process has rendered (:func:`render.rgb.gl_started_in_process`), unless
+    ``JOBLIB_START_METHOD`` says how to start them.
+
+    A fork copies only the calling thread: after a render here, Mesa llvmpipe's rasteriser
+    threads are missing in the child, whose first render waits forever on one, in native
+    code where neither the model timeout (``SIGALRM``) nor the hard timeout (loky only) can
+    stop it. loky and dask workers are fresh interpreters already. Spawned workers import
+    the calling script again: a script that renders before such a run must guard its call
+    with ``if __name__ == "__main__":`` (one that does not render keeps forked workers)."""
+    from render.rgb import gl_started_in_process
+
+    if (backend != "multiprocessing" or os.environ.get("JOBLIB_START_METHOD", "").strip()
+            or not gl_started_in_process()):
+        return {}
+    import multiprocessing
+
+    return {"backend": multiprocessing.get_context("spawn"), "n_jobs": max(1, workers)}
 
 
 @dataclass
@@ -476,7 +498,9 @@ def generate(config: GenerateConfig, *, workers: Optional[int] = None, backend: 
         Parallel workers (default: the CPUs in this process's affinity mask); never more
         than the shards to build.
     backend : str
-        ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...).
+        ``'loky'`` (default) or any joblib backend name (``'dask'``, ``'threading'``...);
+        ``'multiprocessing'`` workers are spawned, not forked, once this process has rendered
+        (:func:`_fresh_processes`).
     shard_range : str, optional
         ``'A:B'``: only shards A (inclusive) to B (exclusive) of the plan.
     dask_scheduler : str, optional
