@@ -184,7 +184,7 @@ def saved_config_dict(d: Dict[str, Any]) -> Dict[str, Any]:
     """The flat form of a run's saved config (``config-{split}.json``, which has
     ``config_sha256``) with the keys it lacks because it was written before they existed set
     to what it was generated with (:data:`_ADDED_KEYS`; e.g. ``antialias='msaa4'``: the
-    default became ``'ssaa2'`` later). Other mappings are returned as they are."""
+    default became ``'auto'`` later). Other mappings are returned as they are."""
     d = dict(d)
     if "config_sha256" in d:
         for key, value in _ADDED_KEYS.items():
