@@ -42,12 +42,13 @@ def cpu_load():
 
 
 @pytest.mark.slow
-def test_repeated_generation_is_byte_identical_under_load(tmp_path, cpu_load):
+@pytest.mark.parametrize("antialias", ["auto", "ssaa2"])  # (auto: msaa4 for these solids)
+def test_repeated_generation_is_byte_identical_under_load(tmp_path, cpu_load, antialias):
     runs = []
     for i, workers in enumerate(WORKERS):
         out = tmp_path / f"run{i}-w{workers}"
-        summary = generate(GenerateConfig.from_dict(dict(CONFIG, out=str(out))), workers=workers,
-                           progress=False)
+        cfg = GenerateConfig.from_dict(dict(CONFIG, out=str(out), antialias=antialias))
+        summary = generate(cfg, workers=workers, progress=False)
         assert summary.written_samples == CONFIG["num_samples"] and summary.failed_models == 0
         runs.append(_tree_bytes(out))
     assert cpu_load.poll() is None, "the load process died early"
